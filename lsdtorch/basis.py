@@ -1,0 +1,160 @@
+"""Basis functions phi: a quadratic bowl and Gaussian radial basis functions.
+
+Each basis maps states ``x`` of shape ``(..., n)`` (relative to the goal) to
+
+* values     ``(..., K)``,
+* gradients  ``(..., K, n)``,
+* Hessians   ``(..., K, n, n)``,
+
+with ``K`` the number of basis functions.  These full feature tensors build the QPs
+(paper eqs. 10 and 15 are linear in the weights).  The hot path of a trained policy
+never materialises ``(..., K, n)``: :meth:`GaussianRBF.weighted_value` and
+:meth:`GaussianRBF.weighted_grad` contract the weights first and only keep
+``(..., K)`` temporaries.  All formulas are analytic; the tests check them against
+autograd.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._validation import as_tensor, check_finite, check_last_dim
+from .exceptions import ConfigError, ShapeError
+
+__all__ = ["GaussianRBF", "grid_centers", "quadratic_bowl"]
+
+
+def quadratic_bowl(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The bowl ``phi_0(x) = ||x||^2`` with its gradient and Hessian.
+
+    Parameters
+    ----------
+    x : torch.Tensor, shape (..., n)
+        States relative to the goal.
+
+    Returns
+    -------
+    value : torch.Tensor, shape (...)
+    grad : torch.Tensor, shape (..., n)
+    hessian : torch.Tensor, shape (..., n, n)
+    """
+    n = x.shape[-1]
+    eye = torch.eye(n, dtype=x.dtype, device=x.device)
+    return (x * x).sum(-1), 2.0 * x, (2.0 * eye).expand(*x.shape[:-1], n, n)
+
+
+def grid_centers(lower: torch.Tensor, upper: torch.Tensor, per_dim: int) -> torch.Tensor:
+    """Centres on a regular ``per_dim ** n`` grid spanning the box ``[lower, upper]``.
+
+    Parameters
+    ----------
+    lower, upper : torch.Tensor, shape (n,)
+        Box corners.
+    per_dim : int
+        Centres along each axis (``>= 1``; one centre sits in the middle).
+
+    Returns
+    -------
+    torch.Tensor, shape (per_dim ** n, n)
+    """
+    if isinstance(per_dim, bool) or not isinstance(per_dim, int) or per_dim < 1:
+        raise ConfigError(f"per_dim: expected a positive integer, got {per_dim!r}")
+    if per_dim == 1:
+        axes = [((lo + hi) / 2).reshape(1) for lo, hi in zip(lower, upper, strict=True)]
+    else:
+        axes = [torch.linspace(float(lo), float(hi), per_dim, dtype=lower.dtype) for lo, hi in zip(lower, upper, strict=True)]
+    mesh = torch.meshgrid(*axes, indexing="ij")
+    return torch.stack([m.reshape(-1) for m in mesh], dim=-1)
+
+
+class GaussianRBF(nn.Module):
+    """Gaussian radial basis functions ``phi_i(x) = exp(-||x - c_i||^2 / (2 s_i^2))``.
+
+    Parameters
+    ----------
+    centers : torch.Tensor, shape (K, n)
+        Centres ``c_i``, relative to the goal.
+    widths : float or torch.Tensor, shape () or (K,)
+        Standard deviations ``s_i > 0``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> rbf = GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0)
+    >>> rbf.values(torch.zeros(3, 2, dtype=torch.float64)).shape
+    torch.Size([3, 1])
+    """
+
+    centers: torch.Tensor
+    inv_var: torch.Tensor
+
+    def __init__(self, centers: torch.Tensor, widths: float | torch.Tensor):
+        super().__init__()
+        centers = as_tensor(centers, "centers")
+        if centers.ndim != 2 or centers.shape[0] < 1:
+            raise ShapeError(f"centers: expected shape (K, n) with K >= 1, got shape {tuple(centers.shape)}")
+        check_finite(centers, "centers")
+        widths_t = torch.as_tensor(widths, dtype=centers.dtype)
+        if widths_t.ndim == 0:
+            widths_t = widths_t.expand(centers.shape[0]).clone()
+        if widths_t.shape != (centers.shape[0],):
+            raise ShapeError(f"widths: expected a scalar or shape ({centers.shape[0]},), got shape {tuple(widths_t.shape)}")
+        if not torch.isfinite(widths_t).all() or (widths_t <= 0).any():
+            raise ConfigError(f"widths: expected positive finite widths, got min {float(widths_t.min())!r}")
+        self.register_buffer("centers", centers.clone())
+        self.register_buffer("inv_var", 1.0 / widths_t**2)
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.centers.shape[1]
+
+    def __len__(self) -> int:
+        return self.centers.shape[0]
+
+    @property
+    def widths(self) -> torch.Tensor:
+        """Standard deviations ``s_i``, shape ``(K,)``."""
+        return self.inv_var.rsqrt()
+
+    def _check(self, x: torch.Tensor) -> None:
+        check_last_dim(x, "x", self.n)
+
+    def values(self, x: torch.Tensor) -> torch.Tensor:
+        """``phi_i(x)``: ``(..., n) -> (..., K)``."""
+        self._check(x)
+        c = self.centers.to(x.dtype)
+        sq = (x * x).sum(-1, keepdim=True) - 2.0 * x @ c.T + (c * c).sum(-1)  # (..., K)
+        return torch.exp(-0.5 * sq.clamp_min(0.0) * self.inv_var.to(x.dtype))
+
+    def gradients(self, x: torch.Tensor) -> torch.Tensor:
+        """``grad phi_i(x) = -(x - c_i) phi_i / s_i^2``: ``(..., n) -> (..., K, n)``."""
+        phi = self.values(x) * self.inv_var.to(x.dtype)  # (..., K)
+        d = x.unsqueeze(-2) - self.centers.to(x.dtype)  # (..., K, n)
+        return -d * phi.unsqueeze(-1)
+
+    def hessians(self, x: torch.Tensor) -> torch.Tensor:
+        """``(d d^T / s^4 - I / s^2) phi_i``: ``(..., n) -> (..., K, n, n)``."""
+        iv = self.inv_var.to(x.dtype)
+        phi = self.values(x)  # (..., K)
+        d = (x.unsqueeze(-2) - self.centers.to(x.dtype)) * iv.unsqueeze(-1)  # (..., K, n)
+        eye = torch.eye(self.n, dtype=x.dtype, device=x.device)
+        outer = d.unsqueeze(-1) * d.unsqueeze(-2) - iv[:, None, None] * eye  # (..., K, n, n)
+        return outer * phi[..., None, None]
+
+    def weighted_value(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """``sum_i w_i phi_i(x)``: ``(..., n) -> (...)``."""
+        return self.values(x) @ w
+
+    def weighted_grad(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """``sum_i w_i grad phi_i(x)`` without ``(..., K, n)`` temporaries: ``(..., n) -> (..., n)``."""
+        a = self.values(x) * (self.inv_var.to(x.dtype) * w)  # (..., K)
+        return a @ self.centers.to(x.dtype) - a.sum(-1, keepdim=True) * x
+
+    def weighted_hessian(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """``sum_i w_i Hess phi_i(x)``: ``(..., n) -> (..., n, n)``."""
+        return torch.einsum("...kij,k->...ij", self.hessians(x), w)
+
+    def extra_repr(self) -> str:
+        return f"K={len(self)}, n={self.n}"

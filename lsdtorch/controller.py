@@ -1,0 +1,130 @@
+"""The controller ``f(x) = sum_i W_i grad phi_i(x) + w_v grad V(x)`` (paper eq. 15).
+
+``W_i`` acts on the basis gradient either elementwise (``"diagonal"``, ``n`` weights per
+basis: ``f_j = sum_i W_ij d phi_i / d x_j``, as in the paper) or as a full matrix
+(``"full"``, ``n^2`` weights per basis, which can also express rotation about the
+goal).  ``f`` is linear in ``theta = (vec W, w_v)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._validation import check_choice, check_last_dim
+from .basis import GaussianRBF
+from .energy import Energy
+from .exceptions import ShapeError
+
+__all__ = ["Controller"]
+
+STRUCTURES = ("diagonal", "full")
+
+
+class Controller(nn.Module):
+    """Learned velocity field ``f(x)``, relative to the goal.
+
+    Parameters
+    ----------
+    rbf : GaussianRBF
+        The bases ``phi^c_1..phi^c_K`` of the controller.
+    energy : Energy
+        The energy ``V`` whose gradient is the last basis.
+    structure : {"diagonal", "full"}
+        How ``W_i`` acts on ``grad phi_i`` (see the module docstring).
+    weights : torch.Tensor, optional
+        ``theta``: ``K n + 1`` (diagonal) or ``K n^2 + 1`` (full) entries, ``w_v`` last.
+        Default: ``W = 0, w_v = -1``, i.e. ``f = -grad V``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from lsdtorch.basis import GaussianRBF
+    >>> rbf = GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0)
+    >>> f = Controller(rbf, Energy(rbf))
+    >>> f(torch.tensor([1.0, 0.0], dtype=torch.float64))
+    tensor([-2., -0.], dtype=torch.float64)
+    """
+
+    def __init__(
+        self,
+        rbf: GaussianRBF,
+        energy: Energy,
+        structure: str = "diagonal",
+        weights: torch.Tensor | None = None,
+    ):
+        super().__init__()
+        check_choice(structure, "structure", STRUCTURES)
+        if energy.n != rbf.n:
+            raise ShapeError(f"energy: expected dimension n={rbf.n} like the controller bases, got n={energy.n}")
+        self.rbf = rbf
+        self.energy = energy
+        self.structure = structure
+        nv = self.n_vars
+        if weights is None:
+            weights = torch.zeros(nv, dtype=rbf.centers.dtype)
+            weights[-1] = -1.0
+        weights = torch.as_tensor(weights, dtype=rbf.centers.dtype)
+        if weights.shape != (nv,):
+            raise ShapeError(f"weights: expected shape ({nv},) for a {structure} controller, got shape {tuple(weights.shape)}")
+        self.weights = nn.Parameter(weights.clone(), requires_grad=False)
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.rbf.n
+
+    @property
+    def n_vars(self) -> int:
+        """Number of weights (``W`` entries plus ``w_v``)."""
+        per = self.n if self.structure == "diagonal" else self.n * self.n
+        return len(self.rbf) * per + 1
+
+    def _matrices(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        k, n = len(self.rbf), self.n
+        w = self.weights.to(dtype)
+        if self.structure == "diagonal":
+            return w[:-1].reshape(k, n), w[-1]
+        return w[:-1].reshape(k, n, n), w[-1]
+
+    def forward(self, x: torch.Tensor, energy_grad: torch.Tensor | None = None) -> torch.Tensor:
+        """``f(x)``: ``(..., n) -> (..., n)``; pass ``energy_grad = grad V(x)`` when known."""
+        check_last_dim(x, "x", self.n)
+        W, wv = self._matrices(x.dtype)
+        c = self.rbf.centers.to(x.dtype)
+        a = self.rbf.values(x) * self.rbf.inv_var.to(x.dtype)  # (..., K); grad phi_i = -a_i (x - c_i)
+        if self.structure == "diagonal":
+            # f_j = -sum_i a_i W_ij (x_j - c_ij)
+            f = a @ (W * c) - (a @ W) * x
+        else:
+            # f = -sum_i a_i W_i (x - c_i)
+            M = (a @ W.reshape(len(self.rbf), -1)).reshape(*x.shape[:-1], self.n, self.n)  # (..., n, n)
+            Wc = torch.einsum("kij,kj->ki", W, c)  # (K, n)
+            f = a @ Wc - (M @ x.unsqueeze(-1)).squeeze(-1)
+        if energy_grad is None:
+            energy_grad = self.energy.grad(x)
+        return f + wv * energy_grad
+
+    def features(self, x: torch.Tensor, energy_grad: torch.Tensor | None = None) -> torch.Tensor:
+        """``d f / d theta``: ``(..., n) -> (..., n, n_vars)``.
+
+        ``energy_grad`` (``grad V(x)``, shape ``(..., n)``) may be passed when known.
+        """
+        check_last_dim(x, "x", self.n)
+        g = self.rbf.gradients(x)  # (..., K, n)
+        k, n = g.shape[-2], self.n
+        if self.structure == "diagonal":
+            # variable (i, j) moves f_j by d phi_i / d x_j
+            eye = torch.eye(n, dtype=x.dtype, device=x.device)
+            F = g.unsqueeze(-3) * eye[:, None, :]  # (..., n, K, n): [j, i, l] = g_il delta_jl
+        else:
+            # variable (i, j, l) moves f_j by d phi_i / d x_l
+            eye = torch.eye(n, dtype=x.dtype, device=x.device)
+            F = eye[:, None, :, None] * g.unsqueeze(-3).unsqueeze(-2)  # (..., n, K, n, n)
+        F = F.reshape(*x.shape[:-1], n, -1)
+        if energy_grad is None:
+            energy_grad = self.energy.grad(x)
+        return torch.cat([F, energy_grad.unsqueeze(-1)], dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"structure={self.structure!r}, n_vars={self.n_vars}"

@@ -1,0 +1,44 @@
+"""Errors raised by lsdtorch.
+
+Every error is an :class:`LSDError`; the ones about bad input are also
+``ValueError``/``TypeError`` so generic handlers keep working.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigError",
+    "DataError",
+    "LSDError",
+    "NotVerifiedWarning",
+    "QPSolveError",
+    "ShapeError",
+]
+
+
+class LSDError(Exception):
+    """Base class of all lsdtorch errors."""
+
+
+class ShapeError(LSDError, ValueError):
+    """A tensor or array has the wrong rank, length or dimension."""
+
+
+class DataError(LSDError, ValueError):
+    """Demonstrations or other inputs are invalid (non-finite, inconsistent, ...)."""
+
+
+class ConfigError(LSDError, ValueError):
+    """A configuration value is out of range or unknown."""
+
+
+class QPSolveError(LSDError, RuntimeError):
+    """The QP solver reported a status other than *solved*."""
+
+    def __init__(self, message: str, status: str | None = None):
+        super().__init__(message)
+        self.status = status
+
+
+class NotVerifiedWarning(UserWarning):
+    """A fitted policy failed (part of) its stability verification."""

@@ -1,0 +1,201 @@
+"""Constraint generation (paper Algorithm 1) on PIQP through qpsolvers.
+
+The QP in textbook form::
+
+    minimize    1/2 theta^T P theta + q^T theta
+    subject to  G theta <= h,   A theta = b,   lb <= theta <= ub
+
+Algorithm 1 starts from the equality constraints alone and, after each solve, asks a
+violation search (Algorithms 2 and 3, :mod:`lsdtorch.violations`) for *all* the rows
+that the current solution breaks; they are appended and the QP is solved again
+until the search finds none.  This is the only module that imports qpsolvers.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import qpsolvers
+from tqdm.auto import tqdm
+
+from .exceptions import QPSolveError
+
+__all__ = ["Cuts", "StageReport", "constraint_generation", "solve_qp"]
+
+# PIQP settings tried in turn: its defaults first, then stronger regularisation and
+# more iterations (RBFs far from the data leave near-zero curvature, see DESIGN.md).
+_PIQP_ATTEMPTS = (
+    {"eps_abs": 1e-9, "eps_rel": 1e-10},
+    {"eps_abs": 1e-8, "eps_rel": 1e-9, "reg_lower_limit": 1e-8, "max_iter": 1000, "preconditioner_iter": 20},
+)
+
+
+def solve_qp(P, q, G=None, h=None, A=None, b=None, lb=None, ub=None) -> np.ndarray:
+    """Solve one QP with PIQP (dense backend); raise :class:`QPSolveError` unless solved.
+
+    All arguments are float64 NumPy arrays in the textbook names above.  The problem
+    is rescaled before PIQP sees it (objective to unit mean curvature, every
+    constraint row to unit norm), which leaves the solution unchanged.
+    """
+    scale = float(np.mean(np.abs(np.diag(P)))) or 1.0
+    Ps, qs = P / scale, q / scale
+    if G is not None:
+        rn = np.linalg.norm(G, axis=1).clip(min=1e-300)
+        G, h = G / rn[:, None], h / rn
+    if A is not None:
+        rn = np.linalg.norm(A, axis=1).clip(min=1e-300)
+        A, b = A / rn[:, None], b / rn
+    problem = qpsolvers.Problem(Ps, qs, G, h, A, b, lb, ub)
+    statuses = []
+    for settings in _PIQP_ATTEMPTS:
+        solution = qpsolvers.solve_problem(problem, solver="piqp", backend="dense", **settings)
+        status = str(getattr(solution.extras.get("info"), "status", "unknown"))
+        statuses.append(status)
+        if solution.found and solution.x is not None and np.isfinite(solution.x).all():
+            return solution.x
+        if "infeasible" in status.lower():
+            break
+    raise QPSolveError(
+        f"PIQP did not solve the QP ({P.shape[0]} variables, {0 if G is None else G.shape[0]} inequalities, "
+        f"{0 if A is None else A.shape[0]} equalities): status {' then '.join(statuses)}",
+        status=statuses[-1],
+    )
+
+
+@dataclass
+class Cuts:
+    """Rows ``G theta <= h`` returned by a violation search.
+
+    Attributes
+    ----------
+    G : np.ndarray, shape (n_ineq, n_vars)
+    h : np.ndarray, shape (n_ineq,)
+    kind : str
+        Which check produced them (e.g. ``"grid"``, ``"fine grid"``, ``"descent"``).
+    n_violations : int
+        Violations found (rows can be fewer when duplicates were dropped).
+    """
+
+    G: np.ndarray
+    h: np.ndarray
+    kind: str = ""
+    n_violations: int = 0
+
+    @classmethod
+    def none(cls, n_vars: int) -> Cuts:
+        """No violation."""
+        return cls(np.zeros((0, n_vars)), np.zeros(0))
+
+    def __len__(self) -> int:
+        return self.h.shape[0]
+
+
+@dataclass
+class StageReport:
+    """What one constraint-generation stage did.
+
+    Attributes
+    ----------
+    name : str
+        ``"energy"`` or ``"controller"``.
+    iterations : int
+        QP solves (IQP iterations).
+    constraints : int
+        Inequality rows in the final QP.
+    converged : bool
+        The violation search came back empty before the iteration cap.
+    qp_seconds, search_seconds, feature_seconds, total_seconds : float
+        Time in PIQP, in the violation searches, building features/objective, in all.
+    cuts_by_kind : dict
+        Rows added per kind of check.
+    message : str
+        Why the stage stopped.
+    """
+
+    name: str
+    iterations: int = 0
+    constraints: int = 0
+    converged: bool = False
+    qp_seconds: float = 0.0
+    search_seconds: float = 0.0
+    feature_seconds: float = 0.0
+    total_seconds: float = 0.0
+    cuts_by_kind: dict[str, int] = field(default_factory=dict)
+    message: str = ""
+
+    def summary(self) -> str:
+        """One line for logs."""
+        kinds = ", ".join(f"{k}: {v}" for k, v in self.cuts_by_kind.items()) or "none"
+        return (
+            f"{self.name}: {self.iterations} IQP iterations, {self.constraints} constraints ({kinds}), "
+            f"QP {self.qp_seconds:.3f} s, search {self.search_seconds:.3f} s, features {self.feature_seconds:.3f} s, "
+            f"total {self.total_seconds:.3f} s, {'converged' if self.converged else 'NOT converged: ' + self.message}"
+        )
+
+
+def constraint_generation(
+    P: np.ndarray,
+    q: np.ndarray,
+    find_violations: Callable[[np.ndarray], Cuts],
+    report: StageReport,
+    *,
+    A: np.ndarray | None = None,
+    b: np.ndarray | None = None,
+    lb: np.ndarray | None = None,
+    ub: np.ndarray | None = None,
+    max_iter: int = 50,
+    verbose: bool = True,
+) -> np.ndarray:
+    """Algorithm 1: solve, search for violations, add them all, repeat.
+
+    Parameters
+    ----------
+    P : np.ndarray, shape (n_vars, n_vars)
+    q : np.ndarray, shape (n_vars,)
+    find_violations : callable
+        ``theta -> Cuts``; empty cuts end the loop.
+    report : StageReport
+        Filled in place (iterations, constraints, timings, convergence).
+    A, b, lb, ub : np.ndarray, optional
+        Equalities and bounds that hold from the first solve on.
+    max_iter : int
+        Cap on QP solves; reaching it leaves ``report.converged`` False.
+
+    Returns
+    -------
+    np.ndarray, shape (n_vars,)
+        The last solution.
+    """
+    n_vars = q.shape[0]
+    G = np.zeros((0, n_vars))
+    h = np.zeros(0)
+    theta = None
+    bar = tqdm(total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP")
+    try:
+        for _ in range(max_iter):
+            t0 = time.perf_counter()
+            theta = solve_qp(P, q, G if len(h) else None, h if len(h) else None, A, b, lb, ub)
+            t1 = time.perf_counter()
+            cuts = find_violations(theta)
+            t2 = time.perf_counter()
+            report.iterations += 1
+            report.qp_seconds += t1 - t0
+            report.search_seconds += t2 - t1
+            bar.update(1)
+            bar.set_postfix(constraints=len(h), new=len(cuts), kind=cuts.kind or "-")
+            if len(cuts) == 0:
+                report.converged = True
+                report.message = "no violation left"
+                break
+            G = np.vstack([G, cuts.G])
+            h = np.concatenate([h, cuts.h])
+            report.cuts_by_kind[cuts.kind] = report.cuts_by_kind.get(cuts.kind, 0) + len(cuts)
+        else:
+            report.message = f"reached max_iter={max_iter} QP solves with violations left"
+    finally:
+        bar.close()
+    report.constraints = len(h)
+    return theta

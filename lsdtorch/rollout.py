@@ -1,0 +1,131 @@
+"""Batched integration of a policy ``xdot = f(x)``.
+
+Two schemes: explicit Euler (``x_{t+1} = x_t + dt_t f(x_t)``, the one the SEA metric
+uses) and classic fourth-order Runge-Kutta.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
+
+__all__ = ["converge", "rollout"]
+
+METHODS = ("euler", "rk4")
+
+
+def _step(policy: nn.Module, x: torch.Tensor, dt: torch.Tensor, method: str) -> torch.Tensor:
+    if method == "euler":
+        return x + dt * policy(x)
+    k1 = policy(x)
+    k2 = policy(x + 0.5 * dt * k1)
+    k3 = policy(x + 0.5 * dt * k2)
+    k4 = policy(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+@torch.no_grad()
+def rollout(policy: nn.Module, x0, dt, n_steps: int | None = None, method: str = "euler") -> torch.Tensor:
+    """Integrate ``policy`` from ``x0``.
+
+    Parameters
+    ----------
+    policy : nn.Module
+        ``(B, n) -> (B, n)`` velocities, e.g. a :class:`~lsdtorch.policy.StablePolicy`.
+    x0 : torch.Tensor, shape (B, n) or (n,)
+        Start states (data coordinates).
+    dt : float or torch.Tensor, shape (n_steps,)
+        A constant step, or one step per integration step (e.g. a demonstration's own).
+    n_steps : int, optional
+        Number of steps; required with a scalar ``dt``.
+    method : {"euler", "rk4"}
+
+    Returns
+    -------
+    torch.Tensor, shape (B, n_steps + 1, n) (or (n_steps + 1, n) for unbatched ``x0``)
+        The trajectory, starting with ``x0``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> class Decay(torch.nn.Module):
+    ...     def forward(self, x):
+    ...         return -x
+    >>> rollout(Decay(), torch.ones(4, 2), 0.1, 10).shape
+    torch.Size([4, 11, 2])
+    """
+    check_choice(method, "method", METHODS)
+    x = as_tensor(x0, "x0")
+    unbatched = x.ndim == 1
+    if unbatched:
+        x = x[None]
+    check_last_dim(x, "x0", x.shape[-1], ndim=2)
+    check_finite(x, "x0")
+    if isinstance(dt, torch.Tensor) and dt.ndim == 1:
+        steps = dt.to(x)
+        if n_steps is not None and n_steps != len(steps):
+            raise ValueError(f"n_steps: expected {len(steps)} (the length of dt), got {n_steps}")
+    else:
+        check_positive(float(dt), "dt")
+        check_positive(n_steps, "n_steps", integer=True)
+        steps = torch.full((n_steps,), float(dt), dtype=x.dtype, device=x.device)
+    if (steps <= 0).any():
+        raise ValueError("dt: expected positive time steps")
+    out = [x]
+    for h in steps:
+        x = _step(policy, x, h, method)
+        out.append(x)
+    traj = torch.stack(out, dim=1)
+    return traj[0] if unbatched else traj
+
+
+@torch.no_grad()
+def converge(
+    policy: nn.Module,
+    x0: torch.Tensor,
+    goal: torch.Tensor,
+    *,
+    dt: float,
+    max_time: float,
+    tol: float,
+    method: str = "rk4",
+    check_every: int = 25,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Integrate until every state is within ``tol`` of ``goal`` or ``max_time`` passes.
+
+    Memory stays ``O(B n)``: no trajectory is stored.
+
+    Parameters
+    ----------
+    policy : nn.Module
+    x0 : torch.Tensor, shape (B, n)
+    goal : torch.Tensor, shape (n,)
+
+    Returns
+    -------
+    final : torch.Tensor, shape (B, n)
+        States at the end.
+    arrival : torch.Tensor, shape (B,)
+        Time at which each state first came within ``tol`` (``inf`` if never).
+    finite : torch.Tensor, shape (B,), bool
+        The trajectory stayed finite.
+    """
+    check_choice(method, "method", METHODS)
+    x = x0.clone()
+    goal = goal.to(x)
+    arrival = torch.full((x.shape[0],), float("inf"), dtype=x.dtype)
+    finite = torch.ones(x.shape[0], dtype=torch.bool)
+    n_steps = int(max_time / dt + 0.5)
+    h = torch.tensor(dt, dtype=x.dtype)
+    for k in range(1, n_steps + 1):
+        x = _step(policy, x, h, method)
+        if k % check_every == 0 or k == n_steps:
+            finite &= torch.isfinite(x).all(-1)
+            x = torch.where(finite[:, None], x, torch.zeros_like(x) + float("nan"))
+            inside = ((x - goal).norm(dim=-1) < tol) & torch.isinf(arrival)
+            arrival[inside] = k * dt
+            if (~torch.isinf(arrival) | ~finite).all():
+                break
+    return x, arrival, finite

@@ -1,0 +1,199 @@
+"""The stability certificate of a trained policy, checked independently of the fit.
+
+:func:`verify_policy` looks, on a grid finer than the one the fit used and between
+its nodes, for everything that could stop a trajectory short of the goal:
+
+1. spurious discrete minima of ``V`` on the fine grid (eq. 4);
+2. local minima of ``V`` between the nodes, by saddle-free Newton descent from every
+   node of the training grid;
+3. the goal is a strict minimum (``Hess V(0)`` positive definite);
+4. the descent condition ``grad V . f < 0`` of the base controller alone and of the
+   stabilised policy, on the fine grid;
+5. rollouts from random starts in the certified region reach the goal.
+
+The policy is *verified* when 1, 2, 3 and 5 pass and the stabilised policy satisfies
+4.  Where the base controller alone breaks 4 between the training nodes, the policy's
+runtime projection (:class:`~lsdtorch.policy.StablePolicy`) already restores it; the
+count is reported so you can see how often that happens.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .policy import StablePolicy
+from .rollout import converge
+from .violations import grid_local_minima, local_minima
+from .workspace import Workspace
+
+__all__ = ["VerificationReport", "verify_policy"]
+
+
+@dataclass
+class VerificationReport:
+    """Findings of :func:`verify_policy`.
+
+    Attributes
+    ----------
+    grid_eps : float
+        Spacing of the check grid.
+    grid_nodes : int
+        Its node count.
+    grid_minima : int
+        Nodes (not the goal) with no lower neighbour.
+    spurious_minima : list of list of float
+        Local minima of ``V`` between nodes (data coordinates).
+    goal_min_eigenvalue : float
+        Smallest eigenvalue of ``Hess V`` at the goal.
+    base_descent_violations : int
+        Check-grid nodes where the base controller alone has ``grad V . f >= 0``.
+    policy_descent_violations : int
+        The same for the stabilised policy (must be 0).
+    rollouts, converged : int
+        Random starts and how many reached the goal within ``tol``.
+    non_finite : int
+        Rollouts that produced NaN/inf.
+    max_final_distance : float
+        Largest distance to the goal at the end of the rollouts.
+    tol : float
+        The convergence radius used.
+    seconds : float
+    """
+
+    grid_eps: float = 0.0
+    grid_nodes: int = 0
+    grid_minima: int = 0
+    spurious_minima: list = field(default_factory=list)
+    goal_min_eigenvalue: float = 0.0
+    base_descent_violations: int = 0
+    policy_descent_violations: int = 0
+    rollouts: int = 0
+    converged: int = 0
+    non_finite: int = 0
+    max_final_distance: float = 0.0
+    tol: float = 0.0
+    seconds: float = 0.0
+
+    @property
+    def verified(self) -> bool:
+        """Every check passed."""
+        return (
+            self.grid_minima == 0
+            and not self.spurious_minima
+            and self.goal_min_eigenvalue > 0
+            and self.policy_descent_violations == 0
+            and self.converged == self.rollouts
+            and self.non_finite == 0
+        )
+
+    def failures(self) -> list[str]:
+        """What failed, in words (empty when verified)."""
+        out = []
+        if self.grid_minima:
+            out.append(f"{self.grid_minima} spurious minima of V on the {self.grid_eps:.3g}-grid")
+        if self.spurious_minima:
+            out.append(f"{len(self.spurious_minima)} local minima of V between nodes, first at {self.spurious_minima[0]}")
+        if not self.goal_min_eigenvalue > 0:
+            out.append(f"the goal is not a strict minimum (smallest Hessian eigenvalue {self.goal_min_eigenvalue:.3g})")
+        if self.policy_descent_violations:
+            out.append(f"{self.policy_descent_violations} nodes where the policy does not descend V")
+        if self.converged < self.rollouts:
+            out.append(f"{self.rollouts - self.converged} of {self.rollouts} rollouts did not reach the goal (max distance {self.max_final_distance:.3g})")
+        if self.non_finite:
+            out.append(f"{self.non_finite} rollouts became non-finite")
+        return out
+
+    def summary(self) -> str:
+        """One paragraph for logs."""
+        head = (
+            f"verification ({self.seconds:.2f} s): {self.grid_nodes} nodes at eps={self.grid_eps:.3g}, "
+            f"{self.grid_minima} grid minima, {len(self.spurious_minima)} minima between nodes, "
+            f"goal Hessian min eig {self.goal_min_eigenvalue:.3g}, base controller breaks descent at "
+            f"{self.base_descent_violations} nodes (corrected at run time), policy at {self.policy_descent_violations}; "
+            f"rollouts {self.converged}/{self.rollouts} reached the goal (tol {self.tol:.3g})"
+        )
+        fails = self.failures()
+        return head + ("" if not fails else "\n  FAILED: " + "; ".join(fails))
+
+
+@torch.no_grad()
+def verify_policy(
+    policy: StablePolicy,
+    *,
+    eps: float,
+    refine: int = 4,
+    n_starts: int = 256,
+    seed: int = 0,
+    horizon: float | None = None,
+    tol: float | None = None,
+    region: torch.Tensor | None = None,
+) -> VerificationReport:
+    """Check a policy's certificate (see the module docstring).
+
+    Parameters
+    ----------
+    policy : StablePolicy
+    eps : float
+        The training grid spacing; the check grid is ``eps / refine``.
+    refine : int
+    n_starts : int
+        Random rollout starts in ``region``.
+    seed : int
+    horizon : float, optional
+        Demonstration duration; rollouts run up to ``20 * horizon``.  Default ``1000 * policy.dt``.
+    tol : float, optional
+        Convergence radius; default ``1e-3`` times the longest side of the workspace.
+    region : torch.Tensor, shape (2, n), optional
+        Box (data coordinates) to check; default ``policy.region``.
+
+    Returns
+    -------
+    VerificationReport
+    """
+    t0 = time.perf_counter()
+    rep = VerificationReport()
+    goal = policy.goal.to(torch.float64)
+    box = (policy.region if region is None else region).to(torch.float64)
+    ws = Workspace(box[0], box[1])
+    length = float((policy.workspace[1] - policy.workspace[0]).max())
+    energy = policy.energy_model
+
+    grid = ws.grid(goal, eps / refine)
+    z = grid.points
+    values = torch.cat([energy(c) for c in z.split(16384)])
+    rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
+    rep.grid_minima = int(grid_local_minima(values, grid).sum())
+
+    coarse = ws.grid(goal, eps).points
+    pts, lam = local_minima(energy, coarse, step=eps / (2 * refine), grad_tol=1e-8)
+    spurious = pts[(pts.norm(dim=-1) > eps / refine) & (lam > 0)]
+    rep.spurious_minima = (spurious + goal).tolist()
+    rep.goal_min_eigenvalue = float(torch.linalg.eigvalsh(energy.hessian(torch.zeros_like(goal)))[0])
+
+    g = torch.cat([energy.grad(c) for c in z.split(16384)])
+    gn = g.norm(dim=-1)
+    moving = gn > 1e-6 * float(gn.median())
+    u = torch.cat([policy.base(c) for c in z.split(16384)])
+    rep.base_descent_violations = int((((g * u).sum(-1) >= 0) & moving).sum())
+    v = torch.cat([policy.stabilize(zc, uc) for zc, uc in zip(z.split(16384), u.split(16384), strict=True)])
+    rep.policy_descent_violations = int((((g * v).sum(-1) >= 0) & moving).sum())
+
+    if n_starts:
+        gen = torch.Generator().manual_seed(seed)
+        starts = ws.sample(n_starts, gen)
+        rep.tol = tol if tol is not None else 1e-3 * length
+        horizon = horizon if horizon is not None else 1000 * policy.dt
+        final, arrival, finite = converge(
+            policy, starts, goal, dt=horizon / 200, max_time=20 * horizon, tol=rep.tol, method="rk4"
+        )
+        rep.arrival_times = arrival
+        rep.rollouts = n_starts
+        rep.non_finite = int((~finite).sum())
+        rep.converged = int((torch.isfinite(arrival) & finite).sum())
+        d = (final - goal).norm(dim=-1)
+        rep.max_final_distance = float(d[finite].max()) if finite.any() else float("inf")
+    rep.seconds = time.perf_counter() - t0
+    return rep
