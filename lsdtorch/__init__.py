@@ -1,5 +1,10 @@
 """lsdtorch: provably convergent motion policies learned from demonstrations.
 
+Implements LSD-IQP (Gesel and Begum, *Learning Stable Dynamics via Iterative Quadratic
+Programming*): an energy with a single minimum at the goal (saddles and maxima
+allowed), a controller that descends it, both fitted by constraint generation over
+PIQP, and a runtime projection that makes the descent hold at every state.
+
 Notation (used in code and docs alike)
 --------------------------------------
 x      state, relative to the goal (the goal is the origin), shape ``(..., n)``
@@ -9,7 +14,67 @@ V      the energy, ``V(x) = w_0 ||x||^2 + sum_i w_i phi_i(x)``  (paper eq. 10)
 f      the controller, ``f(x) = sum_i W_i grad phi_i(x) + w_v grad V(x)``  (eq. 15)
 phi    basis functions: a quadratic bowl and Gaussian radial basis functions
 xi     demonstrations ``xi^{t,n}`` with velocities ``xi_dot^{t,n}``
-eps    the grid spacing of the constraint search (Algorithms 2 and 3)
+eps    the grid spacing of the violation searches (Algorithms 2 and 3)
+
+Examples
+--------
+>>> import lsdtorch
+>>> demos = lsdtorch.load_lasa("Worm")
+>>> result = lsdtorch.fit(demos, verbose=False)   # doctest: +SKIP
+>>> result.verified                                # doctest: +SKIP
+True
 """
 
 __version__ = "0.1.0"
+
+from .basis import GaussianRBF
+from .controller import Controller
+from .datasets import LASA_NAMES, Demonstrations, load_lasa, load_npz, save_npz
+from .energy import Energy
+from .exceptions import (
+    ConfigError,
+    DataError,
+    LSDError,
+    NotVerifiedWarning,
+    QPSolveError,
+    ShapeError,
+)
+from .fit import FitConfig, FitResult, fit, fit_controller, fit_energy
+from .metrics import Scores, score
+from .policy import StablePolicy
+from .qp import StageReport
+from .rollout import converge, rollout
+from .verify import VerificationReport, verify_policy
+from .workspace import Workspace
+
+__all__ = [
+    "LASA_NAMES",
+    "ConfigError",
+    "Controller",
+    "DataError",
+    "Demonstrations",
+    "Energy",
+    "FitConfig",
+    "FitResult",
+    "GaussianRBF",
+    "LSDError",
+    "NotVerifiedWarning",
+    "QPSolveError",
+    "Scores",
+    "ShapeError",
+    "StablePolicy",
+    "StageReport",
+    "VerificationReport",
+    "Workspace",
+    "__version__",
+    "converge",
+    "fit",
+    "fit_controller",
+    "fit_energy",
+    "load_lasa",
+    "load_npz",
+    "rollout",
+    "save_npz",
+    "score",
+    "verify_policy",
+]

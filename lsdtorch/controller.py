@@ -112,7 +112,7 @@ class Controller(nn.Module):
         """
         check_last_dim(x, "x", self.n)
         g = self.rbf.gradients(x)  # (..., K, n)
-        k, n = g.shape[-2], self.n
+        n = self.n
         if self.structure == "diagonal":
             # variable (i, j) moves f_j by d phi_i / d x_j
             eye = torch.eye(n, dtype=x.dtype, device=x.device)

@@ -22,7 +22,7 @@ from .exceptions import ConfigError, NotVerifiedWarning
 from .policy import StablePolicy
 from .qp import Cuts, StageReport, constraint_generation
 from .verify import VerificationReport, verify_policy
-from .violations import descent_partners, descent_violations, grid_local_minima, local_minima
+from .violations import descent_partners, grid_local_minima, spurious_minima
 from .workspace import Grid, Workspace
 
 __all__ = ["FitConfig", "FitResult", "fit", "fit_controller", "fit_energy"]
@@ -64,6 +64,11 @@ class FitConfig:
     descent_margin : float
         ``sigma = descent_margin * (median demo speed) / (median ||grad V|| on the demos)``;
         the controller must satisfy ``grad V . f <= -sigma ||grad V||^2``.
+    approach_time : float
+        Off the demonstrations the controller's target (eq. 16) moves towards the
+        nearest demonstration point no slower than covering the distance in
+        ``approach_time`` times the demonstrations' duration (eq. 16 alone uses that
+        point's speed, which vanishes near the goal).
     ridge : float
         Tikhonov weight on the QP variables, relative to the mean diagonal of ``P``.
     refine : int
@@ -89,12 +94,13 @@ class FitConfig:
     controller_centers: int = 10
     controller_width: float = 1.0
     controller_structure: str = "diagonal"
-    alpha: float = 0.3
+    alpha: float = 0.1
     beta: float = 1.0
     alpha_c: float = 0.1
     energy_margin: float = 0.05
     hessian_margin: float = 0.05
     descent_margin: float = 0.05
+    approach_time: float = 0.1
     ridge: float = 1e-6
     refine: int = 2
     max_iter: int = 50
@@ -108,7 +114,7 @@ class FitConfig:
             check_positive(self.eps, "eps")
         for name in ("padding", "guard", "ridge"):
             check_positive(getattr(self, name), name, allow_zero=True)
-        for name in ("energy_width", "controller_width", "beta", "energy_margin", "hessian_margin", "descent_margin"):
+        for name in ("energy_width", "controller_width", "beta", "approach_time", "energy_margin", "hessian_margin", "descent_margin"):
             check_positive(getattr(self, name), name)
         for name in ("energy_centers", "controller_centers", "refine", "max_iter", "verify_refine"):
             check_positive(getattr(self, name), name, integer=True)
@@ -329,11 +335,8 @@ def _grid_cuts(Phi: torch.Tensor, theta: torch.Tensor, grid: Grid, delta: float,
 
 
 def _minima_cuts(energy: Energy, setup: _Setup, step: float, delta: float) -> Cuts:
-    """Cuts at the local minima of ``V`` that Newton descent finds between the nodes."""
-    seeds = setup.grid.points
-    pts, lam = local_minima(energy, seeds, step=step, grad_tol=1e-8)
-    goal_r = 0.5 * step
-    bad = pts[(pts.norm(dim=-1) > goal_r) & (lam > -1e-12)]
+    """Cuts at the local minima of ``V`` between the nodes (cell certificate + Newton)."""
+    bad = spurious_minima(energy, setup.grid.points, setup.eps)
     if len(bad) == 0:
         return Cuts.none(energy.n_vars)
     # partner: one step towards the goal along the dominant axis (the bowl satisfies it)
@@ -364,7 +367,13 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
         sigma = c.descent_margin * float(speed[moving].median()) / float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
     # objective (eqs. 16-19)
     u, ok = _unit(setup.near_points - setup.objective_points)
-    target_p = setup.near_speed[ok, None] * u[ok]  # g(x), eq. 16
+    # g(x), eq. 16: towards the nearest demonstration point at its speed -- but never
+    # slower than covering the distance in ``approach_time`` (demonstrations end at
+    # rest, so eq. 16 alone leaves a crawl around the goal).
+    dist = (setup.near_points - setup.objective_points).norm(dim=-1)[ok]
+    duration = float(torch.tensor([float(t[-1]) for t in setup.demos.times]).median())
+    floor = torch.minimum(dist / (c.approach_time * duration), speed.max())
+    target_p = torch.maximum(setup.near_speed[ok], floor)[:, None] * u[ok]
     F_o = ctrl.features(setup.objective_points[ok])  # (N_o, n, n_vars)
     F_d = ctrl.features(setup.xi, gd)  # (N_d, n, n_vars)
     P, q = _quadratic(

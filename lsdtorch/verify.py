@@ -4,8 +4,9 @@
 its nodes, for everything that could stop a trajectory short of the goal:
 
 1. spurious discrete minima of ``V`` on the fine grid (eq. 4);
-2. local minima of ``V`` between the nodes, by saddle-free Newton descent from every
-   node of the training grid;
+2. local minima of ``V`` between the nodes: every cell that a Lipschitz bound of
+   ``grad V`` cannot clear of critical points is refined, and saddle-free Newton
+   descent from what remains finds the minima (:func:`~lsdtorch.violations.spurious_minima`);
 3. the goal is a strict minimum (``Hess V(0)`` positive definite);
 4. the descent condition ``grad V . f < 0`` of the base controller alone and of the
    stabilised policy, on the fine grid;
@@ -26,7 +27,7 @@ import torch
 
 from .policy import StablePolicy
 from .rollout import converge
-from .violations import grid_local_minima, local_minima
+from .violations import grid_local_minima, spurious_minima
 from .workspace import Workspace
 
 __all__ = ["VerificationReport", "verify_policy"]
@@ -167,9 +168,7 @@ def verify_policy(
     rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
     rep.grid_minima = int(grid_local_minima(values, grid).sum())
 
-    coarse = ws.grid(goal, eps).points
-    pts, lam = local_minima(energy, coarse, step=eps / (2 * refine), grad_tol=1e-8)
-    spurious = pts[(pts.norm(dim=-1) > eps / refine) & (lam > 0)]
+    spurious = spurious_minima(energy, ws.grid(goal, eps).points, eps, depth=4 + max(refine - 1, 0).bit_length())
     rep.spurious_minima = (spurious + goal).tolist()
     rep.goal_min_eigenvalue = float(torch.linalg.eigvalsh(energy.hessian(torch.zeros_like(goal)))[0])
 

@@ -8,9 +8,12 @@
   meets a lower, unexpanded neighbour exactly when some node has no descending path
   to the goal, i.e. when a spurious discrete minimum exists
   (:func:`energy_first_expansion` is the reference the tests compare with).
-* Between the nodes: :func:`local_minima` runs saddle-free Newton descent
-  from many seeds and classifies where it stops by the Hessian, so a pit smaller than
-  the grid spacing is still found.
+* Between the nodes: :func:`critical_cells` proves, cell by cell, that ``grad V``
+  cannot vanish inside (a Lipschitz bound of ``grad V`` from the RBF weights and
+  widths), splitting the cells it cannot clear; :func:`local_minima` then runs
+  saddle-free Newton descent from what is left and classifies where it stops by the
+  Hessian, so a pit far narrower than the grid spacing is still found
+  (:func:`spurious_minima` does both).
 * Controller (Algorithm 3, eq. 5): :func:`descent_violations` flags nodes where
   ``grad V . f > -sigma ||grad V||^2``.
 """
@@ -25,11 +28,13 @@ from .energy import Energy
 from .workspace import Grid
 
 __all__ = [
+    "critical_cells",
     "descent_partners",
     "descent_violations",
     "energy_first_expansion",
     "grid_local_minima",
     "local_minima",
+    "spurious_minima",
     "unravel",
 ]
 
@@ -187,6 +192,86 @@ def descent_violations(
     return ((grad * velocity).sum(-1) > -sigma * g2) & (g2 > grad_tol**2)
 
 
+def _envelope() -> tuple[torch.Tensor, float]:
+    """``G(rho) = sup_{r >= rho} max(1, r^2 - 1) exp(-r^2 / 2)`` on a table (step 1/64).
+
+    ``||Hess phi|| <= G(rho) / s^2`` at distance ``rho * s`` from a Gaussian's centre.
+    """
+    step = 1.0 / 64
+    rho = torch.arange(0, 12 + step, step, dtype=torch.float64)
+    g = torch.maximum(torch.ones_like(rho), rho**2 - 1) * torch.exp(-0.5 * rho**2)
+    return g.flip(0).cummax(0).values.flip(0), step
+
+
+_G, _G_STEP = _envelope()
+
+
+def local_lipschitz(energy: Energy, centers: torch.Tensor, half: float) -> torch.Tensor:
+    """Upper bounds of ``||Hess V||_2`` over the cubes ``centers +- half`` (shape ``(C,)``)."""
+    w = energy.weights.detach().to(centers.dtype)
+    s = energy.rbf.widths.to(centers.dtype)
+    r_min = (torch.cdist(centers, energy.rbf.centers.to(centers.dtype)) - half * centers.shape[-1] ** 0.5).clamp_min(0)
+    idx = (r_min / s / _G_STEP).floor().long().clamp(max=len(_G) - 1)  # rounding down keeps it an upper bound
+    bound = _G.to(centers.dtype)[idx] * (w[1:].abs() / s**2)  # (C, K)
+    return 2 * w[0].abs() + bound.sum(-1)
+
+
+def critical_cells(
+    energy: Energy, centers: torch.Tensor, half: float, depth: int = 4
+) -> tuple[torch.Tensor, float]:
+    """Cubes ``centers +- half`` that may hold a critical point of ``V``, refined ``depth`` times.
+
+    A cube is cleared when ``||grad V(centre)|| > L * half * sqrt(n)`` with ``L`` the
+    :func:`local_lipschitz` bound: then ``grad V`` cannot vanish in it.  Uncleared
+    cubes are split into ``2^n`` halves and tested again.
+
+    Returns
+    -------
+    centers : torch.Tensor, shape (m, n)
+        Centres of the cubes that could not be cleared.
+    half : float
+        Their half side.
+    """
+    n = centers.shape[-1]
+    corners = torch.stack(torch.meshgrid(*[torch.tensor([-1.0, 1.0], dtype=centers.dtype)] * n, indexing="ij"), -1).reshape(-1, n)
+    for level in range(depth + 1):
+        if len(centers) == 0:
+            break
+        g = torch.cat([energy.grad(c) for c in centers.split(16384)])
+        L = torch.cat([local_lipschitz(energy, c, half) for c in centers.split(4096)])
+        centers = centers[g.norm(dim=-1) <= L * half * n**0.5]
+        if level < depth:
+            centers = (centers[:, None, :] + 0.5 * half * corners).reshape(-1, n)
+            half *= 0.5
+    return centers, half
+
+
+def spurious_minima(energy: Energy, grid_points: torch.Tensor, eps: float, *, depth: int = 4, goal_radius: float | None = None) -> torch.Tensor:
+    """Local minima of ``V`` other than the goal anywhere in the cells of an ``eps``-grid.
+
+    Parameters
+    ----------
+    energy : Energy
+    grid_points : torch.Tensor, shape (N, n)
+        Cell centres tiling the region (e.g. the nodes of an ``eps``-grid).
+    eps : float
+        Cell side.
+    goal_radius : float, optional
+        Minima closer than this to the goal are the goal itself; default ``eps / 4``.
+
+    Returns
+    -------
+    torch.Tensor, shape (m, n)
+        The spurious minima (goal-relative).
+    """
+    cells, half = critical_cells(energy, grid_points, eps / 2, depth)
+    if len(cells) == 0:
+        return grid_points.new_zeros(0, grid_points.shape[-1])
+    pts, lam = local_minima(energy, cells, step=max(half, eps / 16), grad_tol=1e-9)
+    radius = eps / 4 if goal_radius is None else goal_radius
+    return pts[(pts.norm(dim=-1) > radius) & (lam > 0)]
+
+
 def local_minima(
     energy: Energy,
     seeds: torch.Tensor,
@@ -224,11 +309,7 @@ def local_minima(
     """
     found = []
     for x in seeds.split(chunk):
-        # Only seeds whose local quadratic model puts a critical point within a few
-        # steps need the iteration: ||grad V|| <= 4 step ||Hess V||_F.
-        g0 = energy.grad(x)
-        near = g0.norm(dim=-1) <= 4 * step * torch.linalg.matrix_norm(energy.hessian(x))
-        x = x[near].clone()
+        x = x.clone()
         for _ in range(n_iter):
             g = energy.grad(x)  # (S, n)
             lam, vec = torch.linalg.eigh(energy.hessian(x))  # (S, n), (S, n, n)

@@ -82,8 +82,8 @@ class Demonstrations:
             raise DataError("positions: expected at least one demonstration, got none")
         n = pos[0].shape[-1] if pos[0].ndim == 2 else None
         for k, p in enumerate(pos):
-            if p.ndim != 2 or p.shape[-1] != n or n < 1:
-                raise ShapeError(f"positions[{k}]: expected shape (n_steps, {n}), got shape {tuple(p.shape)}")
+            if p.ndim != 2 or n is None or p.shape[-1] != n or n < 1:
+                raise ShapeError(f"positions[{k}]: expected shape (n_steps, {'n' if n is None else n}), got shape {tuple(p.shape)}")
             if p.shape[0] < 2:
                 raise DataError(f"positions[{k}]: expected at least 2 points, got {p.shape[0]}")
             check_finite(p, f"positions[{k}]")

@@ -1,0 +1,132 @@
+"""Figures: streamlines of a policy with the energy's level sets and the demonstrations.
+
+matplotlib is imported lazily (headless ``Agg`` backend when no display is set).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .datasets import Demonstrations
+
+__all__ = ["plot_policy", "save_figure"]
+
+
+def _plt():
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg") and not _has_display():
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _has_display() -> bool:
+    import os
+
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def plot_policy(
+    policy: nn.Module,
+    demos: Demonstrations | None = None,
+    *,
+    ax=None,
+    box: torch.Tensor | None = None,
+    resolution: int = 120,
+    reproductions: list[torch.Tensor] | None = None,
+    dims: tuple[int, int] = (0, 1),
+    energy_levels: int = 25,
+    obstacles=None,
+    title: str | None = None,
+):
+    """Streamlines of ``policy`` over a box, the energy's contours, demos and reproductions.
+
+    Parameters
+    ----------
+    policy : nn.Module
+        ``(B, n) -> (B, n)``; if it has ``energy`` (a :class:`StablePolicy`), its level
+        sets are drawn too.
+    demos : Demonstrations, optional
+        Drawn in black (data coordinates), with their start points.
+    ax : matplotlib Axes, optional
+    box : torch.Tensor, shape (2, n), optional
+        Plot region; default ``policy.region`` or ``policy.workspace``.
+    resolution : int
+        Grid points per axis for the field.
+    reproductions : list of torch.Tensor, optional
+        Trajectories ``(T, n)`` to draw in red (e.g. from :func:`lsdtorch.metrics.reproduce`).
+    dims : (int, int)
+        The two coordinates to show; for ``n > 2`` the others are held at the goal's.
+    obstacles : optional
+        An object with ``polygons`` (list of ``(k, 2)`` arrays) to fill in grey.
+
+    Returns
+    -------
+    matplotlib Axes
+    """
+    plt = _plt()
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 5))
+    if box is None:
+        box = getattr(policy, "region", None)
+        if box is None:
+            box = policy.workspace
+    box = torch.as_tensor(box, dtype=torch.float64)
+    i, j = dims
+    goal = torch.as_tensor(getattr(policy, "goal", torch.zeros(box.shape[1])), dtype=torch.float64)
+    xs = torch.linspace(float(box[0, i]), float(box[1, i]), resolution, dtype=torch.float64)
+    ys = torch.linspace(float(box[0, j]), float(box[1, j]), resolution, dtype=torch.float64)
+    X, Y = torch.meshgrid(xs, ys, indexing="xy")
+    pts = goal.expand(X.numel(), -1).clone()
+    pts[:, i], pts[:, j] = X.reshape(-1), Y.reshape(-1)
+    dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
+    with torch.no_grad():
+        vel = policy(pts.to(dtype)).to(torch.float64)
+        energy = policy.energy(pts.to(dtype)).to(torch.float64) if hasattr(policy, "energy") else None
+    U = vel[:, i].reshape(X.shape).numpy()
+    W = vel[:, j].reshape(X.shape).numpy()
+    if energy is not None:
+        E = energy.reshape(X.shape).numpy()
+        levels = np.quantile(E, np.linspace(0.0, 1.0, energy_levels + 2)[1:-1])
+        ax.contourf(X.numpy(), Y.numpy(), E, levels=np.unique(levels), cmap="viridis", alpha=0.35)
+        ax.contour(X.numpy(), Y.numpy(), E, levels=np.unique(levels), colors="k", linewidths=0.3, alpha=0.5)
+    speed = np.hypot(U, W)
+    ax.streamplot(xs.numpy(), ys.numpy(), U, W, density=1.4, color=speed, cmap="Blues", linewidth=0.7, arrowsize=0.7)
+    if obstacles is not None:
+        for poly in obstacles.polygons:
+            p = np.asarray(poly.vertices if hasattr(poly, "vertices") else poly)
+            ax.fill(p[:, 0], p[:, 1], color="0.55", zorder=3)
+    if demos is not None:
+        for k, p in enumerate(demos.positions):
+            p = (p + demos.goal).numpy()
+            ax.plot(p[:, i], p[:, j], "k-", lw=1.2, label="demonstrations" if k == 0 else None, zorder=4)
+            ax.plot(p[0, i], p[0, j], "ko", ms=3, zorder=4)
+    if reproductions is not None:
+        for k, r in enumerate(reproductions):
+            r = r.numpy()
+            ax.plot(r[:, i], r[:, j], "r--", lw=1.0, label="reproductions" if k == 0 else None, zorder=5)
+    ax.plot(float(goal[i]), float(goal[j]), "*", color="gold", ms=12, mec="k", zorder=6, label="goal")
+    ax.set_xlim(float(box[0, i]), float(box[1, i]))
+    ax.set_ylim(float(box[0, j]), float(box[1, j]))
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def save_figure(ax, path: str | Path, dpi: int = 130) -> Path:
+    """Save the figure of ``ax`` as ``path`` (parents created) and close it."""
+    plt = _plt()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig = ax.figure
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path

@@ -1,0 +1,41 @@
+"""Shared fixtures: dtype, device, seeded generators, trained LASA policies (fitted once)."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+torch.set_num_threads(2)
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return torch.device(request.param)
+
+
+@pytest.fixture
+def dtype():
+    return torch.float64
+
+
+@pytest.fixture
+def gen():
+    return torch.Generator().manual_seed(1234)
+
+
+_FITS: dict[str, object] = {}
+
+
+def fitted(name: str):
+    """A LASA fit with the default configuration, shared across the session."""
+    if name not in _FITS:
+        from lsdtorch import fit, load_lasa
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", category=UserWarning)  # an unverified fit fails the tests
+            _FITS[name] = fit(load_lasa(name), verbose=False)
+    return _FITS[name]

@@ -1,0 +1,42 @@
+import json
+import subprocess
+import sys
+
+import torch
+
+from lsdtorch.cli import EXIT_NOT_VERIFIED, main
+
+
+def test_train_lasa_writes_policy_figure_and_report(tmp_path, capsys):
+    out, fig, js = tmp_path / "p.pt", tmp_path / "f.png", tmp_path / "r.json"
+    rc = main(["train", "lasa:Multi_Models_1", "--out", str(out), "--plot", str(fig), "--json", str(js), "--quiet", "--no-dtw"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "SEA:" in text and "learning time:" in text and "IQP iterations:" in text and "verified: yes" in text
+    assert out.is_file() and fig.stat().st_size > 10_000
+    report = json.loads(js.read_text())
+    assert report["verified"] is True and report["sea"] > 0
+    p = torch.load(out, weights_only=False)
+    assert p(torch.zeros(3, 2, dtype=torch.float64)).shape == (3, 2)
+
+
+def test_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "p.pt"
+    out.write_text("keep me")
+    try:
+        main(["train", "lasa:Line", "--out", str(out), "--quiet", "--no-dtw"])
+    except SystemExit as e:
+        assert "--overwrite" in str(e)
+    assert out.read_text() == "keep me"
+
+
+def test_unknown_shape_is_a_clear_error(tmp_path, capsys):
+    rc = main(["train", "lasa:Nope", "--out", str(tmp_path / "p.pt"), "--quiet"])
+    assert rc == 2
+    assert "one of Angle" in capsys.readouterr().err
+
+
+def test_console_script_runs():
+    r = subprocess.run([sys.executable, "-m", "lsdtorch.cli", "--version"], capture_output=True, text=True, check=True)
+    assert r.stdout.startswith("lsdtorch ")
+    assert EXIT_NOT_VERIFIED == 3

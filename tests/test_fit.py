@@ -1,0 +1,118 @@
+"""End-to-end LSD-IQP on LASA: the guarantees the product promises."""
+
+import warnings
+
+import pytest
+import torch
+from conftest import fitted
+from problems import linear_system_demos
+
+from lsdtorch import FitConfig, NotVerifiedWarning, Workspace, converge, fit
+from lsdtorch.exceptions import ConfigError
+from lsdtorch.violations import grid_local_minima
+
+MOTIONS = ["Angle", "Sshape", "Multi_Models_1"]
+
+
+@pytest.mark.parametrize("name", MOTIONS)
+def test_fit_is_verified(name):
+    r = fitted(name)
+    assert r.verified, r.summary()
+    assert r.energy.converged and r.controller.converged
+    assert r.energy.iterations >= 1 and r.controller.iterations >= 1
+
+
+@pytest.mark.parametrize("name", MOTIONS)
+def test_energy_conditions_on_the_training_grid(name, gen):
+    r = fitted(name)
+    p = r.policy
+    V = p.energy_model
+    zero = torch.zeros(1, 2, dtype=torch.float64)
+    torch.testing.assert_close(V(zero), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0)  # eq. 2
+    torch.testing.assert_close(V.grad(zero), zero, atol=1e-9, rtol=0)
+    x = Workspace(p.region[0], p.region[1]).sample(5000, gen) - p.goal
+    assert (V(x[x.norm(dim=-1) > 1e-6]) > 0).all()  # eq. 3 on random states
+    ws = Workspace(p.region[0], p.region[1])
+    grid = ws.grid(p.goal, r.config.eps or float(p.workspace.diff(dim=0).max()) / 30)
+    assert not grid_local_minima(V(grid.points), grid).any()  # eq. 4: no spurious minimum on the grid
+
+
+@pytest.mark.parametrize("name", MOTIONS)
+def test_controller_descends_on_the_training_grid(name):
+    r = fitted(name)
+    p = r.policy
+    ws = Workspace(p.region[0], p.region[1])
+    grid = ws.grid(p.goal, float(p.workspace.diff(dim=0).max()) / 30)
+    g = p.energy_model.grad(grid.points)
+    f = p.base(grid.points)
+    moving = g.norm(dim=-1) > 1e-6
+    assert ((g * f).sum(-1)[moving] < 0).all()  # eq. 5 on every training node
+    v = p(grid.points + p.goal)  # and the stabilised policy, with margin
+    assert ((g * v).sum(-1)[moving] <= -0.999 * p.sigma * (g * g).sum(-1)[moving]).all()
+
+
+@pytest.mark.parametrize("name", MOTIONS)
+def test_every_rollout_reaches_the_goal(name, gen):
+    """1,000 random starts in the workspace padded by 20%: all end within 1 mm, no NaN."""
+    p = fitted(name).policy
+    box = Workspace(p.workspace[0], p.workspace[1]).padded(0.2)
+    starts = box.sample(1000, gen)
+    horizon = 1000 * p.dt
+    final, arrival, finite = converge(p, starts, p.goal, dt=horizon / 200, max_time=30 * horizon, tol=1e-3, method="rk4")
+    assert finite.all()
+    dist = (final - p.goal).norm(dim=-1)
+    assert float(dist.max()) < 1.0, f"{int((dist >= 1).sum())} starts ended farther than 1 mm"
+    assert torch.isfinite(arrival).all()
+
+
+def test_known_linear_system_is_learned_and_verified():
+    demos = linear_system_demos()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NotVerifiedWarning)
+        r = fit(demos, verbose=False, energy_centers=6, controller_centers=6, verify_starts=64)
+    assert r.verified
+    xi, xi_dot = demos.stacked()
+    speed = xi_dot.norm(dim=-1).mean()
+    rel = float((r.policy(xi) - xi_dot).norm(dim=-1).mean() / speed)
+    # The trivially feasible controller f = -grad V (W = 0, w_v = -1) is the reference:
+    # the fit must do far better.  36 Gaussian gradients fit the rotation to ~15%.
+    trivial = -r.policy.energy_grad(xi)
+    trivial = trivial * (speed / trivial.norm(dim=-1).mean())
+    rel_trivial = float((trivial - xi_dot).norm(dim=-1).mean() / speed)
+    assert rel < 0.2 and rel < 0.5 * rel_trivial, (rel, rel_trivial)
+
+
+def test_iteration_cap_is_reported_loudly():
+    demos = linear_system_demos()
+    with pytest.warns(NotVerifiedWarning, match="NOT verified"):
+        r = fit(demos, verbose=False, energy_centers=6, controller_centers=6, max_iter=1, verify_starts=8)
+    assert not r.verified
+    assert "max_iter=1" in r.controller.message or "max_iter=1" in r.energy.message
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("eps", 0.0, "eps: expected a positive number"),
+        ("eps", -1.0, "eps: expected a positive number"),
+        ("energy_width", 0.0, "energy_width: expected a positive number"),
+        ("energy_centers", 0, "energy_centers: expected a positive integer"),
+        ("controller_centers", 2.5, "controller_centers: expected a positive integer"),
+        ("alpha", 1.5, r"alpha: expected a number in \[0, 1\]"),
+        ("controller_structure", "dense", "controller_structure: expected one of 'diagonal', 'full'"),
+        ("max_iter", 0, "max_iter: expected a positive integer"),
+    ],
+)
+def test_bad_config(field, value, match):
+    with pytest.raises(ConfigError, match=match):
+        FitConfig(**{field: value})
+
+
+def test_unknown_override_lists_fields():
+    with pytest.raises(ConfigError, match="unknown FitConfig fields.*epsilon"):
+        fit(linear_system_demos(), epsilon=1.0)
+
+
+def test_eps_too_large_for_the_workspace():
+    with pytest.raises(ConfigError, match="eps: expected at most a quarter"):
+        fit(linear_system_demos(), eps=100.0, verbose=False)

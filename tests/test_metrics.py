@@ -1,0 +1,59 @@
+import numpy as np
+import torch
+
+from lsdtorch.datasets import Demonstrations
+from lsdtorch.metrics import dtw_distance, quad_areas, score, swept_error_area
+
+
+def t(*rows):
+    return torch.tensor(rows, dtype=torch.float64)
+
+
+def test_quad_area_simple_and_bow_tie():
+    # unit square
+    torch.testing.assert_close(quad_areas(t([0, 0]), t([1, 0]), t([1, 1]), t([0, 1])), t(1.0))
+    # bow tie: a=(0,0) b=(1,1) c=(1,0) d=(0,1): edges a-b and c-d cross at (0.5, 0.5), two lobes of 1/4
+    torch.testing.assert_close(quad_areas(t([0, 0]), t([1, 1]), t([1, 0]), t([0, 1])), t(0.5))
+    # the other bow tie (b-c crosses d-a)
+    torch.testing.assert_close(quad_areas(t([0, 0]), t([1, 0]), t([0, 1]), t([1, 1])), t(0.5))
+    # degenerate (reproduction on the demonstration): zero
+    torch.testing.assert_close(quad_areas(t([0, 0]), t([1, 0]), t([1, 0]), t([0, 0])), t(0.0))
+    # 3-D: the unit square lifted into the plane z = x
+    a, b, c, d = t([0, 0, 0]), t([1, 0, 1]), t([1, 1, 1]), t([0, 1, 0])
+    torch.testing.assert_close(quad_areas(a, b, c, d), t(2**0.5))
+
+
+def test_sea_of_a_parallel_offset_is_length_times_offset():
+    xs = torch.linspace(-1, 0, 101, dtype=torch.float64)
+    demo = torch.stack([xs, torch.zeros_like(xs)], -1)
+    d = Demonstrations([demo], dt=0.01)
+    rep = demo + t([0.0, 0.1]) + d.goal
+    torch.testing.assert_close(swept_error_area([rep], d), torch.tensor([0.1], dtype=torch.float64))
+
+
+def test_dtw_matches_a_naive_recursion(gen):
+    a = torch.randn(7, 2, generator=gen, dtype=torch.float64).numpy()
+    b = torch.randn(9, 2, generator=gen, dtype=torch.float64).numpy()
+    cost = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    acc = np.full((8, 10), np.inf)
+    acc[0, 0] = 0
+    for i in range(1, 8):
+        for j in range(1, 10):
+            acc[i, j] = cost[i - 1, j - 1] + min(acc[i - 1, j], acc[i, j - 1], acc[i - 1, j - 1])
+    np.testing.assert_allclose(dtw_distance(a, b), acc[-1, -1], rtol=1e-12)
+    assert dtw_distance(a, a) == 0.0
+
+
+def test_exact_policy_scores_zero():
+    """xdot = -x reproduces its own Euler trajectory exactly: SEA and DTWD vanish."""
+    dt = 0.01
+    demo = torch.stack([torch.tensor([2.0, 1.0], dtype=torch.float64) * (1 - dt) ** k for k in range(300)])
+
+    class Decay(torch.nn.Module):
+        def forward(self, x):
+            return -x
+
+    d = Demonstrations([demo], dt=dt, goal=[0.0, 0.0], goal_tol=0.2)
+    s = score(Decay(), d)
+    assert s.sea < 1e-20 and s.dtwd < 1e-12
+    assert s.vrmse < 0.02  # finite differences of the demonstration vs the exact field

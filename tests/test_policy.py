@@ -1,0 +1,135 @@
+import copy
+
+import pytest
+import torch
+from conftest import fitted
+from problems import random_rbf
+
+from lsdtorch import Energy, StablePolicy, rollout
+from lsdtorch.exceptions import ShapeError
+
+
+class Adversary(torch.nn.Module):
+    """Climbs V everywhere: u = +grad V * 10 plus a swirl."""
+
+    def __init__(self, energy):
+        super().__init__()
+        self.energy = energy
+
+    def forward(self, z):
+        g = self.energy.grad(z)
+        return 10 * g + torch.stack([-g[..., 1], g[..., 0]], -1)
+
+
+def _policy(base=None, **kw):
+    V = Energy(random_rbf(n=2, k=5), torch.tensor([1.0, 0.3, -0.2, 0.1, 0.4, -0.3], dtype=torch.float64))
+    base = base or Adversary(V)
+    return StablePolicy(V, base, goal=[1.0, -1.0], workspace=[[-3.0, -4.0], [4.0, 3.0]], sigma=0.5, **kw)
+
+
+def test_descent_holds_at_every_state_for_an_adversarial_base(gen):
+    p = _policy()
+    x = 6 * torch.rand(100_000, 2, generator=gen, dtype=torch.float64) - 3
+    g = p.energy_grad(x)
+    v = p(x)
+    torch.testing.assert_close(
+        torch.minimum((g * v).sum(-1), -p.sigma * (g * g).sum(-1)), (g * v).sum(-1), rtol=1e-9, atol=1e-9
+    )
+
+
+def test_projection_is_the_identity_where_the_base_already_descends(gen):
+    p = _policy()
+    p.base = torch.nn.Identity()
+    z = torch.randn(500, 2, generator=gen, dtype=torch.float64)
+    u = -5 * p.energy_model.grad(z)
+    torch.testing.assert_close(p.stabilize(z, u), u)
+
+
+def test_stationary_point_escape_moves_along_negative_curvature():
+    # V = x^2 - y^2 + 2 y^4 ... built as bowl + RBF bump at the origin offset: use a saddle of a known energy
+    V = Energy(random_rbf(n=2, k=1), torch.tensor([1.0, 0.0], dtype=torch.float64))
+
+    class Zero(torch.nn.Module):
+        def forward(self, z):
+            return torch.zeros_like(z)
+
+    p = StablePolicy(V, Zero(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.1, escape_speed=2.0)
+
+    # place a fake stationary point: override grad to vanish at a point away from the goal
+    class Saddle(Energy):
+        def grad(self, x):
+            return torch.stack([x[..., 0] - 0.5, -(x[..., 1])], -1)
+
+        def hessian(self, x):
+            return torch.diag(torch.tensor([1.0, -1.0], dtype=x.dtype)).expand(*x.shape[:-1], 2, 2)
+
+    p.energy_model = Saddle(V.rbf, V.weights.detach())
+    v = p(torch.tensor([[0.5, 0.0]], dtype=torch.float64))
+    torch.testing.assert_close(v.abs(), torch.tensor([[0.0, 2.0]], dtype=torch.float64))
+
+
+def test_goal_is_settable_and_moves_the_workspace():
+    p = _policy()
+    ws = p.workspace.clone()
+    p.goal = torch.tensor([2.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(p.workspace, ws + torch.tensor([1.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(p.energy(p.goal[None]), p.energy_model(torch.zeros(1, 2, dtype=torch.float64)))
+    with pytest.raises(ShapeError, match=r"goal: expected shape \(2,\)"):
+        p.goal = torch.zeros(3)
+
+
+def test_saved_policy_contract(tmp_path, gen):
+    p = fitted("Multi_Models_1").policy
+    path = tmp_path / "policy.pt"
+    torch.save(p, path)
+    q = torch.load(path, weights_only=False)
+    x = workspace_sample(p, gen)
+    torch.testing.assert_close(q(x), p(x), rtol=0, atol=0)
+    torch.testing.assert_close(q.energy(x), p.energy(x), rtol=0, atol=0)
+    assert q(x).shape == (x.shape[0], 2) and q.energy(x).shape == (x.shape[0],)
+    assert q.goal.shape == (2,) and q.workspace.shape == (2, 2)
+    torch.testing.assert_close(q.energy(q.goal[None]), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0)
+    # state_dict round trip into a fresh copy
+    fresh = torch.load(path, weights_only=False)
+    with torch.no_grad():
+        for t in fresh.state_dict().values():
+            t.zero_()
+    fresh.load_state_dict(p.state_dict())
+    torch.testing.assert_close(fresh(x), p(x), rtol=0, atol=0)
+
+
+def workspace_sample(p, gen, n=257):
+    lo, hi = p.workspace
+    return lo + (hi - lo) * torch.rand(n, 2, generator=gen, dtype=torch.float64)
+
+
+def test_float32_and_back(gen):
+    p = fitted("Multi_Models_1").policy
+    x = workspace_sample(p, gen)
+    ref = p(x)
+    q = copy.deepcopy(p).to(torch.float32)
+    out = q(x.float())
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out.double(), ref, rtol=1e-3, atol=1e-3)
+    back = q.to(torch.float64)(x)  # the weights went through float32: equal to float32 precision
+    assert back.dtype == torch.float64
+    torch.testing.assert_close(back, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_batched_equals_loop_and_unbatched(gen):
+    p = fitted("Multi_Models_1").policy
+    x = workspace_sample(p, gen, 16)
+    torch.testing.assert_close(p(x), torch.stack([p(xi) for xi in x]))
+    traj = rollout(p, x[0], 0.01, 5)
+    assert traj.shape == (6, 2)
+
+
+def test_bad_input():
+    p = _policy()
+    with pytest.raises(ShapeError, match=r"x: expected shape \(\.\.\., 2\), got shape \(3, 4\)"):
+        p(torch.zeros(3, 4, dtype=torch.float64))
+    V = p.energy_model
+    with pytest.raises(ShapeError, match=r"workspace: expected shape \(2, 2\)"):
+        StablePolicy(V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[0, 1], sigma=1.0)
+    with pytest.raises(Exception, match="sigma: expected a positive number"):
+        StablePolicy(V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[[0, 0], [1, 1]], sigma=0.0)

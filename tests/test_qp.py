@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+
+from lsdtorch.exceptions import QPSolveError
+from lsdtorch.qp import Cuts, StageReport, constraint_generation, solve_qp
+
+
+def test_hand_checked_qp():
+    # min (x-1)^2 + (y-2)^2  s.t. x + y <= 1  ->  (0, 1)
+    P = 2 * np.eye(2)
+    q = np.array([-2.0, -4.0])
+    x = solve_qp(P, q, np.array([[1.0, 1.0]]), np.array([1.0]))
+    np.testing.assert_allclose(x, [0.0, 1.0], atol=1e-7)
+
+
+def test_infeasible_qp_raises():
+    P = np.eye(2)
+    q = np.zeros(2)
+    G = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    h = np.array([-1.0, -1.0])  # x <= -1 and x >= 1
+    with pytest.raises(QPSolveError, match="status"):
+        solve_qp(P, q, G, h)
+
+
+def test_constraint_generation_adds_all_violations_at_once():
+    # min ||x - (3, 3, 3)||^2 over the cube x_i <= 1, found by a separation oracle
+    P = 2 * np.eye(3)
+    q = -6 * np.ones(3)
+
+    def oracle(x):
+        bad = np.nonzero(x > 1 + 1e-9)[0]
+        G = np.eye(3)[bad]
+        return Cuts(G, np.ones(len(bad)), "box", len(bad))
+
+    report = StageReport("toy")
+    x = constraint_generation(P, q, oracle, report, verbose=False)
+    np.testing.assert_allclose(x, [1, 1, 1], atol=1e-7)
+    assert report.converged and report.iterations == 2 and report.constraints == 3
+
+
+def test_iteration_cap_leaves_report_unconverged():
+    P = np.eye(1)
+    q = np.array([-10.0])
+    state = {"k": 0}
+
+    def oracle(x):  # keeps cutting a little lower each time
+        state["k"] += 1
+        return Cuts(np.ones((1, 1)), np.array([10.0 - state["k"]]), "creep", 1)
+
+    report = StageReport("toy")
+    constraint_generation(P, q, oracle, report, max_iter=3, verbose=False)
+    assert not report.converged and "max_iter=3" in report.message
