@@ -84,6 +84,11 @@ class FitConfig:
         Seeds the verification's random starts.
     verbose : bool
         Progress bars and the loud warning on a failed verification.
+    stability : bool
+        ``False`` drops every stability constraint and the runtime projection: the
+        same bases and objectives fitted by one unconstrained QP.  This is the
+        *unconstrained baseline* (accuracy and time reference), never a policy to run
+        on a robot; its verification is still run and reported.
     """
 
     eps: float | None = None
@@ -108,6 +113,7 @@ class FitConfig:
     verify_starts: int = 256
     seed: int = 0
     verbose: bool = True
+    stability: bool = True
 
     def __post_init__(self) -> None:
         if self.eps is not None:
@@ -286,6 +292,8 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
     def find(theta: np.ndarray) -> Cuts:
         th = torch.from_numpy(theta.copy())
         energy.weights.copy_(th)
+        if not c.stability:
+            return Cuts.none(n_vars)
         # 1. the grid (Algorithm 2, vectorised)
         cuts = _grid_cuts(Phi, th, setup.grid, delta, "grid")
         if len(cuts):
@@ -393,6 +401,8 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
     def find(theta: np.ndarray) -> Cuts:
         nonlocal fine
         th = torch.from_numpy(theta.copy())
+        if not c.stability:
+            return Cuts.none(ctrl.n_vars)
         cuts = coarse.cuts(th, "grid")
         if len(cuts):
             return cuts
@@ -513,6 +523,7 @@ def fit(demos: Demonstrations, config: FitConfig | None = None, workspace: Works
         escape_speed=float(speeds.median()) or 1.0,
         dt=float(dts.median()),
         region=setup.region.as_tensor(),
+        project=config.stability,
     )
     verification = verify_policy(
         policy,
@@ -523,7 +534,7 @@ def fit(demos: Demonstrations, config: FitConfig | None = None, workspace: Works
         horizon=float(max(t[-1] for t in demos.times)),
     )
     result = FitResult(policy, e_report, c_report, verification, config, seconds)
-    if not result.verified:
+    if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()
         warnings.warn(msg, NotVerifiedWarning, stacklevel=2)
     return result

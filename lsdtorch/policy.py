@@ -57,6 +57,13 @@ class StablePolicy(nn.Module):
     region : array-like, shape (2, n), optional
         The box on which the fit enforced and verified the conditions (data
         coordinates at ``goal``); default ``workspace``.
+    obstacles : nn.Module, optional
+        Goal-relative obstacles with a ``filter(z, v) -> v`` method, applied last (a
+        runtime barrier that keeps trajectories out of them).
+    project : bool
+        Apply the descent projection and the escape (default).  ``False`` gives the
+        bare base policy in data coordinates -- *not* stable; used for the
+        unconstrained baseline only.
 
     Examples
     --------
@@ -87,6 +94,8 @@ class StablePolicy(nn.Module):
         max_speed: float | None = None,
         dt: float = 0.01,
         region=None,
+        obstacles: nn.Module | None = None,
+        project: bool = True,
     ):
         super().__init__()
         n = energy.n
@@ -115,6 +124,8 @@ class StablePolicy(nn.Module):
         self.stationary_tol = float(stationary_tol)
         self.max_speed = None if max_speed is None else float(max_speed)
         self.dt = float(dt)
+        self.obstacles = obstacles
+        self.project = bool(project)
 
     # -- the contract ---------------------------------------------------------------------
     @property
@@ -189,7 +200,10 @@ class StablePolicy(nn.Module):
         z = x - self._goal.to(x.dtype)
         g = self.energy_model.grad(z)
         u = self.base(z, energy_grad=g) if isinstance(self.base, Controller) else self.base(z)
-        return self.stabilize(z, u, g)
+        v = self.stabilize(z, u, g) if self.project else u
+        if self.obstacles is not None:
+            v = self.obstacles.filter(z, v)
+        return v
 
     def _goal_radius(self, z: torch.Tensor) -> float:
         return 1e-6 * float((self._box[1] - self._box[0]).max())
