@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -18,11 +19,12 @@ from .basis import GaussianRBF, grid_centers
 from .controller import STRUCTURES, Controller
 from .datasets import Demonstrations
 from .energy import Energy
-from .exceptions import ConfigError, NotVerifiedWarning
+from .exceptions import ConfigError, NotVerifiedWarning, QPSolveError, ShapeError
+from .obstacles import Obstacles
 from .policy import StablePolicy
 from .qp import Cuts, StageReport, constraint_generation
 from .verify import VerificationReport, verify_policy
-from .violations import descent_partners, grid_local_minima, spurious_minima
+from .violations import descent_partners, feasible_hops, grid_local_minima, spurious_minima
 from .workspace import Grid, Workspace
 
 __all__ = ["FitConfig", "FitResult", "fit", "fit_controller", "fit_energy"]
@@ -89,6 +91,16 @@ class FitConfig:
         same bases and objectives fitted by one unconstrained QP.  This is the
         *unconstrained baseline* (accuracy and time reference), never a policy to run
         on a robot; its verification is still run and reported.
+    obstacle_margin : float
+        With obstacles: eq. (6) is asked as ``grad V . N <= -obstacle_margin`` and
+        eq. (7) as ``f . N >= obstacle_margin * (median demo speed)`` at every boundary
+        sample (``N``: outward normal, into the feasible states; see
+        ``docs/obstacles.md`` for the sign of eq. 6).
+    barrier_step : float or None
+        With obstacles: the largest RK4 step (Euler: twice it) for which the policy's
+        runtime barrier guarantees that no rollout enters an obstacle
+        (:meth:`~lsdtorch.obstacles.Obstacles.configure_barrier`).  ``None``: twice
+        the median demonstration time step.
     """
 
     eps: float | None = None
@@ -102,6 +114,7 @@ class FitConfig:
     alpha: float = 0.1
     beta: float = 1.0
     alpha_c: float = 0.1
+    arc_weight: float = 0.0
     energy_margin: float = 0.05
     hessian_margin: float = 0.05
     descent_margin: float = 0.05
@@ -114,14 +127,18 @@ class FitConfig:
     seed: int = 0
     verbose: bool = True
     stability: bool = True
+    obstacle_margin: float = 0.05
+    barrier_step: float | None = None
 
     def __post_init__(self) -> None:
         if self.eps is not None:
             check_positive(self.eps, "eps")
         for name in ("padding", "guard", "ridge"):
             check_positive(getattr(self, name), name, allow_zero=True)
-        for name in ("energy_width", "controller_width", "beta", "approach_time", "energy_margin", "hessian_margin", "descent_margin"):
+        for name in ("energy_width", "controller_width", "beta", "approach_time", "energy_margin", "hessian_margin", "descent_margin", "obstacle_margin"):
             check_positive(getattr(self, name), name)
+        if self.barrier_step is not None:
+            check_positive(self.barrier_step, "barrier_step")
         for name in ("energy_centers", "controller_centers", "refine", "max_iter", "verify_refine"):
             check_positive(getattr(self, name), name, integer=True)
         check_positive(self.verify_starts, "verify_starts", integer=True, allow_zero=True)
@@ -197,9 +214,12 @@ class _Setup:
     xi: torch.Tensor  # all demo points, (N_d, n)
     xi_dot: torch.Tensor  # their velocities, (N_d, n)
     length: float  # longest workspace side
+    obstacles: Obstacles | None = None  # goal-relative
+    feasible: torch.Tensor | None = None  # constraint-grid nodes outside the obstacles, (N_g,) bool
+    hops: torch.Tensor | None = None  # their hop count to the goal over feasible nodes, (N_g,) long
 
     @classmethod
-    def build(cls, demos: Demonstrations, config: FitConfig, workspace: Workspace | None) -> _Setup:
+    def build(cls, demos: Demonstrations, config: FitConfig, workspace: Workspace | None, obstacles: Obstacles | None = None) -> _Setup:
         if not isinstance(demos, Demonstrations):
             raise ConfigError(f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}")
         xi, xi_dot = demos.stacked()
@@ -215,14 +235,59 @@ class _Setup:
         region = workspace.padded(config.guard)
         grid = region.grid(goal, eps)
         inside = workspace.contains(grid.points + goal)
+        obs_rel, feasible = _obstacle_setup(obstacles, demos, region, grid, eps)
+        if feasible is not None:
+            inside &= feasible  # objectives only over feasible points
         obj = grid.points[inside]
         idx = _nearest(obj, xi)
-        return cls(demos, config, workspace, region, eps, grid, obj, xi[idx], xi_dot[idx].norm(dim=-1), xi, xi_dot, length)
+        hops = None if feasible is None else feasible_hops(grid, feasible)
+        return cls(demos, config, workspace, region, eps, grid, obj, xi[idx], xi_dot[idx].norm(dim=-1), xi, xi_dot, length, obs_rel, feasible, hops)
+
+
+def _obstacle_setup(obstacles, demos: Demonstrations, region: Workspace, grid: Grid, eps: float) -> tuple[Obstacles | None, torch.Tensor | None]:
+    """Validate ``obstacles`` (data coordinates) against the fit; goal-relative copy and grid mask.
+
+    Refuses a goal inside or on an obstacle, demonstration points inside one, and
+    obstacles that cut part of the constraint region off from the goal (no flow can
+    bring those states to the goal, so no policy is returned).
+    """
+    if obstacles is None:
+        return None, None
+    if not isinstance(obstacles, Obstacles):
+        raise ConfigError(f"obstacles: expected lsdtorch.obstacles.Obstacles or None, got {type(obstacles).__name__}")
+    if demos.n != 2:
+        raise ShapeError(f"obstacles: polygonal obstacles need 2-D demonstrations, got n={demos.n}")
+    if obstacles.n_polygons == 0:
+        return None, None
+    goal = demos.goal.to(torch.float64)
+    xi = demos.stacked()[0] + goal
+    hit = obstacles.contains(xi)
+    if hit.any():
+        raise ConfigError(
+            f"demos: expected every demonstration point outside the obstacles, got {int(hit.sum())} of {len(xi)} "
+            f"inside or on one, e.g. at {[round(float(c), 6) for c in xi[hit.nonzero()[0, 0]]]}"
+        )
+    reach = obstacles.goal_reachable(goal, region.lower, region.upper, eps)  # raises on a goal inside/on one
+    try:
+        reach.check()
+    except ValueError as e:
+        raise type(e)(
+            f"{e}; over the constraint region {region.as_tensor().tolist()} (the workspace padded by guard) -- "
+            "no flow can bring those states to the goal, so lsdtorch.fit refuses these obstacles"
+        ) from e
+    obs_rel = obstacles.relative_to(goal)
+    return obs_rel, obs_rel.feasible_mask(grid.points)
 
 
 def _nearest(points: torch.Tensor, reference: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
     """Index of the nearest row of ``reference`` for every row of ``points`` (eq. 11)."""
     return torch.cat([torch.cdist(p, reference).argmin(-1) for p in points.split(chunk)])
+
+
+def _arc_to_go(p: torch.Tensor) -> torch.Tensor:
+    """Arc length from each point of a demonstration ``(T, n)`` to its end, shape ``(T,)``."""
+    seg = (p[1:] - p[:-1]).norm(dim=-1)
+    return torch.cat([seg.flip(0).cumsum(0).flip(0), seg.new_zeros(1)])
 
 
 def _unit(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -273,8 +338,16 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
     vhat, okd = _unit(setup.xi_dot)
     D_d = energy.grad_features(setup.xi[okd])  # (N_d, n, n_vars)
     R_ld = -torch.einsum("pj,pjk->pk", vhat[okd], D_d)
+    # J^arc: V along each demonstration equals its remaining arc length (the integral
+    # of J^ld's unit slope), in units of L so the residual is a slope like the others.
+    togo = torch.cat([_arc_to_go(p) for p in setup.demos.positions])
+    R_arc = energy.value_features(setup.xi) / setup.length
     P, q = _quadratic(
-        [(R_lp, torch.full((len(R_lp),), c.beta, dtype=torch.float64), c.alpha), (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.alpha)],
+        [
+            (R_lp, torch.full((len(R_lp),), c.beta, dtype=torch.float64), c.alpha),
+            (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.alpha),
+            (R_arc, togo / setup.length, c.arc_weight),
+        ],
         c.ridge,
     )
     # V(0) = 0 (eq. 2) and grad V(0) = 0; the bowl weight stays positive.
@@ -287,6 +360,7 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
     kappa = c.hessian_margin / setup.length
     delta = c.energy_margin * setup.eps
     fine = _LazyFine(setup, energy)
+    boundary = None if setup.obstacles is None else _BoundaryRows(setup, lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, energy.grad_features(pts)))
     report.feature_seconds = time.perf_counter() - t_start
 
     def find(theta: np.ndarray) -> Cuts:
@@ -294,8 +368,10 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
         energy.weights.copy_(th)
         if not c.stability:
             return Cuts.none(n_vars)
-        # 1. the grid (Algorithm 2, vectorised)
-        cuts = _grid_cuts(Phi, th, setup.grid, delta, "grid")
+        # 1. the grid (Algorithm 2, vectorised; feasible nodes only) and eq. (6) on the boundary
+        cuts = _grid_cuts(Phi, th, setup.grid, delta, "grid", setup.feasible, setup.hops)
+        if boundary is not None:
+            cuts = _merge(cuts, boundary.cuts(th, 0, c.obstacle_margin, "boundary (eq. 6)"))
         if len(cuts):
             return cuts
         # 2. the goal is a strict minimum: lambda_min(Hess V(0)) >= kappa
@@ -305,12 +381,15 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
             row = -torch.einsum("i,kij,j->k", d, H0, d)
             return Cuts(row[None].numpy(), np.array([-kappa]), "goal Hessian", 1)
         # 3. a finer grid, then 4. minima between the nodes
-        cuts = _grid_cuts(fine.Phi(), th, fine.grid, delta / c.refine, "fine grid")
+        cuts = _grid_cuts(fine.Phi(), th, fine.grid, delta / c.refine, "fine grid", fine.feasible, fine.hops)
+        if boundary is not None:
+            cuts = _merge(cuts, boundary.cuts(th, 1, c.obstacle_margin, "fine boundary (eq. 6)"))
         if len(cuts):
             return cuts
         return _minima_cuts(energy, setup, fine.grid.eps / 2, delta / c.refine)
 
-    theta = constraint_generation(P, q, find, report, A=A, b=b, lb=lb, max_iter=c.max_iter, verbose=c.verbose)
+    with _obstacle_infeasibility(setup, "energy", "eq. (6)"):
+        theta = constraint_generation(P, q, find, report, A=A, b=b, lb=lb, max_iter=c.max_iter, verbose=c.verbose)
     energy.weights.copy_(torch.from_numpy(theta.copy()))
     report.total_seconds = time.perf_counter() - t_start
     return energy, report
@@ -322,6 +401,8 @@ class _LazyFine:
     def __init__(self, setup: _Setup, energy: Energy):
         self.setup, self.energy = setup, energy
         self.grid = setup.region.grid(setup.demos.goal, setup.eps / setup.config.refine)
+        self.feasible = None if setup.obstacles is None else setup.obstacles.feasible_mask(self.grid.points)
+        self.hops = None if self.feasible is None else feasible_hops(self.grid, self.feasible)
         self._phi = None
 
     def Phi(self) -> torch.Tensor:
@@ -330,13 +411,15 @@ class _LazyFine:
         return self._phi
 
 
-def _grid_cuts(Phi: torch.Tensor, theta: torch.Tensor, grid: Grid, delta: float, kind: str) -> Cuts:
-    """Cuts ``V(partner) - V(node) <= -delta`` for every spurious discrete minimum."""
+def _grid_cuts(
+    Phi: torch.Tensor, theta: torch.Tensor, grid: Grid, delta: float, kind: str, feasible: torch.Tensor | None = None, hops: torch.Tensor | None = None
+) -> Cuts:
+    """Cuts ``V(partner) - V(node) <= -delta`` for every spurious discrete minimum (feasible nodes only)."""
     values = Phi @ theta
-    bad = grid_local_minima(values, grid).nonzero()[:, 0]
+    bad = grid_local_minima(values, grid, feasible).nonzero()[:, 0]
     if len(bad) == 0:
         return Cuts.none(Phi.shape[1])
-    partner = descent_partners(values, grid, bad)
+    partner = descent_partners(values, grid, bad, feasible, hops)
     keep = partner >= 0
     G = Phi[partner[keep]] - Phi[bad[keep]]
     return Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad))
@@ -345,6 +428,8 @@ def _grid_cuts(Phi: torch.Tensor, theta: torch.Tensor, grid: Grid, delta: float,
 def _minima_cuts(energy: Energy, setup: _Setup, step: float, delta: float) -> Cuts:
     """Cuts at the local minima of ``V`` between the nodes (cell certificate + Newton)."""
     bad = spurious_minima(energy, setup.grid.points, setup.eps)
+    if setup.obstacles is not None and len(bad):
+        bad = bad[setup.obstacles.feasible_mask(bad)]  # minima inside an obstacle do not matter
     if len(bad) == 0:
         return Cuts.none(energy.n_vars)
     # partner: one step towards the goal along the dominant axis (the bowl satisfies it)
@@ -353,6 +438,67 @@ def _minima_cuts(energy: Energy, setup: _Setup, step: float, delta: float) -> Cu
     partner[torch.arange(len(bad)), j] -= torch.sign(bad[torch.arange(len(bad)), j]) * 2 * step
     G = energy.value_features(partner) - energy.value_features(bad)
     return Cuts(G.numpy(), np.full(len(G), -delta), "between nodes", len(bad))
+
+
+class _BoundaryRows:
+    """Eq. (6)/(7) at obstacle boundary samples ``O`` with outward normals ``N``.
+
+    ``row(points, normals) -> (M, n_vars)`` gives ``R`` with ``R theta = grad V . N``
+    (energy, ``sign=+1``: cut ``R theta <= -delta``) or ``f . N`` (controller,
+    ``sign=-1``: cut ``-R theta <= -delta``).  Level 0 samples the boundary every
+    ``eps / 2``, level 1 every ``eps / (2 refine)``; only samples in the constraint
+    region count.
+    """
+
+    def __init__(self, setup: _Setup, row, sign: float = 1.0):
+        self.setup, self.row, self.sign = setup, row, float(sign)
+        self._levels: dict[int, torch.Tensor] = {}
+
+    def rows(self, level: int) -> torch.Tensor:
+        if level not in self._levels:
+            s = self.setup
+            pts, nrm = boundary_samples(s.obstacles, s.region, s.demos.goal, s.eps / (2 * s.config.refine**level))
+            self._levels[level] = self.sign * self.row(pts, nrm)  # (M, n_vars)
+        return self._levels[level]
+
+    def cuts(self, theta: torch.Tensor, level: int, delta: float, kind: str) -> Cuts:
+        R = self.rows(level)
+        bad = (R @ theta > -delta * (1 - 1e-6)).nonzero()[:, 0]
+        if len(bad) == 0:
+            return Cuts.none(R.shape[1])
+        return Cuts(R[bad].numpy(), np.full(len(bad), -delta), kind, len(bad))
+
+
+def boundary_samples(obstacles: Obstacles, region: Workspace, goal: torch.Tensor, spacing: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Goal-relative boundary samples ``O`` ``(M, 2)`` and normals ``N`` ``(M, 2)`` inside ``region``."""
+    pts, nrm = obstacles.sample_boundary(spacing)
+    keep = region.contains(pts + goal.to(pts))
+    return pts[keep], nrm[keep]
+
+
+def _merge(a: Cuts, b: Cuts) -> Cuts:
+    """One batch of cuts from two searches (all violations per iteration)."""
+    if len(b) == 0:
+        return a
+    if len(a) == 0:
+        return b
+    return Cuts(np.vstack([a.G, b.G]), np.concatenate([a.h, b.h]), f"{a.kind} + {b.kind}", a.n_violations + b.n_violations)
+
+
+@contextmanager
+def _obstacle_infeasibility(setup: _Setup, stage: str, equation: str):
+    """Re-raise a failed QP of a fit with obstacles as an error that says so."""
+    try:
+        yield
+    except QPSolveError as e:
+        if setup.obstacles is None:
+            raise
+        raise QPSolveError(
+            f"{stage} stage with obstacles: the QP has no solution once the boundary rows of {equation} are added "
+            f"(the obstacles make it infeasible for these bases) -- try more or narrower RBFs, a smaller "
+            f"obstacle_margin, or a smaller eps; solver: {e}",
+            status=e.status,
+        ) from e
 
 
 # --------------------------------------------------------------------------------------------
@@ -394,8 +540,13 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
     A = ctrl.features(zero)[0].numpy()  # f(0) = 0
     b = np.zeros(n)
     grad_tol = 1e-6 * float(gd.norm(dim=-1).median())
-    coarse = _DescentRows(ctrl, energy, setup.grid.points, sigma, grad_tol)
+    nodes = setup.grid.points if setup.feasible is None else setup.grid.points[setup.feasible]  # descent at feasible nodes only
+    coarse = _DescentRows(ctrl, energy, nodes, sigma, grad_tol)
     fine = None
+    boundary = None
+    if setup.obstacles is not None:
+        boundary = _BoundaryRows(setup, lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, ctrl.features(pts, energy.grad(pts))), sign=-1.0)
+        delta_b = c.obstacle_margin * float(speed[moving].median())
     report.feature_seconds = time.perf_counter() - t_start
 
     def find(theta: np.ndarray) -> Cuts:
@@ -404,13 +555,22 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
         if not c.stability:
             return Cuts.none(ctrl.n_vars)
         cuts = coarse.cuts(th, "grid")
+        if boundary is not None:
+            cuts = _merge(cuts, boundary.cuts(th, 0, delta_b, "boundary (eq. 7)"))
         if len(cuts):
             return cuts
         if fine is None:
-            fine = _DescentRows(ctrl, energy, setup.region.grid(setup.demos.goal, setup.eps / c.refine).points, sigma, grad_tol)
-        return fine.cuts(th, "fine grid")
+            pts = setup.region.grid(setup.demos.goal, setup.eps / c.refine).points
+            if setup.obstacles is not None:
+                pts = pts[setup.obstacles.feasible_mask(pts)]
+            fine = _DescentRows(ctrl, energy, pts, sigma, grad_tol)
+        cuts = fine.cuts(th, "fine grid")
+        if boundary is not None:
+            cuts = _merge(cuts, boundary.cuts(th, 1, delta_b, "fine boundary (eq. 7)"))
+        return cuts
 
-    theta = constraint_generation(P, q, find, report, A=A, b=b, max_iter=c.max_iter, verbose=c.verbose)
+    with _obstacle_infeasibility(setup, "controller", "eq. (7)"):
+        theta = constraint_generation(P, q, find, report, A=A, b=b, max_iter=c.max_iter, verbose=c.verbose)
     ctrl.weights.copy_(torch.from_numpy(theta.copy()))
     report.total_seconds = time.perf_counter() - t_start
     return ctrl, sigma, report
@@ -436,8 +596,10 @@ class _DescentRows:
 # --------------------------------------------------------------------------------------------
 # public API
 # --------------------------------------------------------------------------------------------
-def fit_energy(demos: Demonstrations, config: FitConfig | None = None, workspace: Workspace | None = None) -> tuple[Energy, StageReport]:
-    """Learn ``V`` (paper §III-B): eqs. 11-14 under eqs. 2-4 by Algorithms 1 and 2.
+def fit_energy(
+    demos: Demonstrations, config: FitConfig | None = None, workspace: Workspace | None = None, obstacles: Obstacles | None = None
+) -> tuple[Energy, StageReport]:
+    """Learn ``V`` (paper §III-B): eqs. 11-14 under eqs. 2-4 (and 6) by Algorithms 1 and 2.
 
     Parameters
     ----------
@@ -445,6 +607,8 @@ def fit_energy(demos: Demonstrations, config: FitConfig | None = None, workspace
     config : FitConfig, optional
     workspace : Workspace, optional
         Default: the demonstrations' bounding box padded by ``config.padding``.
+    obstacles : Obstacles, optional
+        Polygons in data coordinates (see :func:`fit`).
 
     Returns
     -------
@@ -454,13 +618,19 @@ def fit_energy(demos: Demonstrations, config: FitConfig | None = None, workspace
     """
     config = config or FitConfig()
     with torch.no_grad():
-        return _energy_stage(_Setup.build(demos, config, workspace))
+        return _energy_stage(_Setup.build(demos, config, workspace, obstacles))
 
 
 def fit_controller(
-    demos: Demonstrations, energy: Energy, config: FitConfig | None = None, workspace: Workspace | None = None
+    demos: Demonstrations,
+    energy: Energy,
+    config: FitConfig | None = None,
+    workspace: Workspace | None = None,
+    obstacles: Obstacles | None = None,
 ) -> tuple[Controller, float, StageReport]:
-    """Learn ``f`` (paper §III-C): eqs. 16-19 under eq. 5 by Algorithms 1 and 3.
+    """Learn ``f`` (paper §III-C): eqs. 16-19 under eq. 5 (and 7) by Algorithms 1 and 3.
+
+    ``obstacles`` (data coordinates, optional) as in :func:`fit`.
 
     Returns
     -------
@@ -471,10 +641,12 @@ def fit_controller(
     """
     config = config or FitConfig()
     with torch.no_grad():
-        return _controller_stage(_Setup.build(demos, config, workspace), energy)
+        return _controller_stage(_Setup.build(demos, config, workspace, obstacles), energy)
 
 
-def fit(demos: Demonstrations, config: FitConfig | None = None, workspace: Workspace | None = None, **overrides) -> FitResult:
+def fit(
+    demos: Demonstrations, config: FitConfig | None = None, workspace: Workspace | None = None, obstacles: Obstacles | None = None, **overrides
+) -> FitResult:
     """Learn a stable policy from demonstrations: energy, controller, verification.
 
     Parameters
@@ -485,6 +657,15 @@ def fit(demos: Demonstrations, config: FitConfig | None = None, workspace: Works
         Defaults serve LASA; keyword ``overrides`` replace single fields
         (``fit(demos, eps=2.0)``).
     workspace : Workspace, optional
+    obstacles : Obstacles, optional
+        Polygons in data coordinates (2-D only).  The feasible set excludes their
+        interiors; eq. (6) ``grad V . N < 0`` and eq. (7) ``f . N > 0`` are enforced on
+        boundary samples by constraint generation; the policy carries them
+        goal-relative (``policy.obstacles``, moving with the goal) with a runtime
+        barrier (``docs/obstacles.md``).  Raises :class:`~lsdtorch.exceptions.DataError`
+        for a goal inside or on an obstacle or obstacles that cut part of the region
+        off from the goal, :class:`~lsdtorch.exceptions.QPSolveError` (saying so) when
+        they make a QP infeasible.
 
     Returns
     -------
@@ -508,12 +689,14 @@ def fit(demos: Demonstrations, config: FitConfig | None = None, workspace: Works
         config = FitConfig(**{**config.to_dict(), **overrides})
     t0 = time.perf_counter()
     with torch.no_grad():
-        setup = _Setup.build(demos, config, workspace)
+        setup = _Setup.build(demos, config, workspace, obstacles)
         energy, e_report = _energy_stage(setup)
         ctrl, sigma, c_report = _controller_stage(setup, energy)
     seconds = time.perf_counter() - t0
     speeds = setup.xi_dot.norm(dim=-1)
     dts = torch.cat(demos.dts())
+    if setup.obstacles is not None:
+        setup.obstacles.configure_barrier(config.barrier_step or 2 * float(dts.median()))
     policy = StablePolicy(
         energy,
         ctrl,
@@ -523,6 +706,7 @@ def fit(demos: Demonstrations, config: FitConfig | None = None, workspace: Works
         escape_speed=float(speeds.median()) or 1.0,
         dt=float(dts.median()),
         region=setup.region.as_tensor(),
+        obstacles=setup.obstacles,
         project=config.stability,
     )
     verification = verify_policy(
