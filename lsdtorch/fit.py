@@ -114,7 +114,6 @@ class FitConfig:
     alpha: float = 0.1
     beta: float = 1.0
     alpha_c: float = 0.1
-    arc_weight: float = 0.0
     energy_margin: float = 0.05
     hessian_margin: float = 0.05
     descent_margin: float = 0.05
@@ -284,12 +283,6 @@ def _nearest(points: torch.Tensor, reference: torch.Tensor, chunk: int = 2048) -
     return torch.cat([torch.cdist(p, reference).argmin(-1) for p in points.split(chunk)])
 
 
-def _arc_to_go(p: torch.Tensor) -> torch.Tensor:
-    """Arc length from each point of a demonstration ``(T, n)`` to its end, shape ``(T,)``."""
-    seg = (p[1:] - p[:-1]).norm(dim=-1)
-    return torch.cat([seg.flip(0).cumsum(0).flip(0), seg.new_zeros(1)])
-
-
 def _unit(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     norm = v.norm(dim=-1, keepdim=True)
     ok = norm.squeeze(-1) > 1e-12 * max(1.0, float(norm.max()))
@@ -338,15 +331,10 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
     vhat, okd = _unit(setup.xi_dot)
     D_d = energy.grad_features(setup.xi[okd])  # (N_d, n, n_vars)
     R_ld = -torch.einsum("pj,pjk->pk", vhat[okd], D_d)
-    # J^arc: V along each demonstration equals its remaining arc length (the integral
-    # of J^ld's unit slope), in units of L so the residual is a slope like the others.
-    togo = torch.cat([_arc_to_go(p) for p in setup.demos.positions])
-    R_arc = energy.value_features(setup.xi) / setup.length
     P, q = _quadratic(
         [
             (R_lp, torch.full((len(R_lp),), c.beta, dtype=torch.float64), c.alpha),
             (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.alpha),
-            (R_arc, togo / setup.length, c.arc_weight),
         ],
         c.ridge,
     )
