@@ -23,7 +23,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(VENV)/bin/lsdtorch bench lasa --json outputs/bench_lasa.json --save-dir outputs/policies
+	$(VENV)/bin/lsdtorch bench lasa --method lsd-iqp --jobs 1 --json outputs/bench/lsd-iqp.json --save-dir outputs/policies
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

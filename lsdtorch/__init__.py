@@ -39,9 +39,10 @@ from .exceptions import (
     QPSolveError,
     ShapeError,
 )
+from .export import export_policy, load_exported
 from .fit import FitConfig, FitResult, fit, fit_controller, fit_energy
 from .metrics import Scores, score
-from .policy import StablePolicy
+from .policy import StablePolicy, stabilize
 from .qp import StageReport
 from .rollout import converge, rollout
 from .verify import VerificationReport, verify_policy
@@ -68,13 +69,16 @@ __all__ = [
     "Workspace",
     "__version__",
     "converge",
+    "export_policy",
     "fit",
     "fit_controller",
     "fit_energy",
+    "load_exported",
     "load_lasa",
     "load_npz",
     "rollout",
     "save_npz",
     "score",
+    "stabilize",
     "verify_policy",
 ]

@@ -153,8 +153,25 @@ class GaussianRBF(nn.Module):
         return a @ self.centers.to(x.dtype) - a.sum(-1, keepdim=True) * x
 
     def weighted_hessian(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """``sum_i w_i Hess phi_i(x)``: ``(..., n) -> (..., n, n)``."""
-        return torch.einsum("...kij,k->...ij", self.hessians(x), w)
+        """``sum_i w_i Hess phi_i(x)`` without ``(..., K, n, n)`` temporaries: ``(..., n) -> (..., n, n)``.
+
+        With ``b_i = w_i phi_i / s_i^4`` and ``d_i = x - c_i``:
+        ``sum_i b_i d_i d_i^T = (sum b) x x^T - x m^T - m x^T + sum_i b_i c_i c_i^T``,
+        ``m = sum_i b_i c_i``; the identity part is ``-(sum_i w_i phi_i / s_i^2) I``.
+        """
+        n = self.n
+        c = self.centers.to(x.dtype)
+        iv = self.inv_var.to(x.dtype)
+        wphi = self.values(x) * (iv * w)  # (..., K): w_i phi_i / s_i^2
+        b = wphi * iv  # (..., K)
+        m = b @ c  # (..., n)
+        cc = (c.unsqueeze(-1) * c.unsqueeze(-2)).reshape(-1, n * n)  # (K, n*n)
+        H = (b @ cc).reshape(*x.shape[:-1], n, n)  # (..., n, n)
+        xo = x.unsqueeze(-1)  # (..., n, 1)
+        mo = m.unsqueeze(-1)
+        H = H + b.sum(-1)[..., None, None] * (xo * xo.transpose(-1, -2)) - xo * mo.transpose(-1, -2) - mo * xo.transpose(-1, -2)
+        eye = torch.eye(n, dtype=x.dtype, device=x.device)
+        return H - wphi.sum(-1)[..., None, None] * eye
 
     def extra_repr(self) -> str:
         return f"K={len(self)}, n={self.n}"

@@ -8,6 +8,12 @@ least squares; the robot then tracks ``y`` with a proportional law
 (:meth:`DependentModel.tracking_velocity`, used by :class:`lsdtorch.robot.JointSpacePolicy`
 for the yaw).
 
+Inputs (``inputs=``): ``"absolute"`` regresses on ``z = [x, g]`` (eq. (20) as written);
+``"relative"`` on ``z = [x - g, g]`` (the same information, in coordinates where a
+goal-relative task is simple); ``"offset"`` on ``z = x - g`` alone, for a quantity that
+depends on the goal only through the state relative to it (``h(x, g) = h(x - g)``, e.g. the
+height of a pick-and-place approach). ``h`` keeps the signature ``h(x, g)`` in every case.
+
 Angles: ``h`` is a smooth regression, so fit *unwrapped* angles (``numpy.unwrap`` along each
 demonstration, with all demonstrations on the same branch) or ``(cos, sin)`` pairs
 (``m = 2``) and recover the angle with ``atan2``; a target that jumps by ``2 pi`` is fitted
@@ -26,8 +32,11 @@ from .exceptions import ConfigError, ShapeError
 __all__ = ["DependentModel", "fit_dependent"]
 
 
+INPUTS = ("absolute", "relative", "offset")
+
+
 class DependentModel(nn.Module):
-    """``y = h(x, g)``: RBF regression on ``z = [x, g]`` (eq. (20)).
+    """``y = h(x, g)``: RBF regression on ``z = [x, g]`` (eq. (20)), or ``[x - g, g]``, ``x - g``.
 
     ``h(x, g) = W^T [phi(z); 1; z_s]`` with ``z_s = (z - mean) / std``,
     ``phi_j(z) = exp(-||z_s - c_j||^2 / (2 width^2))`` and the weights ``W`` from ridge least
@@ -44,16 +53,19 @@ class DependentModel(nn.Module):
         Number of radial basis functions.
     width : float, optional
         Width of the bases in standardised units (1.0).
+    inputs : {"absolute", "relative", "offset"}, optional
+        Regression inputs ``z``: ``[x, g]`` (default), ``[x - g, g]`` or ``x - g``
+        (module docstring); ``d`` below is ``2 n``, ``2 n`` or ``n``.
     dtype : torch.dtype, optional
         Floating dtype (float64).
 
     Attributes
     ----------
-    centers : torch.Tensor, shape (n_centers, 2 n)
+    centers : torch.Tensor, shape (n_centers, d)
         Basis centres (buffer).
-    mean, std : torch.Tensor, shape (2 n,)
+    mean, std : torch.Tensor, shape (d,)
         Input standardisation (buffers).
-    weights : torch.nn.Parameter, shape (n_centers + 1 + 2 n, m)
+    weights : torch.nn.Parameter, shape (n_centers + 1 + d, m)
         Output weights (not trained by gradient; ``requires_grad`` is False).
 
     Examples
@@ -74,39 +86,43 @@ class DependentModel(nn.Module):
         n_centers: int,
         width: float = 1.0,
         *,
+        inputs: str = "absolute",
         dtype: torch.dtype = torch.float64,
     ):
         super().__init__()
+        if inputs not in INPUTS:
+            raise ConfigError(f"inputs: expected one of {INPUTS}, got {inputs!r}")
         check_positive(n, "n", integer=True)
         check_positive(m, "m", integer=True)
         check_positive(n_centers, "n_centers", integer=True)
         check_positive(width, "width")
-        self.n, self.m, self.n_centers = n, m, n_centers
-        self.register_buffer("centers", torch.zeros(n_centers, 2 * n, dtype=dtype))
-        self.register_buffer("mean", torch.zeros(2 * n, dtype=dtype))
-        self.register_buffer("std", torch.ones(2 * n, dtype=dtype))
+        self.n, self.m, self.n_centers, self.inputs = n, m, n_centers, inputs
+        d = n if inputs == "offset" else 2 * n
+        self.register_buffer("centers", torch.zeros(n_centers, d, dtype=dtype))
+        self.register_buffer("mean", torch.zeros(d, dtype=dtype))
+        self.register_buffer("std", torch.ones(d, dtype=dtype))
         self.register_buffer("width", torch.tensor(float(width), dtype=dtype))
         self.weights = nn.Parameter(
-            torch.zeros(n_centers + 1 + 2 * n, m, dtype=dtype), requires_grad=False
+            torch.zeros(n_centers + 1 + d, m, dtype=dtype), requires_grad=False
         )
 
     def extra_repr(self) -> str:
-        return f"n={self.n}, m={self.m}, n_centers={self.n_centers}"
+        return f"n={self.n}, m={self.m}, n_centers={self.n_centers}, inputs={self.inputs!r}"
 
     def features(self, z: torch.Tensor) -> torch.Tensor:
         """Regression features of raw inputs.
 
         Parameters
         ----------
-        z : torch.Tensor, shape (..., 2 n)
-            Concatenated ``[x, g]``.
+        z : torch.Tensor, shape (..., d)
+            Regression inputs (``[x, g]``, ``[x - g, g]`` or ``x - g``, see ``inputs``).
 
         Returns
         -------
-        features : torch.Tensor, shape (..., n_centers + 1 + 2 n)
+        features : torch.Tensor, shape (..., n_centers + 1 + d)
             ``[phi(z); 1; z_s]``.
         """
-        zs = (z - self.mean) / self.std  # (..., 2n)
+        zs = (z - self.mean) / self.std  # (..., d)
         d2 = ((zs.unsqueeze(-2) - self.centers) ** 2).sum(-1)  # (..., n_centers)
         phi = torch.exp(-0.5 * d2 / self.width**2)
         return torch.cat([phi, torch.ones_like(zs[..., :1]), zs], dim=-1)
@@ -128,7 +144,7 @@ class DependentModel(nn.Module):
                 f"g: expected shape ({self.n},) or one that broadcasts with x {tuple(x.shape)}, "
                 f"got shape {tuple(g.shape)}"
             ) from e
-        return torch.cat([x.expand(shape), g.expand(shape)], dim=-1)
+        return _stack_inputs(x.expand(shape), g.expand(shape), getattr(self, "inputs", "absolute"))
 
     def forward(self, x, g) -> torch.Tensor:
         """Evaluate ``h(x, g)``.
@@ -188,11 +204,28 @@ class DependentModel(nn.Module):
         width: float | None = None,
         ridge: float = 1e-6,
         seed: int = 0,
+        inputs: str = "absolute",
     ) -> DependentModel:
         """Fit ``h`` by ridge least squares; see :func:`fit_dependent`."""
         return fit_dependent(
-            states, goals, targets, n_centers=n_centers, width=width, ridge=ridge, seed=seed
+            states,
+            goals,
+            targets,
+            n_centers=n_centers,
+            width=width,
+            ridge=ridge,
+            seed=seed,
+            inputs=inputs,
         )
+
+
+def _stack_inputs(x: torch.Tensor, g: torch.Tensor, inputs: str) -> torch.Tensor:
+    """Regression inputs ``(..., d)`` from states and goals of the same shape."""
+    if inputs == "absolute":
+        return torch.cat([x, g], dim=-1)
+    if inputs == "relative":
+        return torch.cat([x - g, g], dim=-1)
+    return x - g
 
 
 def _farthest_points(z: np.ndarray, k: int, seed: int) -> np.ndarray:
@@ -216,6 +249,7 @@ def fit_dependent(
     width: float | None = None,
     ridge: float = 1e-6,
     seed: int = 0,
+    inputs: str = "absolute",
 ) -> DependentModel:
     """Fit dependent dimensions ``y = h(x, g)`` (eq. (20)) by RBF ridge regression.
 
@@ -241,6 +275,9 @@ def fit_dependent(
         Ridge (Tikhonov) weight, relative to the mean diagonal of ``F^T F`` (1e-6).
     seed : int, optional
         Seed of the first centre.
+    inputs : {"absolute", "relative", "offset"}, optional
+        Regression inputs: ``[x, g]``, ``[x - g, g]`` or ``x - g`` (see
+        :class:`DependentModel`).
 
     Returns
     -------
@@ -283,13 +320,15 @@ def fit_dependent(
     if width is not None:
         check_positive(width, "width")
     check_positive(ridge, "ridge", allow_zero=True)
+    if inputs not in INPUTS:
+        raise ConfigError(f"inputs: expected one of {INPUTS}, got {inputs!r}")
 
-    z = torch.cat([x, g], dim=-1)  # (N, 2n)
+    z = _stack_inputs(x, g, inputs)  # (N, d)
     mean = z.mean(0)
     std = z.std(0, unbiased=False)
     std = torch.where(std > 1e-12 * (1 + mean.abs()), std, torch.ones_like(std))
     zs = ((z - mean) / std).cpu().numpy()
-    centers = _farthest_points(zs, n_centers, seed)  # (n_centers, 2n)
+    centers = _farthest_points(zs, n_centers, seed)  # (n_centers, d)
     if width is None:
         if n_centers > 1:
             d = np.sqrt(((centers[:, None] - centers[None]) ** 2).sum(-1))
@@ -299,7 +338,7 @@ def fit_dependent(
             width = 1.0
         width = width if width > 0 else 1.0
 
-    model = DependentModel(n, y.shape[1], n_centers, width).to(device)
+    model = DependentModel(n, y.shape[1], n_centers, width, inputs=inputs).to(device)
     model.mean.copy_(mean)
     model.std.copy_(std)
     model.centers.copy_(torch.as_tensor(centers, dtype=torch.float64, device=device))

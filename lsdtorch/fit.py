@@ -239,6 +239,8 @@ class _Setup:
             inside &= feasible  # objectives only over feasible points
         obj = grid.points[inside]
         idx = _nearest(obj, xi)
+        if obs_rel is not None:  # the nearest demonstration point in sight (not through an obstacle)
+            obj, idx = _nearest_visible(obj, xi, idx, obs_rel)
         hops = None if feasible is None else feasible_hops(grid, feasible)
         return cls(demos, config, workspace, region, eps, grid, obj, xi[idx], xi_dot[idx].norm(dim=-1), xi, xi_dot, length, obs_rel, feasible, hops)
 
@@ -281,6 +283,30 @@ def _obstacle_setup(obstacles, demos: Demonstrations, region: Workspace, grid: G
 def _nearest(points: torch.Tensor, reference: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
     """Index of the nearest row of ``reference`` for every row of ``points`` (eq. 11)."""
     return torch.cat([torch.cdist(p, reference).argmin(-1) for p in points.split(chunk)])
+
+
+def _nearest_visible(points: torch.Tensor, reference: torch.Tensor, idx: torch.Tensor, obstacles: Obstacles, budget: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. (11) with obstacles: the nearest reference point whose segment to the point crosses no obstacle.
+
+    Where the plain nearest point ``reference[idx]`` is hidden, the nearest visible one of
+    (at most ``budget``, evenly strided) reference points is used; points that see none
+    are dropped from the objectives.  Returns the kept ``points`` ``(N', n)`` and indices ``(N',)``.
+    """
+    hidden = obstacles._crosses(points, reference[idx], torch.ones(len(points), dtype=torch.bool))
+    if not hidden.any():
+        return points, idx
+    cand = torch.arange(0, len(reference), max(1, len(reference) // budget))
+    h = hidden.nonzero()[:, 0]
+    P = points[h][:, None, :].expand(-1, len(cand), -1)  # (H, C, n)
+    Q = reference[cand][None].expand(len(h), -1, -1)  # (H, C, n)
+    blocked = obstacles._crosses(P, Q, torch.ones(P.shape[:2], dtype=torch.bool))  # (H, C)
+    dist = torch.where(blocked, torch.inf, (P - Q).norm(dim=-1))
+    best, arg = dist.min(-1)
+    idx = idx.clone()
+    idx[h] = cand[arg]
+    keep = torch.ones(len(points), dtype=torch.bool)
+    keep[h] = torch.isfinite(best)
+    return points[keep], idx[keep]
 
 
 def _unit(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -706,6 +732,7 @@ def fit(
         horizon=float(max(t[-1] for t in demos.times)),
     )
     result = FitResult(policy, e_report, c_report, verification, config, seconds)
+    policy.grid_eps = setup.eps  # lets `lsdtorch verify` re-check at the training resolution
     if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()
         warnings.warn(msg, NotVerifiedWarning, stacklevel=2)

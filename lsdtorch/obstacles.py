@@ -45,6 +45,7 @@ import json
 import math
 import os
 import re
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -57,6 +58,7 @@ from .exceptions import ConfigError, DataError, ShapeError
 
 __all__ = [
     "DEFAULT_TOL",
+    "ObstacleWarning",
     "Obstacles",
     "Polygon",
     "Reachability",
@@ -74,6 +76,10 @@ _CHUNK_PAIRS = 1 << 22
 
 #: Largest grid :meth:`Obstacles.goal_reachable` builds.
 _MAX_GRID_NODES = 10_000_000
+
+
+class ObstacleWarning(UserWarning):
+    """States handed to :meth:`Obstacles.filter` lie inside (or on) an obstacle."""
 
 
 def _fmt(p) -> str:
@@ -428,6 +434,11 @@ class Obstacles(nn.Module):
         self.register_buffer("offsets", torch.from_numpy(offsets))
         self.register_buffer("edge_normals", en)
         self.register_buffer("vertex_normals", vn)
+        # runtime barrier (see :meth:`configure_barrier` and :meth:`filter`)
+        self.max_step: float | None = None
+        self.rate: float | None = None
+        self.clearance: float = 0.0
+        self.warn_inside: bool = True
 
     # ------------------------------------------------------------------ structure
 
@@ -482,6 +493,8 @@ class Obstacles(nn.Module):
         check_finite(off, "offset")
         polys = [p.vertices + off for p in self.polygons]
         out = Obstacles(polys, units=self.units, description=self.description)
+        out.max_step, out.rate, out.clearance = self.max_step, self.rate, self.clearance
+        out.warn_inside = self.warn_inside
         return out.to(self.vertices.device)
 
     def relative_to(self, goal) -> Obstacles:
@@ -517,6 +530,9 @@ class Obstacles(nn.Module):
         ``(B, 2)``.
         """
         dtype, device = p.dtype, p.device
+        if p.shape[0] == 0:
+            z = p.new_zeros(0)
+            return z, z.bool(), z.long(), z, p.new_zeros(0, 2)
         a = self.vertices.to(device=device, dtype=dtype)  # (E, 2)
         b = a[self.next_index.to(device)]  # (E, 2)
         ab = b - a  # (E, 2)
@@ -687,6 +703,127 @@ class Obstacles(nn.Module):
         check_positive(margin, "margin", allow_zero=True)
         self._prepare(grid_points, "grid_points")
         return ~self.contains(grid_points, tol=margin + DEFAULT_TOL)
+
+    def check_outside(self, x, name: str = "x") -> None:
+        """Raise :class:`DataError` when any point lies inside or on an obstacle.
+
+        Parameters
+        ----------
+        x : torch.Tensor, shape (..., 2)
+            Points, in the coordinates of the vertices (goal-relative for
+            ``policy.obstacles``).
+        name : str
+            How the message names the argument.
+        """
+        p, _ = self._prepare(x, name)
+        if self.n_polygons == 0:
+            return
+        bad = self.contains(p, tol=self.clearance + DEFAULT_TOL)
+        if bad.any():
+            first = p[bad.nonzero()[0, 0]].detach().cpu()
+            raise DataError(
+                f"{name}: expected states outside every obstacle (clearance {self.clearance:g}), "
+                f"got {int(bad.sum())} of {p.shape[0]} inside or on one, e.g. {_fmt(first)}"
+            )
+
+    # ------------------------------------------------------------------ runtime barrier
+
+    def configure_barrier(self, max_step: float, *, rate: float | None = None, clearance: float | None = None) -> Obstacles:
+        """Set the parameters of :meth:`filter` (in place; returns ``self``).
+
+        Parameters
+        ----------
+        max_step : float
+            Largest integration step (time units of the velocities) for which no
+            rollout can reach the obstacles: classic RK4 with ``dt <= max_step``,
+            explicit Euler with ``dt < 2 max_step``.  Sets ``beta = 1 / (2 max_step)``.
+        rate : float, optional
+            ``alpha`` of the barrier ``d/dt (d - d_min) >= -alpha (d - d_min)``;
+            default ``beta``.
+        clearance : float, optional
+            ``d_min``, the distance the states keep from the obstacles (data units, >= 0).
+            Default ``1e-6`` times the largest side of the obstacles' bounding box: a flow
+            that pushes into an obstacle makes ``d - d_min`` decay geometrically, and
+            ``d_min`` keeps such states clear of the boundary tolerance :data:`DEFAULT_TOL`.
+        """
+        check_positive(max_step, "max_step")
+        if rate is not None:
+            check_positive(rate, "rate")
+        if clearance is None:
+            clearance = 1e-6 * float((self.bounds()[1] - self.bounds()[0]).max()) if self.n_polygons else 0.0
+        check_positive(clearance, "clearance", allow_zero=True)
+        self.max_step = float(max_step)
+        self.rate = None if rate is None else float(rate)
+        self.clearance = float(clearance)
+        return self
+
+    def filter(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The runtime barrier: correct velocities ``v`` at ``x`` so no rollout enters an obstacle.
+
+        With ``d`` the signed distance, ``n = grad d`` (unit, pointing out of the
+        nearest obstacle), ``s = d - d_min``, ``beta = 1 / (2 max_step)`` and
+        ``alpha`` = ``rate`` (default ``beta``):
+
+        1. barrier: ``w = v + max(0, -n . v - alpha s) n``, so ``n . w >= -alpha s``:
+           the approach speed is at most ``alpha s`` (in continuous time
+           ``s(t) >= s(0) exp(-alpha t) > 0``);
+        2. step cap: ``w <- w min(1, beta s / |w|)`` where ``s > 0``, so one step
+           ``dt <= max_step`` moves at most ``s / 2``; ``d`` is 1-Lipschitz, so the
+           ball of that radius around ``x`` -- the whole step, and every RK4 stage --
+           stays at distance ``> d_min`` (see ``docs/obstacles.md`` for the RK4 bound).
+
+        Both are the identity far from the obstacles (``s > |v| / beta`` and
+        ``-n . v <= alpha s``), closed-form and differentiable almost everywhere.
+        The barrier adds ``lambda n`` with ``lambda >= 0`` and the cap scales by a
+        positive factor, so ``grad V . w < 0`` is kept wherever ``grad V . n <= 0``
+        (eq. 6 makes that so on the boundary).  States with ``s <= 0`` (a start
+        inside an obstacle) get no cap: ``n . w >= alpha |s|`` moves them out by the
+        shortest way, and an :class:`ObstacleWarning` says so (``warn_inside = False``
+        silences it; :meth:`check_outside` refuses them instead).
+
+        Parameters
+        ----------
+        x : torch.Tensor, shape (..., 2)
+            States in the coordinates of the vertices.
+        v : torch.Tensor, shape (..., 2)
+            Velocities at ``x``.
+
+        Returns
+        -------
+        torch.Tensor, shape (..., 2)
+        """
+        if self.n_polygons == 0:
+            return v
+        if self.max_step is None:
+            raise DataError("obstacles: filter() needs configure_barrier(max_step=...) first, got no max_step")
+        p, lead = self._prepare(x, "x")
+        if v.shape != x.shape:
+            raise ShapeError(f"v: expected shape {tuple(x.shape)} like x, got {tuple(v.shape)}")
+        u = v.reshape(-1, 2)
+        beta = 1.0 / (2.0 * self.max_step)
+        alpha = beta if self.rate is None else self.rate
+        d, ins, e, t, c = self._query(p)
+        d = torch.where(ins, -d, d)  # (B,) signed distance, differentiable in p
+        with torch.no_grad():
+            n = self._normals(e, t, p)  # (B, 2) on the boundary
+        r = (p - c) * torch.where(ins, -1.0, 1.0).to(p)[:, None]  # (B, 2); c moves with p, so grad n is exact
+        n = torch.where((d.abs() <= DEFAULT_TOL)[:, None], n, r / d.abs().clamp_min(DEFAULT_TOL)[:, None])
+        s = d - self.clearance  # (B,)
+        lam = torch.relu(-(n * u).sum(-1) - alpha * s)  # (B,)
+        w = u + lam[:, None] * n  # (B, 2)
+        outside = s > 0
+        speed = torch.linalg.vector_norm(w, dim=-1)  # (B,)
+        limit = beta * s.clamp_min(0.0)
+        factor = torch.where(outside & (speed > limit), limit / speed.clamp_min(torch.finfo(w.dtype).tiny), torch.ones_like(speed))
+        w = w * factor[:, None]
+        if self.warn_inside and not bool(outside.all()):
+            warnings.warn(
+                "Obstacles.filter: some states lie inside (or within the clearance of) an obstacle; "
+                "the barrier pushes them out, but the no-entry guarantee covers starts outside only",
+                ObstacleWarning,
+                stacklevel=3,
+            )
+        return w.reshape(*lead, 2)
 
     # ------------------------------------------------------------------ boundary samples
 

@@ -22,12 +22,23 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._validation import as_tensor, check_finite, check_last_dim, check_positive
+from ._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
 from .controller import Controller
 from .energy import Energy
-from .exceptions import ShapeError
+from .exceptions import ConfigError, ShapeError
 
-__all__ = ["StablePolicy"]
+__all__ = ["StablePolicy", "stabilize"]
+
+BASE_FRAMES = ("goal", "data")
+
+
+def _tracing() -> bool:
+    """True under ``torch.compile`` / ``torch.export``: take the branch-free, loop-free path."""
+    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
+
+
+def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
+    return v.clone()
 
 
 class StablePolicy(nn.Module):
@@ -64,6 +75,20 @@ class StablePolicy(nn.Module):
         Apply the descent projection and the escape (default).  ``False`` gives the
         bare base policy in data coordinates -- *not* stable; used for the
         unconstrained baseline only.
+    base_frame : {"goal", "data"}
+        What the base sees: goal-relative states ``x - x*`` (default; a
+        :class:`~lsdtorch.controller.Controller` must) or the data-coordinate states
+        ``x`` themselves (a network trained on raw states; see :func:`stabilize`).
+    chunk_size : int or None
+        Evaluate batches of more than ``chunk_size`` states (flattened) in chunks of
+        that many (eager mode only; cache-sized ``(chunk, K)`` temporaries are faster
+        than one big pass).  ``None``: one pass.
+
+    Notes
+    -----
+    Non-finite base outputs: a state whose base velocity has a NaN or inf entry gets
+    ``u = 0`` in its place, so its velocity is the pure descent ``-sigma grad V``
+    (the fallback is export-safe; :meth:`stabilize` documents it).
 
     Examples
     --------
@@ -81,6 +106,9 @@ class StablePolicy(nn.Module):
     True
     """
 
+    base_frame: str = "goal"  # class defaults: policies pickled before these options existed
+    chunk_size: int | None = 4096
+
     def __init__(
         self,
         energy: Energy,
@@ -96,6 +124,8 @@ class StablePolicy(nn.Module):
         region=None,
         obstacles: nn.Module | None = None,
         project: bool = True,
+        base_frame: str = "goal",
+        chunk_size: int | None = 4096,
     ):
         super().__init__()
         n = energy.n
@@ -111,6 +141,11 @@ class StablePolicy(nn.Module):
         if max_speed is not None:
             check_positive(max_speed, "max_speed")
         check_positive(dt, "dt")
+        check_choice(base_frame, "base_frame", BASE_FRAMES)
+        if chunk_size is not None:
+            check_positive(chunk_size, "chunk_size", integer=True)
+        if base_frame == "data" and isinstance(base, Controller):
+            raise ConfigError("base_frame: a Controller works on goal-relative states, expected 'goal', got 'data'")
         region_t = ws if region is None else as_tensor(region, "region", dtype=ws.dtype)
         if region_t.shape != (2, n):
             raise ShapeError(f"region: expected shape (2, {n}), got {tuple(region_t.shape)}")
@@ -126,6 +161,9 @@ class StablePolicy(nn.Module):
         self.dt = float(dt)
         self.obstacles = obstacles
         self.project = bool(project)
+        self.base_frame = base_frame
+        self.chunk_size = chunk_size
+        self._goal_radius(ws)  # cache it now: a Python float, export-safe
 
     # -- the contract ---------------------------------------------------------------------
     @property
@@ -170,6 +208,15 @@ class StablePolicy(nn.Module):
     def stabilize(self, z: torch.Tensor, u: torch.Tensor, g: torch.Tensor | None = None) -> torch.Tensor:
         """Project the base velocity ``u`` so that it descends ``V`` at goal-relative ``z``.
 
+        ``v = u - max(0, g.u + sigma |g|^2) / |g|^2 g`` with ``g = grad V(z)`` (the
+        closest velocity to ``u`` with ``g.v <= -sigma |g|^2``); at a stationary point
+        of ``V`` away from the goal (``|g| < stationary_tol``) ``v`` is the Lemma 3.2
+        escape; then ``|v|`` is clipped to ``max_speed`` if set.  A row of ``u`` with a
+        NaN or inf entry is replaced by 0 first (so ``v = -sigma g`` there).  Branch-free
+        apart from the escape, which is a ``torch.cond`` under ``torch.compile`` and
+        ``torch.export``; differentiable in ``z`` and ``u``.  ``docs/stabilizer.md``
+        derives it.
+
         Parameters
         ----------
         z, u : torch.Tensor, shape (..., n)
@@ -182,43 +229,234 @@ class StablePolicy(nn.Module):
         """
         if g is None:
             g = self.energy_model.grad(z)
-        g2 = (g * g).sum(-1, keepdim=True)
-        excess = torch.relu((g * u).sum(-1, keepdim=True) + self.sigma * g2)
+        u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, torch.zeros((), dtype=u.dtype, device=u.device))
+        g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
+        excess = torch.relu((g * u).sum(-1, keepdim=True) + self.sigma * g2)  # (..., 1)
         tiny = torch.finfo(z.dtype).tiny ** 0.5
-        v = u - excess * g / g2.clamp_min(tiny)
-        stationary = (g2.squeeze(-1) < self.stationary_tol**2) & (z.norm(dim=-1) > self._goal_radius(z))
-        if stationary.any():
-            v = self._escape(z, v, stationary)
+        v = u - (excess / g2.clamp_min(tiny)) * g
+        r = self._goal_radius(z)
+        stationary = (g2 < self.stationary_tol**2) & ((z * z).sum(-1, keepdim=True) > r * r)  # (..., 1)
+        v = self._escape(z, v, stationary)
         if self.max_speed is not None:
-            speed = v.norm(dim=-1, keepdim=True)
+            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
             v = v * (self.max_speed / speed.clamp_min(self.max_speed))
         return v
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``xdot``: ``(..., n)`` data-coordinate states -> ``(..., n)`` velocities."""
         check_last_dim(x, "x", self.n)
+        c = self.chunk_size
+        if c is not None and not _tracing() and x.numel() > c * self.n:
+            flat = x.reshape(-1, self.n)
+            v = torch.cat([self._forward(xc) for xc in flat.split(c)])
+            return v.reshape(x.shape)
+        return self._forward(x)
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
         z = x - self._goal.to(x.dtype)
         g = self.energy_model.grad(z)
-        u = self.base(z, energy_grad=g) if isinstance(self.base, Controller) else self.base(z)
+        if isinstance(self.base, Controller):
+            u = self.base(z, energy_grad=g)
+        else:
+            inp = x if self.base_frame == "data" else z
+            u = self.base(inp)
+            if not isinstance(u, torch.Tensor) or u.shape != inp.shape:
+                got = tuple(u.shape) if isinstance(u, torch.Tensor) else type(u).__name__
+                raise ShapeError(f"base: expected an output of the input's shape {tuple(inp.shape)}, got {got}")
         v = self.stabilize(z, u, g) if self.project else u
         if self.obstacles is not None:
             v = self.obstacles.filter(z, v)
         return v
 
     def _goal_radius(self, z: torch.Tensor) -> float:
-        return 1e-6 * float((self._box[1] - self._box[0]).max())
+        r = self.__dict__.get("_goal_radius_cache")
+        if r is None:  # the goal-relative box only changes with .to(); a float is export-safe
+            r = 1e-6 * float((self._box[1] - self._box[0]).max())
+            self.__dict__["_goal_radius_cache"] = r
+        return r
 
-    def _escape(self, z: torch.Tensor, v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Lemma 3.2: at a stationary point move along the most negative curvature."""
-        H = self.energy_model.hessian(z[mask])
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self.__dict__.pop("_goal_radius_cache", None)  # a new box may have come in
+        self._goal_radius(self._box)
+
+    def _escape(self, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
+        """Lemma 3.2: at a stationary point (``stationary``, shape (..., 1)) move along the most
+        negative curvature of ``V``.  The Hessian is only computed when some state needs it."""
+        if _tracing():
+            return torch.cond(stationary.any(), self._escape_dense, _keep, (z, v, stationary))
+        if not bool(stationary.any()):
+            return v
+        mask = stationary.squeeze(-1)
+        v = v.clone()
+        v[mask] = self._escape_direction(z[mask])
+        return v
+
+    def _escape_dense(self, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
+        # every state, no boolean indexing: what torch.cond traces
+        return torch.where(stationary, self._escape_direction(z), v)
+
+    def _escape_direction(self, z: torch.Tensor) -> torch.Tensor:
+        """``escape_speed`` times the Hessian eigenvector of the smallest eigenvalue, ``(..., n)``."""
+        H = self.energy_model.hessian(z)  # (..., n, n)
         _, vec = torch.linalg.eigh(H)
         d = vec[..., 0]
-        # a deterministic sign: point away from the goal's side half-space is arbitrary,
-        # both signs decrease V to second order; take the one with d . z <= 0.
-        d = torch.where(((d * z[mask]).sum(-1, keepdim=True) > 0), -d, d)
-        v = v.clone()
-        v[mask] = self.escape_speed * d
-        return v
+        # both signs decrease V to second order; a deterministic one: d . z <= 0.
+        d = torch.where((d * z).sum(-1, keepdim=True) > 0, -d, d)
+        return self.escape_speed * d
 
     def extra_repr(self) -> str:
         return f"n={self.n}, sigma={self.sigma:.3g}, max_speed={self.max_speed}"
+
+
+def stabilize(
+    base: nn.Module,
+    energy: Energy | StablePolicy,
+    *,
+    sigma: float | None = None,
+    max_speed: float | None = None,
+    goal=None,
+    workspace=None,
+    escape_speed: float | None = None,
+    stationary_tol: float = 1e-9,
+    frame: str = "data",
+    dtype: torch.dtype | None = None,
+) -> StablePolicy:
+    """Wrap any base policy with a learned energy: the drop-in stabilizer, in one line.
+
+    The result is a :class:`StablePolicy` ``x -> xdot`` that runs ``base``, then
+    projects its output so that ``grad V . xdot <= -sigma ||grad V||^2`` at every
+    state where ``grad V != 0``, escapes stationary points of ``V`` (Lemma 3.2) and
+    clips the speed to ``max_speed`` if given.  It is differentiable in the input and
+    in ``base``'s parameters (train ``base`` end to end through it); the energy is
+    fixed.  ``docs/stabilizer.md`` has the math.
+
+    Parameters
+    ----------
+    base : nn.Module
+        The base policy, ``(..., n) -> (..., n)`` (a behaviour-cloning MLP, an RL actor,
+        a :class:`~lsdtorch.controller.Controller`, ...), pointwise in the states.
+    energy : Energy or StablePolicy
+        The energy ``V``; from a fitted policy (``lsdtorch.fit(...).policy``) its energy,
+        goal, workspace, region, ``sigma``, ``escape_speed``, ``max_speed``, ``dt`` and
+        obstacles are the defaults.  The energy is copied, so converting the result with
+        ``.to()`` never touches the original.
+    sigma : float, optional
+        Descent rate; required with a bare :class:`Energy`.
+    max_speed : float, optional
+        Bound on ``||xdot||`` (direction kept, so descent is kept).
+    goal : array-like, shape (n,), optional
+        ``x*`` in data coordinates (default: the policy's, or the origin).
+    workspace : array-like, shape (2, n), optional
+        Box of the region of interest (default: the policy's, or the RBF centres'
+        bounding box grown by three widths, around ``goal``).
+    escape_speed : float, optional
+        Speed at stationary points (default: the policy's, or 1).
+    stationary_tol : float
+        ``||grad V||`` under which a state away from the goal is stationary.
+    frame : {"data", "goal"}
+        ``base`` sees data-coordinate states ``x`` (default) or goal-relative ``x - x*``
+        (always "goal" for a Controller).
+    dtype : torch.dtype, optional
+        The dtype of the result (default: that of ``base``'s floating parameters, else
+        the energy's).
+
+    Returns
+    -------
+    StablePolicy
+        ``(..., n) -> (..., n)``, data coordinates in and out.
+
+    Raises
+    ------
+    ShapeError
+        If ``base`` does not map a ``(2, n)`` probe batch to ``(2, n)`` (wrong output
+        shape, or an energy of another dimension than the base).
+    ConfigError
+        If ``base`` is not a module, ``sigma`` is missing for a bare energy, or an
+        option is out of range.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from lsdtorch.basis import GaussianRBF
+    >>> from lsdtorch.energy import Energy
+    >>> V = Energy(GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0))  # ||x||^2
+    >>> net = torch.nn.Linear(2, 2).double()            # any policy, here untrained
+    >>> policy = stabilize(net, V, sigma=0.1, max_speed=2.0)
+    >>> x = torch.randn(5, 2, dtype=torch.float64)
+    >>> bool(((2 * x * policy(x)).sum(-1) <= -0.1 * (2 * x).pow(2).sum(-1) + 1e-12).all())
+    True
+    """
+    import copy
+
+    if not isinstance(base, nn.Module):
+        raise ConfigError(f"base: expected an nn.Module mapping (..., n) -> (..., n), got {type(base).__name__}")
+    check_choice(frame, "frame", BASE_FRAMES)
+    source = energy if isinstance(energy, StablePolicy) else None
+    if source is not None:
+        energy = source.energy_model
+    if not isinstance(energy, Energy):
+        raise ConfigError(f"energy: expected an Energy or a StablePolicy, got {type(energy).__name__}")
+    n = energy.n
+    if isinstance(base, Controller):
+        frame = "goal"
+        if base.n != n:
+            raise ShapeError(f"energy: expected dimension n={base.n} like the base Controller, got n={n}")
+    if dtype is None:
+        floats = [t.dtype for t in list(base.parameters()) + list(base.buffers()) if t.is_floating_point()]
+        dtype = floats[0] if floats else energy.weights.dtype
+    if source is not None:
+        sigma = source.sigma if sigma is None else sigma
+        max_speed = source.max_speed if max_speed is None else max_speed
+        escape_speed = source.escape_speed if escape_speed is None else escape_speed
+        goal = source.goal if goal is None else goal
+        region = source.region if workspace is None else None
+        workspace = source.workspace if workspace is None else workspace
+        dt, obstacles = source.dt, copy.deepcopy(source.obstacles)
+    else:
+        if sigma is None:
+            raise ConfigError("sigma: required with a bare Energy (the descent rate, grad V . xdot <= -sigma |grad V|^2)")
+        goal = torch.zeros(n, dtype=energy.weights.dtype) if goal is None else goal
+        region, dt, obstacles = None, 0.01, None
+        if workspace is None:
+            c, s = energy.rbf.centers.detach(), energy.rbf.widths.detach()
+            lo, hi = (c - 3 * s[:, None]).amin(0), (c + 3 * s[:, None]).amax(0)
+            g = as_tensor(goal, "goal", dtype=c.dtype).reshape(-1)
+            workspace = torch.stack([lo, hi]) + (g if g.shape == (n,) else 0)
+    energy = copy.deepcopy(energy).to(dtype)
+    policy = StablePolicy(
+        energy,
+        base,
+        as_tensor(goal, "goal", dtype=dtype),
+        as_tensor(workspace, "workspace", dtype=dtype),
+        sigma=sigma,
+        escape_speed=1.0 if escape_speed is None else escape_speed,
+        stationary_tol=stationary_tol,
+        max_speed=max_speed,
+        dt=dt,
+        region=None if region is None else as_tensor(region, "region", dtype=dtype),
+        obstacles=obstacles,
+        base_frame=frame,
+    ).to(dtype)
+    _probe(policy)
+    return policy
+
+
+def _probe(policy: StablePolicy) -> None:
+    """Run the base once on a ``(2, n)`` batch: the shape checks happen here, at the boundary."""
+    n = policy.n
+    lo, hi = policy.workspace
+    x = torch.stack([policy.goal, (lo + hi) / 2])  # (2, n)
+    z = x - policy.goal
+    inp = x if policy.base_frame == "data" else z
+    try:
+        with torch.no_grad():
+            u = policy.base(z, energy_grad=policy.energy_model.grad(z)) if isinstance(policy.base, Controller) else policy.base(inp)
+    except (RuntimeError, ValueError, IndexError) as e:
+        raise ShapeError(
+            f"base: failed on a probe batch of shape (2, {n}) (the energy's dimension is n={n}; "
+            f"does the base take {n}-D states?): {e}"
+        ) from e
+    if not isinstance(u, torch.Tensor) or u.shape != (2, n):
+        got = tuple(u.shape) if isinstance(u, torch.Tensor) else type(u).__name__
+        raise ShapeError(f"base: expected an output of shape (2, {n}) for an input of shape (2, {n}), got {got}")

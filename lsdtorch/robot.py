@@ -64,7 +64,8 @@ def panda_urdf_path() -> Path:
     Returns
     -------
     path : pathlib.Path
-        Where the file is expected (next to the package in a source checkout).
+        Where the file is (next to the package in a source checkout only; an installed
+        package reads the same model from ``lsdtorch._panda_urdf``, see :func:`load_panda`).
     """
     return Path(__file__).resolve().parents[1] / "data" / "robots" / "panda.urdf"
 
@@ -389,6 +390,9 @@ def load_panda(
 ) -> SerialRobot:
     """Load the Franka Emika Panda model of ``data/robots/panda.urdf``.
 
+    The URDF text is read from ``lsdtorch._panda_urdf`` (a generated copy of the file, so
+    this works from an installed package too; a test checks that the two agree).
+
     Parameters
     ----------
     end_link : str, optional
@@ -400,13 +404,9 @@ def load_panda(
     -------
     robot : SerialRobot
     """
-    path = panda_urdf_path()
-    if not path.is_file():
-        raise ConfigError(
-            f"panda model: expected the file {path} (from a source checkout of lsdtorch); "
-            "pass the URDF to load_robot instead"
-        )
-    return SerialRobot(path, end_link, dtype=dtype)
+    from ._panda_urdf import PANDA_URDF
+
+    return SerialRobot(PANDA_URDF, end_link, dtype=dtype)
 
 
 def yaw_of(rotation: torch.Tensor) -> torch.Tensor:
@@ -814,7 +814,10 @@ class JointSpacePolicy(_Resolver):
             Number of steps.
         goal : torch.Tensor, shape (n,) or (n_steps, n), optional
             A fixed goal, or a goal for each step (step ``t`` uses ``goal[t]``), e.g. a goal
-            that moves mid-run. The task policy's goal is restored afterwards.
+            that moves mid-run. The task policy's goal is restored afterwards. The
+            convergence guarantee is for a fixed goal; for a moving one the arm converges
+            once the goal stops (from inside the certified region) and, while it moves
+            slowly, stays where ``||grad V|| <= |goal speed| / sigma`` (``docs/robot.md``).
 
         Returns
         -------

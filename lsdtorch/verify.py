@@ -12,7 +12,19 @@ its nodes, for everything that could stop a trajectory short of the goal:
    stabilised policy, on the fine grid;
 5. rollouts from random starts in the certified region reach the goal.
 
-The policy is *verified* when 1, 2, 3 and 5 pass and the stabilised policy satisfies
+With obstacles (``policy.obstacles``, goal-relative) every check runs over the
+feasible states only (nodes and minima inside an obstacle do not count; starts are
+drawn outside the obstacles), and three more are made:
+
+6. eq. (6) ``grad V . N < 0`` and eq. (7) ``f . N > 0`` (base controller) at boundary
+   samples every ``eps / (2 refine)``;
+7. no rollout state (nor RK4 stage point) lies inside an obstacle, with steps no
+   longer than the barrier's ``max_step``;
+8. the descent of ``V`` by the full policy, runtime barrier included, at the feasible
+   nodes (reported: where the barrier is active it may slow the descent, see
+   ``docs/obstacles.md``).
+
+The policy is *verified* when 1, 2, 3, 5, 6 and 7 pass and the stabilised policy satisfies
 4.  Where the base controller alone breaks 4 between the training nodes, the policy's
 runtime projection (:class:`~lsdtorch.policy.StablePolicy`) already restores it; the
 count is reported so you can see how often that happens.
@@ -24,7 +36,9 @@ import time
 from dataclasses import dataclass, field
 
 import torch
+from torch import nn
 
+from .obstacles import Obstacles
 from .policy import StablePolicy
 from .rollout import converge
 from .violations import grid_local_minima, spurious_minima
@@ -62,6 +76,15 @@ class VerificationReport:
     tol : float
         The convergence radius used.
     seconds : float
+    boundary_samples : int
+        Obstacle boundary samples checked (0 without obstacles).
+    energy_boundary_violations, controller_boundary_violations : int
+        Samples where eq. (6) ``grad V . N < 0`` / eq. (7) ``f . N > 0`` fails.
+    rollouts_entered : int
+        Rollouts with a state (or RK4 stage point) inside an obstacle.
+    barrier_active_nodes, barrier_descent_violations : int
+        Feasible check-grid nodes where the runtime barrier changes the velocity, and
+        where the full policy (barrier included) does not descend ``V``.
     """
 
     grid_eps: float = 0.0
@@ -77,12 +100,21 @@ class VerificationReport:
     max_final_distance: float = 0.0
     tol: float = 0.0
     seconds: float = 0.0
+    boundary_samples: int = 0
+    energy_boundary_violations: int = 0
+    controller_boundary_violations: int = 0
+    rollouts_entered: int = 0
+    barrier_active_nodes: int = 0
+    barrier_descent_violations: int = 0
 
     @property
     def verified(self) -> bool:
         """Every check passed."""
         return (
-            self.grid_minima == 0
+            self.energy_boundary_violations == 0
+            and self.controller_boundary_violations == 0
+            and self.rollouts_entered == 0
+            and self.grid_minima == 0
             and not self.spurious_minima
             and self.goal_min_eigenvalue > 0
             and self.policy_descent_violations == 0
@@ -105,6 +137,12 @@ class VerificationReport:
             out.append(f"{self.rollouts - self.converged} of {self.rollouts} rollouts did not reach the goal (max distance {self.max_final_distance:.3g})")
         if self.non_finite:
             out.append(f"{self.non_finite} rollouts became non-finite")
+        if self.energy_boundary_violations:
+            out.append(f"eq. (6) grad V . N < 0 fails at {self.energy_boundary_violations} of {self.boundary_samples} boundary samples")
+        if self.controller_boundary_violations:
+            out.append(f"eq. (7) f . N > 0 fails at {self.controller_boundary_violations} of {self.boundary_samples} boundary samples")
+        if self.rollouts_entered:
+            out.append(f"{self.rollouts_entered} of {self.rollouts} rollouts entered an obstacle")
         return out
 
     def summary(self) -> str:
@@ -116,6 +154,12 @@ class VerificationReport:
             f"{self.base_descent_violations} nodes (corrected at run time), policy at {self.policy_descent_violations}; "
             f"rollouts {self.converged}/{self.rollouts} reached the goal (tol {self.tol:.3g})"
         )
+        if self.boundary_samples:
+            head += (
+                f"; obstacles: {self.boundary_samples} boundary samples, eq. (6) fails at {self.energy_boundary_violations}, "
+                f"eq. (7) at {self.controller_boundary_violations}, {self.rollouts_entered} rollouts entered an obstacle, "
+                f"barrier active at {self.barrier_active_nodes} nodes (no descent at {self.barrier_descent_violations})"
+            )
         fails = self.failures()
         return head + ("" if not fails else "\n  FAILED: " + "; ".join(fails))
 
@@ -162,32 +206,46 @@ def verify_policy(
     length = float((policy.workspace[1] - policy.workspace[0]).max())
     energy = policy.energy_model
 
+    obstacles = getattr(policy, "obstacles", None)
+    if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
+        obstacles = None
     grid = ws.grid(goal, eps / refine)
     z = grid.points
+    feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
     values = torch.cat([energy(c) for c in z.split(16384)])
     rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
-    rep.grid_minima = int(grid_local_minima(values, grid).sum())
+    rep.grid_minima = int(grid_local_minima(values, grid, feasible).sum())
 
     spurious = spurious_minima(energy, ws.grid(goal, eps).points, eps, depth=4 + max(refine - 1, 0).bit_length())
+    if obstacles is not None and len(spurious):
+        spurious = spurious[obstacles.feasible_mask(spurious)]
     rep.spurious_minima = (spurious + goal).tolist()
     rep.goal_min_eigenvalue = float(torch.linalg.eigvalsh(energy.hessian(torch.zeros_like(goal)))[0])
 
     g = torch.cat([energy.grad(c) for c in z.split(16384)])
     gn = g.norm(dim=-1)
     moving = gn > 1e-6 * float(gn.median())
+    if feasible is not None:
+        moving &= feasible
     u = torch.cat([policy.base(c) for c in z.split(16384)])
     rep.base_descent_violations = int((((g * u).sum(-1) >= 0) & moving).sum())
     v = torch.cat([policy.stabilize(zc, uc) for zc, uc in zip(z.split(16384), u.split(16384), strict=True)])
     rep.policy_descent_violations = int((((g * v).sum(-1) >= 0) & moving).sum())
+    watch = policy
+    if obstacles is not None:
+        _check_obstacles(rep, policy, obstacles, z[moving], g[moving], v[moving], eps / (2 * refine), ws, goal)
+        watch = _NoEntryWatch(policy, obstacles)
 
     if n_starts:
         gen = torch.Generator().manual_seed(seed)
-        starts = ws.sample(n_starts, gen)
+        starts = ws.sample(n_starts, gen) if obstacles is None else _feasible_starts(ws, obstacles, goal, n_starts, gen)
         rep.tol = tol if tol is not None else 1e-3 * length
         horizon = horizon if horizon is not None else 1000 * policy.dt
-        final, arrival, finite = converge(
-            policy, starts, goal, dt=horizon / 200, max_time=20 * horizon, tol=rep.tol, method="rk4"
-        )
+        dt = horizon / 200 if obstacles is None else min(horizon / 200, obstacles.max_step or horizon / 200)
+        final, arrival, finite = converge(watch, starts, goal, dt=dt, max_time=20 * horizon, tol=rep.tol, method="rk4")
+        if obstacles is not None:
+            watch(final)  # the last states too
+            rep.rollouts_entered = int(watch.entered.sum())
         rep.arrival_times = arrival
         rep.rollouts = n_starts
         rep.non_finite = int((~finite).sum())
@@ -196,3 +254,43 @@ def verify_policy(
         rep.max_final_distance = float(d[finite].max()) if finite.any() else float("inf")
     rep.seconds = time.perf_counter() - t0
     return rep
+
+
+def _check_obstacles(rep, policy, obstacles, z, g, v, spacing, ws, goal) -> None:
+    """Eqs. (6)-(7) at boundary samples and the barrier's effect on descent at feasible nodes ``z``."""
+    pts, nrm = obstacles.sample_boundary(spacing)
+    keep = ws.contains(pts.to(goal) + goal)
+    pts, nrm = pts[keep].to(goal), nrm[keep].to(goal)
+    rep.boundary_samples = len(pts)
+    rep.energy_boundary_violations = int(((policy.energy_model.grad(pts) * nrm).sum(-1) >= 0).sum())
+    rep.controller_boundary_violations = int(((policy.base(pts) * nrm).sum(-1) <= 0).sum())
+    w = torch.cat([obstacles.filter(zc, vc) for zc, vc in zip(z.split(16384), v.split(16384), strict=True)])
+    rep.barrier_active_nodes = int(((w - v).norm(dim=-1) > 1e-12 * v.norm(dim=-1).clamp_min(1e-300)).sum())
+    rep.barrier_descent_violations = int(((g * w).sum(-1) >= 0).sum())
+
+
+def _feasible_starts(ws: Workspace, obstacles: Obstacles, goal: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """``n`` uniform random starts in the box, outside every obstacle (rejection sampling)."""
+    out, have = [], 0
+    for _ in range(1000):
+        x = ws.sample(2 * n, gen)
+        x = x[obstacles.feasible_mask(x - goal, obstacles.clearance)]
+        out.append(x)
+        have += len(x)
+        if have >= n:
+            break
+    return torch.cat(out)[:n]
+
+
+class _NoEntryWatch(nn.Module):
+    """Wraps a policy; records, per batch row, whether any evaluated state lay inside an obstacle."""
+
+    def __init__(self, policy: nn.Module, obstacles: Obstacles):
+        super().__init__()
+        self.policy, self.obstacles = policy, obstacles
+        self.entered: torch.Tensor | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        hit = self.obstacles.contains(x - self.policy.goal.to(x))
+        self.entered = hit if self.entered is None else self.entered | hit
+        return self.policy(x)

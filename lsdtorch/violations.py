@@ -32,6 +32,7 @@ __all__ = [
     "descent_partners",
     "descent_violations",
     "energy_first_expansion",
+    "feasible_hops",
     "grid_local_minima",
     "local_minima",
     "spurious_minima",
@@ -110,15 +111,51 @@ def grid_local_minima(
     return bad
 
 
+def feasible_hops(grid: Grid, feasible: torch.Tensor) -> torch.Tensor:
+    """Breadth-first hop count from the goal over the feasible nodes (4-neighbours in 2-D).
+
+    Parameters
+    ----------
+    grid : Grid
+    feasible : torch.Tensor, shape (n_nodes,), bool
+
+    Returns
+    -------
+    torch.Tensor, shape (n_nodes,), long
+        Hops to the goal; ``-1`` for infeasible or unreachable nodes.
+    """
+    nb, valid = _neighbours(grid)
+    ok = valid & feasible[nb] & feasible[:, None]
+    hops = torch.full((len(grid),), -1, dtype=torch.long)
+    hops[grid.origin_index] = 0
+    frontier = torch.zeros(len(grid), dtype=torch.bool)
+    frontier[grid.origin_index] = True
+    level = 0
+    while frontier.any():
+        level += 1
+        reached = torch.zeros_like(frontier)
+        src = frontier.nonzero()[:, 0]
+        targets = nb[src][ok[src]]
+        reached[targets] = True
+        reached &= hops < 0
+        hops[reached] = level
+        frontier = reached
+    return hops
+
+
 def descent_partners(
-    values: torch.Tensor, grid: Grid, nodes: torch.Tensor, feasible: torch.Tensor | None = None
+    values: torch.Tensor, grid: Grid, nodes: torch.Tensor, feasible: torch.Tensor | None = None, hops: torch.Tensor | None = None
 ) -> torch.Tensor:
     """For each violating node, the neighbour that must end up lower than it.
 
     The partner is the lowest of the feasible neighbours one step *towards the goal*
     (``|k_j|`` decreasing along some axis): the bowl ``||x||^2`` satisfies every such
     cut, so the accumulated QP always stays feasible.  Where none of them is feasible
-    (an obstacle in the way) the lowest feasible neighbour is used.
+    (an obstacle in the way) the lowest feasible neighbour is used.  With ``hops``
+    (:func:`feasible_hops`, for grids with obstacles) "towards the goal" means one hop
+    closer along the feasible nodes instead: the cuts then never form a cycle (the
+    hop count itself satisfies them all), which the ``|k_j|`` rule cannot promise
+    round a non-convex obstacle.
 
     Returns
     -------
@@ -131,6 +168,8 @@ def descent_partners(
     multi = unravel(nodes, grid.shape) - origin  # (k, n), goal-relative integer coordinates
     toward = torch.stack([torch.stack([multi[:, j] > 0, multi[:, j] < 0], -1) for j in range(grid.n)], 1)
     toward = toward.reshape(len(nodes), -1)  # column 2j: step -1 (towards goal if k_j > 0)
+    if hops is not None:
+        toward = (hops[nb] >= 0) & (hops[nb] < hops[nodes][:, None])
     ok = valid if feasible is None else valid & feasible[nb]
     score = values[nb] + torch.where(toward, 0.0, 1e30)
     score = torch.where(ok, score, torch.full_like(score, float("inf")))

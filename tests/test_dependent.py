@@ -107,3 +107,28 @@ def test_tracking_velocity(data):
 def test_docstring_examples():
     result = doctest.testmod(dependent_module)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_inputs_relative_and_offset():
+    gen = torch.Generator().manual_seed(1)
+    x = torch.rand(400, 2, generator=gen, dtype=F64)
+    g = torch.rand(400, 2, generator=gen, dtype=F64)
+    y = torch.sin(3 * (x - g)).sum(-1, keepdim=True)  # depends on x - g only
+    h = fit_dependent(x, g, y, n_centers=60, ridge=1e-10, inputs="offset")
+    assert h.centers.shape == (60, 2) and h.inputs == "offset"
+    shift = torch.tensor([0.3, -0.2], dtype=F64)
+    torch.testing.assert_close(h(x + shift, g + shift), h(x, g))  # translation invariant
+    assert float((h(x, g) - y).abs().max()) < 1e-2
+    hr = fit_dependent(x, g, y, n_centers=80, ridge=1e-10, inputs="relative")
+    assert hr.centers.shape == (80, 4)
+    assert float((hr(x, g) - y).abs().max()) < 5e-2
+    buf = io.BytesIO()
+    h3 = DependentModel(2, 1, 60, inputs="offset")
+    h3.load_state_dict(h.state_dict())
+    torch.save(h3, buf)
+    buf.seek(0)
+    torch.testing.assert_close(torch.load(buf, weights_only=False)(x, g), h(x, g))
+    with pytest.raises(ConfigError, match="inputs: expected one of"):
+        fit_dependent(x, g, y, n_centers=5, inputs="polar")
+    with pytest.raises(ConfigError, match="inputs: expected one of"):
+        DependentModel(2, 1, 5, inputs="polar")

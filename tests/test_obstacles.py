@@ -6,6 +6,7 @@ import doctest
 import io
 import json
 import pickle
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -450,3 +451,79 @@ def test_data_files_satisfy_their_claims(demos_file, obstacles_file, n_polygons)
     assert blocked == (
         [False, True, True, False] if obstacles_file == "obstacles.json" else [True] * 4
     )
+
+
+# ---------------------------------------------------------------- runtime barrier (filter)
+
+
+def _barrier(max_step: float = 0.02) -> Obstacles:
+    return Obstacles([C_SHAPE]).configure_barrier(max_step)
+
+
+def test_filter_is_identity_far_away_and_bounds_the_approach():
+    obs = _barrier()
+    beta = 1 / (2 * obs.max_step)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * torch.tensor([150.0, 130.0]) - torch.tensor([120.0, 90.0])
+    x = x[obs.feasible_mask(x)]
+    v = torch.randn(len(x), 2, generator=gen, dtype=torch.float64) * 100
+    w = obs.filter(x, v)
+    d = obs.signed_distance(x)
+    n = obs.signed_distance_gradient(x)
+    far = d > 2 * obs.max_step * v.norm(dim=-1) + (-(n * v).sum(-1)).clamp_min(0) / beta
+    torch.testing.assert_close(w[far], v[far], rtol=0, atol=0)
+    assert ((n * w).sum(-1) >= -beta * d - 1e-9).all()  # approach speed <= alpha d
+    assert (w.norm(dim=-1) <= beta * d * (1 + 1e-12)).all()  # step cap
+
+
+def test_filter_keeps_descent_where_grad_v_points_into_the_obstacle():
+    obs = _barrier()
+    gen = torch.Generator().manual_seed(1)
+    x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * 150 - 100
+    x = x[obs.feasible_mask(x)]
+    n = obs.signed_distance_gradient(x)
+    g = -n + 0.3 * torch.randn(len(x), 2, generator=gen, dtype=torch.float64)  # grad V . n < 0 (eq. 6 near the boundary)
+    keep = (g * n).sum(-1) < 0
+    v = -g + 2 * torch.randn(len(x), 2, generator=gen, dtype=torch.float64)
+    keep &= (g * v).sum(-1) < 0
+    w = obs.filter(x[keep], v[keep])
+    assert ((g[keep] * w).sum(-1) < 0).all()
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+def test_filter_stops_an_adversarial_rollout_at_the_recommended_steps(method):
+    """A base velocity that drives straight into the obstacle at 500 mm/s never gets in."""
+    from lsdtorch.rollout import rollout
+
+    obs = _barrier(0.02)
+    target = torch.tensor([-40.0, -35.0], dtype=torch.float64)  # deep in the pocket: flows hit the arms and walls
+
+    class Into(torch.nn.Module):
+        def forward(self, x):
+            return obs.filter(x, 500.0 * (target - x) / (target - x).norm(dim=-1, keepdim=True))
+
+    gen = torch.Generator().manual_seed(2)
+    x0 = torch.rand(500, 2, generator=gen, dtype=torch.float64) * 150 - torch.tensor([120.0, 90.0])
+    x0 = x0[obs.feasible_mask(x0)]
+    dt = obs.max_step * (1.9 if method == "euler" else 1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", obstacles_module.ObstacleWarning)  # no state ever counts as inside
+        path = rollout(Into(), x0, dt, 150, method=method)
+    assert not obs.contains(path).any()
+    # and the segments between the states stay out too
+    mid = 0.5 * (path[:, 1:] + path[:, :-1])
+    assert not obs.contains(mid).any()
+
+
+def test_filter_is_differentiable_and_warns_inside():
+    obs = _barrier()
+    x = torch.tensor([[-5.0, -30.0], [-40.0, -5.0]], dtype=torch.float64, requires_grad=True)
+    v = torch.tensor([[-300.0, 0.0], [0.0, -200.0]], dtype=torch.float64, requires_grad=True)
+    torch.autograd.gradcheck(lambda a, b: obs.filter(a, b), (x, v))
+    with pytest.warns(obstacles_module.ObstacleWarning):
+        w = obs.filter(torch.tensor([[-40.0, -50.0]], dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64))
+    assert float(w[0, 1]) > 0  # out through the pocket floor (y = -45), the nearest face
+    with pytest.raises(DataError, match="x0: expected states outside every obstacle"):
+        obs.check_outside(torch.tensor([[-40.0, -50.0]]), "x0")
+    with pytest.raises(DataError, match="configure_barrier"):
+        Obstacles([C_SHAPE]).filter(x.detach(), v.detach())

@@ -375,3 +375,18 @@ def test_pick_place_demos():
     assert modes == {"side", "front"} and phases == {"pick", "place"}
     goals = {tuple(data[f"goal_{k}"]) for k in range(n)}
     assert len(goals) == 4
+
+
+def test_package_copy_of_urdf_matches_file():
+    """load_panda reads lsdtorch/_panda_urdf.py (works installed); it is the file's copy."""
+    import importlib.util
+
+    from lsdtorch._panda_urdf import PANDA_URDF
+
+    assert PANDA_URDF == panda_urdf_path().read_text()
+    spec = importlib.util.spec_from_file_location(
+        "make_panda_urdf", ROOT / "data" / "robots" / "make_panda_urdf.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.make_package_module() == (ROOT / "lsdtorch" / "_panda_urdf.py").read_text()

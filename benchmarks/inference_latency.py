@@ -1,0 +1,174 @@
+"""Inference latency and throughput of trained lsdtorch policies on the CPU.
+
+Times, under ``torch.no_grad()``, for float64 and float32:
+
+* ``controller``  -- the fitted :class:`~lsdtorch.Controller` alone (``f(x)``, goal-relative);
+* ``stable``      -- the fitted :class:`~lsdtorch.StablePolicy` (controller + runtime projection
+  + escape: the wrapper around the controller);
+* ``stabilize(MLP)`` -- :func:`lsdtorch.stabilize` around a 2-64-64-2 MLP (the drop-in case);
+* ``joint-space`` -- :class:`lsdtorch.robot.JointSpacePolicy` on the Panda (``load_panda()``)
+  around the 2-D stable policy (``position_dims=(0, 1)``; the LASA policy is re-goaled at the
+  home tool position, so the numbers are kinematics + policy cost, not a meaningful motion);
+
+for one state (latency: median of many calls) and batches of 1,000 and 100,000 states
+(throughput).  It prints a markdown table and, with ``--docs``, writes it into
+``docs/benchmarks.md`` between ``<!-- latency:start -->`` and ``<!-- latency:end -->``
+(creating the file, or the section, if missing; the rest of the file is left untouched).
+
+Run::
+
+    .venv/bin/python benchmarks/inference_latency.py            # fits LASA "Angle" first
+    .venv/bin/python benchmarks/inference_latency.py --policy outputs/Angle.pt --docs
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import platform
+import re
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+import lsdtorch
+from lsdtorch.robot import PANDA_HOME, JointSpacePolicy, load_panda
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs" / "benchmarks.md"
+START, END = "<!-- latency:start -->", "<!-- latency:end -->"
+BATCHES = (1, 1_000, 100_000)
+
+
+def _time(fn, x, budget_s: float) -> tuple[float, float]:
+    """(median, best) seconds per call of ``fn(x)`` over repeats filling about ``budget_s``.
+
+    The best of the repeats is the least sensitive to other load on a shared machine."""
+    for _ in range(3):
+        fn(x)
+    t0 = time.perf_counter()
+    fn(x)
+    one = max(time.perf_counter() - t0, 1e-7)
+    reps = int(min(2000, max(3, budget_s / one)))
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn(x)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), min(times)
+
+
+def _models(policy: lsdtorch.StablePolicy, dtype: torch.dtype):
+    p = copy.deepcopy(policy).to(dtype)
+    ctrl = p.base
+    goal = p.goal
+
+    def controller(x):
+        return ctrl(x - goal)
+
+    torch.manual_seed(0)
+    mlp = torch.nn.Sequential(
+        torch.nn.Linear(2, 64), torch.nn.Tanh(), torch.nn.Linear(64, 64), torch.nn.Tanh(), torch.nn.Linear(64, 2)
+    ).to(dtype)
+    wrapped = lsdtorch.stabilize(mlp, p)
+    robot = load_panda(dtype=dtype)
+    task = copy.deepcopy(p)
+    home = robot.forward_kinematics(torch.tensor(PANDA_HOME, dtype=dtype))[0]
+    task.goal = home[:2]
+    joint = JointSpacePolicy(task, robot, position_dims=(0, 1), workspace=torch.stack([home[:2] - 1, home[:2] + 1]))
+    lo, hi = p.workspace
+    q_home = torch.tensor(PANDA_HOME, dtype=dtype)
+
+    def states(b):
+        g = torch.Generator().manual_seed(b)
+        return lo + (hi - lo) * torch.rand(b, 2, generator=g, dtype=dtype)
+
+    def joints(b):
+        g = torch.Generator().manual_seed(b)
+        return q_home + 0.3 * (torch.rand(b, 7, generator=g, dtype=dtype) - 0.5)
+
+    return [
+        ("controller", controller, states),
+        ("stable policy", p, states),
+        ("stabilize(MLP)", wrapped, states),
+        ("joint-space (Panda)", joint, joints),
+    ]
+
+
+def run(policy: lsdtorch.StablePolicy, budget_s: float) -> list[dict]:
+    rows = []
+    for dtype in (torch.float64, torch.float32):
+        for name, fn, sample in _models(policy, dtype):
+            row = {"model": name, "dtype": str(dtype).removeprefix("torch.")}
+            with torch.no_grad():
+                for b in BATCHES:
+                    row[b] = _time(fn, sample(b), budget_s if b > 1 else 2 * budget_s)
+            rows.append(row)
+            print(f"  {row['model']:<20} {row['dtype']:<8} " + "  ".join(f"{b}: {row[b][1] * 1e3:.3f} ms" for b in BATCHES), flush=True)
+    return rows
+
+
+def table(rows: list[dict], command: str, note: str) -> str:
+    lines = [
+        "| model | dtype | 1 state, median (µs) | 1 state, best (µs) | 1,000 states (ms) | 100,000 states (ms) | 100k throughput (M states/s) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['model']} | {r['dtype']} | {r[1][0] * 1e6:.0f} | {r[1][1] * 1e6:.0f} | {r[1000][1] * 1e3:.2f} | "
+            f"{r[100_000][1] * 1e3:.1f} | {100_000 / r[100_000][1] / 1e6:.2f} |"
+        )
+    head = (
+        f"Wall time per call (batches: best of the repeats), `torch.no_grad()`, {torch.get_num_threads()} threads, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}; policy: {note}. Targets: 1 state ≤ 200 µs, "
+        f"100,000 states ≤ 50 ms.\n\nCommand: `{command}`\n"
+    )
+    return head + "\n" + "\n".join(lines) + "\n"
+
+
+def write_docs(section_body: str, path: Path = DOCS) -> None:
+    """Replace (or add) only the marked section of ``path``."""
+    section = f"{START}\n## Inference latency\n\n{section_body}{END}\n"
+    text = path.read_text() if path.exists() else ""
+    if START in text and END in text:
+        text = re.sub(re.escape(START) + r".*?" + re.escape(END) + r"\n?", lambda _: section, text, flags=re.S)
+    else:
+        text = (text.rstrip() + "\n\n" if text.strip() else "") + section
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", help="a saved StablePolicy (.pt); default: fit LASA Angle")
+    ap.add_argument("--shape", default="Angle", help="LASA shape to fit when no --policy (Angle)")
+    ap.add_argument("--budget", type=float, default=0.5, help="seconds of repeats per measurement (0.5)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (2)")
+    ap.add_argument("--docs", action="store_true", help="write the table into docs/benchmarks.md")
+    ap.add_argument("--out", help="also write the table to this markdown file")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.policy:
+        policy = torch.load(args.policy, weights_only=False)
+        note = f"`{args.policy}`"
+    else:
+        t0 = time.perf_counter()
+        policy = lsdtorch.fit(lsdtorch.load_lasa(args.shape), verbose=False).policy
+        print(f"fitted LASA {args.shape} in {time.perf_counter() - t0:.1f} s")
+        note = f"LASA {args.shape} fitted with the default configuration"
+    note += f" ({len(policy.energy_model.rbf)} energy RBFs, {len(policy.base.rbf)} controller RBFs, chunk_size={policy.chunk_size})"
+    rows = run(policy, args.budget)
+    cmd = "python benchmarks/inference_latency.py" + (f" --policy {args.policy}" if args.policy else "") + (" --docs" if args.docs else "")
+    md = table(rows, cmd, note)
+    print("\n" + md)
+    if args.out:
+        Path(args.out).write_text(md)
+    if args.docs:
+        write_docs(md)
+        print(f"wrote the section into {DOCS}")
+
+
+if __name__ == "__main__":
+    main()

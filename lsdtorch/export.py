@@ -1,0 +1,121 @@
+"""Deploy a policy as a ``torch.export`` program: a ``.pt2`` file that needs torch only.
+
+:func:`export_policy` traces a policy (a :class:`~lsdtorch.policy.StablePolicy`, a
+:func:`~lsdtorch.policy.stabilize` result, a Controller -- any module ``(B, n) -> (B, n)``
+whose forward is export-safe) with a dynamic batch dimension and writes it with
+:func:`torch.export.save`.  On the robot or in the simulator::
+
+    import torch
+    policy = torch.export.load("policy.pt2").module()   # no lsdtorch import needed
+    xdot = policy(x)                                     # x: (B, n), the exported dtype
+
+The program holds the weights and the ATen graph only (the Lemma 3.2 escape is a
+``torch.cond``), so it runs where lsdtorch is not installed.  It takes ``(B, n)``
+batches (``B >= 1``) of the dtype and on the device it was exported with; the goal is
+baked in (re-export after ``policy.goal = ...``).
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+from torch import nn
+
+from ._validation import as_tensor, check_last_dim
+from .exceptions import ConfigError, LSDError
+
+__all__ = ["export_policy", "load_exported"]
+
+
+def export_policy(
+    policy: nn.Module,
+    path: str | os.PathLike,
+    example_batch: torch.Tensor | None = None,
+    *,
+    dynamic_batch: bool = True,
+    check: bool = True,
+) -> torch.export.ExportedProgram:
+    """Export ``policy`` to a ``.pt2`` file that loads and runs without lsdtorch.
+
+    Parameters
+    ----------
+    policy : nn.Module
+        ``(B, n) -> (B, n)``; e.g. a :class:`~lsdtorch.policy.StablePolicy`.
+    path : str or os.PathLike
+        Where to write the program (by convention ``.pt2``).
+    example_batch : torch.Tensor, shape (B, n), optional
+        States to trace with; their dtype and device are those of the program.  Default:
+        8 states spread over ``policy.workspace``, in the policy's dtype.
+    dynamic_batch : bool
+        Export the batch dimension as dynamic (any ``B >= 1``); else fixed to ``B``.
+    check : bool
+        Run the exported program on ``example_batch`` and compare with ``policy``.
+
+    Returns
+    -------
+    torch.export.ExportedProgram
+        The program written to ``path``.
+
+    Raises
+    ------
+    ShapeError
+        If ``example_batch`` is not ``(B, n)``.
+    LSDError
+        If ``check`` finds the exported program disagrees with ``policy``.
+
+    Examples
+    --------
+    >>> import torch, lsdtorch                                          # doctest: +SKIP
+    >>> policy = lsdtorch.fit(lsdtorch.load_lasa("Angle")).policy      # doctest: +SKIP
+    >>> lsdtorch.export_policy(policy, "angle.pt2")                    # doctest: +SKIP
+    >>> torch.export.load("angle.pt2").module()(torch.zeros(3, 2, dtype=torch.float64))  # doctest: +SKIP
+    """
+    if not isinstance(policy, nn.Module):
+        raise ConfigError(f"policy: expected an nn.Module, got {type(policy).__name__}")
+    n = getattr(policy, "n", None)
+    if example_batch is None:
+        ws = getattr(policy, "workspace", None)
+        if ws is None or n is None:
+            raise ConfigError("example_batch: required for a policy without `n` and `workspace`")
+        t = torch.linspace(0.05, 0.95, 8, dtype=ws.dtype, device=ws.device)[:, None]  # (8, 1)
+        shift = torch.arange(n, device=ws.device)  # spread the coordinates differently
+        example_batch = ws[0] + (ws[1] - ws[0]) * ((t * (1 + shift)) % 1.0)  # (8, n)
+    x = as_tensor(example_batch, "example_batch")
+    check_last_dim(x, "example_batch", x.shape[-1] if n is None else n, ndim=2)
+    if dynamic_batch and x.shape[0] < 2:
+        x = torch.cat([x, x])  # a traced size of 1 would be specialised
+    dynamic = ({0: torch.export.Dim("batch", min=1)},) if dynamic_batch else None
+    was_training = policy.training
+    policy.eval()
+    try:
+        with torch.no_grad():
+            want = policy(x)  # eager once: also fills lazy caches (older pickles)
+        program = torch.export.export(policy, (x,), dynamic_shapes=dynamic)
+    finally:
+        policy.train(was_training)
+    if check:
+        with torch.no_grad():
+            got = program.module()(x)
+        if not torch.allclose(got, want, rtol=1e-6, atol=1e-9 if x.dtype == torch.float64 else 1e-5, equal_nan=True):
+            raise LSDError(f"export_policy: the exported program differs from the policy by up to {float((got - want).abs().max()):.3g}")
+    torch.export.save(program, os.fspath(path))
+    return program
+
+
+def load_exported(path: str | os.PathLike) -> nn.Module:
+    """Load a program written by :func:`export_policy` as a callable module.
+
+    Equivalent to ``torch.export.load(path).module()`` -- which is all a deployment
+    without lsdtorch needs.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    nn.Module
+        ``(B, n) -> (B, n)``.
+    """
+    return torch.export.load(os.fspath(path)).module()
