@@ -156,7 +156,7 @@ def main() -> None:
         places.append(place)
 
     # a goal that moves mid-run: 5 cm in x and 5 cm in y, starting at t = 3 s, over 2 s
-    n_steps, dt = 600, 0.02
+    n_steps, dt = 300, 0.04
     t = np.arange(n_steps) * dt
     s = np.clip((t - 3.0) / 2.0, 0.0, 1.0)[:, None]
     path = np.array(PICK_CENTER) + s * np.array([0.05, 0.05])
@@ -173,7 +173,7 @@ def main() -> None:
             "",
             table(picks, f"Pick from the home configuration, 3x3 grid around {PICK_CENTER} m"),
             table(places, f"Place from 20 cm above the pick, 3x3 grid around {PLACE_CENTER} m"),
-            "**Moving goal** (pick; the goal moves 5 cm in x and in y during t = 3-5 s): "
+            "**Moving goal** (pick; the goal moves 5 cm in x and in y during t = 3-5 s of 12 s): "
             f"final error {1e3 * moving.position_error:.2f} mm, yaw error "
             f"{moving.yaw_error:.2f} deg, approach {moving.approach_angle_error:.1f} deg from "
             f"the mode, limit violations {moving.limit_violations}: reached "

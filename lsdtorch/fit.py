@@ -261,6 +261,7 @@ def _obstacle_setup(obstacles, demos: Demonstrations, region: Workspace, grid: G
     if obstacles.n_polygons == 0:
         return None, None
     goal = demos.goal.to(torch.float64)
+    reach = obstacles.goal_reachable(goal, region.lower, region.upper, eps)  # raises on a goal inside/on one
     xi = demos.stacked()[0] + goal
     hit = obstacles.contains(xi)
     if hit.any():
@@ -268,7 +269,6 @@ def _obstacle_setup(obstacles, demos: Demonstrations, region: Workspace, grid: G
             f"demos: expected every demonstration point outside the obstacles, got {int(hit.sum())} of {len(xi)} "
             f"inside or on one, e.g. at {[round(float(c), 6) for c in xi[hit.nonzero()[0, 0]]]}"
         )
-    reach = obstacles.goal_reachable(goal, region.lower, region.upper, eps)  # raises on a goal inside/on one
     try:
         reach.check()
     except ValueError as e:
@@ -450,6 +450,14 @@ def _minima_cuts(energy: Energy, setup: _Setup, step: float, delta: float) -> Cu
     j = bad.abs().argmax(-1)
     partner = bad.clone()
     partner[torch.arange(len(bad)), j] -= torch.sign(bad[torch.arange(len(bad)), j]) * 2 * step
+    if setup.hops is not None:
+        # with obstacles "towards the goal" is one hop closer along the feasible nodes
+        # (the dominant axis may point into an obstacle, where eq. 6 wants V higher)
+        nodes = setup.feasible.nonzero()[:, 0]
+        near = nodes[torch.cdist(bad, setup.grid.points[nodes]).argmin(-1)]
+        to = descent_partners(setup.hops.double(), setup.grid, near, setup.feasible, setup.hops)
+        u, _ = _unit(setup.grid.points[to.clamp_min(0)] - setup.grid.points[near])
+        partner = torch.where((to >= 0)[:, None], bad + 2 * step * u, partner)
     G = energy.value_features(partner) - energy.value_features(bad)
     return Cuts(G.numpy(), np.full(len(G), -delta), "between nodes", len(bad))
 
@@ -460,8 +468,8 @@ class _BoundaryRows:
     ``row(points, normals) -> (M, n_vars)`` gives ``R`` with ``R theta = grad V . N``
     (energy, ``sign=+1``: cut ``R theta <= -delta``) or ``f . N`` (controller,
     ``sign=-1``: cut ``-R theta <= -delta``).  Level 0 samples the boundary every
-    ``eps / 2``, level 1 every ``eps / (2 refine)``; only samples in the constraint
-    region count.
+    ``eps / 2``, level 1 every ``eps / (4 refine)`` (rows are cheap; the verification
+    checks every ``eps / (2 verify_refine)``); only samples in the constraint region count.
     """
 
     def __init__(self, setup: _Setup, row, sign: float = 1.0):
@@ -471,7 +479,7 @@ class _BoundaryRows:
     def rows(self, level: int) -> torch.Tensor:
         if level not in self._levels:
             s = self.setup
-            pts, nrm = boundary_samples(s.obstacles, s.region, s.demos.goal, s.eps / (2 * s.config.refine**level))
+            pts, nrm = boundary_samples(s.obstacles, s.region, s.demos.goal, s.eps / (2 if level == 0 else 4 * s.config.refine))
             self._levels[level] = self.sign * self.row(pts, nrm)  # (M, n_vars)
         return self._levels[level]
 

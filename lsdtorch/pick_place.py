@@ -359,8 +359,8 @@ def evaluate(
     goal,
     q0=None,
     *,
-    dt: float = 0.02,
-    n_steps: int = 600,
+    dt: float = 0.04,
+    n_steps: int = 250,
     grasp_z: float = 0.025,
     table_z: float = 0.0,
 ) -> Trial:
@@ -377,7 +377,7 @@ def evaluate(
     q0 : array-like, shape (n_dof,), optional
         :data:`~lsdtorch.robot.PANDA_HOME` by default.
     dt, n_steps : float, int
-        Euler step (s) and number of steps.
+        Euler step (s) and number of steps (10 s by default).
     grasp_z, table_z : float
         Height of the grasp point and of the table (m).
 

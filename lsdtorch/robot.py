@@ -830,7 +830,7 @@ class JointSpacePolicy(_Resolver):
         check_positive(n_steps, "n_steps", integer=True)
         q = self.robot.check_joints(q0, "q0")
         n = len(self.position_dims)
-        saved = self.task_policy.goal
+        saved = torch.as_tensor(self.task_policy.goal).clone()  # the setter may copy in place
         goal_t = torch.as_tensor(saved).to(q).expand(n_steps, n).clone()
         if goal is not None:
             gt = as_tensor(goal, "goal", dtype=q.dtype, device=q.device)

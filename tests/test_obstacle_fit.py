@@ -18,7 +18,7 @@ import torch
 from lsdtorch.datasets import load_npz
 from lsdtorch.exceptions import DataError, QPSolveError
 from lsdtorch.fit import FitConfig, boundary_samples, fit, fit_energy
-from lsdtorch.obstacles import ObstacleWarning, Obstacles, load_obstacles
+from lsdtorch.obstacles import Obstacles, ObstacleWarning, load_obstacles
 from lsdtorch.violations import energy_first_expansion, grid_local_minima
 from lsdtorch.workspace import Workspace
 
@@ -64,12 +64,11 @@ def euler_until_converged(policy, x: torch.Tensor, dt: float, max_time: float, t
     entered = policy.obstacles.contains(x - goal)
     done = (x - goal).norm(dim=-1) < tol
     steps = 0
-    for steps in range(1, int(max_time / dt) + 1):
+    while steps < int(max_time / dt) and not done.all():
         x = x + dt * policy(x)
+        steps += 1
         entered |= policy.obstacles.contains(x - goal)
         done |= (x - goal).norm(dim=-1) < tol
-        if done.all():
-            break
     return done, entered, steps
 
 
@@ -110,7 +109,7 @@ def test_equations_6_and_7_at_every_boundary_sample(layout):
     demos, _, result = layout
     policy = result.policy
     eps = result.verification.grid_eps * 2
-    for spacing in (eps / 2, eps / 4, eps / 8):  # training levels and a finer one
+    for spacing in (eps / 2, eps / 4, eps / 8):  # training level 0, the verification's, training level 1
         pts, nrm = boundary_samples(policy.obstacles, Workspace(*policy.region), policy.goal, spacing)
         grad_n = (policy.energy_model.grad(pts) * nrm).sum(-1)
         f_n = (policy.base(pts) * nrm).sum(-1)
@@ -138,7 +137,7 @@ def test_start_inside_an_obstacle_is_pushed_out_and_said():
     _, obstacles, result = _fit("")
     policy = result.policy
     x0 = torch.tensor([[-40.0, -50.0]], dtype=torch.float64)  # inside the C's lower arm
-    with pytest.raises(DataError, match="x0: expected states outside every obstacle, got 1 of 1"):
+    with pytest.raises(DataError, match="x0: expected states outside every obstacle .*got 1 of 1"):
         policy.obstacles.check_outside(x0 - policy.goal, "x0")
     with pytest.warns(ObstacleWarning, match="inside"):
         v = policy(x0)
@@ -171,8 +170,20 @@ def test_demonstration_through_an_obstacle_is_refused():
         fit_energy(demos, FitConfig(verbose=False), obstacles=block)
 
 
-def test_infeasible_obstacle_rows_say_so():
+def test_infeasible_obstacle_rows_say_so(monkeypatch):
+    # The rows are homogeneous in the weights (a larger margin is met by scaling V), so a
+    # structurally infeasible case is hard to build from data; make PIQP report it.
+    import lsdtorch.qp as qp
+
+    solve = qp.solve_qp
+
+    def infeasible_once_cut(P, q, G=None, h=None, *args, **kwargs):
+        if G is not None:
+            raise QPSolveError("PIQP did not solve the QP: status Status.PIQP_PRIMAL_INFEASIBLE", status="infeasible")
+        return solve(P, q, G, h, *args, **kwargs)
+
+    monkeypatch.setattr(qp, "solve_qp", infeasible_once_cut)
     demos = load_npz(DATA / "demos.npz")
     obstacles = load_obstacles(DATA / "obstacles.json")
     with pytest.raises(QPSolveError, match="with obstacles: the QP has no solution once the boundary rows of eq. \\(6\\)"):
-        fit_energy(demos, FitConfig(verbose=False, obstacle_margin=1e3, max_iter=3), obstacles=obstacles)
+        fit_energy(demos, FitConfig(verbose=False), obstacles=obstacles)
