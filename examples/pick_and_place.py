@@ -17,7 +17,8 @@ goal moves mid-run. Writes into ``outputs/pick_place/``:
 - ``joints.png``: joint angles of one pick and place against their limits;
 - ``results.md``: the tables; ``pick_place.pt``: the two joint-space modules (``torch.save``).
 
-Run ``python examples/pick_and_place.py`` (no arguments; a few minutes on 2 cores).
+Run ``python examples/pick_and_place.py`` (no arguments; about a minute on 2 cores, one torch
+thread: training about 40 s).
 """
 
 from __future__ import annotations

@@ -63,6 +63,9 @@ def _train(args) -> int:
     from .metrics import reproduce, score
     from .obstacles import ObstacleWarning
 
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise SystemExit(f"lsdtorch: --out: {out} exists; pass --overwrite to replace it")
     demos, name = _load_demos(args.demos, args.shift_to_goal)
     obstacles = None
     if getattr(args, "obstacles", None):
@@ -71,9 +74,6 @@ def _train(args) -> int:
         obstacles = load_obstacles(args.obstacles)  # data coordinates, like the demonstrations
     result = fit(demos, obstacles=obstacles, **_config_overrides(args))
     scores = score(result.policy, demos, dtw=not args.no_dtw)
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise SystemExit(f"lsdtorch: --out: {out} exists; pass --overwrite to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(result.policy, out)
     lines = [

@@ -441,7 +441,10 @@ def _grid_cuts(
 
 def _minima_cuts(energy: Energy, setup: _Setup, step: float, delta: float) -> Cuts:
     """Cuts at the local minima of ``V`` between the nodes (cell certificate + Newton)."""
-    bad = spurious_minima(energy, setup.grid.points, setup.eps)
+    cells = setup.grid.points
+    if setup.obstacles is not None:  # skip cells wholly inside an obstacle (V has its ridge there)
+        cells = cells[setup.obstacles.signed_distance(cells) > -0.75 * setup.eps]
+    bad = spurious_minima(energy, cells, setup.eps)
     if setup.obstacles is not None and len(bad):
         bad = bad[setup.obstacles.feasible_mask(bad)]  # minima inside an obstacle do not matter
     if len(bad) == 0:

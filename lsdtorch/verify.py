@@ -216,7 +216,10 @@ def verify_policy(
     rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
     rep.grid_minima = int(grid_local_minima(values, grid, feasible).sum())
 
-    spurious = spurious_minima(energy, ws.grid(goal, eps).points, eps, depth=4 + max(refine - 1, 0).bit_length())
+    cells = ws.grid(goal, eps).points
+    if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
+        cells = cells[obstacles.signed_distance(cells) > -0.75 * eps]
+    spurious = spurious_minima(energy, cells, eps, depth=4 + max(refine - 1, 0).bit_length())
     if obstacles is not None and len(spurious):
         spurious = spurious[obstacles.feasible_mask(spurious)]
     rep.spurious_minima = (spurious + goal).tolist()
