@@ -69,7 +69,9 @@ def main() -> None:
     lo, hi = fitted.workspace.float()
     speed = float(xdot.norm(dim=-1).mean())
     mlp = MLP((lo + hi) / 2, (hi - lo) / 2, speed)
-    policy = lsdtorch.stabilize(mlp, fitted)  # float32 like the MLP; the energy is copied
+    # a descent rate 4x the fit's: where the network pushes against V, the projected
+    # velocity still descends at sigma ||grad V||^2, and a larger sigma makes that brisk
+    policy = lsdtorch.stabilize(mlp, fitted, sigma=4 * fitted.sigma)  # float32 like the MLP; the energy is copied
 
     # behaviour cloning through the wrapper: the loss sees the stabilized velocity
     opt = torch.optim.Adam(mlp.parameters(), lr=3e-3)
@@ -89,7 +91,7 @@ def main() -> None:
     g = torch.Generator().manual_seed(1)
     starts = lo + (hi - lo) * torch.rand(N_STARTS, 2, generator=g)
     goal = policy.goal
-    horizon = 4 * float(max(t[-1] for t in demos.times))
+    horizon = 20 * float(max(t[-1] for t in demos.times))
     dt = 0.01
     bare_ok = reached(mlp, starts, goal, dt, horizon)
     wrapped_ok = reached(policy, starts, goal, dt, horizon)

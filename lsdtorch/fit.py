@@ -19,7 +19,7 @@ from .basis import GaussianRBF, grid_centers
 from .controller import STRUCTURES, Controller
 from .datasets import Demonstrations
 from .energy import Energy
-from .exceptions import ConfigError, NotVerifiedWarning, QPSolveError, ShapeError
+from .exceptions import ConfigError, DataError, NotVerifiedWarning, QPSolveError, ShapeError
 from .obstacles import Obstacles
 from .policy import StablePolicy
 from .qp import Cuts, StageReport, constraint_generation
@@ -265,7 +265,7 @@ def _obstacle_setup(obstacles, demos: Demonstrations, region: Workspace, grid: G
     xi = demos.stacked()[0] + goal
     hit = obstacles.contains(xi)
     if hit.any():
-        raise ConfigError(
+        raise DataError(
             f"demos: expected every demonstration point outside the obstacles, got {int(hit.sum())} of {len(xi)} "
             f"inside or on one, e.g. at {[round(float(c), 6) for c in xi[hit.nonzero()[0, 0]]]}"
         )
