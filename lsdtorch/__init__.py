@@ -29,7 +29,7 @@ __version__ = "0.1.0"
 
 from .basis import GaussianRBF
 from .controller import Controller
-from .datasets import LASA_NAMES, Demonstrations, load_lasa, load_npz, save_npz
+from .datasets import LASA_NAMES, Demonstrations, load_lasa, load_lasa_lifted, load_npz, save_npz
 from .energy import Energy
 from .exceptions import (
     ConfigError,
@@ -75,6 +75,7 @@ __all__ = [
     "fit_energy",
     "load_exported",
     "load_lasa",
+    "load_lasa_lifted",
     "load_npz",
     "rollout",
     "save_npz",

@@ -89,10 +89,18 @@ def _train(args) -> int:
     if args.plot:
         from .plotting import plot_policy, save_figure
 
-        shown = None if obstacles is None else result.policy.obstacles.translated(result.policy.goal)
+        shown = (
+            None if obstacles is None else result.policy.obstacles.translated(result.policy.goal)
+        )
         with warnings.catch_warnings():  # the field is drawn inside the obstacles too
             warnings.simplefilter("ignore", ObstacleWarning)
-            ax = plot_policy(result.policy, demos, reproductions=reproduce(result.policy, demos), obstacles=shown, title=f"{name}: SEA {scores.sea:.1f}")
+            ax = plot_policy(
+                result.policy,
+                demos,
+                reproductions=reproduce(result.policy, demos),
+                obstacles=shown,
+                title=f"{name}: SEA {scores.sea:.1f}",
+            )
         lines.append(f"figure saved to {save_figure(ax, args.plot)}")
     print("\n".join(lines))
     if args.json:
@@ -117,13 +125,30 @@ def _train(args) -> int:
 
 def _bench_command(args) -> str:
     """The canonical command line that reproduces a bench run."""
-    parts = ["lsdtorch", "bench", args.dataset, "--method", args.method, "--jobs", str(args.jobs), "--seed", str(args.seed)]
-    for flag, value in (("--shapes", args.shapes), ("--eps", args.eps), ("--json", args.json), ("--save-dir", args.save_dir)):
+    parts = [
+        "lsdtorch",
+        "bench",
+        args.dataset,
+        "--method",
+        args.method,
+        "--jobs",
+        str(args.jobs),
+        "--seed",
+        str(args.seed),
+    ]
+    for flag, value in (
+        ("--shapes", args.shapes),
+        ("--eps", args.eps),
+        ("--json", args.json),
+        ("--save-dir", args.save_dir),
+    ):
         if value is not None:
             parts += [flag, str(value)]
     for item in args.set or []:
         parts += ["--set", item]
-    parts += [flag for flag, on in (("--no-dtw", args.no_dtw), ("--no-latency", args.no_latency)) if on]
+    parts += [
+        flag for flag, on in (("--no-dtw", args.no_dtw), ("--no-latency", args.no_latency)) if on
+    ]
     return " ".join(parts)
 
 
@@ -171,14 +196,27 @@ def _verify(args) -> int:
 
     path = Path(args.policy)
     if not path.is_file():
-        raise SystemExit(f"lsdtorch: policy: expected an existing file saved with torch.save, got {str(path)!r}")
+        raise SystemExit(
+            f"lsdtorch: policy: expected an existing file saved with torch.save, got {str(path)!r}"
+        )
     policy = torch.load(path, weights_only=False)
     if not isinstance(policy, StablePolicy):
-        raise SystemExit(f"lsdtorch: policy: expected a saved lsdtorch StablePolicy, got {type(policy).__name__}")
+        raise SystemExit(
+            f"lsdtorch: policy: expected a saved lsdtorch StablePolicy, got {type(policy).__name__}"
+        )
     eps = getattr(policy, "grid_eps", None)
     if eps is None:
         eps = float((policy.workspace[1] - policy.workspace[0]).max()) / 30
-    report = verify_policy(policy, eps=eps, refine=args.resolution, n_starts=args.starts, seed=args.seed)
+    search = args.search or getattr(policy, "search", "auto")
+    report = verify_policy(
+        policy,
+        eps=eps,
+        refine=args.resolution,
+        n_starts=args.starts,
+        seed=args.seed,
+        search=search,
+        samples=args.samples,
+    )
     print(f"policy: {path} (n={policy.n}, goal={[round(v, 6) for v in policy.goal.tolist()]})")
     print(report.summary())
     print(f"verified: {'yes' if report.verified else 'NO'}")
@@ -187,46 +225,102 @@ def _verify(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
-    parser = argparse.ArgumentParser(prog="lsdtorch", description="Learn provably convergent motion policies (LSD-IQP).")
+    parser = argparse.ArgumentParser(
+        prog="lsdtorch", description="Learn provably convergent motion policies (LSD-IQP)."
+    )
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"lsdtorch {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     train = sub.add_parser("train", help="train a policy on one motion")
-    train.add_argument("demos", help="'lasa:<Shape>' (e.g. lasa:Angle) or a demonstrations .npz file")
+    train.add_argument(
+        "demos", help="'lasa:<Shape>' (e.g. lasa:Angle) or a demonstrations .npz file"
+    )
     train.add_argument("--out", required=True, help="where to torch.save the policy (.pt)")
     train.add_argument("--plot", help="write a streamline + energy figure (.png)")
     train.add_argument("--json", help="write the scores and fit report as JSON")
-    train.add_argument("--eps", type=float, help="grid spacing of the violation search (data units)")
-    train.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a FitConfig field (repeatable)")
-    train.add_argument("--shift-to-goal", action="store_true", help="translate demonstrations that miss the goal onto it")
+    train.add_argument(
+        "--eps", type=float, help="grid spacing of the violation search (data units)"
+    )
+    train.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="override a FitConfig field (repeatable)",
+    )
+    train.add_argument(
+        "--shift-to-goal",
+        action="store_true",
+        help="translate demonstrations that miss the goal onto it",
+    )
     train.add_argument("--no-dtw", action="store_true", help="skip the (slower) DTW distance")
     train.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
-    train.add_argument("--obstacles", metavar="FILE.json", help='polygonal obstacles {"polygons": [[[x, y], ...], ...]} in data coordinates (docs/obstacles.md)')
+    train.add_argument(
+        "--obstacles",
+        metavar="FILE.json",
+        help='polygonal obstacles {"polygons": [[[x, y], ...], ...]} in data coordinates (docs/obstacles.md)',
+    )
     train.set_defaults(func=_train)
 
     bench = sub.add_parser("bench", help="train and score every motion of a data set (Table I)")
     bench.add_argument("dataset", choices=["lasa"], help="the data set (only 'lasa')")
     bench.add_argument("--shapes", help="comma-separated motion names (default: all 30)")
-    bench.add_argument("--method", default="lsd-iqp", choices=["lsd-iqp", "unconstrained", "seds"], help="what to train (default lsd-iqp)")
+    bench.add_argument(
+        "--method",
+        default="lsd-iqp",
+        choices=["lsd-iqp", "unconstrained", "seds"],
+        help="what to train (default lsd-iqp)",
+    )
     bench.add_argument("--json", help="write the per-shape results, means and totals as JSON")
     bench.add_argument("--save-dir", help="save each policy as DIR/<Shape>.pt")
-    bench.add_argument("--jobs", type=int, default=1, help="motions trained in parallel processes (default 1)")
+    bench.add_argument(
+        "--jobs", type=int, default=1, help="motions trained in parallel processes (default 1)"
+    )
     bench.add_argument("--seed", type=int, default=0, help="seed of every fit (default 0)")
-    bench.add_argument("--eps", type=float, help="grid spacing of the violation search (data units)")
-    bench.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a FitConfig field / fit_seds option (repeatable)")
+    bench.add_argument(
+        "--eps", type=float, help="grid spacing of the violation search (data units)"
+    )
+    bench.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="override a FitConfig field / fit_seds option (repeatable)",
+    )
     bench.add_argument("--no-dtw", action="store_true", help="skip the (slower) DTW distance")
-    bench.add_argument("--no-latency", action="store_true", help="skip timing a 100,000-state forward")
+    bench.add_argument(
+        "--no-latency", action="store_true", help="skip timing a 100,000-state forward"
+    )
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(func=_bench)
 
     verify = sub.add_parser("verify", help="check a saved policy's stability certificate")
     verify.add_argument("policy", help="a policy saved with torch.save (e.g. by 'lsdtorch train')")
-    verify.add_argument("--resolution", type=int, default=4, help="check grid = training eps / RESOLUTION (default 4)")
-    verify.add_argument("--starts", type=int, default=1000, help="random rollout starts in the certified region (default 1000)")
+    verify.add_argument(
+        "--resolution",
+        type=int,
+        default=4,
+        help="check grid = training eps / RESOLUTION (default 4)",
+    )
+    verify.add_argument(
+        "--starts",
+        type=int,
+        default=1000,
+        help="random rollout starts in the certified region (default 1000)",
+    )
     verify.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    verify.add_argument(
+        "--search",
+        choices=["auto", "grid", "adaptive"],
+        help="full check grid, or the adaptive certificate + sampled states (default: as the policy was trained)",
+    )
+    verify.add_argument(
+        "--samples",
+        type=int,
+        default=100_000,
+        help="adaptive search: random states where descent is checked (default 100000)",
+    )
     verify.set_defaults(func=_verify)
     return parser
 

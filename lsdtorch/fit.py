@@ -24,10 +24,28 @@ from .obstacles import Obstacles
 from .policy import StablePolicy
 from .qp import Cuts, StageReport, constraint_generation
 from .verify import VerificationReport, verify_policy
-from .violations import descent_partners, feasible_hops, grid_local_minima, spurious_minima
+from .violations import (
+    SEARCHES,
+    descent_partners,
+    energy_defects,
+    feasible_hops,
+    grid_local_minima,
+    resolve_search,
+)
 from .workspace import Grid, Workspace
 
-__all__ = ["FitConfig", "FitResult", "fit", "fit_controller", "fit_energy"]
+__all__ = ["FitConfig", "FitResult", "centers_per_axis", "fit", "fit_controller", "fit_energy"]
+
+_DENSE_BYTES = (
+    2**28
+)  # feature matrices up to this size are kept; larger grids are evaluated in chunks
+
+
+def centers_per_axis(n: int, requested: int | None = None) -> int:
+    """RBF centres per axis: ``requested``, or by the dimension when ``None`` (see :class:`FitConfig`)."""
+    if requested is not None:
+        return requested
+    return {1: 10, 2: 10, 3: 6, 4: 4}.get(n, 3)
 
 
 @dataclass
@@ -47,8 +65,10 @@ class FitConfig:
     guard : float
         The constraints hold on the workspace grown by a further ``guard`` fraction
         per side, so the guarantee reaches past where the objective looks.
-    energy_centers, controller_centers : int
-        RBF centres per axis (a regular grid over the workspace).
+    energy_centers, controller_centers : int or None
+        RBF centres per axis (a regular grid over the workspace).  ``None``: by the
+        dimension ``n``, 10 for ``n <= 2``, 6 for ``n = 3``, 4 for ``n = 4``, 3 beyond
+        (about 100-250 centres in all).
     energy_width, controller_width : float
         RBF standard deviation in units of the centre spacing.
     controller_structure : {"diagonal", "full"}
@@ -78,10 +98,33 @@ class FitConfig:
         the local minima of ``V`` found by Newton descent between the nodes.
     max_iter : int
         Cap on the QP solves per stage.
+    search : {"auto", "grid", "adaptive"}
+        How violations are searched (``docs/method.md``, "Searching without the full
+        grid").  ``"grid"``: the paper's full ``eps``-grid (Algorithms 2 and 3), then
+        the ``refine``-times finer grid, then the cell certificate between the nodes.
+        ``"adaptive"``: no full grid -- the energy's critical points are bracketed by
+        the Lipschitz cell certificate started on cells ``2**coarse`` times coarser
+        than ``eps`` and refined only where ``grad V`` is small, and the controller's
+        descent is checked at a budget of grid nodes, the demonstrations and random
+        states.  ``"auto"``: ``"grid"`` for ``n <= 2`` (or with obstacles),
+        ``"adaptive"`` beyond.
+    coarse : int
+        Adaptive search: the first cells are ``2**coarse * eps`` wide (and refined
+        ``coarse`` more times, down to the grid search's finest cells).
+    point_budget : int
+        The most objective points (eqs. 11 and 16: grid nodes in the workspace) and,
+        in the adaptive search, controller check points per set; a grid whose nodes
+        would exceed it is made coarser.  In 2-D at the default ``eps`` it never binds.
+    max_cuts : int
+        Descent rows (eq. 5) added per controller iteration: the most violated ones
+        (relative to their margin) when more break it.  Keeps the QP to the rows that bind.
     verify_refine : int
         The independent verification grid is ``verify_refine`` times finer than ``eps``.
     verify_starts : int
         Rollouts from random starts in the constraint region for the verification.
+    verify_search : {"auto", "grid", "adaptive"}
+        The verification's search (:func:`~lsdtorch.verify_policy`); ``"auto"``: the
+        one the fit used.
     seed : int
         Seeds the verification's random starts.
     verbose : bool
@@ -106,9 +149,9 @@ class FitConfig:
     eps: float | None = None
     padding: float = 0.2
     guard: float = 0.25
-    energy_centers: int = 10
+    energy_centers: int | None = None
     energy_width: float = 1.0
-    controller_centers: int = 10
+    controller_centers: int | None = None
     controller_width: float = 1.0
     controller_structure: str = "diagonal"
     alpha: float = 0.1
@@ -121,8 +164,13 @@ class FitConfig:
     ridge: float = 1e-6
     refine: int = 2
     max_iter: int = 50
+    search: str = "auto"
+    coarse: int = 2
+    point_budget: int = 20000
+    max_cuts: int = 1000
     verify_refine: int = 4
     verify_starts: int = 256
+    verify_search: str = "auto"
     seed: int = 0
     verbose: bool = True
     stability: bool = True
@@ -134,12 +182,27 @@ class FitConfig:
             check_positive(self.eps, "eps")
         for name in ("padding", "guard", "ridge"):
             check_positive(getattr(self, name), name, allow_zero=True)
-        for name in ("energy_width", "controller_width", "beta", "approach_time", "energy_margin", "hessian_margin", "descent_margin", "obstacle_margin"):
+        for name in (
+            "energy_width",
+            "controller_width",
+            "beta",
+            "approach_time",
+            "energy_margin",
+            "hessian_margin",
+            "descent_margin",
+            "obstacle_margin",
+        ):
             check_positive(getattr(self, name), name)
         if self.barrier_step is not None:
             check_positive(self.barrier_step, "barrier_step")
-        for name in ("energy_centers", "controller_centers", "refine", "max_iter", "verify_refine"):
+        for name in ("energy_centers", "controller_centers"):
+            if getattr(self, name) is not None:
+                check_positive(getattr(self, name), name, integer=True)
+        for name in ("refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
             check_positive(getattr(self, name), name, integer=True)
+        check_positive(self.coarse, "coarse", integer=True, allow_zero=True)
+        check_choice(self.search, "search", SEARCHES)
+        check_choice(self.verify_search, "verify_search", SEARCHES)
         check_positive(self.verify_starts, "verify_starts", integer=True, allow_zero=True)
         check_fraction(self.alpha, "alpha")
         check_fraction(self.alpha_c, "alpha_c")
@@ -206,7 +269,10 @@ class _Setup:
     workspace: Workspace  # data coordinates
     region: Workspace  # where constraints hold (data coordinates)
     eps: float
-    grid: Grid  # constraint grid over the region, goal-relative
+    search: str  # "grid" or "adaptive"
+    grid: (
+        Grid | None
+    )  # the full constraint grid over the region, goal-relative (grid search or obstacles only)
     objective_points: torch.Tensor  # grid nodes inside the workspace, (N_o, n)
     near_points: torch.Tensor  # nearest demo point of each objective point, (N_o, n)
     near_speed: torch.Tensor  # speed at it, (N_o,)
@@ -218,34 +284,83 @@ class _Setup:
     hops: torch.Tensor | None = None  # their hop count to the goal over feasible nodes, (N_g,) long
 
     @classmethod
-    def build(cls, demos: Demonstrations, config: FitConfig, workspace: Workspace | None, obstacles: Obstacles | None = None) -> _Setup:
+    def build(
+        cls,
+        demos: Demonstrations,
+        config: FitConfig,
+        workspace: Workspace | None,
+        obstacles: Obstacles | None = None,
+    ) -> _Setup:
         if not isinstance(demos, Demonstrations):
-            raise ConfigError(f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}")
+            raise ConfigError(
+                f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
+            )
         xi, xi_dot = demos.stacked()
         goal = demos.goal
         if workspace is None:
             workspace = Workspace.around(torch.cat([xi + goal, goal[None]]), config.padding)
         elif workspace.n != demos.n:
-            raise ConfigError(f"workspace: expected dimension {demos.n} like the demonstrations, got {workspace.n}")
+            raise ConfigError(
+                f"workspace: expected dimension {demos.n} like the demonstrations, got {workspace.n}"
+            )
         length = float(workspace.size.max())
         eps = config.eps if config.eps is not None else length / 30
         if eps > length / 4:
-            raise ConfigError(f"eps: expected at most a quarter of the workspace's longest side ({length / 4:.4g}), got {eps:.4g}")
+            raise ConfigError(
+                f"eps: expected at most a quarter of the workspace's longest side ({length / 4:.4g}), got {eps:.4g}"
+            )
         region = workspace.padded(config.guard)
-        grid = region.grid(goal, eps)
-        inside = workspace.contains(grid.points + goal)
+        search = resolve_search(config.search, demos.n, obstacles is not None)
+        grid = region.grid(goal, eps) if search == "grid" or obstacles is not None else None
         obs_rel, feasible = _obstacle_setup(obstacles, demos, region, grid, eps)
-        if feasible is not None:
-            inside &= feasible  # objectives only over feasible points
-        obj = grid.points[inside]
+        spacing = budget_spacing(workspace, eps, config.point_budget)
+        if grid is not None and spacing == eps:
+            inside = workspace.contains(grid.points + goal)
+            if feasible is not None:
+                inside &= feasible  # objectives only over feasible points
+            obj = grid.points[inside]
+        else:
+            obj = workspace.grid(goal, spacing).points
+            if obs_rel is not None:
+                obj = obj[obs_rel.feasible_mask(obj)]
         idx = _nearest(obj, xi)
-        if obs_rel is not None:  # the nearest demonstration point in sight (not through an obstacle)
+        if (
+            obs_rel is not None
+        ):  # the nearest demonstration point in sight (not through an obstacle)
             obj, idx = _nearest_visible(obj, xi, idx, obs_rel)
         hops = None if feasible is None else feasible_hops(grid, feasible)
-        return cls(demos, config, workspace, region, eps, grid, obj, xi[idx], xi_dot[idx].norm(dim=-1), xi, xi_dot, length, obs_rel, feasible, hops)
+        return cls(
+            demos,
+            config,
+            workspace,
+            region,
+            eps,
+            search,
+            grid,
+            obj,
+            xi[idx],
+            xi_dot[idx].norm(dim=-1),
+            xi,
+            xi_dot,
+            length,
+            obs_rel,
+            feasible,
+            hops,
+        )
+
+    def centers(self, requested: int | None) -> int:
+        return centers_per_axis(self.demos.n, requested)
 
 
-def _obstacle_setup(obstacles, demos: Demonstrations, region: Workspace, grid: Grid, eps: float) -> tuple[Obstacles | None, torch.Tensor | None]:
+def budget_spacing(box: Workspace, eps: float, budget: int) -> float:
+    """``eps``, or the coarser spacing at which a grid over ``box`` has about ``budget`` nodes."""
+    cells = float(torch.prod(box.size)) / eps**box.n
+    return eps if cells <= budget else eps * (cells / budget) ** (1.0 / box.n)
+
+
+def _obstacle_setup(
+    obstacles, demos: Demonstrations, region: Workspace, grid: Grid, eps: float
+) -> tuple[Obstacles | None, torch.Tensor | None]:
     """Validate ``obstacles`` (data coordinates) against the fit; goal-relative copy and grid mask.
 
     Refuses a goal inside or on an obstacle, demonstration points inside one, and
@@ -255,13 +370,17 @@ def _obstacle_setup(obstacles, demos: Demonstrations, region: Workspace, grid: G
     if obstacles is None:
         return None, None
     if not isinstance(obstacles, Obstacles):
-        raise ConfigError(f"obstacles: expected lsdtorch.obstacles.Obstacles or None, got {type(obstacles).__name__}")
+        raise ConfigError(
+            f"obstacles: expected lsdtorch.obstacles.Obstacles or None, got {type(obstacles).__name__}"
+        )
     if demos.n != 2:
         raise ShapeError(f"obstacles: polygonal obstacles need 2-D demonstrations, got n={demos.n}")
     if obstacles.n_polygons == 0:
         return None, None
     goal = demos.goal.to(torch.float64)
-    reach = obstacles.goal_reachable(goal, region.lower, region.upper, eps)  # raises on a goal inside/on one
+    reach = obstacles.goal_reachable(
+        goal, region.lower, region.upper, eps
+    )  # raises on a goal inside/on one
     xi = demos.stacked()[0] + goal
     hit = obstacles.contains(xi)
     if hit.any():
@@ -285,7 +404,13 @@ def _nearest(points: torch.Tensor, reference: torch.Tensor, chunk: int = 2048) -
     return torch.cat([torch.cdist(p, reference).argmin(-1) for p in points.split(chunk)])
 
 
-def _nearest_visible(points: torch.Tensor, reference: torch.Tensor, idx: torch.Tensor, obstacles: Obstacles, budget: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+def _nearest_visible(
+    points: torch.Tensor,
+    reference: torch.Tensor,
+    idx: torch.Tensor,
+    obstacles: Obstacles,
+    budget: int = 256,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. (11) with obstacles: the nearest reference point whose segment to the point crosses no obstacle.
 
     Where the plain nearest point ``reference[idx]`` is hidden, the nearest visible one of
@@ -315,7 +440,9 @@ def _unit(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return v / norm.clamp_min(1e-300), ok
 
 
-def _quadratic(rows: list[tuple[torch.Tensor, torch.Tensor, float]], ridge: float) -> tuple[np.ndarray, np.ndarray]:
+def _quadratic(
+    rows: list[tuple[torch.Tensor, torch.Tensor, float]], ridge: float
+) -> tuple[np.ndarray, np.ndarray]:
     """``sum_k w_k / N_k ||R_k theta - t_k||^2 + ridge`` as ``(P, q)`` of ``1/2 th'P th + q'th``."""
     P = 0.0
     q = 0.0
@@ -336,8 +463,9 @@ def _quadratic(rows: list[tuple[torch.Tensor, torch.Tensor, float]], ridge: floa
 def _energy_rbf(setup: _Setup) -> GaussianRBF:
     c = setup.config
     lo, hi = setup.workspace.lower - setup.demos.goal, setup.workspace.upper - setup.demos.goal
-    centers = grid_centers(lo, hi, c.energy_centers)
-    spacing = float((hi - lo).max()) / max(c.energy_centers - 1, 1)
+    count = setup.centers(c.energy_centers)
+    centers = grid_centers(lo, hi, count)
+    spacing = float((hi - lo).max()) / max(count - 1, 1)
     return GaussianRBF(centers, c.energy_width * spacing)
 
 
@@ -369,12 +497,28 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
     b = np.zeros(A.shape[0])
     lb = np.full(n_vars, -np.inf)
     lb[0] = 1e-3 / setup.length
-    Phi = energy.value_features(setup.grid.points)  # (N_g, n_vars)
     H0 = energy.hessian_features(zero)[0]  # (n_vars, n, n)
     kappa = c.hessian_margin / setup.length
     delta = c.energy_margin * setup.eps
-    fine = _LazyFine(setup, energy)
-    boundary = None if setup.obstacles is None else _BoundaryRows(setup, lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, energy.grad_features(pts)))
+    grid_search = setup.search == "grid"
+    if grid_search:
+        coarse = _GridValues(energy, setup.grid, setup.feasible, setup.hops)
+        fine = _GridValues.finer(energy, setup, setup.eps / c.refine)
+        cells, cell_size, depth = setup.grid.points, setup.eps, 4
+    else:  # a grid within the point budget; the certificate from cells 2**coarse times wider, refined that many more times
+        coarse = _GridValues.finer(
+            energy, setup, budget_spacing(setup.region, setup.eps, c.point_budget)
+        )()
+        cell_size = setup.eps * 2**c.coarse
+        cells, depth = setup.region.grid(setup.demos.goal, cell_size).points, 4 + c.coarse
+    stats: dict[str, int] = {}
+    boundary = (
+        None
+        if setup.obstacles is None
+        else _BoundaryRows(
+            setup, lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, energy.grad_features(pts))
+        )
+    )
     report.feature_seconds = time.perf_counter() - t_start
 
     def find(theta: np.ndarray) -> Cuts:
@@ -383,7 +527,7 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
         if not c.stability:
             return Cuts.none(n_vars)
         # 1. the grid (Algorithm 2, vectorised; feasible nodes only) and eq. (6) on the boundary
-        cuts = _grid_cuts(Phi, th, setup.grid, delta, "grid", setup.feasible, setup.hops)
+        cuts = _grid_cuts(coarse, th, delta, "grid", stats)
         if boundary is not None:
             cuts = _merge(cuts, boundary.cuts(th, 0, c.obstacle_margin, "boundary (eq. 6)"))
         if len(cuts):
@@ -394,61 +538,143 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
             d = vec[:, 0]
             row = -torch.einsum("i,kij,j->k", d, H0, d)
             return Cuts(row[None].numpy(), np.array([-kappa]), "goal Hessian", 1)
-        # 3. a finer grid, then 4. minima between the nodes
-        cuts = _grid_cuts(fine.Phi(), th, fine.grid, delta / c.refine, "fine grid", fine.feasible, fine.hops)
-        if boundary is not None:
-            cuts = _merge(cuts, boundary.cuts(th, 1, c.obstacle_margin, "fine boundary (eq. 6)"))
-        if len(cuts):
-            return cuts
-        return _minima_cuts(energy, setup, fine.grid.eps / 2, delta / c.refine)
+        # 3. a finer grid (grid search), then 4. minima anywhere in the cells
+        if grid_search:
+            cuts = _grid_cuts(fine(), th, delta / c.refine, "fine grid", stats)
+            if boundary is not None:
+                cuts = _merge(
+                    cuts, boundary.cuts(th, 1, c.obstacle_margin, "fine boundary (eq. 6)")
+                )
+            if len(cuts):
+                return cuts
+        step = setup.eps / (2 * c.refine)
+        floor = (
+            0.0 if grid_search else c.energy_margin
+        )  # the adaptive search has no fine grid: it asks for a slope instead
+        return _minima_cuts(
+            energy, setup, cells, cell_size, depth, step, delta / c.refine, stats, floor
+        )
 
     with _obstacle_infeasibility(setup, "energy", "eq. (6)"):
-        theta = constraint_generation(P, q, find, report, A=A, b=b, lb=lb, max_iter=c.max_iter, verbose=c.verbose)
+        theta = constraint_generation(
+            P, q, find, report, A=A, b=b, lb=lb, max_iter=c.max_iter, verbose=c.verbose
+        )
     energy.weights.copy_(torch.from_numpy(theta.copy()))
+    report.evaluations = sum(stats.values())
     report.total_seconds = time.perf_counter() - t_start
     return energy, report
 
 
-class _LazyFine:
-    """The ``refine``-times finer grid and its features, built on first use only."""
+class _GridValues:
+    """``V`` at the nodes of a fixed grid, for the current weights.
 
-    def __init__(self, setup: _Setup, energy: Energy):
-        self.setup, self.energy = setup, energy
-        self.grid = setup.region.grid(setup.demos.goal, setup.eps / setup.config.refine)
-        self.feasible = None if setup.obstacles is None else setup.obstacles.feasible_mask(self.grid.points)
-        self.hops = None if self.feasible is None else feasible_hops(self.grid, self.feasible)
-        self._phi = None
+    The value features ``(N, n_vars)`` are computed once and kept when they fit in
+    ``_DENSE_BYTES`` (then each search is one matrix-vector product); a larger grid
+    (3-D and beyond) is evaluated in chunks, and features are formed only at the
+    nodes a cut needs.
+    """
 
-    def Phi(self) -> torch.Tensor:
-        if self._phi is None:
-            self._phi = self.energy.value_features(self.grid.points)
-        return self._phi
+    def __init__(
+        self,
+        energy: Energy,
+        grid: Grid,
+        feasible: torch.Tensor | None = None,
+        hops: torch.Tensor | None = None,
+    ):
+        self.energy, self.grid, self.feasible, self.hops = energy, grid, feasible, hops
+        self.dense = len(grid) * energy.n_vars * 8 <= _DENSE_BYTES
+        self._phi = energy.value_features(grid.points) if self.dense else None
+
+    @classmethod
+    def finer(cls, energy: Energy, setup: _Setup, spacing: float):
+        """A thunk for the grid of ``spacing`` over the region, built on first call."""
+        built: list[_GridValues] = []
+
+        def get() -> _GridValues:
+            if not built:
+                grid = setup.region.grid(setup.demos.goal, spacing)
+                feasible = (
+                    None if setup.obstacles is None else setup.obstacles.feasible_mask(grid.points)
+                )
+                hops = None if feasible is None else feasible_hops(grid, feasible)
+                built.append(cls(energy, grid, feasible, hops))
+            return built[0]
+
+        return get
+
+    def values(self, theta: torch.Tensor) -> torch.Tensor:
+        """``(N,)``; ``theta`` must be the energy's current weights."""
+        if self.dense:
+            return self._phi @ theta
+        return torch.cat([self.energy(c) for c in self.grid.points.split(65536)])
+
+    def features(self, index: torch.Tensor) -> torch.Tensor:
+        """Value features of the nodes ``index`` ``(m,)`` -> ``(m, n_vars)``."""
+        return (
+            self._phi[index] if self.dense else self.energy.value_features(self.grid.points[index])
+        )
 
 
-def _grid_cuts(
-    Phi: torch.Tensor, theta: torch.Tensor, grid: Grid, delta: float, kind: str, feasible: torch.Tensor | None = None, hops: torch.Tensor | None = None
-) -> Cuts:
+def _grid_cuts(gv: _GridValues, theta: torch.Tensor, delta: float, kind: str, stats: dict) -> Cuts:
     """Cuts ``V(partner) - V(node) <= -delta`` for every spurious discrete minimum (feasible nodes only)."""
-    values = Phi @ theta
-    bad = grid_local_minima(values, grid, feasible).nonzero()[:, 0]
+    values = gv.values(theta)
+    stats["nodes"] = stats.get("nodes", 0) + len(values)
+    bad = grid_local_minima(values, gv.grid, gv.feasible).nonzero()[:, 0]
     if len(bad) == 0:
-        return Cuts.none(Phi.shape[1])
-    partner = descent_partners(values, grid, bad, feasible, hops)
+        return Cuts.none(len(theta))
+    partner = descent_partners(values, gv.grid, bad, gv.feasible, gv.hops)
     keep = partner >= 0
-    G = Phi[partner[keep]] - Phi[bad[keep]]
+    G = gv.features(partner[keep]) - gv.features(bad[keep])
     return Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad))
 
 
-def _minima_cuts(energy: Energy, setup: _Setup, step: float, delta: float) -> Cuts:
-    """Cuts at the local minima of ``V`` between the nodes (cell certificate + Newton)."""
-    cells = setup.grid.points
+def _minima_cuts(
+    energy: Energy,
+    setup: _Setup,
+    cells: torch.Tensor,
+    cell_size: float,
+    depth: int,
+    step: float,
+    delta: float,
+    stats: dict,
+    floor: float = 0.0,
+) -> Cuts:
+    """Cuts at the local minima of ``V`` anywhere in ``cells`` (cell certificate + Newton).
+
+    ``cells`` ``(C, n)`` are centres of cubes of side ``cell_size`` tiling the region;
+    each cut asks ``V`` to fall by ``delta`` from a minimum to a point ``2 step`` towards the goal.
+    With a slope ``floor``, states farther than ``eps`` from the goal where
+    ``||grad V|| < floor`` get the cut ``d . grad V >= 2 floor`` (``d``: the current
+    ascent direction, or away from the goal where ``grad V`` vanishes).
+    """
     if setup.obstacles is not None:  # skip cells wholly inside an obstacle (V has its ridge there)
-        cells = cells[setup.obstacles.signed_distance(cells) > -0.75 * setup.eps]
-    bad = spurious_minima(energy, cells, setup.eps)
+        cells = cells[setup.obstacles.signed_distance(cells) > -0.75 * cell_size]
+    bad, flat = energy_defects(
+        energy,
+        cells,
+        cell_size,
+        depth=depth,
+        goal_radius=setup.eps / 4,
+        floor=floor,
+        floor_radius=setup.eps,
+        dedupe=setup.config.coarse,
+        stats=stats,
+    )
+    if setup.obstacles is not None and len(flat):
+        flat = flat[setup.obstacles.feasible_mask(flat)]
+    slope = Cuts.none(energy.n_vars)
+    if len(flat):
+        g = energy.grad(flat)
+        d, ok = _unit(g)
+        d = torch.where(ok[:, None], d, _unit(flat)[0])
+        rows = -torch.einsum("pj,pjk->pk", d, energy.grad_features(flat))
+        slope = Cuts(
+            rows.numpy(), np.full(len(flat), -2 * floor), "slope floor", len(flat)
+        )  # twice: slack for the states nearby
     if setup.obstacles is not None and len(bad):
         bad = bad[setup.obstacles.feasible_mask(bad)]  # minima inside an obstacle do not matter
     if len(bad) == 0:
-        return Cuts.none(energy.n_vars)
+        return slope
     # partner: one step towards the goal along the dominant axis (the bowl satisfies it)
     j = bad.abs().argmax(-1)
     partner = bad.clone()
@@ -462,7 +688,7 @@ def _minima_cuts(energy: Energy, setup: _Setup, step: float, delta: float) -> Cu
         u, _ = _unit(setup.grid.points[to.clamp_min(0)] - setup.grid.points[near])
         partner = torch.where((to >= 0)[:, None], bad + 2 * step * u, partner)
     G = energy.value_features(partner) - energy.value_features(bad)
-    return Cuts(G.numpy(), np.full(len(G), -delta), "between nodes", len(bad))
+    return _merge(Cuts(G.numpy(), np.full(len(G), -delta), "between nodes", len(bad)), slope)
 
 
 class _BoundaryRows:
@@ -482,7 +708,12 @@ class _BoundaryRows:
     def rows(self, level: int) -> torch.Tensor:
         if level not in self._levels:
             s = self.setup
-            pts, nrm = boundary_samples(s.obstacles, s.region, s.demos.goal, s.eps / (2 if level == 0 else 4 * s.config.refine))
+            pts, nrm = boundary_samples(
+                s.obstacles,
+                s.region,
+                s.demos.goal,
+                s.eps / (2 if level == 0 else 4 * s.config.refine),
+            )
             self._levels[level] = self.sign * self.row(pts, nrm)  # (M, n_vars)
         return self._levels[level]
 
@@ -494,7 +725,9 @@ class _BoundaryRows:
         return Cuts(R[bad].numpy(), np.full(len(bad), -delta), kind, len(bad))
 
 
-def boundary_samples(obstacles: Obstacles, region: Workspace, goal: torch.Tensor, spacing: float) -> tuple[torch.Tensor, torch.Tensor]:
+def boundary_samples(
+    obstacles: Obstacles, region: Workspace, goal: torch.Tensor, spacing: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Goal-relative boundary samples ``O`` ``(M, 2)`` and normals ``N`` ``(M, 2)`` inside ``region``."""
     pts, nrm = obstacles.sample_boundary(spacing)
     keep = region.contains(pts + goal.to(pts))
@@ -507,7 +740,12 @@ def _merge(a: Cuts, b: Cuts) -> Cuts:
         return a
     if len(a) == 0:
         return b
-    return Cuts(np.vstack([a.G, b.G]), np.concatenate([a.h, b.h]), f"{a.kind} + {b.kind}", a.n_violations + b.n_violations)
+    return Cuts(
+        np.vstack([a.G, b.G]),
+        np.concatenate([a.h, b.h]),
+        f"{a.kind} + {b.kind}",
+        a.n_violations + b.n_violations,
+    )
 
 
 @contextmanager
@@ -534,8 +772,9 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
     t_start = time.perf_counter()
     report = StageReport("controller")
     lo, hi = setup.workspace.lower - setup.demos.goal, setup.workspace.upper - setup.demos.goal
-    spacing = float((hi - lo).max()) / max(c.controller_centers - 1, 1)
-    rbf = GaussianRBF(grid_centers(lo, hi, c.controller_centers), c.controller_width * spacing)
+    count = setup.centers(c.controller_centers)
+    spacing = float((hi - lo).max()) / max(count - 1, 1)
+    rbf = GaussianRBF(grid_centers(lo, hi, count), c.controller_width * spacing)
     ctrl = Controller(rbf, energy, c.controller_structure)
     n = setup.demos.n
 
@@ -543,7 +782,11 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
         gd = energy.grad(setup.xi)
         speed = setup.xi_dot.norm(dim=-1)
         moving = speed > 1e-9 * float(speed.max())
-        sigma = c.descent_margin * float(speed[moving].median()) / float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
+        sigma = (
+            c.descent_margin
+            * float(speed[moving].median())
+            / float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
+        )
     # objective (eqs. 16-19)
     u, ok = _unit(setup.near_points - setup.objective_points)
     # g(x), eq. 16: towards the nearest demonstration point at its speed -- but never
@@ -556,7 +799,10 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
     F_o = ctrl.features(setup.objective_points[ok])  # (N_o, n, n_vars)
     F_d = ctrl.features(setup.xi, gd)  # (N_d, n, n_vars)
     P, q = _quadratic(
-        [(F_o.reshape(-1, ctrl.n_vars), target_p.reshape(-1), c.alpha_c), (F_d.reshape(-1, ctrl.n_vars), setup.xi_dot.reshape(-1), 1 - c.alpha_c)],
+        [
+            (F_o.reshape(-1, ctrl.n_vars), target_p.reshape(-1), c.alpha_c),
+            (F_d.reshape(-1, ctrl.n_vars), setup.xi_dot.reshape(-1), 1 - c.alpha_c),
+        ],
         c.ridge,
     )
     P *= n  # per point, not per coordinate
@@ -565,12 +811,18 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
     A = ctrl.features(zero)[0].numpy()  # f(0) = 0
     b = np.zeros(n)
     grad_tol = 1e-6 * float(gd.norm(dim=-1).median())
-    nodes = setup.grid.points if setup.feasible is None else setup.grid.points[setup.feasible]  # descent at feasible nodes only
-    coarse = _DescentRows(ctrl, energy, nodes, sigma, grad_tol)
+    stats: dict[str, int] = {}
+    coarse = _DescentRows(
+        ctrl, energy, _descent_points(setup, 0), sigma, grad_tol, c.max_cuts, stats
+    )
     fine = None
     boundary = None
     if setup.obstacles is not None:
-        boundary = _BoundaryRows(setup, lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, ctrl.features(pts, energy.grad(pts))), sign=-1.0)
+        boundary = _BoundaryRows(
+            setup,
+            lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, ctrl.features(pts, energy.grad(pts))),
+            sign=-1.0,
+        )
         delta_b = c.obstacle_margin * float(speed[moving].median())
     report.feature_seconds = time.perf_counter() - t_start
 
@@ -585,44 +837,118 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
         if len(cuts):
             return cuts
         if fine is None:
-            pts = setup.region.grid(setup.demos.goal, setup.eps / c.refine).points
-            if setup.obstacles is not None:
-                pts = pts[setup.obstacles.feasible_mask(pts)]
-            fine = _DescentRows(ctrl, energy, pts, sigma, grad_tol)
-        cuts = fine.cuts(th, "fine grid")
+            fine = _DescentRows(
+                ctrl, energy, _descent_points(setup, 1), sigma, grad_tol, c.max_cuts, stats
+            )
+        cuts = fine.cuts(th, "fine grid" if setup.search == "grid" else "sampled states")
         if boundary is not None:
             cuts = _merge(cuts, boundary.cuts(th, 1, delta_b, "fine boundary (eq. 7)"))
         return cuts
 
     with _obstacle_infeasibility(setup, "controller", "eq. (7)"):
-        theta = constraint_generation(P, q, find, report, A=A, b=b, max_iter=c.max_iter, verbose=c.verbose)
+        theta = constraint_generation(
+            P, q, find, report, A=A, b=b, max_iter=c.max_iter, verbose=c.verbose
+        )
     ctrl.weights.copy_(torch.from_numpy(theta.copy()))
+    report.evaluations = sum(stats.values())
     report.total_seconds = time.perf_counter() - t_start
     return ctrl, sigma, report
 
 
-class _DescentRows:
-    """``grad V(x)^T F(x)`` at fixed points: ``grad V . f`` is then one matrix-vector product."""
+def _descent_points(setup: _Setup, level: int) -> torch.Tensor:
+    """Where eq. (5) is checked (goal-relative, feasible only), ``level`` 0 first, then 1.
 
-    def __init__(self, ctrl: Controller, energy: Energy, points: torch.Tensor, sigma: float, grad_tol: float):
-        g = energy.grad(points)
-        self.margin = sigma * (g * g).sum(-1)
+    Grid search: the ``eps``-grid, then the ``refine``-times finer grid.  Adaptive:
+    a grid over the region at :func:`budget_spacing`, then ``point_budget / 2``
+    uniform random states (seeded by ``config.seed``).
+    """
+    c, region, goal = setup.config, setup.region, setup.demos.goal
+    if setup.search == "grid":
+        pts = setup.grid.points if level == 0 else region.grid(goal, setup.eps / c.refine).points
+    elif level == 0:
+        pts = region.grid(goal, budget_spacing(region, setup.eps, c.point_budget)).points
+    else:
+        pts = region.sample(c.point_budget // 2, torch.Generator().manual_seed(c.seed)) - goal
+    if setup.obstacles is not None:
+        pts = pts[setup.obstacles.feasible_mask(pts)]
+    return pts
+
+
+class _DescentRows:
+    """Eq. (5) ``grad V . f <= -sigma ||grad V||^2`` at fixed points, for any controller weights.
+
+    ``grad V(x)^T F(x)`` rows are kept when they fit in ``_DENSE_BYTES`` (each check is
+    then one matrix-vector product); otherwise ``f`` is evaluated in chunks and rows
+    are formed only for the violators.  At most ``max_cuts`` rows are returned per
+    check, the most violated relative to their margin.
+    """
+
+    def __init__(
+        self,
+        ctrl: Controller,
+        energy: Energy,
+        points: torch.Tensor,
+        sigma: float,
+        grad_tol: float,
+        max_cuts: int,
+        stats: dict,
+    ):
+        g = torch.cat([energy.grad(p) for p in points.split(65536)])
         keep = g.norm(dim=-1) > grad_tol
-        self.rows = torch.cat([torch.einsum("pj,pjk->pk", g[k], ctrl.features(points[k], g[k])) for k in keep.nonzero()[:, 0].split(4096)])
-        self.margin = self.margin[keep]
+        self.ctrl, self.points, self.g = ctrl, points[keep], g[keep]
+        self.margin = sigma * (self.g * self.g).sum(-1)
+        self.max_cuts, self.stats = max_cuts, stats
+        self.rows = (
+            self._rows(torch.arange(len(self.points)))
+            if len(self.points) * ctrl.n_vars * 8 <= _DENSE_BYTES
+            else None
+        )
+
+    def _rows(self, index: torch.Tensor) -> torch.Tensor:
+        return (
+            torch.cat(
+                [
+                    torch.einsum(
+                        "pj,pjk->pk", self.g[k], self.ctrl.features(self.points[k], self.g[k])
+                    )
+                    for k in index.split(4096)
+                ]
+            )
+            if len(index)
+            else self.g.new_zeros(0, self.ctrl.n_vars)
+        )
 
     def cuts(self, theta: torch.Tensor, kind: str) -> Cuts:
-        bad = (self.rows @ theta + self.margin > 0).nonzero()[:, 0]
+        self.stats["nodes"] = self.stats.get("nodes", 0) + len(self.points)
+        if self.rows is not None:
+            value = self.rows @ theta
+        else:
+            self.ctrl.weights.copy_(theta)
+            value = torch.cat(
+                [
+                    (g * self.ctrl(p, g)).sum(-1)
+                    for p, g in zip(self.points.split(65536), self.g.split(65536), strict=True)
+                ]
+            )
+        excess = (value + self.margin) / self.margin
+        bad = (excess > 0).nonzero()[:, 0]
         if len(bad) == 0:
-            return Cuts.none(self.rows.shape[1])
-        return Cuts(self.rows[bad].numpy(), (-self.margin[bad]).numpy(), kind, len(bad))
+            return Cuts.none(len(theta))
+        n_bad = len(bad)
+        if n_bad > self.max_cuts:
+            bad = bad[excess[bad].topk(self.max_cuts).indices]
+        rows = self.rows[bad] if self.rows is not None else self._rows(bad)
+        return Cuts(rows.numpy(), (-self.margin[bad]).numpy(), kind, n_bad)
 
 
 # --------------------------------------------------------------------------------------------
 # public API
 # --------------------------------------------------------------------------------------------
 def fit_energy(
-    demos: Demonstrations, config: FitConfig | None = None, workspace: Workspace | None = None, obstacles: Obstacles | None = None
+    demos: Demonstrations,
+    config: FitConfig | None = None,
+    workspace: Workspace | None = None,
+    obstacles: Obstacles | None = None,
 ) -> tuple[Energy, StageReport]:
     """Learn ``V`` (paper §III-B): eqs. 11-14 under eqs. 2-4 (and 6) by Algorithms 1 and 2.
 
@@ -670,7 +996,11 @@ def fit_controller(
 
 
 def fit(
-    demos: Demonstrations, config: FitConfig | None = None, workspace: Workspace | None = None, obstacles: Obstacles | None = None, **overrides
+    demos: Demonstrations,
+    config: FitConfig | None = None,
+    workspace: Workspace | None = None,
+    obstacles: Obstacles | None = None,
+    **overrides,
 ) -> FitResult:
     """Learn a stable policy from demonstrations: energy, controller, verification.
 
@@ -710,7 +1040,9 @@ def fit(
     if overrides:
         unknown = set(overrides) - set(FitConfig.__dataclass_fields__)
         if unknown:
-            raise ConfigError(f"overrides: unknown FitConfig fields {sorted(unknown)}; valid: {sorted(FitConfig.__dataclass_fields__)}")
+            raise ConfigError(
+                f"overrides: unknown FitConfig fields {sorted(unknown)}; valid: {sorted(FitConfig.__dataclass_fields__)}"
+            )
         config = FitConfig(**{**config.to_dict(), **overrides})
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -741,11 +1073,13 @@ def fit(
         n_starts=config.verify_starts,
         seed=config.seed,
         horizon=float(max(t[-1] for t in demos.times)),
+        search=setup.search if config.verify_search == "auto" else config.verify_search,
+        coarse=config.coarse,
     )
     result = FitResult(policy, e_report, c_report, verification, config, seconds)
     policy.grid_eps = setup.eps  # lets `lsdtorch verify` re-check at the training resolution
+    policy.search = setup.search  # ... with the same kind of search
     if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()
         warnings.warn(msg, NotVerifiedWarning, stacklevel=2)
     return result
-

@@ -15,6 +15,12 @@ enough).  Where ``grad V`` vanishes away from the goal (a saddle or maximum of
 ``V``) it moves along the Hessian eigenvector of the smallest eigenvalue, the
 escape direction of the paper's Lemma 3.2.  With ``V``'s only minimum at the goal,
 every trajectory from a non-stationary start converges to the goal.
+
+Optionally (on by default for policies with obstacles) the half-space is tightened
+to ``grad V . xdot <= -||grad V|| max(sigma ||grad V||, s(x))``: the speed *along*
+``-grad V / ||grad V||`` is at least ``s(x) = min_descent_speed * min(1, ||x - x*|| /
+min_descent_radius)``.  That is a stronger descent condition, not a weaker one, and
+it keeps the flow from crawling where ``V`` is nearly flat (``docs/obstacles.md``).
 """
 
 from __future__ import annotations
@@ -30,6 +36,13 @@ from .exceptions import ConfigError, ShapeError
 __all__ = ["StablePolicy", "stabilize"]
 
 BASE_FRAMES = ("goal", "data")
+
+#: ``min_descent_speed="auto"`` with obstacles: this fraction of ``escape_speed`` (which
+#: ``fit`` sets to the median demonstration speed).
+AUTO_DESCENT_FRACTION = 0.1
+
+#: Default ``min_descent_radius``: this fraction of the largest side of the workspace.
+AUTO_DESCENT_RADIUS_FRACTION = 0.05
 
 
 def _tracing() -> bool:
@@ -63,6 +76,18 @@ class StablePolicy(nn.Module):
         ``||grad V||`` below which a state (not the goal) counts as stationary.
     max_speed : float, optional
         Clip ``||xdot||`` to this (direction kept, so descent is kept).
+    min_descent_speed : float, "auto" or None
+        ``s_0``: the projection also asks ``grad V . xdot <= -s(z) ||grad V||`` with
+        ``s(z) = s_0 min(1, ||z|| / min_descent_radius)`` -- a floor on the speed along
+        ``-grad V / ||grad V||`` that vanishes linearly at the goal.  It only tightens the
+        descent condition (``grad V . xdot <= -sigma ||grad V||^2`` still holds) and is the
+        identity wherever the base already descends that fast.  ``"auto"`` (default):
+        ``AUTO_DESCENT_FRACTION * escape_speed`` when ``obstacles`` is given (obstacles
+        force saddles of ``V`` in the feasible set, where ``sigma ||grad V||^2`` alone lets
+        the flow crawl), else ``None`` (off).
+    min_descent_radius : float, optional
+        Distance to the goal within which the floor ramps down to 0 (data units);
+        default ``AUTO_DESCENT_RADIUS_FRACTION`` times the largest side of ``workspace``.
     dt : float
         The time step of the demonstrations (a sensible default for rollouts).
     region : array-like, shape (2, n), optional
@@ -108,6 +133,8 @@ class StablePolicy(nn.Module):
 
     base_frame: str = "goal"  # class defaults: policies pickled before these options existed
     chunk_size: int | None = 4096
+    min_descent_speed: float | None = None
+    min_descent_radius: float | None = None
 
     def __init__(
         self,
@@ -120,6 +147,8 @@ class StablePolicy(nn.Module):
         escape_speed: float = 1.0,
         stationary_tol: float = 1e-9,
         max_speed: float | None = None,
+        min_descent_speed: float | str | None = "auto",
+        min_descent_radius: float | None = None,
         dt: float = 0.01,
         region=None,
         obstacles: nn.Module | None = None,
@@ -140,6 +169,15 @@ class StablePolicy(nn.Module):
         check_positive(stationary_tol, "stationary_tol")
         if max_speed is not None:
             check_positive(max_speed, "max_speed")
+        if isinstance(min_descent_speed, str):
+            if min_descent_speed != "auto":
+                raise ConfigError(f"min_descent_speed: expected a positive number, 'auto' or None, got {min_descent_speed!r}")
+            min_descent_speed = AUTO_DESCENT_FRACTION * float(escape_speed) if obstacles is not None else None
+        if min_descent_speed is not None:
+            check_positive(min_descent_speed, "min_descent_speed")
+        if min_descent_radius is None:
+            min_descent_radius = AUTO_DESCENT_RADIUS_FRACTION * float((ws[1] - ws[0]).max())
+        check_positive(min_descent_radius, "min_descent_radius")
         check_positive(dt, "dt")
         check_choice(base_frame, "base_frame", BASE_FRAMES)
         if chunk_size is not None:
@@ -158,6 +196,8 @@ class StablePolicy(nn.Module):
         self.escape_speed = float(escape_speed)
         self.stationary_tol = float(stationary_tol)
         self.max_speed = None if max_speed is None else float(max_speed)
+        self.min_descent_speed = None if min_descent_speed is None else float(min_descent_speed)
+        self.min_descent_radius = float(min_descent_radius)
         self.dt = float(dt)
         self.obstacles = obstacles
         self.project = bool(project)
@@ -208,8 +248,10 @@ class StablePolicy(nn.Module):
     def stabilize(self, z: torch.Tensor, u: torch.Tensor, g: torch.Tensor | None = None) -> torch.Tensor:
         """Project the base velocity ``u`` so that it descends ``V`` at goal-relative ``z``.
 
-        ``v = u - max(0, g.u + sigma |g|^2) / |g|^2 g`` with ``g = grad V(z)`` (the
-        closest velocity to ``u`` with ``g.v <= -sigma |g|^2``); at a stationary point
+        ``v = u - max(0, g.u + m) / |g|^2 g`` with ``g = grad V(z)`` and ``m = sigma |g|^2``
+        (the closest velocity to ``u`` with ``g.v <= -m``), or, with a descent floor
+        ``s(z) = min_descent_speed * min(1, |z| / min_descent_radius)``,
+        ``m = |g| max(sigma |g|, s(z))`` (then ``-g.v / |g| >= s(z)``); at a stationary point
         of ``V`` away from the goal (``|g| < stationary_tol``) ``v`` is the Lemma 3.2
         escape; then ``|v|`` is clipped to ``max_speed`` if set.  A row of ``u`` with a
         NaN or inf entry is replaced by 0 first (so ``v = -sigma g`` there).  Branch-free
@@ -231,7 +273,13 @@ class StablePolicy(nn.Module):
             g = self.energy_model.grad(z)
         u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, torch.zeros((), dtype=u.dtype, device=u.device))
         g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
-        excess = torch.relu((g * u).sum(-1, keepdim=True) + self.sigma * g2)  # (..., 1)
+        margin = self.sigma * g2  # (..., 1)
+        s0 = self.min_descent_speed
+        if s0 is not None:  # descent floor: a larger margin, the same half-space projection
+            r0 = self.min_descent_radius or AUTO_DESCENT_RADIUS_FRACTION * float((self._box[1] - self._box[0]).max())
+            floor = s0 * (torch.linalg.vector_norm(z, dim=-1, keepdim=True) / r0).clamp_max(1.0)  # (..., 1)
+            margin = torch.maximum(margin, floor * torch.linalg.vector_norm(g, dim=-1, keepdim=True))
+        excess = torch.relu((g * u).sum(-1, keepdim=True) + margin)  # (..., 1)
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         v = u - (excess / g2.clamp_min(tiny)) * g
         r = self._goal_radius(z)
@@ -306,7 +354,8 @@ class StablePolicy(nn.Module):
         return self.escape_speed * d
 
     def extra_repr(self) -> str:
-        return f"n={self.n}, sigma={self.sigma:.3g}, max_speed={self.max_speed}"
+        floor = "" if self.min_descent_speed is None else f", min_descent_speed={self.min_descent_speed:.3g}"
+        return f"n={self.n}, sigma={self.sigma:.3g}, max_speed={self.max_speed}{floor}"
 
 
 def stabilize(
@@ -319,6 +368,7 @@ def stabilize(
     workspace=None,
     escape_speed: float | None = None,
     stationary_tol: float = 1e-9,
+    min_descent_speed: float | str | None = "auto",
     frame: str = "data",
     dtype: torch.dtype | None = None,
 ) -> StablePolicy:
@@ -338,8 +388,8 @@ def stabilize(
         a :class:`~lsdtorch.controller.Controller`, ...), pointwise in the states.
     energy : Energy or StablePolicy
         The energy ``V``; from a fitted policy (``lsdtorch.fit(...).policy``) its energy,
-        goal, workspace, region, ``sigma``, ``escape_speed``, ``max_speed``, ``dt`` and
-        obstacles are the defaults.  The energy is copied, so converting the result with
+        goal, workspace, region, ``sigma``, ``escape_speed``, ``max_speed``, the descent
+        floor, ``dt`` and obstacles are the defaults.  The energy is copied, so converting the result with
         ``.to()`` never touches the original.
     sigma : float, optional
         Descent rate; required with a bare :class:`Energy`.
@@ -354,6 +404,10 @@ def stabilize(
         Speed at stationary points (default: the policy's, or 1).
     stationary_tol : float
         ``||grad V||`` under which a state away from the goal is stationary.
+    min_descent_speed : float, "auto" or None
+        Floor on the speed along ``-grad V / ||grad V||`` (see :class:`StablePolicy`);
+        ``"auto"``: the policy's (and its ``min_descent_radius``), or for a bare energy
+        :class:`StablePolicy`'s rule (off without obstacles).
     frame : {"data", "goal"}
         ``base`` sees data-coordinate states ``x`` (default) or goal-relative ``x - x*``
         (always "goal" for a Controller).
@@ -413,7 +467,11 @@ def stabilize(
         region = source.region if workspace is None else None
         workspace = source.workspace if workspace is None else workspace
         dt, obstacles = source.dt, copy.deepcopy(source.obstacles)
+        if isinstance(min_descent_speed, str) and min_descent_speed == "auto":
+            min_descent_speed = source.min_descent_speed
+        radius = source.min_descent_radius
     else:
+        radius = None
         if sigma is None:
             raise ConfigError("sigma: required with a bare Energy (the descent rate, grad V . xdot <= -sigma |grad V|^2)")
         goal = torch.zeros(n, dtype=energy.weights.dtype) if goal is None else goal
@@ -433,6 +491,8 @@ def stabilize(
         escape_speed=1.0 if escape_speed is None else escape_speed,
         stationary_tol=stationary_tol,
         max_speed=max_speed,
+        min_descent_speed=min_descent_speed,
+        min_descent_radius=radius,
         dt=dt,
         region=None if region is None else as_tensor(region, "region", dtype=dtype),
         obstacles=obstacles,

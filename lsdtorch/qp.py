@@ -29,7 +29,13 @@ __all__ = ["Cuts", "StageReport", "constraint_generation", "solve_qp"]
 # more iterations (RBFs far from the data leave near-zero curvature, see DESIGN.md).
 _PIQP_ATTEMPTS = (
     {"eps_abs": 1e-9, "eps_rel": 1e-10},
-    {"eps_abs": 1e-8, "eps_rel": 1e-9, "reg_lower_limit": 1e-8, "max_iter": 1000, "preconditioner_iter": 20},
+    {
+        "eps_abs": 1e-8,
+        "eps_rel": 1e-9,
+        "reg_lower_limit": 1e-8,
+        "max_iter": 1000,
+        "preconditioner_iter": 20,
+    },
 )
 
 
@@ -109,6 +115,10 @@ class StageReport:
         The violation search came back empty before the iteration cap.
     qp_seconds, search_seconds, feature_seconds, total_seconds : float
         Time in PIQP, in the violation searches, building features/objective, in all.
+    evaluations : int
+        Points at which the violation searches evaluated ``V`` / ``grad V`` / ``f``
+        (grid nodes and sampled states per search, cells of the certificate, Newton
+        steps), summed over the iterations.
     cuts_by_kind : dict
         Rows added per kind of check.
     message : str
@@ -123,6 +133,7 @@ class StageReport:
     search_seconds: float = 0.0
     feature_seconds: float = 0.0
     total_seconds: float = 0.0
+    evaluations: int = 0
     cuts_by_kind: dict[str, int] = field(default_factory=dict)
     message: str = ""
 
@@ -131,7 +142,7 @@ class StageReport:
         kinds = ", ".join(f"{k}: {v}" for k, v in self.cuts_by_kind.items()) or "none"
         return (
             f"{self.name}: {self.iterations} IQP iterations, {self.constraints} constraints ({kinds}), "
-            f"QP {self.qp_seconds:.3f} s, search {self.search_seconds:.3f} s, features {self.feature_seconds:.3f} s, "
+            f"{self.evaluations} evaluations, QP {self.qp_seconds:.3f} s, search {self.search_seconds:.3f} s, features {self.feature_seconds:.3f} s, "
             f"total {self.total_seconds:.3f} s, {'converged' if self.converged else 'NOT converged: ' + self.message}"
         )
 
@@ -173,7 +184,9 @@ def constraint_generation(
     G = np.zeros((0, n_vars))
     h = np.zeros(0)
     theta = None
-    bar = tqdm(total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP")
+    bar = tqdm(
+        total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP"
+    )
     try:
         for _ in range(max_iter):
             t0 = time.perf_counter()

@@ -24,6 +24,12 @@ drawn outside the obstacles), and three more are made:
    nodes (reported: where the barrier is active it may slow the descent, see
    ``docs/obstacles.md``).
 
+``search="adaptive"`` (the default beyond 2-D) makes 1 and 4 scale past full grids:
+no fine grid is enumerated; 2 starts on cells ``2**coarse`` times wider than ``eps``
+(refined that many more times, to the same finest cells), which brackets every
+critical point of ``V`` in the region and so also covers 1; 4 is checked at
+``samples`` uniform random states.
+
 The policy is *verified* when 1, 2, 3, 5, 6 and 7 pass and the stabilised policy satisfies
 4.  Where the base controller alone breaks 4 between the training nodes, the policy's
 runtime projection (:class:`~lsdtorch.policy.StablePolicy`) already restores it; the
@@ -41,7 +47,7 @@ from torch import nn
 from .obstacles import Obstacles
 from .policy import StablePolicy
 from .rollout import converge
-from .violations import grid_local_minima, spurious_minima
+from .violations import grid_local_minima, resolve_search, spurious_minima
 from .workspace import Workspace
 
 __all__ = ["VerificationReport", "verify_policy"]
@@ -53,10 +59,14 @@ class VerificationReport:
 
     Attributes
     ----------
+    search : str
+        ``"grid"`` or ``"adaptive"``.
     grid_eps : float
-        Spacing of the check grid.
+        Spacing of the check grid (grid search; 0 for the adaptive one).
     grid_nodes : int
-        Its node count.
+        States at which descent was checked: the grid's nodes, or the random samples.
+    cells_tested : int
+        Cells the Lipschitz certificate evaluated (all levels).
     grid_minima : int
         Nodes (not the goal) with no lower neighbour.
     spurious_minima : list of list of float
@@ -87,8 +97,10 @@ class VerificationReport:
         where the full policy (barrier included) does not descend ``V``.
     """
 
+    search: str = "grid"
     grid_eps: float = 0.0
     grid_nodes: int = 0
+    cells_tested: int = 0
     grid_minima: int = 0
     spurious_minima: list = field(default_factory=list)
     goal_min_eigenvalue: float = 0.0
@@ -128,28 +140,45 @@ class VerificationReport:
         if self.grid_minima:
             out.append(f"{self.grid_minima} spurious minima of V on the {self.grid_eps:.3g}-grid")
         if self.spurious_minima:
-            out.append(f"{len(self.spurious_minima)} local minima of V between nodes, first at {self.spurious_minima[0]}")
+            out.append(
+                f"{len(self.spurious_minima)} local minima of V between nodes, first at {self.spurious_minima[0]}"
+            )
         if not self.goal_min_eigenvalue > 0:
-            out.append(f"the goal is not a strict minimum (smallest Hessian eigenvalue {self.goal_min_eigenvalue:.3g})")
+            out.append(
+                f"the goal is not a strict minimum (smallest Hessian eigenvalue {self.goal_min_eigenvalue:.3g})"
+            )
         if self.policy_descent_violations:
-            out.append(f"{self.policy_descent_violations} nodes where the policy does not descend V")
+            out.append(
+                f"{self.policy_descent_violations} nodes where the policy does not descend V"
+            )
         if self.converged < self.rollouts:
-            out.append(f"{self.rollouts - self.converged} of {self.rollouts} rollouts did not reach the goal (max distance {self.max_final_distance:.3g})")
+            out.append(
+                f"{self.rollouts - self.converged} of {self.rollouts} rollouts did not reach the goal (max distance {self.max_final_distance:.3g})"
+            )
         if self.non_finite:
             out.append(f"{self.non_finite} rollouts became non-finite")
         if self.energy_boundary_violations:
-            out.append(f"eq. (6) grad V . N < 0 fails at {self.energy_boundary_violations} of {self.boundary_samples} boundary samples")
+            out.append(
+                f"eq. (6) grad V . N < 0 fails at {self.energy_boundary_violations} of {self.boundary_samples} boundary samples"
+            )
         if self.controller_boundary_violations:
-            out.append(f"eq. (7) f . N > 0 fails at {self.controller_boundary_violations} of {self.boundary_samples} boundary samples")
+            out.append(
+                f"eq. (7) f . N > 0 fails at {self.controller_boundary_violations} of {self.boundary_samples} boundary samples"
+            )
         if self.rollouts_entered:
             out.append(f"{self.rollouts_entered} of {self.rollouts} rollouts entered an obstacle")
         return out
 
     def summary(self) -> str:
         """One paragraph for logs."""
+        where = (
+            f"{self.grid_nodes} nodes at eps={self.grid_eps:.3g}, {self.grid_minima} grid minima"
+            if self.search == "grid"
+            else f"adaptive: {self.grid_nodes} sampled states"
+        )
         head = (
-            f"verification ({self.seconds:.2f} s): {self.grid_nodes} nodes at eps={self.grid_eps:.3g}, "
-            f"{self.grid_minima} grid minima, {len(self.spurious_minima)} minima between nodes, "
+            f"verification ({self.seconds:.2f} s): {where}, {self.cells_tested} cells certified, "
+            f"{len(self.spurious_minima)} minima between nodes, "
             f"goal Hessian min eig {self.goal_min_eigenvalue:.3g}, base controller breaks descent at "
             f"{self.base_descent_violations} nodes (corrected at run time), policy at {self.policy_descent_violations}; "
             f"rollouts {self.converged}/{self.rollouts} reached the goal (tol {self.tol:.3g})"
@@ -175,6 +204,9 @@ def verify_policy(
     horizon: float | None = None,
     tol: float | None = None,
     region: torch.Tensor | None = None,
+    search: str = "auto",
+    coarse: int = 2,
+    samples: int = 100_000,
 ) -> VerificationReport:
     """Check a policy's certificate (see the module docstring).
 
@@ -193,6 +225,12 @@ def verify_policy(
         Convergence radius; default ``1e-3`` times the longest side of the workspace.
     region : torch.Tensor, shape (2, n), optional
         Box (data coordinates) to check; default ``policy.region``.
+    search : {"auto", "grid", "adaptive"}
+        ``"auto"``: ``"grid"`` in 2-D (or with obstacles), ``"adaptive"`` beyond.
+    coarse : int
+        Adaptive: the certificate's first cells are ``2**coarse * eps`` wide.
+    samples : int
+        Adaptive: random states (seeded by ``seed``) where descent is checked.
 
     Returns
     -------
@@ -209,21 +247,33 @@ def verify_policy(
     obstacles = getattr(policy, "obstacles", None)
     if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
         obstacles = None
-    grid = ws.grid(goal, eps / refine)
-    z = grid.points
-    feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
-    values = torch.cat([energy(c) for c in z.split(16384)])
-    rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
-    rep.grid_minima = int(grid_local_minima(values, grid, feasible).sum())
-
-    cells = ws.grid(goal, eps).points
+    rep.search = resolve_search(search, len(goal), obstacles is not None)
+    depth = 4 + max(refine - 1, 0).bit_length()
+    if rep.search == "grid":
+        grid = ws.grid(goal, eps / refine)
+        z = grid.points
+        feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
+        values = torch.cat([energy(c) for c in z.split(16384)])
+        rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
+        rep.grid_minima = int(grid_local_minima(values, grid, feasible).sum())
+        size = eps
+    else:  # the certificate covers the discrete check; descent at random states
+        z = ws.sample(samples, torch.Generator().manual_seed(seed + 1)) - goal
+        feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
+        rep.grid_nodes = len(z)
+        size, depth = eps * 2**coarse, depth + coarse
+    cells = ws.grid(goal, size).points
     if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
-        cells = cells[obstacles.signed_distance(cells) > -0.75 * eps]
-    spurious = spurious_minima(energy, cells, eps, depth=4 + max(refine - 1, 0).bit_length())
+        cells = cells[obstacles.signed_distance(cells) > -0.75 * size]
+    stats: dict[str, int] = {}
+    spurious = spurious_minima(energy, cells, size, depth=depth, goal_radius=eps / 4, stats=stats)
+    rep.cells_tested = stats.get("cells", 0)
     if obstacles is not None and len(spurious):
         spurious = spurious[obstacles.feasible_mask(spurious)]
     rep.spurious_minima = (spurious + goal).tolist()
-    rep.goal_min_eigenvalue = float(torch.linalg.eigvalsh(energy.hessian(torch.zeros_like(goal)))[0])
+    rep.goal_min_eigenvalue = float(
+        torch.linalg.eigvalsh(energy.hessian(torch.zeros_like(goal)))[0]
+    )
 
     g = torch.cat([energy.grad(c) for c in z.split(16384)])
     gn = g.norm(dim=-1)
@@ -232,20 +282,34 @@ def verify_policy(
         moving &= feasible
     u = torch.cat([policy.base(c) for c in z.split(16384)])
     rep.base_descent_violations = int((((g * u).sum(-1) >= 0) & moving).sum())
-    v = torch.cat([policy.stabilize(zc, uc) for zc, uc in zip(z.split(16384), u.split(16384), strict=True)])
+    v = torch.cat(
+        [policy.stabilize(zc, uc) for zc, uc in zip(z.split(16384), u.split(16384), strict=True)]
+    )
     rep.policy_descent_violations = int((((g * v).sum(-1) >= 0) & moving).sum())
     watch = policy
     if obstacles is not None:
-        _check_obstacles(rep, policy, obstacles, z[moving], g[moving], v[moving], eps / (2 * refine), ws, goal)
+        _check_obstacles(
+            rep, policy, obstacles, z[moving], g[moving], v[moving], eps / (2 * refine), ws, goal
+        )
         watch = _NoEntryWatch(policy, obstacles)
 
     if n_starts:
         gen = torch.Generator().manual_seed(seed)
-        starts = ws.sample(n_starts, gen) if obstacles is None else _feasible_starts(ws, obstacles, goal, n_starts, gen)
+        starts = (
+            ws.sample(n_starts, gen)
+            if obstacles is None
+            else _feasible_starts(ws, obstacles, goal, n_starts, gen)
+        )
         rep.tol = tol if tol is not None else 1e-3 * length
         horizon = horizon if horizon is not None else 1000 * policy.dt
-        dt = horizon / 200 if obstacles is None else min(horizon / 200, obstacles.max_step or horizon / 200)
-        final, arrival, finite = converge(watch, starts, goal, dt=dt, max_time=20 * horizon, tol=rep.tol, method="rk4")
+        dt = (
+            horizon / 200
+            if obstacles is None
+            else min(horizon / 200, obstacles.max_step or horizon / 200)
+        )
+        final, arrival, finite = converge(
+            watch, starts, goal, dt=dt, max_time=20 * horizon, tol=rep.tol, method="rk4"
+        )
         if obstacles is not None:
             watch(final)  # the last states too
             rep.rollouts_entered = int(watch.entered.sum())
@@ -267,12 +331,18 @@ def _check_obstacles(rep, policy, obstacles, z, g, v, spacing, ws, goal) -> None
     rep.boundary_samples = len(pts)
     rep.energy_boundary_violations = int(((policy.energy_model.grad(pts) * nrm).sum(-1) >= 0).sum())
     rep.controller_boundary_violations = int(((policy.base(pts) * nrm).sum(-1) <= 0).sum())
-    w = torch.cat([obstacles.filter(zc, vc) for zc, vc in zip(z.split(16384), v.split(16384), strict=True)])
-    rep.barrier_active_nodes = int(((w - v).norm(dim=-1) > 1e-12 * v.norm(dim=-1).clamp_min(1e-300)).sum())
+    w = torch.cat(
+        [obstacles.filter(zc, vc) for zc, vc in zip(z.split(16384), v.split(16384), strict=True)]
+    )
+    rep.barrier_active_nodes = int(
+        ((w - v).norm(dim=-1) > 1e-12 * v.norm(dim=-1).clamp_min(1e-300)).sum()
+    )
     rep.barrier_descent_violations = int(((g * w).sum(-1) >= 0).sum())
 
 
-def _feasible_starts(ws: Workspace, obstacles: Obstacles, goal: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+def _feasible_starts(
+    ws: Workspace, obstacles: Obstacles, goal: torch.Tensor, n: int, gen: torch.Generator
+) -> torch.Tensor:
     """``n`` uniform random starts in the box, outside every obstacle (rejection sampling)."""
     out, have = [], 0
     for _ in range(1000):

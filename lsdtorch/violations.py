@@ -24,20 +24,35 @@ import heapq
 
 import torch
 
+from ._validation import check_choice
 from .energy import Energy
 from .workspace import Grid
 
 __all__ = [
+    "SEARCHES",
     "critical_cells",
+    "energy_defects",
     "descent_partners",
     "descent_violations",
     "energy_first_expansion",
     "feasible_hops",
     "grid_local_minima",
     "local_minima",
+    "resolve_search",
     "spurious_minima",
     "unravel",
 ]
+
+SEARCHES = ("auto", "grid", "adaptive")
+
+
+def resolve_search(search: str, n: int, obstacles: bool = False) -> str:
+    """``"grid"`` or ``"adaptive"`` for a ``search`` setting; ``"auto"`` is ``"grid"`` for
+    ``n <= 2`` or with obstacles and ``"adaptive"`` beyond (see :class:`~lsdtorch.FitConfig`)."""
+    check_choice(search, "search", SEARCHES)
+    if search != "auto":
+        return search
+    return "grid" if n <= 2 or obstacles else "adaptive"
 
 
 def unravel(index: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
@@ -144,7 +159,11 @@ def feasible_hops(grid: Grid, feasible: torch.Tensor) -> torch.Tensor:
 
 
 def descent_partners(
-    values: torch.Tensor, grid: Grid, nodes: torch.Tensor, feasible: torch.Tensor | None = None, hops: torch.Tensor | None = None
+    values: torch.Tensor,
+    grid: Grid,
+    nodes: torch.Tensor,
+    feasible: torch.Tensor | None = None,
+    hops: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """For each violating node, the neighbour that must end up lower than it.
 
@@ -166,7 +185,9 @@ def descent_partners(
     nb, valid = nb[nodes], valid[nodes]  # (k, 2n)
     origin = unravel(torch.tensor([grid.origin_index]), grid.shape)[0]
     multi = unravel(nodes, grid.shape) - origin  # (k, n), goal-relative integer coordinates
-    toward = torch.stack([torch.stack([multi[:, j] > 0, multi[:, j] < 0], -1) for j in range(grid.n)], 1)
+    toward = torch.stack(
+        [torch.stack([multi[:, j] > 0, multi[:, j] < 0], -1) for j in range(grid.n)], 1
+    )
     toward = toward.reshape(len(nodes), -1)  # column 2j: step -1 (towards goal if k_j > 0)
     if hops is not None:
         toward = (hops[nb] >= 0) & (hops[nb] < hops[nodes][:, None])
@@ -208,7 +229,9 @@ def energy_first_expansion(
     n_feasible = len(grid) if feasible is None else int(feasible.sum())
     if len(closed) < n_feasible:
         # feasible nodes that the expansion never reached (cut off by obstacles)
-        unreached = [i for i in range(len(grid)) if (feasible is None or feasible[i]) and i not in closed]
+        unreached = [
+            i for i in range(len(grid)) if (feasible is None or feasible[i]) and i not in closed
+        ]
         return unreached[0], unreached[0]
     return None
 
@@ -249,20 +272,38 @@ def local_lipschitz(energy: Energy, centers: torch.Tensor, half: float) -> torch
     """Upper bounds of ``||Hess V||_2`` over the cubes ``centers +- half`` (shape ``(C,)``)."""
     w = energy.weights.detach().to(centers.dtype)
     s = energy.rbf.widths.to(centers.dtype)
-    r_min = (torch.cdist(centers, energy.rbf.centers.to(centers.dtype)) - half * centers.shape[-1] ** 0.5).clamp_min(0)
-    idx = (r_min / s / _G_STEP).floor().long().clamp(max=len(_G) - 1)  # rounding down keeps it an upper bound
+    r_min = (
+        torch.cdist(centers, energy.rbf.centers.to(centers.dtype)) - half * centers.shape[-1] ** 0.5
+    ).clamp_min(0)
+    idx = (
+        (r_min / s / _G_STEP).floor().long().clamp(max=len(_G) - 1)
+    )  # rounding down keeps it an upper bound
     bound = _G.to(centers.dtype)[idx] * (w[1:].abs() / s**2)  # (C, K)
     return 2 * w[0].abs() + bound.sum(-1)
 
 
 def critical_cells(
-    energy: Energy, centers: torch.Tensor, half: float, depth: int = 4
+    energy: Energy,
+    centers: torch.Tensor,
+    half: float,
+    depth: int = 4,
+    stats: dict | None = None,
+    *,
+    floor: float = 0.0,
+    floor_radius: float = 0.0,
 ) -> tuple[torch.Tensor, float]:
     """Cubes ``centers +- half`` that may hold a critical point of ``V``, refined ``depth`` times.
 
     A cube is cleared when ``||grad V(centre)|| > L * half * sqrt(n)`` with ``L`` the
     :func:`local_lipschitz` bound: then ``grad V`` cannot vanish in it.  Uncleared
     cubes are split into ``2^n`` halves and tested again.
+
+    With ``floor > 0`` a cube wholly outside the ball ``||x|| <= floor_radius`` is
+    cleared only when ``||grad V(centre)|| > L * half * sqrt(n) + floor``, i.e. when
+    ``||grad V|| > floor`` is proven all over it (a slope floor, see
+    :func:`energy_defects`).
+
+    ``stats`` (optional dict) gets ``"cells"`` incremented by the cubes tested.
 
     Returns
     -------
@@ -272,21 +313,39 @@ def critical_cells(
         Their half side.
     """
     n = centers.shape[-1]
-    corners = torch.stack(torch.meshgrid(*[torch.tensor([-1.0, 1.0], dtype=centers.dtype)] * n, indexing="ij"), -1).reshape(-1, n)
+    corners = torch.stack(
+        torch.meshgrid(*[torch.tensor([-1.0, 1.0], dtype=centers.dtype)] * n, indexing="ij"), -1
+    ).reshape(-1, n)
     for level in range(depth + 1):
         if len(centers) == 0:
             break
+        if stats is not None:
+            stats["cells"] = stats.get("cells", 0) + len(centers)
         g = torch.cat([energy.grad(c) for c in centers.split(16384)])
         L = torch.cat([local_lipschitz(energy, c, half) for c in centers.split(4096)])
-        centers = centers[g.norm(dim=-1) <= L * half * n**0.5]
+        reach = half * n**0.5
+        need = L * reach
+        if floor > 0:
+            need = need + floor * (centers.norm(dim=-1) - reach > floor_radius)
+        centers = centers[g.norm(dim=-1) <= need]
         if level < depth:
             centers = (centers[:, None, :] + 0.5 * half * corners).reshape(-1, n)
             half *= 0.5
     return centers, half
 
 
-def spurious_minima(energy: Energy, grid_points: torch.Tensor, eps: float, *, depth: int = 4, goal_radius: float | None = None) -> torch.Tensor:
+def spurious_minima(
+    energy: Energy,
+    grid_points: torch.Tensor,
+    eps: float,
+    *,
+    depth: int = 4,
+    goal_radius: float | None = None,
+    stats: dict | None = None,
+) -> torch.Tensor:
     """Local minima of ``V`` other than the goal anywhere in the cells of an ``eps``-grid.
+
+    The same as ``energy_defects(...)[0]`` without a slope floor.
 
     Parameters
     ----------
@@ -297,18 +356,95 @@ def spurious_minima(energy: Energy, grid_points: torch.Tensor, eps: float, *, de
         Cell side.
     goal_radius : float, optional
         Minima closer than this to the goal are the goal itself; default ``eps / 4``.
+    stats : dict, optional
+        Counts the work: ``"cells"`` tested by :func:`critical_cells`, ``"newton"``
+        seeds times steps of :func:`local_minima`.
 
     Returns
     -------
     torch.Tensor, shape (m, n)
         The spurious minima (goal-relative).
     """
-    cells, half = critical_cells(energy, grid_points, eps / 2, depth)
-    if len(cells) == 0:
-        return grid_points.new_zeros(0, grid_points.shape[-1])
-    pts, lam = local_minima(energy, cells, step=max(half, eps / 16), grad_tol=1e-9)
+    return energy_defects(
+        energy, grid_points, eps, depth=depth, goal_radius=goal_radius, stats=stats
+    )[0]
+
+
+def energy_defects(
+    energy: Energy,
+    grid_points: torch.Tensor,
+    eps: float,
+    *,
+    depth: int = 4,
+    goal_radius: float | None = None,
+    floor: float = 0.0,
+    floor_radius: float | None = None,
+    dedupe: int = 0,
+    stats: dict | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spurious minima of ``V``, and states where ``V`` is flatter than ``floor``, in the cells of a grid.
+
+    Parameters
+    ----------
+    energy : Energy
+    grid_points : torch.Tensor, shape (N, n)
+        Cell centres tiling the region (goal-relative).
+    eps : float
+        Cell side.
+    depth : int
+        Refinements of :func:`critical_cells`.
+    goal_radius : float, optional
+        Minima closer than this to the goal are the goal itself; default ``eps / 4``.
+    floor : float
+        Slope floor: outside the ball of ``floor_radius`` the certificate must prove
+        ``||grad V|| > floor``.  With it, ``V`` falls at least ``floor`` per unit length
+        along its descent direction, so a flow with ``grad V . f <= -sigma ||grad V||^2``
+        leaves every state outside the ball within ``V / (sigma floor^2)`` time.
+    floor_radius : float, optional
+        Default ``goal_radius``.
+    dedupe : int
+        Flat states are merged to the flattest per cell of side ``eps / 2**dedupe``.
+    stats : dict, optional
+        Counts the work: ``"cells"`` tested by :func:`critical_cells`, ``"newton"``
+        seeds times steps of :func:`local_minima`.
+
+    Returns
+    -------
+    minima : torch.Tensor, shape (m, n)
+        Strict local minima other than the goal.
+    flat : torch.Tensor, shape (k, n)
+        Centres of the finest uncleared cells outside the ``floor_radius`` ball where
+        ``||grad V|| < floor`` (empty when ``floor`` is 0); at most one per cell of
+        side ``eps / 2**dedupe``, the flattest.
+    """
+    n = grid_points.shape[-1]
     radius = eps / 4 if goal_radius is None else goal_radius
-    return pts[(pts.norm(dim=-1) > radius) & (lam > 0)]
+    f_radius = radius if floor_radius is None else floor_radius
+    cells, half = critical_cells(
+        energy, grid_points, eps / 2, depth, stats, floor=floor, floor_radius=f_radius
+    )
+    empty = grid_points.new_zeros(0, n)
+    if len(cells) == 0:
+        return empty, empty
+    flat = empty
+    if floor > 0:
+        gn = torch.cat([energy.grad(c) for c in cells.split(16384)]).norm(dim=-1)
+        slow = (gn < floor) & (cells.norm(dim=-1) > f_radius)
+        flat, gn = cells[slow], gn[slow]
+        if len(flat):  # the flattest per eps-cell
+            order = gn.argsort()
+            flat = flat[order]
+            _, inverse = torch.unique(
+                torch.floor(flat / (eps * 2.0**-dedupe)), dim=0, return_inverse=True
+            )
+            first = torch.full(
+                (int(inverse.max()) + 1,), len(flat), dtype=torch.long
+            ).scatter_reduce(0, inverse, torch.arange(len(flat)), reduce="amin")
+            flat = flat[first]
+    pts, lam = local_minima(energy, cells, step=max(half, eps / 16), grad_tol=1e-9)
+    if stats is not None:
+        stats["newton"] = stats.get("newton", 0) + 30 * len(cells)
+    return pts[(pts.norm(dim=-1) > radius) & (lam > 0)], flat
 
 
 def local_minima(
@@ -352,7 +488,9 @@ def local_minima(
         for _ in range(n_iter):
             g = energy.grad(x)  # (S, n)
             lam, vec = torch.linalg.eigh(energy.hessian(x))  # (S, n), (S, n, n)
-            coef = (vec.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1) / lam.abs().clamp_min(1e-12)
+            coef = (vec.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1) / lam.abs().clamp_min(
+                1e-12
+            )
             dx = -(vec @ coef.unsqueeze(-1)).squeeze(-1)
             norm = dx.norm(dim=-1, keepdim=True)
             x = x + dx * (step / norm.clamp_min(step))

@@ -82,7 +82,7 @@ def test_fit_is_verified_and_reports(layout):
     print(f"\n{result.summary()}")
 
 
-def test_rollouts_converge_and_never_enter(layout, request):
+def test_rollouts_converge_and_never_enter(layout):
     _, _, result = layout
     policy = result.policy
     x0 = feasible_starts(policy, N_STARTS)
@@ -90,12 +90,25 @@ def test_rollouts_converge_and_never_enter(layout, request):
     done, entered, steps = euler_until_converged(policy, x0, policy.obstacles.max_step, MAX_TIME_S, TOL_MM)
     print(f"\n{int(done.sum())}/{N_STARTS} within {TOL_MM} mm after {steps} Euler steps; {int(entered.sum())} entered an obstacle")
     assert int(entered.sum()) == 0
-    if "blocked" in request.node.name and not bool(done.all()):
-        # Known open problem: with the default bases V has near-flat saddles just above the
-        # cup's wall tops and at the post's corner (|grad V| ~ 0.02); starts near their
-        # stable manifolds crawl (~0.03 mm/s) and miss the 40 s budget.  No entry still holds.
-        pytest.xfail(f"blocked layout: {int((~done).sum())} of {N_STARTS} rollouts crawl near flat saddles of V")
-    assert bool(done.all()), x0[~done][:5]
+    # every rollout, both layouts: the descent floor (policy.min_descent_speed, on by default
+    # with obstacles) keeps the flow from crawling where V is nearly flat (docs/obstacles.md)
+    assert bool(done.all()), f"{int((~done).sum())} of {N_STARTS} rollouts not within {TOL_MM} mm, e.g. from {x0[~done][:5].tolist()}"
+
+
+def test_descent_floor_is_on_and_only_tightens_descent(layout):
+    _, _, result = layout
+    policy = result.policy
+    assert policy.min_descent_speed is not None and policy.min_descent_speed > 0
+    x = feasible_starts(policy, 4096, seed=2)
+    z = x - policy.goal
+    with torch.no_grad():
+        g = policy.energy_model.grad(z)
+        v = policy.stabilize(z, policy.base(z, energy_grad=g), g)  # before the barrier
+    gn = g.norm(dim=-1)
+    floor = policy.min_descent_speed * (z.norm(dim=-1) / policy.min_descent_radius).clamp_max(1.0)
+    rate = -(g * v).sum(-1)
+    assert bool((rate >= policy.sigma * gn**2 * (1 - 1e-9)).all())  # the paper's condition still holds
+    assert bool((rate >= floor * gn * (1 - 1e-9)).all())  # and the floor on the speed along -grad V
 
 
 def test_no_spurious_minimum_on_the_feasible_grid(layout):

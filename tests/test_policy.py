@@ -45,6 +45,31 @@ def test_projection_is_the_identity_where_the_base_already_descends(gen):
     torch.testing.assert_close(p.stabilize(z, u), u)
 
 
+def test_descent_floor_tightens_the_projection_and_vanishes_at_the_goal(gen):
+    p = _policy(min_descent_speed=2.0, min_descent_radius=0.5)
+    assert _policy().min_descent_speed is None  # "auto" without obstacles: off
+    x = 6 * torch.rand(100_000, 2, generator=gen, dtype=torch.float64) - 3
+    z = x - p.goal
+    g, v = p.energy_grad(x), p(x)
+    gn = g.norm(dim=-1)
+    rate = -(g * v).sum(-1)  # descent rate of V along the policy
+    floor = 2.0 * (z.norm(dim=-1) / 0.5).clamp_max(1.0)
+    assert bool((rate >= p.sigma * gn**2 - 1e-9).all())  # the sigma condition is kept
+    assert bool((rate >= floor * gn - 1e-9).all())  # speed along -grad V / |grad V| >= s(z)
+    # the identity where the base already descends faster than the floor
+    p.base = torch.nn.Identity()
+    u = -50 * p.energy_model.grad(z)
+    fast = (50 * gn >= floor) & (50 * gn**2 >= p.sigma * gn**2)
+    torch.testing.assert_close(p.stabilize(z[fast], u[fast]), u[fast])
+    off = copy.deepcopy(p)
+    off.min_descent_speed = None
+    near = p.goal + 1e-3 * torch.randn(64, 2, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(p(p.goal[None]), off(p.goal[None]), rtol=0, atol=0)  # s(0) = 0: no change at the goal
+    torch.testing.assert_close(p(near), off(near), rtol=0, atol=0.02)  # s(z) = 4 |z| near it: continuous
+    with pytest.raises(Exception, match="min_descent_speed: expected a positive number"):
+        _policy(min_descent_speed=0.0)
+
+
 def test_stationary_point_escape_moves_along_negative_curvature():
     # V = x^2 - y^2 + 2 y^4 ... built as bowl + RBF bump at the origin offset: use a saddle of a known energy
     V = Energy(random_rbf(n=2, k=1), torch.tensor([1.0, 0.0], dtype=torch.float64))
