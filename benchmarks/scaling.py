@@ -68,6 +68,16 @@ def run_case(n: int, k: float, search: str, timeout: float) -> dict:
     )
 
 
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def table(rows: list[dict]) -> str:
     head = (
         "| n | eps | search | train s | evaluations (energy + controller) | QP vars (E / C) | rows (E / C) | iterations (E / C) | peak MiB | verified |\n"
@@ -94,20 +104,27 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per fit")
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "scaling.json"))
     ap.add_argument("--docs", action="store_true", help="rewrite the table in docs/benchmarks.md")
-    args = ap.parse_args()
-    rows = []
-    for case in args.cases.split(","):
-        n, k = case.split(":")
-        for search in args.searches.split(","):
-            r = run_case(int(n), float(k), search, args.timeout)
-            rows.append(r)
-            print(json.dumps(r), flush=True)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    meta = dict(
-        machine=f"{platform.processor() or platform.machine()}, 1 thread",
-        command="python benchmarks/scaling.py " + " ".join(sys.argv[1:]),
+    ap.add_argument(
+        "--from-json", action="store_true", help="only (re)write the table from --out, do not run"
     )
-    Path(args.out).write_text(json.dumps(dict(rows=rows, **meta), indent=1))
+    args = ap.parse_args()
+    if args.from_json:
+        saved = json.loads(Path(args.out).read_text())
+        rows, meta = saved["rows"], {k: saved[k] for k in ("machine", "command")}
+    else:
+        rows = []
+        for case in args.cases.split(","):
+            n, k = case.split(":")
+            for search in args.searches.split(","):
+                r = run_case(int(n), float(k), search, args.timeout)
+                rows.append(r)
+                print(json.dumps(r), flush=True)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        meta = dict(
+            machine=f"{_cpu()}, 1 thread per fit",
+            command="python benchmarks/scaling.py " + " ".join(sys.argv[1:]),
+        )
+        Path(args.out).write_text(json.dumps(dict(rows=rows, **meta), indent=1))
     print(table(rows))
     if args.docs:
         doc = ROOT / "docs" / "benchmarks.md"
