@@ -434,13 +434,7 @@ def energy_defects(
         if len(flat):  # the flattest per eps-cell
             order = gn.argsort()
             flat = flat[order]
-            _, inverse = torch.unique(
-                torch.floor(flat / (eps * 2.0**-dedupe)), dim=0, return_inverse=True
-            )
-            first = torch.full(
-                (int(inverse.max()) + 1,), len(flat), dtype=torch.long
-            ).scatter_reduce(0, inverse, torch.arange(len(flat)), reduce="amin")
-            flat = flat[first]
+            flat = flat[_first_of_each(torch.floor(flat / (eps * 2.0**-dedupe)))]
     pts, lam = local_minima(energy, cells, step=max(half, eps / 16), grad_tol=1e-9)
     if stats is not None:
         stats["newton"] = stats.get("newton", 0) + 30 * len(cells)
@@ -499,11 +493,13 @@ def local_minima(
     pts = torch.cat(found)
     if len(pts) == 0:
         return pts, pts.new_zeros(0)
-    key = torch.round(pts / (step / 10))
-    _, inverse = torch.unique(key, dim=0, return_inverse=True)
-    first = torch.full((int(inverse.max()) + 1,), len(pts), dtype=torch.long).scatter_reduce(
-        0, inverse, torch.arange(len(pts)), reduce="amin"
-    )
-    pts = pts[first]
+    pts = pts[_first_of_each(torch.round(pts / (step / 10)))]
     lam_min = torch.linalg.eigvalsh(energy.hessian(pts))[:, 0]
     return pts, lam_min
+
+
+def _first_of_each(keys: torch.Tensor) -> torch.Tensor:
+    """Row index of the first occurrence of every distinct row of ``keys`` ``(m, n)``."""
+    _, inverse = torch.unique(keys, dim=0, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1,), len(keys), dtype=torch.long)
+    return first.scatter_reduce(0, inverse, torch.arange(len(keys)), reduce="amin")
