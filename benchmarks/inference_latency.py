@@ -70,14 +70,20 @@ def _models(policy: lsdtorch.StablePolicy, dtype: torch.dtype):
 
     torch.manual_seed(0)
     mlp = torch.nn.Sequential(
-        torch.nn.Linear(2, 64), torch.nn.Tanh(), torch.nn.Linear(64, 64), torch.nn.Tanh(), torch.nn.Linear(64, 2)
+        torch.nn.Linear(2, 64),
+        torch.nn.Tanh(),
+        torch.nn.Linear(64, 64),
+        torch.nn.Tanh(),
+        torch.nn.Linear(64, 2),
     ).to(dtype)
     wrapped = lsdtorch.stabilize(mlp, p)
     robot = load_panda(dtype=dtype)
     task = copy.deepcopy(p)
     home = robot.forward_kinematics(torch.tensor(PANDA_HOME, dtype=dtype))[0]
     task.goal = home[:2]
-    joint = JointSpacePolicy(task, robot, position_dims=(0, 1), workspace=torch.stack([home[:2] - 1, home[:2] + 1]))
+    joint = JointSpacePolicy(
+        task, robot, position_dims=(0, 1), workspace=torch.stack([home[:2] - 1, home[:2] + 1])
+    )
     lo, hi = p.workspace
     q_home = torch.tensor(PANDA_HOME, dtype=dtype)
 
@@ -106,7 +112,11 @@ def run(policy: lsdtorch.StablePolicy, budget_s: float) -> list[dict]:
                 for b in BATCHES:
                     row[b] = _time(fn, sample(b), budget_s if b > 1 else 2 * budget_s)
             rows.append(row)
-            print(f"  {row['model']:<20} {row['dtype']:<8} " + "  ".join(f"{b}: {row[b][1] * 1e3:.3f} ms" for b in BATCHES), flush=True)
+            print(
+                f"  {row['model']:<20} {row['dtype']:<8} "
+                + "  ".join(f"{b}: {row[b][1] * 1e3:.3f} ms" for b in BATCHES),
+                flush=True,
+            )
     return rows
 
 
@@ -133,7 +143,9 @@ def write_docs(section_body: str, path: Path = DOCS) -> None:
     section = f"{START}\n## Inference latency\n\n{section_body}{END}\n"
     text = path.read_text() if path.exists() else ""
     if START in text and END in text:
-        text = re.sub(re.escape(START) + r".*?" + re.escape(END) + r"\n?", lambda _: section, text, flags=re.S)
+        text = re.sub(
+            re.escape(START) + r".*?" + re.escape(END) + r"\n?", lambda _: section, text, flags=re.S
+        )
     else:
         text = (text.rstrip() + "\n\n" if text.strip() else "") + section
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,7 +156,9 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", help="a saved StablePolicy (.pt); default: fit LASA Angle")
     ap.add_argument("--shape", default="Angle", help="LASA shape to fit when no --policy (Angle)")
-    ap.add_argument("--budget", type=float, default=0.5, help="seconds of repeats per measurement (0.5)")
+    ap.add_argument(
+        "--budget", type=float, default=0.5, help="seconds of repeats per measurement (0.5)"
+    )
     ap.add_argument("--threads", type=int, default=2, help="torch threads (2)")
     ap.add_argument("--docs", action="store_true", help="write the table into docs/benchmarks.md")
     ap.add_argument("--out", help="also write the table to this markdown file")
@@ -160,7 +174,11 @@ def main(argv=None) -> None:
         note = f"LASA {args.shape} fitted with the default configuration"
     note += f" ({len(policy.energy_model.rbf)} energy RBFs, {len(policy.base.rbf)} controller RBFs, chunk_size={policy.chunk_size})"
     rows = run(policy, args.budget)
-    cmd = "python benchmarks/inference_latency.py" + (f" --policy {args.policy}" if args.policy else "") + (" --docs" if args.docs else "")
+    cmd = (
+        "python benchmarks/inference_latency.py"
+        + (f" --policy {args.policy}" if args.policy else "")
+        + (" --docs" if args.docs else "")
+    )
     md = table(rows, cmd, note)
     print("\n" + md)
     if args.out:

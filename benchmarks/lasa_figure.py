@@ -23,10 +23,14 @@ from lsdtorch.plotting import _plt, plot_policy
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policies", default="outputs/policies", help="folder with <Shape>.pt")
-    parser.add_argument("--json", default="outputs/bench/lsd-iqp.json", help="bench JSON for the titles")
+    parser.add_argument(
+        "--json", default="outputs/bench/lsd-iqp.json", help="bench JSON for the titles"
+    )
     parser.add_argument("--out", default="docs/figures/lasa_all.png")
     parser.add_argument("--resolution", type=int, default=60, help="field grid points per axis")
-    parser.add_argument("--reproductions", action="store_true", help="also draw the reproductions (slower)")
+    parser.add_argument(
+        "--reproductions", action="store_true", help="also draw the reproductions (slower)"
+    )
     args = parser.parse_args(argv)
     rows = {}
     if Path(args.json).is_file():
@@ -43,8 +47,14 @@ def main(argv: list[str] | None = None) -> int:
         demos = load_lasa(name)
         reps = reproduce(policy, demos) if args.reproductions else None
         row = rows.get(name)
-        title = name if row is None or row["sea_mm2"] is None else f"{name}: SEA {row['sea_mm2']:.0f} mm²{'' if row['verified'] else ' (NOT verified)'}"
-        plot_policy(policy, demos, ax=ax, reproductions=reps, resolution=args.resolution, title=title)
+        title = (
+            name
+            if row is None or row["sea_mm2"] is None
+            else f"{name}: SEA {row['sea_mm2']:.0f} mm²{'' if row['verified'] else ' (NOT verified)'}"
+        )
+        plot_policy(
+            policy, demos, ax=ax, reproductions=reps, resolution=args.resolution, title=title
+        )
         ax.title.set_fontsize(9)
         ax.tick_params(labelsize=6)
     fig.tight_layout()

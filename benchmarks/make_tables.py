@@ -62,7 +62,11 @@ def summary(results: dict[str, dict], shared: bool) -> str:
     ]
     for method, data in results.items():
         m = data["means"]
-        its = "– (no IQP)" if method == "seds" else f"{_f(m['energy_iterations'], '.1f')} / {_f(m['controller_iterations'], '.1f')}"
+        its = (
+            "– (no IQP)"
+            if method == "seds"
+            else f"{_f(m['energy_iterations'], '.1f')} / {_f(m['controller_iterations'], '.1f')}"
+        )
         lines.append(
             f"| **{method}** (this run) | {_coverage(data)} | {_f(m['sea_mm2'], '.1f')} | {_f(m['dtwd'], '.0f')} | {_f(m['vrmse'], '.2f')} | "
             f"{data['total_train_seconds']:.1f} | {m['n_verified']}/{m['n_shapes']} | {its} |"
@@ -78,7 +82,13 @@ def targets(results: dict[str, dict]) -> str:
         return "No lsd-iqp results yet."
     m = lsd["means"]
     n = m["n_shapes"]
-    rows = [("mean SEA over the 30 ≤ 70 mm²", f"{_f(m['sea_mm2'], '.1f')} mm² over {n}", m["sea_mm2"] is not None and m["sea_mm2"] <= 70 and n == 30)]
+    rows = [
+        (
+            "mean SEA over the 30 ≤ 70 mm²",
+            f"{_f(m['sea_mm2'], '.1f')} mm² over {n}",
+            m["sea_mm2"] is not None and m["sea_mm2"] <= 70 and n == 30,
+        )
+    ]
     rows.append(("all 30 verified", f"{m['n_verified']}/{n}", m["n_verified"] == 30))
     total = lsd["total_train_seconds"]
     rows.append(("total learning time ≤ 10 s", f"{total:.1f} s over {n}", total <= 10 and n == 30))
@@ -87,9 +97,23 @@ def targets(results: dict[str, dict]) -> str:
         common = [r for r in lsd["shapes"] if r["shape"] in ref]
         t_l, t_u = sum(r["train_seconds"] for r in common), sum(ref[r["shape"]] for r in common)
         ratio = t_l / t_u if t_u else float("nan")
-        rows.append(("≤ 3× the unconstrained total", f"{ratio:.2f}× ({t_l:.1f} s vs {t_u:.1f} s on the {len(common)} shared motions)", ratio <= 3 and len(common) == 30))
+        rows.append(
+            (
+                "≤ 3× the unconstrained total",
+                f"{ratio:.2f}× ({t_l:.1f} s vs {t_u:.1f} s on the {len(common)} shared motions)",
+                ratio <= 3 and len(common) == 30,
+            )
+        )
     lat = m.get("latency_ms_100k")
-    rows.append(("100,000 states in ≤ 50 ms", "not measured in this run (`--no-latency`)" if lat is None else f"{lat:.0f} ms (mean over motions, float64)", lat is not None and lat <= 50))
+    rows.append(
+        (
+            "100,000 states in ≤ 50 ms",
+            "not measured in this run (`--no-latency`)"
+            if lat is None
+            else f"{lat:.0f} ms (mean over motions, float64)",
+            lat is not None and lat <= 50,
+        )
+    )
     lines = ["| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {'yes' if ok else 'no'} |" for t, v, ok in rows]
     return "\n".join(lines)
@@ -100,7 +124,12 @@ def per_shape(results: dict[str, dict]) -> str:
     by = {method: {r["shape"]: r for r in d["shapes"]} for method, d in results.items()}
     methods = list(results)
     head = "| shape | " + " | ".join(f"{m} SEA | {m} s" for m in methods) + " |"
-    lines = ["SEA (mm²) and learning time (s) side by side:", "", head, "|---|" + "---:|---:|" * len(methods)]
+    lines = [
+        "SEA (mm²) and learning time (s) side by side:",
+        "",
+        head,
+        "|---|" + "---:|---:|" * len(methods),
+    ]
     for name in names:
         cells = []
         for m in methods:
@@ -111,7 +140,11 @@ def per_shape(results: dict[str, dict]) -> str:
                 mark = "" if r["verified"] else " ✗"
                 cells += [f"{_f(r['sea_mm2'], '.1f')}{mark}", f"{r['train_seconds']:.2f}"]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "✗: not verified (for the unconstrained fit that is expected: it has no stability constraints).", ""]
+    lines += [
+        "",
+        "✗: not verified (for the unconstrained fit that is expected: it has no stability constraints).",
+        "",
+    ]
     for m, d in results.items():
         lines += [
             f"#### {m}",
@@ -120,7 +153,11 @@ def per_shape(results: dict[str, dict]) -> str:
             "|---|---:|---:|---:|---:|---:|---:|---|---:|---|",
         ]
         for r in d["shapes"]:
-            ok = "yes" if r["verified"] else "**no**" + (f" ({'; '.join(r['failures'])[:80]})" if r["failures"] else "")
+            ok = (
+                "yes"
+                if r["verified"]
+                else "**no**" + (f" ({'; '.join(r['failures'])[:80]})" if r["failures"] else "")
+            )
             if r.get("error"):
                 ok = f"error: {r['error'][:60]}"
             lines.append(
@@ -149,23 +186,38 @@ def machine(results: dict[str, dict]) -> str:
         "```bash",
     ]
     for method, d in results.items():
-        lines.append(f"{d.get('command', 'lsdtorch bench lasa --method ' + method)}   # {d['wall_seconds'] / 60:.1f} min, {d['settings']['threads_per_job']} torch thread(s)")
-    lines += ["python benchmarks/profile_fit.py", "python benchmarks/lasa_figure.py", "python benchmarks/make_tables.py", "```"]
+        lines.append(
+            f"{d.get('command', 'lsdtorch bench lasa --method ' + method)}   # {d['wall_seconds'] / 60:.1f} min, {d['settings']['threads_per_job']} torch thread(s)"
+        )
+    lines += [
+        "python benchmarks/profile_fit.py",
+        "python benchmarks/lasa_figure.py",
+        "python benchmarks/make_tables.py",
+        "```",
+    ]
     return "\n".join(lines)
 
 
 def replace_block(text: str, name: str, body: str) -> str:
-    pattern = re.compile(rf"(<!-- BEGIN {re.escape(name)} -->\n).*?(<!-- END {re.escape(name)} -->)", re.S)
+    pattern = re.compile(
+        rf"(<!-- BEGIN {re.escape(name)} -->\n).*?(<!-- END {re.escape(name)} -->)", re.S
+    )
     if not pattern.search(text):
-        raise SystemExit(f"make_tables: docs file has no '<!-- BEGIN {name} -->' ... '<!-- END {name} -->' markers")
+        raise SystemExit(
+            f"make_tables: docs file has no '<!-- BEGIN {name} -->' ... '<!-- END {name} -->' markers"
+        )
     return pattern.sub(lambda m: m.group(1) + body.rstrip("\n") + "\n" + m.group(2), text)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results", default="outputs/bench", help="folder with the bench JSON files")
+    parser.add_argument(
+        "--results", default="outputs/bench", help="folder with the bench JSON files"
+    )
     parser.add_argument("--docs", default="docs/benchmarks.md")
-    parser.add_argument("--shared", action="store_true", help="label the timings as measured on a shared machine")
+    parser.add_argument(
+        "--shared", action="store_true", help="label the timings as measured on a shared machine"
+    )
     args = parser.parse_args(argv)
     results = load(Path(args.results))
     if not results:

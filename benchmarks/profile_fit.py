@@ -33,13 +33,20 @@ def split(data: dict) -> dict:
         d["other"] = max(total - sum(d.values()), 0.0)
         d["total"] = total
         out["stages"][stage] = d
-    both = {k: sum(out["stages"][s][k] for s in ("energy", "controller")) for k in (*KINDS, "other", "total")}
+    both = {
+        k: sum(out["stages"][s][k] for s in ("energy", "controller"))
+        for k in (*KINDS, "other", "total")
+    }
     out["stages"]["both"] = both
     out["train_seconds"] = sum(r["train_seconds"] for r in rows)
     out["verification_seconds"] = sum(r["verification_seconds"] for r in rows)
     out["score_seconds"] = sum(r["score_seconds"] for r in rows)
-    out["iterations"] = {s: sum(r[f"{s}_iterations"] for r in rows) for s in ("energy", "controller")}
-    out["constraints"] = {s: sum(r[f"{s}_constraints"] for r in rows) for s in ("energy", "controller")}
+    out["iterations"] = {
+        s: sum(r[f"{s}_iterations"] for r in rows) for s in ("energy", "controller")
+    }
+    out["constraints"] = {
+        s: sum(r[f"{s}_constraints"] for r in rows) for s in ("energy", "controller")
+    }
     return out
 
 
@@ -67,10 +74,16 @@ def markdown(prof: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", default="outputs/bench/lsd-iqp.json", help="bench JSON to read (or write with --run)")
+    parser.add_argument(
+        "--json",
+        default="outputs/bench/lsd-iqp.json",
+        help="bench JSON to read (or write with --run)",
+    )
     parser.add_argument("--run", action="store_true", help="run the lsd-iqp bench first")
     parser.add_argument("--shapes", help="with --run: comma-separated motions (default all 30)")
-    parser.add_argument("--out", default="outputs/bench/profile", help="output stem (.json and .md)")
+    parser.add_argument(
+        "--out", default="outputs/bench/profile", help="output stem (.json and .md)"
+    )
     args = parser.parse_args(argv)
     path = Path(args.json)
     if args.run:

@@ -84,10 +84,18 @@ def main(layout: str = "", out_dir: Path = ROOT / "outputs" / "obstacle") -> Non
     paths = rollout(policy, starts, policy.obstacles.max_step, 1500)
     entered = int(shown.contains(paths).any(-1).sum())
     final = (paths[:, -1] - policy.goal).norm(dim=-1)
-    print(f"{len(starts)} rollouts: {int((final < 1.0).sum())} within 1 mm of the goal, {entered} entered an obstacle")
+    print(
+        f"{len(starts)} rollouts: {int((final < 1.0).sum())} within 1 mm of the goal, {entered} entered an obstacle"
+    )
     with warnings.catch_warnings():  # the field is also drawn inside the obstacle
         warnings.simplefilter("ignore", ObstacleWarning)
-        ax = plot_policy(policy, demos, reproductions=list(paths), obstacles=shown, title="LSD-IQP with a non-convex obstacle")
+        ax = plot_policy(
+            policy,
+            demos,
+            reproductions=list(paths),
+            obstacles=shown,
+            title="LSD-IQP with a non-convex obstacle",
+        )
     print(f"figure saved to {save_figure(ax, out_dir / 'streamlines.png')}")
 
 

@@ -76,14 +76,27 @@ def plot_streamlines(model: pp.PickPlaceModel, demos, path: Path) -> None:
         pts = torch.as_tensor(np.stack([X.ravel(), Y.ravel()], -1))
         with torch.no_grad():
             V = policy(pts).numpy()
-        ax.streamplot(X, Y, V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape), density=1.3,
-                      color="0.55", linewidth=0.7, arrowsize=0.8)
+        ax.streamplot(
+            X,
+            Y,
+            V[:, 0].reshape(X.shape),
+            V[:, 1].reshape(X.shape),
+            density=1.3,
+            color="0.55",
+            linewidth=0.7,
+            arrowsize=0.8,
+        )
         for d in demos:
             if d.phase != "pick":
                 continue
             p = d.positions[:, :2] - d.goal[:2] + goal
-            ax.plot(p[:, 0], p[:, 1], "r" if d.mode == "side" else "b", lw=2,
-                    label=f"demo ({d.mode}), shifted")
+            ax.plot(
+                p[:, 0],
+                p[:, 1],
+                "r" if d.mode == "side" else "b",
+                lw=2,
+                label=f"demo ({d.mode}), shifted",
+            )
         ax.plot(*goal, "k*", ms=14)
         ax.plot(0.307, 0.0, "ks", ms=7, label="home TCP")
         ax.set_title(f"pick policy, goal ({goal[0]:.2f}, {goal[1]:.2f}) m")
@@ -137,9 +150,11 @@ def main() -> None:
     model = pp.fit_pick_place(demos)
     train = time.perf_counter() - t0
     for phase in pp.PHASES:
-        print(f"{phase}: {model.fits[phase].summary().splitlines()[-1]}, "
-              f"task fit {model.seconds[phase]:.1f} s, dependent fit "
-              f"{model.seconds[phase + '_dependent']:.1f} s")
+        print(
+            f"{phase}: {model.fits[phase].summary().splitlines()[-1]}, "
+            f"task fit {model.seconds[phase]:.1f} s, dependent fit "
+            f"{model.seconds[phase + '_dependent']:.1f} s"
+        )
     print(f"training time: {train:.1f} s")
     torch.save(model.policies, OUT / "pick_place.pt")
 
@@ -147,7 +162,8 @@ def main() -> None:
     home = torch.tensor(PANDA_HOME, dtype=torch.float64)
     picks, places = [], []
     for goal, place_goal in zip(
-        pp.novel_grid(PICK_CENTER).reshape(-1, 2), pp.novel_grid(PLACE_CENTER).reshape(-1, 2),
+        pp.novel_grid(PICK_CENTER).reshape(-1, 2),
+        pp.novel_grid(PLACE_CENTER).reshape(-1, 2),
         strict=True,
     ):
         pick = pp.evaluate(model.policies["pick"], demos, "pick", goal, home)

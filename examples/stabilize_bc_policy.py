@@ -43,7 +43,9 @@ class MLP(nn.Module):
         self.register_buffer("center", center)
         self.register_buffer("scale", scale)
         self.speed = speed
-        self.net = nn.Sequential(nn.Linear(2, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, 2))
+        self.net = nn.Sequential(
+            nn.Linear(2, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, 2)
+        )
 
     def forward(self, x):  # (..., 2) mm -> (..., 2) mm/s
         return self.speed * self.net((x - self.center) / self.scale)
@@ -51,7 +53,9 @@ class MLP(nn.Module):
 
 def reached(policy, starts, goal, dt, max_time):
     with torch.no_grad():
-        _, arrival, finite = converge(policy, starts, goal, dt=dt, max_time=max_time, tol=TOL_MM, method="euler")
+        _, arrival, finite = converge(
+            policy, starts, goal, dt=dt, max_time=max_time, tol=TOL_MM, method="euler"
+        )
     return torch.isfinite(arrival) & finite
 
 
@@ -64,14 +68,18 @@ def main() -> None:
     fitted = lsdtorch.fit(demos, verbose=False).policy  # float64, data coordinates (mm)
     print(f"LSD-IQP fit of {SHAPE}: {time.perf_counter() - t0:.1f} s")
 
-    x = torch.cat([torch.as_tensor(p) for p in demos.positions]).float() + fitted.goal.float()  # (N, 2)
+    x = (
+        torch.cat([torch.as_tensor(p) for p in demos.positions]).float() + fitted.goal.float()
+    )  # (N, 2)
     xdot = torch.cat([torch.as_tensor(v) for v in demos.velocities]).float()  # (N, 2)
     lo, hi = fitted.workspace.float()
     speed = float(xdot.norm(dim=-1).mean())
     mlp = MLP((lo + hi) / 2, (hi - lo) / 2, speed)
     # a descent rate 4x the fit's: where the network pushes against V, the projected
     # velocity still descends at sigma ||grad V||^2, and a larger sigma makes that brisk
-    policy = lsdtorch.stabilize(mlp, fitted, sigma=4 * fitted.sigma)  # float32 like the MLP; the energy is copied
+    policy = lsdtorch.stabilize(
+        mlp, fitted, sigma=4 * fitted.sigma
+    )  # float32 like the MLP; the energy is copied
 
     # behaviour cloning through the wrapper: the loss sees the stabilized velocity
     opt = torch.optim.Adam(mlp.parameters(), lr=3e-3)
@@ -107,20 +115,39 @@ def main() -> None:
     # figure: streamlines, demonstrations, a few rollouts from the starts
     n_show = 40
     with torch.no_grad():
-        paths = {name: lsdtorch.rollout(p, starts[:n_show], dt, int(horizon / dt / 2)) for name, p in (("bare", mlp), ("wrapped", policy))}
-        gx, gy = torch.meshgrid(torch.linspace(lo[0], hi[0], 60), torch.linspace(lo[1], hi[1], 60), indexing="xy")
+        paths = {
+            name: lsdtorch.rollout(p, starts[:n_show], dt, int(horizon / dt / 2))
+            for name, p in (("bare", mlp), ("wrapped", policy))
+        }
+        gx, gy = torch.meshgrid(
+            torch.linspace(lo[0], hi[0], 60), torch.linspace(lo[1], hi[1], 60), indexing="xy"
+        )
         grid = torch.stack([gx, gy], -1)
         fields = {"bare": mlp(grid), "wrapped": policy(grid)}
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), sharex=True, sharey=True)
     for ax, (name, ok) in zip(axes, (("bare", bare_ok), ("wrapped", wrapped_ok)), strict=True):
         f = fields[name]
-        ax.streamplot(gx.numpy(), gy.numpy(), f[..., 0].numpy(), f[..., 1].numpy(), color="0.75", density=1.2, linewidth=0.7)
+        ax.streamplot(
+            gx.numpy(),
+            gy.numpy(),
+            f[..., 0].numpy(),
+            f[..., 1].numpy(),
+            color="0.75",
+            density=1.2,
+            linewidth=0.7,
+        )
         for d in demos.positions:
             d = torch.as_tensor(d) + fitted.goal
             ax.plot(d[:, 0], d[:, 1], "k", lw=1.5)
         for i, p in enumerate(paths[name]):
             ax.plot(p[:, 0], p[:, 1], color="tab:blue" if ok[i] else "tab:red", lw=0.8)
-        ax.scatter(starts[:, 0], starts[:, 1], s=4, c=["tab:blue" if o else "tab:red" for o in ok], zorder=3)
+        ax.scatter(
+            starts[:, 0],
+            starts[:, 1],
+            s=4,
+            c=["tab:blue" if o else "tab:red" for o in ok],
+            zorder=3,
+        )
         ax.plot(*goal.tolist(), "k*", ms=14)
         title = "bare BC MLP" if name == "bare" else "lsdtorch.stabilize(MLP, energy)"
         ax.set_title(f"{title}: {int(ok.sum())}/{N_STARTS} starts reach the goal")

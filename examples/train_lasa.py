@@ -26,9 +26,16 @@ def main(shapes: list[str]) -> None:
         result = lsdtorch.fit(demos, verbose=False)
         scores = lsdtorch.score(result.policy, demos)
         print(f"== {shape}\n{result.summary()}")
-        print(f"SEA {scores.sea:.1f} mm^2, DTWD {scores.dtwd:.0f} mm, velocity RMSE {scores.vrmse:.2f} mm/s")
+        print(
+            f"SEA {scores.sea:.1f} mm^2, DTWD {scores.dtwd:.0f} mm, velocity RMSE {scores.vrmse:.2f} mm/s"
+        )
         torch.save(result.policy, out / f"{shape}.pt")
-        ax = plot_policy(result.policy, demos, reproductions=reproduce(result.policy, demos), title=f"{shape}: SEA {scores.sea:.0f} mm²")
+        ax = plot_policy(
+            result.policy,
+            demos,
+            reproductions=reproduce(result.policy, demos),
+            title=f"{shape}: SEA {scores.sea:.0f} mm²",
+        )
         print(f"figure: {save_figure(ax, out / f'{shape}.png')}")
 
 

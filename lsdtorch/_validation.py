@@ -11,9 +11,7 @@ import torch
 from .exceptions import ConfigError, DataError, ShapeError
 
 
-def as_tensor(
-    value, name: str, *, dtype: torch.dtype | None = None, device=None
-) -> torch.Tensor:
+def as_tensor(value, name: str, *, dtype: torch.dtype | None = None, device=None) -> torch.Tensor:
     """Convert ``value`` (array-like or tensor) to a floating tensor, without silent casts of kind.
 
     Integers and booleans are rejected: positions and velocities are real numbers.
@@ -50,7 +48,9 @@ def check_last_dim(t: torch.Tensor, name: str, n: int, *, ndim: int | None = Non
     """Raise :class:`ShapeError` unless ``t`` is ``(..., n)`` (and has ``ndim`` dims if given)."""
     if ndim is not None and t.ndim != ndim:
         shape = "(" + ", ".join(["*"] * (ndim - 1) + [str(n)]) + ")"
-        raise ShapeError(f"{name}: expected a {ndim}-D tensor of shape {shape}, got shape {tuple(t.shape)}")
+        raise ShapeError(
+            f"{name}: expected a {ndim}-D tensor of shape {shape}, got shape {tuple(t.shape)}"
+        )
     if t.ndim < 1 or t.shape[-1] != n:
         raise ShapeError(f"{name}: expected shape (..., {n}), got shape {tuple(t.shape)}")
 

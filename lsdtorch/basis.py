@@ -63,7 +63,10 @@ def grid_centers(lower: torch.Tensor, upper: torch.Tensor, per_dim: int) -> torc
     if per_dim == 1:
         axes = [((lo + hi) / 2).reshape(1) for lo, hi in zip(lower, upper, strict=True)]
     else:
-        axes = [torch.linspace(float(lo), float(hi), per_dim, dtype=lower.dtype) for lo, hi in zip(lower, upper, strict=True)]
+        axes = [
+            torch.linspace(float(lo), float(hi), per_dim, dtype=lower.dtype)
+            for lo, hi in zip(lower, upper, strict=True)
+        ]
     mesh = torch.meshgrid(*axes, indexing="ij")
     return torch.stack([m.reshape(-1) for m in mesh], dim=-1)
 
@@ -93,15 +96,21 @@ class GaussianRBF(nn.Module):
         super().__init__()
         centers = as_tensor(centers, "centers")
         if centers.ndim != 2 or centers.shape[0] < 1:
-            raise ShapeError(f"centers: expected shape (K, n) with K >= 1, got shape {tuple(centers.shape)}")
+            raise ShapeError(
+                f"centers: expected shape (K, n) with K >= 1, got shape {tuple(centers.shape)}"
+            )
         check_finite(centers, "centers")
         widths_t = torch.as_tensor(widths, dtype=centers.dtype)
         if widths_t.ndim == 0:
             widths_t = widths_t.expand(centers.shape[0]).clone()
         if widths_t.shape != (centers.shape[0],):
-            raise ShapeError(f"widths: expected a scalar or shape ({centers.shape[0]},), got shape {tuple(widths_t.shape)}")
+            raise ShapeError(
+                f"widths: expected a scalar or shape ({centers.shape[0]},), got shape {tuple(widths_t.shape)}"
+            )
         if not torch.isfinite(widths_t).all() or (widths_t <= 0).any():
-            raise ConfigError(f"widths: expected positive finite widths, got min {float(widths_t.min())!r}")
+            raise ConfigError(
+                f"widths: expected positive finite widths, got min {float(widths_t.min())!r}"
+            )
         self.register_buffer("centers", centers.clone())
         self.register_buffer("inv_var", 1.0 / widths_t**2)
 
@@ -169,7 +178,12 @@ class GaussianRBF(nn.Module):
         H = (b @ cc).reshape(*x.shape[:-1], n, n)  # (..., n, n)
         xo = x.unsqueeze(-1)  # (..., n, 1)
         mo = m.unsqueeze(-1)
-        H = H + b.sum(-1)[..., None, None] * (xo * xo.transpose(-1, -2)) - xo * mo.transpose(-1, -2) - mo * xo.transpose(-1, -2)
+        H = (
+            H
+            + b.sum(-1)[..., None, None] * (xo * xo.transpose(-1, -2))
+            - xo * mo.transpose(-1, -2)
+            - mo * xo.transpose(-1, -2)
+        )
         eye = torch.eye(n, dtype=x.dtype, device=x.device)
         return H - wphi.sum(-1)[..., None, None] * eye
 

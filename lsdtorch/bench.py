@@ -46,7 +46,15 @@ import torch
 from .datasets import LASA_NAMES, load_lasa
 from .exceptions import ConfigError, LSDError
 
-__all__ = ["METHODS", "BenchResult", "ShapeResult", "bench", "bench_shape", "machine_info", "per_shape_fields"]
+__all__ = [
+    "METHODS",
+    "BenchResult",
+    "ShapeResult",
+    "bench",
+    "bench_shape",
+    "machine_info",
+    "per_shape_fields",
+]
 
 METHODS = ("lsd-iqp", "unconstrained", "seds")
 
@@ -143,7 +151,15 @@ class BenchResult:
             vals = [getattr(r, key) for r in ok if getattr(r, key) is not None]
             return float(sum(vals) / len(vals)) if vals else None
 
-        keys = ("sea_mm2", "dtwd", "vrmse", "train_seconds", "energy_iterations", "controller_iterations", "latency_ms_100k")
+        keys = (
+            "sea_mm2",
+            "dtwd",
+            "vrmse",
+            "train_seconds",
+            "energy_iterations",
+            "controller_iterations",
+            "latency_ms_100k",
+        )
         out = {k: mean(k) for k in keys}
         out["n_shapes"] = len(self.rows)
         out["n_verified"] = sum(r.verified for r in self.rows)
@@ -205,7 +221,9 @@ class BenchResult:
             f"{'mean':<18} {f(m['sea_mm2'], '9.1f')} {f(m['dtwd'], '8.1f')} {f(m['vrmse'], '7.2f')} {f(m['train_seconds'], '8.2f')} "
             f"{f(m['energy_iterations'], '4.1f')} {f(m['controller_iterations'], '4.1f')} {m['n_verified']:>5d}/{m['n_shapes']:<2d} {f(m['latency_ms_100k'], '8.1f')}"
         )
-        lines.append(f"total learning time: {self.totals()['train_seconds']:.2f} s   (whole run, with verification and scoring: {self.wall_seconds:.1f} s)")
+        lines.append(
+            f"total learning time: {self.totals()['train_seconds']:.2f} s   (whole run, with verification and scoring: {self.wall_seconds:.1f} s)"
+        )
         return "\n".join(lines)
 
 
@@ -236,7 +254,9 @@ def _check_shapes(shapes) -> list[str]:
     shapes = [s[len("lasa:") :] if s.startswith("lasa:") else s for s in shapes]
     unknown = [s for s in shapes if s not in LASA_NAMES]
     if unknown:
-        raise ConfigError(f"shapes: unknown LASA motion(s) {', '.join(unknown)}; valid: {', '.join(LASA_NAMES)}")
+        raise ConfigError(
+            f"shapes: unknown LASA motion(s) {', '.join(unknown)}; valid: {', '.join(LASA_NAMES)}"
+        )
     if not shapes:
         raise ConfigError("shapes: expected at least one LASA motion, got none")
     return list(shapes)
@@ -247,7 +267,10 @@ def _latency_ms(policy: torch.nn.Module, count: int = 100_000, repeats: int = 3)
     box = policy.workspace.detach().to(torch.float64)
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
     gen = torch.Generator().manual_seed(0)
-    x = (box[0] + (box[1] - box[0]) * torch.rand(count, box.shape[1], generator=gen, dtype=torch.float64)).to(dtype)
+    x = (
+        box[0]
+        + (box[1] - box[0]) * torch.rand(count, box.shape[1], generator=gen, dtype=torch.float64)
+    ).to(dtype)
     times = []
     with torch.no_grad():
         policy(x[:1000])  # warm-up
@@ -304,7 +327,12 @@ def bench_shape(
         return row
     t0 = time.perf_counter()
     scores = _score(policy, demos, dtw)
-    row.sea_mm2, row.dtwd, row.vrmse, row.sea_per_demo = scores.sea, (scores.dtwd if dtw else None), scores.vrmse, scores.sea_per_demo
+    row.sea_mm2, row.dtwd, row.vrmse, row.sea_per_demo = (
+        scores.sea,
+        (scores.dtwd if dtw else None),
+        scores.vrmse,
+        scores.sea_per_demo,
+    )
     row.score_seconds = time.perf_counter() - t0
     if not math.isfinite(row.sea_mm2):
         row.failures.append("non-finite reproduction")
@@ -357,7 +385,12 @@ def _run_seds(demos, row: ShapeResult, seed: int, overrides: dict):
     opts = {**SEDS_OPTIONS, **overrides}
     step = int(opts.pop("subsample"))
     t0 = time.perf_counter()
-    model = fit_seds([p[::step] for p in demos.positions], [v[::step] for v in demos.velocities], seed=seed, **opts)
+    model = fit_seds(
+        [p[::step] for p in demos.positions],
+        [v[::step] for v in demos.velocities],
+        seed=seed,
+        **opts,
+    )
     row.train_seconds = time.perf_counter() - t0  # includes the subsampling (negligible)
     model.goal = demos.goal.to(model.goal)
     t0 = time.perf_counter()
@@ -386,7 +419,9 @@ def _check_overrides(method: str, overrides: dict | None) -> dict:
         valid = {*SEDS_OPTIONS, "em_max_iter", "margin"}
         unknown = set(overrides) - valid
         if unknown:
-            raise ConfigError(f"overrides: unknown SEDS options {sorted(unknown)}; valid: {sorted(valid)}")
+            raise ConfigError(
+                f"overrides: unknown SEDS options {sorted(unknown)}; valid: {sorted(valid)}"
+            )
         step = overrides.get("subsample", 1)
         if isinstance(step, bool) or not isinstance(step, int) or step < 1:
             raise ConfigError(f"subsample: expected a positive integer, got {step!r}")
@@ -394,10 +429,14 @@ def _check_overrides(method: str, overrides: dict | None) -> dict:
     from .fit import FitConfig
 
     if "stability" in overrides:
-        raise ConfigError("overrides: 'stability' is set by the method (lsd-iqp or unconstrained), not by an override")
+        raise ConfigError(
+            "overrides: 'stability' is set by the method (lsd-iqp or unconstrained), not by an override"
+        )
     unknown = set(overrides) - set(FitConfig.__dataclass_fields__)
     if unknown:
-        raise ConfigError(f"overrides: unknown FitConfig fields {sorted(unknown)}; valid: {sorted(FitConfig.__dataclass_fields__)}")
+        raise ConfigError(
+            f"overrides: unknown FitConfig fields {sorted(unknown)}; valid: {sorted(FitConfig.__dataclass_fields__)}"
+        )
     FitConfig(**{k: v for k, v in overrides.items() if k != "verbose"})  # range checks
     return overrides
 
@@ -468,10 +507,22 @@ def bench(
     jobs = min(jobs, len(names))
     if threads is None:
         threads = torch.get_num_threads() if jobs == 1 else max(1, (os.cpu_count() or 1) // jobs)
-    kwargs = {"seed": seed, "overrides": overrides, "save_dir": save_dir, "latency": latency, "dtw": dtw}
+    kwargs = {
+        "seed": seed,
+        "overrides": overrides,
+        "save_dir": save_dir,
+        "latency": latency,
+        "dtw": dtw,
+    }
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(names), desc=f"bench {method}", unit="motion", disable=not verbose, file=sys.stderr)
+    bar = tqdm(
+        total=len(names),
+        desc=f"bench {method}",
+        unit="motion",
+        disable=not verbose,
+        file=sys.stderr,
+    )
     rows: dict[str, ShapeResult] = {}
     settings = {
         "seed": seed,
@@ -488,10 +539,20 @@ def bench(
 
     def done(row: ShapeResult) -> None:
         rows[row.shape] = row
-        bar.set_postfix_str(f"{row.shape}: SEA {row.sea_mm2 if row.sea_mm2 is None else round(row.sea_mm2, 1)}, {'verified' if row.verified else 'NOT verified'}")
+        bar.set_postfix_str(
+            f"{row.shape}: SEA {row.sea_mm2 if row.sea_mm2 is None else round(row.sea_mm2, 1)}, {'verified' if row.verified else 'NOT verified'}"
+        )
         bar.update()
         if on_row is not None:
-            on_row(BenchResult(method, [rows[n] for n in names if n in rows], time.perf_counter() - t0, settings, machine))
+            on_row(
+                BenchResult(
+                    method,
+                    [rows[n] for n in names if n in rows],
+                    time.perf_counter() - t0,
+                    settings,
+                    machine,
+                )
+            )
 
     try:
         if jobs == 1:
@@ -506,7 +567,12 @@ def bench(
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(threads,)) as pool:
+            with ProcessPoolExecutor(
+                jobs,
+                mp_context=mp.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(threads,),
+            ) as pool:
                 futures = [pool.submit(_worker, (name, method, kwargs)) for name in names]
                 for fut in as_completed(futures):
                     done(fut.result())
@@ -523,7 +589,9 @@ def _method_config(method: str, seed: int, overrides: dict | None) -> dict:
     from .fit import FitConfig
 
     try:
-        cfg = FitConfig(**{"seed": seed, **overrides, "verbose": False, "stability": method == "lsd-iqp"})
+        cfg = FitConfig(
+            **{"seed": seed, **overrides, "verbose": False, "stability": method == "lsd-iqp"}
+        )
     except (TypeError, LSDError):
         return overrides
     return cfg.to_dict()

@@ -56,7 +56,9 @@ class Controller(nn.Module):
         super().__init__()
         check_choice(structure, "structure", STRUCTURES)
         if energy.n != rbf.n:
-            raise ShapeError(f"energy: expected dimension n={rbf.n} like the controller bases, got n={energy.n}")
+            raise ShapeError(
+                f"energy: expected dimension n={rbf.n} like the controller bases, got n={energy.n}"
+            )
         self.rbf = rbf
         self.energy = energy
         self.structure = structure
@@ -66,7 +68,9 @@ class Controller(nn.Module):
             weights[-1] = -1.0
         weights = torch.as_tensor(weights, dtype=rbf.centers.dtype)
         if weights.shape != (nv,):
-            raise ShapeError(f"weights: expected shape ({nv},) for a {structure} controller, got shape {tuple(weights.shape)}")
+            raise ShapeError(
+                f"weights: expected shape ({nv},) for a {structure} controller, got shape {tuple(weights.shape)}"
+            )
         self.weights = nn.Parameter(weights.clone(), requires_grad=False)
 
     @property
@@ -92,13 +96,17 @@ class Controller(nn.Module):
         check_last_dim(x, "x", self.n)
         W, wv = self._matrices(x.dtype)
         c = self.rbf.centers.to(x.dtype)
-        a = self.rbf.values(x) * self.rbf.inv_var.to(x.dtype)  # (..., K); grad phi_i = -a_i (x - c_i)
+        a = self.rbf.values(x) * self.rbf.inv_var.to(
+            x.dtype
+        )  # (..., K); grad phi_i = -a_i (x - c_i)
         if self.structure == "diagonal":
             # f_j = -sum_i a_i W_ij (x_j - c_ij)
             f = a @ (W * c) - (a @ W) * x
         else:
             # f = -sum_i a_i W_i (x - c_i)
-            M = (a @ W.reshape(len(self.rbf), -1)).reshape(*x.shape[:-1], self.n, self.n)  # (..., n, n)
+            M = (a @ W.reshape(len(self.rbf), -1)).reshape(
+                *x.shape[:-1], self.n, self.n
+            )  # (..., n, n)
             Wc = torch.einsum("kij,kj->ki", W, c)  # (K, n)
             f = a @ Wc - (M @ x.unsqueeze(-1)).squeeze(-1)
         if energy_grad is None:

@@ -48,7 +48,9 @@ class Energy(nn.Module):
             weights[0] = 1.0
         weights = torch.as_tensor(weights, dtype=rbf.centers.dtype)
         if weights.shape != (k,):
-            raise ShapeError(f"weights: expected shape ({k},) = 1 bowl + {k - 1} RBFs, got shape {tuple(weights.shape)}")
+            raise ShapeError(
+                f"weights: expected shape ({k},) = 1 bowl + {k - 1} RBFs, got shape {tuple(weights.shape)}"
+            )
         self.weights = nn.Parameter(weights.clone(), requires_grad=False)
 
     @property

@@ -97,8 +97,12 @@ def export_policy(
     if check:
         with torch.no_grad():
             got = program.module()(x)
-        if not torch.allclose(got, want, rtol=1e-6, atol=1e-9 if x.dtype == torch.float64 else 1e-5, equal_nan=True):
-            raise LSDError(f"export_policy: the exported program differs from the policy by up to {float((got - want).abs().max()):.3g}")
+        if not torch.allclose(
+            got, want, rtol=1e-6, atol=1e-9 if x.dtype == torch.float64 else 1e-5, equal_nan=True
+        ):
+            raise LSDError(
+                f"export_policy: the exported program differs from the policy by up to {float((got - want).abs().max()):.3g}"
+            )
     torch.export.save(program, os.fspath(path))
     return program
 

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from ._validation import check_choice, check_fraction, check_positive
 from .basis import GaussianRBF, grid_centers
@@ -34,6 +35,8 @@ from .violations import (
 )
 from .workspace import Grid, Workspace
 
+PARTNERS = ("auto", "demos", "goal")
+
 __all__ = ["FitConfig", "FitResult", "centers_per_axis", "fit", "fit_controller", "fit_energy"]
 
 _DENSE_BYTES = (
@@ -41,10 +44,12 @@ _DENSE_BYTES = (
 )  # feature matrices up to this size are kept; larger grids are evaluated in chunks
 
 
-def centers_per_axis(n: int, requested: int | None = None) -> int:
-    """RBF centres per axis: ``requested``, or by the dimension when ``None`` (see :class:`FitConfig`)."""
+def centers_per_axis(n: int, requested: int | None = None, stage: str = "controller") -> int:
+    """RBF centres per axis: ``requested``, or by the dimension and stage when ``None`` (see :class:`FitConfig`)."""
     if requested is not None:
         return requested
+    if stage == "energy" and n <= 2:
+        return 12
     return {1: 10, 2: 10, 3: 6, 4: 4}.get(n, 3)
 
 
@@ -67,8 +72,11 @@ class FitConfig:
         per side, so the guarantee reaches past where the objective looks.
     energy_centers, controller_centers : int or None
         RBF centres per axis (a regular grid over the workspace).  ``None``: by the
-        dimension ``n``, 10 for ``n <= 2``, 6 for ``n = 3``, 4 for ``n = 4``, 3 beyond
-        (about 100-250 centres in all).
+        dimension ``n``, 10 for ``n <= 2`` (12 for the energy), 6 for ``n = 3``, 4 for
+        ``n = 4``, 3 beyond (about 100-250 centres in all).
+    energy_band : float
+        The energy also gets RBFs on the twice finer grid (half the width) at the nodes
+        within ``energy_band`` coarse spacings of a demonstration point; ``0``: none.
     energy_width, controller_width : float
         RBF standard deviation in units of the centre spacing.
     controller_structure : {"diagonal", "full"}
@@ -84,8 +92,18 @@ class FitConfig:
         The Hessian of ``V`` at the goal is kept ``>= hessian_margin / L`` (L: the
         longest side of the workspace), so the goal is a strict minimum.
     descent_margin : float
-        ``sigma = descent_margin * (median demo speed) / (median ||grad V|| on the demos)``;
-        the controller must satisfy ``grad V . f <= -sigma ||grad V||^2``.
+        Eq. (5) with a margin: the controller must satisfy
+        ``grad V . f <= -sigma ||grad V|| min(||grad V||, g_cap)`` with ``g_cap`` the
+        median ``||grad V||`` on the demonstrations and ``sigma = descent_margin *
+        (median demo speed) / g_cap``.  The speed it asks along ``-grad V / ||grad V||``
+        is ``sigma ||grad V||``, capped at ``descent_margin * (median demo speed)``: where
+        ``V`` is steep (a motion that starts at rest on a hill of ``V``) the margin does not
+        push the flow off the demonstration.
+    descent_floor : float
+        The fitted policy's ``min_descent_speed`` (:class:`StablePolicy`) as a fraction
+        of the median demonstration speed: its runtime projection keeps at least that
+        speed along ``-grad V / ||grad V||`` (ramping to 0 at the goal), so no flow crawls
+        where ``V`` is nearly flat.  ``0``: off (only the ``descent_margin`` descent).
     approach_time : float
         Off the demonstrations the controller's target (eq. 16) moves towards the
         nearest demonstration point no slower than covering the distance in
@@ -98,6 +116,18 @@ class FitConfig:
         the local minima of ``V`` found by Newton descent between the nodes.
     max_iter : int
         Cap on the QP solves per stage.
+    partners : {"auto", "demos", "goal"}
+        Which neighbour an energy cut asks to be lower than a spurious minimum.
+        ``"demos"``: the neighbour down the *demonstration potential*
+        ``U(x) = s(p) + 0.5 ||x - p||`` (``p``: the nearest demonstration point, ``s``:
+        its arc length still to go), so the cuts agree with the demonstrated flow (a
+        motion that starts near the goal and loops away keeps its loop).  ``"goal"``:
+        one step towards the goal along an axis, which the bowl ``||x||^2`` satisfies,
+        so the accumulated QP is feasible whatever the data; a QP that the
+        ``"demos"`` cuts make infeasible falls back to these (:attr:`Cuts.fallback`).
+        ``"auto"``: ``"demos"`` with the grid search, ``"goal"`` with the adaptive one
+        (whose slope floor settles more reliably with them).  Obstacles always use hop
+        counts round them (``docs/obstacles.md``).
     search : {"auto", "grid", "adaptive"}
         How violations are searched (``docs/method.md``, "Searching without the full
         grid").  ``"grid"``: the paper's full ``eps``-grid (Algorithms 2 and 3), then
@@ -151,6 +181,7 @@ class FitConfig:
     guard: float = 0.25
     energy_centers: int | None = None
     energy_width: float = 1.0
+    energy_band: float = 0.0
     controller_centers: int | None = None
     controller_width: float = 1.0
     controller_structure: str = "diagonal"
@@ -160,10 +191,12 @@ class FitConfig:
     energy_margin: float = 0.05
     hessian_margin: float = 0.05
     descent_margin: float = 0.05
+    descent_floor: float = 0.1
     approach_time: float = 0.1
     ridge: float = 1e-6
     refine: int = 2
     max_iter: int = 50
+    partners: str = "auto"
     search: str = "auto"
     coarse: int = 2
     point_budget: int = 20000
@@ -180,7 +213,7 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.eps is not None:
             check_positive(self.eps, "eps")
-        for name in ("padding", "guard", "ridge"):
+        for name in ("padding", "guard", "ridge", "descent_floor", "energy_band"):
             check_positive(getattr(self, name), name, allow_zero=True)
         for name in (
             "energy_width",
@@ -202,6 +235,7 @@ class FitConfig:
             check_positive(getattr(self, name), name, integer=True)
         check_positive(self.coarse, "coarse", integer=True, allow_zero=True)
         check_choice(self.search, "search", SEARCHES)
+        check_choice(self.partners, "partners", PARTNERS)
         check_choice(self.verify_search, "verify_search", SEARCHES)
         check_positive(self.verify_starts, "verify_starts", integer=True, allow_zero=True)
         check_fraction(self.alpha, "alpha")
@@ -281,7 +315,9 @@ class _Setup:
     length: float  # longest workspace side
     obstacles: Obstacles | None = None  # goal-relative
     feasible: torch.Tensor | None = None  # constraint-grid nodes outside the obstacles, (N_g,) bool
-    hops: torch.Tensor | None = None  # their hop count to the goal over feasible nodes, (N_g,) long
+    to_go: torch.Tensor | None = None  # arc length from each demo point to the goal, (N_d,)
+    rank: torch.Tensor | None = None  # the partner order of the constraint grid, (N_g,) (rank_of)
+    _tree: cKDTree | None = None  # of xi, for potential()
 
     @classmethod
     def build(
@@ -309,6 +345,18 @@ class _Setup:
             raise ConfigError(
                 f"eps: expected at most a quarter of the workspace's longest side ({length / 4:.4g}), got {eps:.4g}"
             )
+        # the objectives use demonstration points about eps / 8 apart along each path:
+        # denser samples add rows the RBFs cannot resolve (LASA records every ~0.15 mm)
+        keep = [_thinned(p, eps / 16) for p in demos.positions]
+        offsets = np.cumsum([0] + [len(p) for p in demos.positions[:-1]])
+        rows = torch.cat([torch.from_numpy(o + k) for o, k in zip(offsets, keep, strict=True)])
+        xi, xi_dot = xi[rows], xi_dot[rows]
+        to_go = torch.cat(
+            [
+                _arc_length_to_go(p)[torch.from_numpy(k)]
+                for p, k in zip(demos.positions, keep, strict=True)
+            ]
+        )
         region = workspace.padded(config.guard)
         search = resolve_search(config.search, demos.n, obstacles is not None)
         grid = region.grid(goal, eps) if search == "grid" or obstacles is not None else None
@@ -328,8 +376,7 @@ class _Setup:
             obs_rel is not None
         ):  # the nearest demonstration point in sight (not through an obstacle)
             obj, idx = _nearest_visible(obj, xi, idx, obs_rel)
-        hops = None if feasible is None else feasible_hops(grid, feasible)
-        return cls(
+        setup = cls(
             demos,
             config,
             workspace,
@@ -345,11 +392,37 @@ class _Setup:
             length,
             obs_rel,
             feasible,
-            hops,
+            to_go,
         )
+        if grid is not None:
+            setup.rank = setup.rank_of(grid, feasible)
+        return setup
 
-    def centers(self, requested: int | None) -> int:
-        return centers_per_axis(self.demos.n, requested)
+    def centers(self, requested: int | None, stage: str) -> int:
+        return centers_per_axis(self.demos.n, requested, stage)
+
+    def potential(self, points: torch.Tensor) -> torch.Tensor:
+        """The demonstration potential ``U`` (``FitConfig.partners``): ``(P, n) -> (P,)``."""
+        if self._tree is None:
+            self._tree = cKDTree(self.xi.numpy())
+        idx = _nearest(points, self._tree)
+        return self.to_go[idx] + _OFF_DEMO_SLOPE * (points - self.xi[idx]).norm(dim=-1)
+
+    def rank_of(self, grid: Grid, feasible: torch.Tensor | None) -> torch.Tensor | None:
+        """The order a cut's partner must descend on ``grid`` (``None``: towards the goal by axis).
+
+        With obstacles the hop count round them; with ``partners="demos"`` the
+        demonstration potential; a partner is always a neighbour of lower rank.
+        """
+        if feasible is not None:
+            return feasible_hops(grid, feasible)
+        return self.potential(grid.points) if self.demo_partners else None
+
+    @property
+    def demo_partners(self) -> bool:
+        """Cuts descend the demonstration potential (``FitConfig.partners``)."""
+        p = self.config.partners
+        return p == "demos" or (p == "auto" and self.search == "grid")
 
 
 def budget_spacing(box: Workspace, eps: float, budget: int) -> float:
@@ -399,9 +472,32 @@ def _obstacle_setup(
     return obs_rel, obs_rel.feasible_mask(grid.points)
 
 
-def _nearest(points: torch.Tensor, reference: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
-    """Index of the nearest row of ``reference`` for every row of ``points`` (eq. 11)."""
-    return torch.cat([torch.cdist(p, reference).argmin(-1) for p in points.split(chunk)])
+_OFF_DEMO_SLOPE = 0.5
+"""``U`` grows by this much per unit distance from the demonstrations: below 1/sqrt(2), so
+one of the 2n axis steps from a demonstration point always lowers ``U`` (along its flow)."""
+
+
+def _arc_length_to_go(positions: torch.Tensor) -> torch.Tensor:
+    """Arc length from each point of one demonstration ``(T, n)`` to its end ``(T,)``."""
+    seg = (positions[1:] - positions[:-1]).norm(dim=-1)
+    return torch.cat([seg.flip(0).cumsum(0).flip(0), seg.new_zeros(1)])
+
+
+def _thinned(positions: torch.Tensor, spacing: float) -> np.ndarray:
+    """Indices of every ``k``-th point of one demonstration ``(T, n)`` (and its last).
+
+    ``k`` makes the median step between kept points about ``spacing``; keeping a fixed
+    stride in time leaves the objectives' weighting along the motion as it was.
+    """
+    step = float((positions[1:] - positions[:-1]).norm(dim=-1).median())
+    k = max(1, int(spacing / step)) if step > 0 else 1
+    return np.unique(np.r_[np.arange(0, len(positions), k), len(positions) - 1])
+
+
+def _nearest(points: torch.Tensor, reference: torch.Tensor | cKDTree) -> torch.Tensor:
+    """Index of the nearest row of ``reference`` (or of the tree built on it) for every row of ``points`` (eq. 11)."""
+    tree = reference if isinstance(reference, cKDTree) else cKDTree(reference.numpy())
+    return torch.from_numpy(tree.query(points.numpy())[1]).long()
 
 
 def _nearest_visible(
@@ -461,12 +557,26 @@ def _quadratic(
 # stage 1: the energy
 # --------------------------------------------------------------------------------------------
 def _energy_rbf(setup: _Setup) -> GaussianRBF:
+    """The energy's RBFs: a grid over the workspace, plus a twice finer band along the demonstrations.
+
+    The band (``FitConfig.energy_band``) gives ``V`` the resolution to rise where a
+    motion starts close to the goal and loops away before it comes back.
+    """
     c = setup.config
     lo, hi = setup.workspace.lower - setup.demos.goal, setup.workspace.upper - setup.demos.goal
-    count = setup.centers(c.energy_centers)
+    count = setup.centers(c.energy_centers, "energy")
     centers = grid_centers(lo, hi, count)
     spacing = float((hi - lo).max()) / max(count - 1, 1)
-    return GaussianRBF(centers, c.energy_width * spacing)
+    widths = torch.full((len(centers),), c.energy_width * spacing, dtype=torch.float64)
+    if c.energy_band > 0 and count > 1:
+        fine = grid_centers(lo, hi, 2 * count - 1)
+        idx = _nearest(fine, setup.xi)
+        near = (fine - setup.xi[idx]).norm(dim=-1) < c.energy_band * spacing
+        new = torch.cdist(fine, centers).min(-1).values > 1e-9 * spacing
+        band = fine[near & new]
+        centers = torch.cat([centers, band])
+        widths = torch.cat([widths, widths.new_full((len(band),), c.energy_width * spacing / 2)])
+    return GaussianRBF(centers, widths)
 
 
 def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
@@ -502,7 +612,7 @@ def _energy_stage(setup: _Setup) -> tuple[Energy, StageReport]:
     delta = c.energy_margin * setup.eps
     grid_search = setup.search == "grid"
     if grid_search:
-        coarse = _GridValues(energy, setup.grid, setup.feasible, setup.hops)
+        coarse = _GridValues(energy, setup.grid, setup.feasible, setup.rank)
         fine = _GridValues.finer(energy, setup, setup.eps / c.refine)
         cells, cell_size, depth = setup.grid.points, setup.eps, 4
     else:  # a grid within the point budget; the certificate from cells 2**coarse times wider, refined that many more times
@@ -579,9 +689,9 @@ class _GridValues:
         energy: Energy,
         grid: Grid,
         feasible: torch.Tensor | None = None,
-        hops: torch.Tensor | None = None,
+        rank: torch.Tensor | None = None,
     ):
-        self.energy, self.grid, self.feasible, self.hops = energy, grid, feasible, hops
+        self.energy, self.grid, self.feasible, self.rank = energy, grid, feasible, rank
         self.dense = len(grid) * energy.n_vars * 8 <= _DENSE_BYTES
         self._phi = energy.value_features(grid.points) if self.dense else None
 
@@ -596,8 +706,7 @@ class _GridValues:
                 feasible = (
                     None if setup.obstacles is None else setup.obstacles.feasible_mask(grid.points)
                 )
-                hops = None if feasible is None else feasible_hops(grid, feasible)
-                built.append(cls(energy, grid, feasible, hops))
+                built.append(cls(energy, grid, feasible, setup.rank_of(grid, feasible)))
             return built[0]
 
         return get
@@ -622,10 +731,16 @@ def _grid_cuts(gv: _GridValues, theta: torch.Tensor, delta: float, kind: str, st
     bad = grid_local_minima(values, gv.grid, gv.feasible).nonzero()[:, 0]
     if len(bad) == 0:
         return Cuts.none(len(theta))
-    partner = descent_partners(values, gv.grid, bad, gv.feasible, gv.hops)
-    keep = partner >= 0
-    G = gv.features(partner[keep]) - gv.features(bad[keep])
-    return Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad))
+
+    def cuts(rank: torch.Tensor | None, kind: str, fallback: Cuts | None = None) -> Cuts:
+        partner = descent_partners(values, gv.grid, bad, gv.feasible, rank)
+        keep = partner >= 0
+        G = gv.features(partner[keep]) - gv.features(bad[keep])
+        return Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad), fallback)
+
+    if gv.rank is None or gv.feasible is not None:  # towards the goal, or round obstacles
+        return cuts(gv.rank, kind)
+    return cuts(gv.rank, kind, fallback=cuts(None, f"{kind} (towards the goal)"))
 
 
 def _minima_cuts(
@@ -675,20 +790,48 @@ def _minima_cuts(
         bad = bad[setup.obstacles.feasible_mask(bad)]  # minima inside an obstacle do not matter
     if len(bad) == 0:
         return slope
-    # partner: one step towards the goal along the dominant axis (the bowl satisfies it)
-    j = bad.abs().argmax(-1)
-    partner = bad.clone()
-    partner[torch.arange(len(bad)), j] -= torch.sign(bad[torch.arange(len(bad)), j]) * 2 * step
-    if setup.hops is not None:
-        # with obstacles "towards the goal" is one hop closer along the feasible nodes
-        # (the dominant axis may point into an obstacle, where eq. 6 wants V higher)
+
+    def cuts(partner: torch.Tensor, kind: str, fallback: Cuts | None = None) -> Cuts:
+        G = energy.value_features(partner) - energy.value_features(bad)
+        return _merge(Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad), fallback), slope)
+
+    partner, goalward = _step_down(setup, bad, 2 * step)
+    if goalward is None:
+        return cuts(partner, "between nodes")
+    return cuts(partner, "between nodes", cuts(goalward, "between nodes (towards the goal)"))
+
+
+def _step_down(
+    setup: _Setup, points: torch.Tensor, step: float
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """For each of ``points`` ``(P, n)``, a point ``step`` away that a cut asks to be lower.
+
+    Down the partner order of :attr:`FitConfig.partners`: one axis step down the
+    demonstration potential, or towards the goal along the dominant axis (which the
+    bowl satisfies); with obstacles, towards the grid neighbour one hop closer round them.
+    Returns the partners ``(P, n)`` and, for the demonstration potential, the
+    goalward partners as the fallback (else ``None``).
+    """
+    rows = torch.arange(len(points))
+    j = points.abs().argmax(-1)
+    partner = points.clone()
+    partner[rows, j] -= torch.sign(points[rows, j]) * step
+    if setup.feasible is not None:
+        # the dominant axis may point into an obstacle, where eq. (6) wants V higher
         nodes = setup.feasible.nonzero()[:, 0]
-        near = nodes[torch.cdist(bad, setup.grid.points[nodes]).argmin(-1)]
-        to = descent_partners(setup.hops.double(), setup.grid, near, setup.feasible, setup.hops)
+        near = nodes[torch.cdist(points, setup.grid.points[nodes]).argmin(-1)]
+        to = descent_partners(setup.rank.double(), setup.grid, near, setup.feasible, setup.rank)
         u, _ = _unit(setup.grid.points[to.clamp_min(0)] - setup.grid.points[near])
-        partner = torch.where((to >= 0)[:, None], bad + 2 * step * u, partner)
-    G = energy.value_features(partner) - energy.value_features(bad)
-    return _merge(Cuts(G.numpy(), np.full(len(G), -delta), "between nodes", len(bad)), slope)
+        return torch.where((to >= 0)[:, None], points + step * u, partner), None
+    if setup.demo_partners:
+        n = points.shape[1]
+        axes = torch.cat([-torch.eye(n, dtype=points.dtype), torch.eye(n, dtype=points.dtype)])
+        steps = points[:, None, :] + step * axes  # (P, 2n, n)
+        u = setup.potential(steps.reshape(-1, n)).reshape(len(points), 2 * n)
+        low, best = u.min(-1)
+        down = low < setup.potential(points)
+        return torch.where(down[:, None], steps[rows, best], partner), partner
+    return partner, None
 
 
 class _BoundaryRows:
@@ -740,11 +883,17 @@ def _merge(a: Cuts, b: Cuts) -> Cuts:
         return a
     if len(a) == 0:
         return b
+    fallback = None
+    if a.fallback is not None or b.fallback is not None:
+        fallback = _merge(
+            a if a.fallback is None else a.fallback, b if b.fallback is None else b.fallback
+        )
     return Cuts(
         np.vstack([a.G, b.G]),
         np.concatenate([a.h, b.h]),
         f"{a.kind} + {b.kind}",
         a.n_violations + b.n_violations,
+        fallback,
     )
 
 
@@ -767,12 +916,14 @@ def _obstacle_infeasibility(setup: _Setup, stage: str, equation: str):
 # --------------------------------------------------------------------------------------------
 # stage 2: the controller
 # --------------------------------------------------------------------------------------------
-def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float, StageReport]:
+def _controller_stage(
+    setup: _Setup, energy: Energy
+) -> tuple[Controller, float, float, StageReport]:
     c = setup.config
     t_start = time.perf_counter()
     report = StageReport("controller")
     lo, hi = setup.workspace.lower - setup.demos.goal, setup.workspace.upper - setup.demos.goal
-    count = setup.centers(c.controller_centers)
+    count = setup.centers(c.controller_centers, "controller")
     spacing = float((hi - lo).max()) / max(count - 1, 1)
     rbf = GaussianRBF(grid_centers(lo, hi, count), c.controller_width * spacing)
     ctrl = Controller(rbf, energy, c.controller_structure)
@@ -782,11 +933,8 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
         gd = energy.grad(setup.xi)
         speed = setup.xi_dot.norm(dim=-1)
         moving = speed > 1e-9 * float(speed.max())
-        sigma = (
-            c.descent_margin
-            * float(speed[moving].median())
-            / float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
-        )
+        cap = float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
+        sigma = c.descent_margin * float(speed[moving].median()) / cap
     # objective (eqs. 16-19)
     u, ok = _unit(setup.near_points - setup.objective_points)
     # g(x), eq. 16: towards the nearest demonstration point at its speed -- but never
@@ -813,7 +961,7 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
     grad_tol = 1e-6 * float(gd.norm(dim=-1).median())
     stats: dict[str, int] = {}
     coarse = _DescentRows(
-        ctrl, energy, _descent_points(setup, 0), sigma, grad_tol, c.max_cuts, stats
+        ctrl, energy, _descent_points(setup, 0), sigma, cap, grad_tol, c.max_cuts, stats
     )
     fine = None
     boundary = None
@@ -838,7 +986,7 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
             return cuts
         if fine is None:
             fine = _DescentRows(
-                ctrl, energy, _descent_points(setup, 1), sigma, grad_tol, c.max_cuts, stats
+                ctrl, energy, _descent_points(setup, 1), sigma, cap, grad_tol, c.max_cuts, stats
             )
         cuts = fine.cuts(th, "fine grid" if setup.search == "grid" else "sampled states")
         if boundary is not None:
@@ -852,7 +1000,7 @@ def _controller_stage(setup: _Setup, energy: Energy) -> tuple[Controller, float,
     ctrl.weights.copy_(torch.from_numpy(theta.copy()))
     report.evaluations = sum(stats.values())
     report.total_seconds = time.perf_counter() - t_start
-    return ctrl, sigma, report
+    return ctrl, sigma, cap, report
 
 
 def _descent_points(setup: _Setup, level: int) -> torch.Tensor:
@@ -875,7 +1023,7 @@ def _descent_points(setup: _Setup, level: int) -> torch.Tensor:
 
 
 class _DescentRows:
-    """Eq. (5) ``grad V . f <= -sigma ||grad V||^2`` at fixed points, for any controller weights.
+    """Eq. (5) ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` at fixed points, for any controller weights.
 
     ``grad V(x)^T F(x)`` rows are kept when they fit in ``_DENSE_BYTES`` (each check is
     then one matrix-vector product); otherwise ``f`` is evaluated in chunks and rows
@@ -889,6 +1037,7 @@ class _DescentRows:
         energy: Energy,
         points: torch.Tensor,
         sigma: float,
+        cap: float,
         grad_tol: float,
         max_cuts: int,
         stats: dict,
@@ -896,7 +1045,8 @@ class _DescentRows:
         g = torch.cat([energy.grad(p) for p in points.split(65536)])
         keep = g.norm(dim=-1) > grad_tol
         self.ctrl, self.points, self.g = ctrl, points[keep], g[keep]
-        self.margin = sigma * (self.g * self.g).sum(-1)
+        gn = self.g.norm(dim=-1)
+        self.margin = sigma * gn * gn.clamp_max(cap)
         self.max_cuts, self.stats = max_cuts, stats
         self.rows = (
             self._rows(torch.arange(len(self.points)))
@@ -978,7 +1128,7 @@ def fit_controller(
     config: FitConfig | None = None,
     workspace: Workspace | None = None,
     obstacles: Obstacles | None = None,
-) -> tuple[Controller, float, StageReport]:
+) -> tuple[Controller, float, float, StageReport]:
     """Learn ``f`` (paper §III-C): eqs. 16-19 under eq. 5 (and 7) by Algorithms 1 and 3.
 
     ``obstacles`` (data coordinates, optional) as in :func:`fit`.
@@ -986,8 +1136,9 @@ def fit_controller(
     Returns
     -------
     controller : Controller
-    sigma : float
-        The descent rate it was trained to (``grad V . f <= -sigma ||grad V||^2``).
+    sigma, cap : float
+        The descent margin it was trained to:
+        ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` (``FitConfig.descent_margin``).
     report : StageReport
     """
     config = config or FitConfig()
@@ -1048,19 +1199,24 @@ def fit(
     with torch.no_grad():
         setup = _Setup.build(demos, config, workspace, obstacles)
         energy, e_report = _energy_stage(setup)
-        ctrl, sigma, c_report = _controller_stage(setup, energy)
+        ctrl, sigma, cap, c_report = _controller_stage(setup, energy)
     seconds = time.perf_counter() - t0
     speeds = setup.xi_dot.norm(dim=-1)
     dts = torch.cat(demos.dts())
     if setup.obstacles is not None:
         setup.obstacles.configure_barrier(config.barrier_step or 2 * float(dts.median()))
+    escape_speed = float(speeds.median()) or 1.0
     policy = StablePolicy(
         energy,
         ctrl,
         demos.goal,
         setup.workspace.as_tensor(),
         sigma=sigma,
-        escape_speed=float(speeds.median()) or 1.0,
+        descent_cap=cap,
+        escape_speed=escape_speed,
+        min_descent_speed=config.descent_floor * escape_speed
+        if config.descent_floor > 0 and config.stability
+        else None,
         dt=float(dts.median()),
         region=setup.region.as_tensor(),
         obstacles=setup.obstacles,

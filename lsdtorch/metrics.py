@@ -30,7 +30,15 @@ from torch import nn
 from .datasets import Demonstrations
 from .rollout import rollout
 
-__all__ = ["Scores", "dtw_distance", "quad_areas", "reproduce", "score", "swept_error_area", "velocity_rmse"]
+__all__ = [
+    "Scores",
+    "dtw_distance",
+    "quad_areas",
+    "reproduce",
+    "score",
+    "swept_error_area",
+    "velocity_rmse",
+]
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -58,6 +66,7 @@ def quad_areas(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, d: torch.Tenso
     See the module docstring for self-intersecting and n-D quadrilaterals.
     """
     if a.shape[-1] != 2:
+
         def tri_nd(p, q, r):
             u, v = q - p, r - p
             g = (u * u).sum(-1) * (v * v).sum(-1) - (u * v).sum(-1) ** 2
@@ -166,5 +175,16 @@ def score(policy: nn.Module, demos: Demonstrations, *, dtw: bool = True) -> Scor
     """
     reps = reproduce(policy, demos)
     sea = swept_error_area(reps, demos)
-    dtwd = float(np.mean([dtw_distance(r, p + demos.goal) for r, p in zip(reps, demos.positions, strict=True)])) if dtw else float("nan")
+    dtwd = (
+        float(
+            np.mean(
+                [
+                    dtw_distance(r, p + demos.goal)
+                    for r, p in zip(reps, demos.positions, strict=True)
+                ]
+            )
+        )
+        if dtw
+        else float("nan")
+    )
     return Scores(float(sea.mean()), dtwd, velocity_rmse(policy, demos), sea.tolist())

@@ -728,7 +728,9 @@ class Obstacles(nn.Module):
 
     # ------------------------------------------------------------------ runtime barrier
 
-    def configure_barrier(self, max_step: float, *, rate: float | None = None, clearance: float | None = None) -> Obstacles:
+    def configure_barrier(
+        self, max_step: float, *, rate: float | None = None, clearance: float | None = None
+    ) -> Obstacles:
         """Set the parameters of :meth:`filter` (in place; returns ``self``).
 
         Parameters
@@ -750,7 +752,11 @@ class Obstacles(nn.Module):
         if rate is not None:
             check_positive(rate, "rate")
         if clearance is None:
-            clearance = 1e-6 * float((self.bounds()[1] - self.bounds()[0]).max()) if self.n_polygons else 0.0
+            clearance = (
+                1e-6 * float((self.bounds()[1] - self.bounds()[0]).max())
+                if self.n_polygons
+                else 0.0
+            )
         check_positive(clearance, "clearance", allow_zero=True)
         self.max_step = float(max_step)
         self.rate = None if rate is None else float(rate)
@@ -795,7 +801,9 @@ class Obstacles(nn.Module):
         if self.n_polygons == 0:
             return v
         if self.max_step is None:
-            raise DataError("obstacles: filter() needs configure_barrier(max_step=...) first, got no max_step")
+            raise DataError(
+                "obstacles: filter() needs configure_barrier(max_step=...) first, got no max_step"
+            )
         p, lead = self._prepare(x, "x")
         if v.shape != x.shape:
             raise ShapeError(f"v: expected shape {tuple(x.shape)} like x, got {tuple(v.shape)}")
@@ -806,15 +814,23 @@ class Obstacles(nn.Module):
         d = torch.where(ins, -d, d)  # (B,) signed distance, differentiable in p
         with torch.no_grad():
             n = self._normals(e, t, p)  # (B, 2) on the boundary
-        r = (p - c) * torch.where(ins, -1.0, 1.0).to(p)[:, None]  # (B, 2); c moves with p, so grad n is exact
-        n = torch.where((d.abs() <= DEFAULT_TOL)[:, None], n, r / d.abs().clamp_min(DEFAULT_TOL)[:, None])
+        r = (p - c) * torch.where(ins, -1.0, 1.0).to(p)[
+            :, None
+        ]  # (B, 2); c moves with p, so grad n is exact
+        n = torch.where(
+            (d.abs() <= DEFAULT_TOL)[:, None], n, r / d.abs().clamp_min(DEFAULT_TOL)[:, None]
+        )
         s = d - self.clearance  # (B,)
         lam = torch.relu(-(n * u).sum(-1) - alpha * s)  # (B,)
         w = u + lam[:, None] * n  # (B, 2)
         outside = s > 0
         speed = torch.linalg.vector_norm(w, dim=-1)  # (B,)
         limit = beta * s.clamp_min(0.0)
-        factor = torch.where(outside & (speed > limit), limit / speed.clamp_min(torch.finfo(w.dtype).tiny), torch.ones_like(speed))
+        factor = torch.where(
+            outside & (speed > limit),
+            limit / speed.clamp_min(torch.finfo(w.dtype).tiny),
+            torch.ones_like(speed),
+        )
         w = w * factor[:, None]
         if self.warn_inside and not bool(outside.all()):
             warnings.warn(

@@ -103,7 +103,9 @@ def load_pick_place(path: str | Path | None = None) -> list[PickPlaceDemo]:
     """
     path = Path(path) if path is not None else demo_path()
     if not path.is_file():
-        raise DataError(f"path: expected the pick-and-place file (demos.npz), got {str(path)!r} (no such file)")
+        raise DataError(
+            f"path: expected the pick-and-place file (demos.npz), got {str(path)!r} (no such file)"
+        )
     with np.load(path) as data:
         n = int(data["n_demos"])
         return [

@@ -88,16 +88,30 @@ def plot_policy(
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
     with torch.no_grad():
         vel = policy(pts.to(dtype)).to(torch.float64)
-        energy = policy.energy(pts.to(dtype)).to(torch.float64) if hasattr(policy, "energy") else None
+        energy = (
+            policy.energy(pts.to(dtype)).to(torch.float64) if hasattr(policy, "energy") else None
+        )
     U = vel[:, i].reshape(X.shape).numpy()
     W = vel[:, j].reshape(X.shape).numpy()
     if energy is not None:
         E = energy.reshape(X.shape).numpy()
         levels = np.quantile(E, np.linspace(0.0, 1.0, energy_levels + 2)[1:-1])
         ax.contourf(X.numpy(), Y.numpy(), E, levels=np.unique(levels), cmap="viridis", alpha=0.35)
-        ax.contour(X.numpy(), Y.numpy(), E, levels=np.unique(levels), colors="k", linewidths=0.3, alpha=0.5)
+        ax.contour(
+            X.numpy(), Y.numpy(), E, levels=np.unique(levels), colors="k", linewidths=0.3, alpha=0.5
+        )
     speed = np.hypot(U, W)
-    ax.streamplot(xs.numpy(), ys.numpy(), U, W, density=1.4, color=speed, cmap="Blues", linewidth=0.7, arrowsize=0.7)
+    ax.streamplot(
+        xs.numpy(),
+        ys.numpy(),
+        U,
+        W,
+        density=1.4,
+        color=speed,
+        cmap="Blues",
+        linewidth=0.7,
+        arrowsize=0.7,
+    )
     if obstacles is not None:
         for poly in obstacles.polygons:
             p = np.asarray(poly.vertices if hasattr(poly, "vertices") else poly)
@@ -105,13 +119,19 @@ def plot_policy(
     if demos is not None:
         for k, p in enumerate(demos.positions):
             p = (p + demos.goal).numpy()
-            ax.plot(p[:, i], p[:, j], "k-", lw=1.2, label="demonstrations" if k == 0 else None, zorder=4)
+            ax.plot(
+                p[:, i], p[:, j], "k-", lw=1.2, label="demonstrations" if k == 0 else None, zorder=4
+            )
             ax.plot(p[0, i], p[0, j], "ko", ms=3, zorder=4)
     if reproductions is not None:
         for k, r in enumerate(reproductions):
             r = r.numpy()
-            ax.plot(r[:, i], r[:, j], "r--", lw=1.0, label="reproductions" if k == 0 else None, zorder=5)
-    ax.plot(float(goal[i]), float(goal[j]), "*", color="gold", ms=12, mec="k", zorder=6, label="goal")
+            ax.plot(
+                r[:, i], r[:, j], "r--", lw=1.0, label="reproductions" if k == 0 else None, zorder=5
+            )
+    ax.plot(
+        float(goal[i]), float(goal[j]), "*", color="gold", ms=12, mec="k", zorder=6, label="goal"
+    )
     ax.set_xlim(float(box[0, i]), float(box[1, i]))
     ax.set_ylim(float(box[0, j]), float(box[1, j]))
     ax.set_aspect("equal")

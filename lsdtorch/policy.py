@@ -11,7 +11,9 @@ and returns, at every state (not only on the training grid),
 
 so that ``grad V . xdot <= -sigma ||grad V||^2`` holds everywhere (a closed-form
 projection onto a half-space; the identity wherever ``u`` already descends fast
-enough).  Where ``grad V`` vanishes away from the goal (a saddle or maximum of
+enough).  With a ``descent_cap`` ``c`` (what :func:`~lsdtorch.fit` sets) the margin is
+``sigma ||grad V|| min(||grad V||, c)``: the speed asked along ``-grad V / ||grad V||``
+stops growing where ``V`` is steeper than ``c``.  Where ``grad V`` vanishes away from the goal (a saddle or maximum of
 ``V``) it moves along the Hessian eigenvector of the smallest eigenvalue, the
 escape direction of the paper's Lemma 3.2.  With ``V``'s only minimum at the goal,
 every trajectory from a non-stationary start converges to the goal.
@@ -70,6 +72,9 @@ class StablePolicy(nn.Module):
         the region moves with the goal.
     sigma : float
         Descent rate: ``grad V . xdot <= -sigma ||grad V||^2``.
+    descent_cap : float, optional
+        Cap ``c`` on the margin's second ``||grad V||``:
+        ``grad V . xdot <= -sigma ||grad V|| min(||grad V||, c)``.  Default: no cap.
     escape_speed : float
         Speed of the Lemma 3.2 escape at stationary points of ``V``.
     stationary_tol : float
@@ -135,6 +140,7 @@ class StablePolicy(nn.Module):
     chunk_size: int | None = 4096
     min_descent_speed: float | None = None
     min_descent_radius: float | None = None
+    descent_cap: float | None = None
 
     def __init__(
         self,
@@ -144,6 +150,7 @@ class StablePolicy(nn.Module):
         workspace,
         *,
         sigma: float,
+        descent_cap: float | None = None,
         escape_speed: float = 1.0,
         stationary_tol: float = 1e-9,
         max_speed: float | None = None,
@@ -160,19 +167,27 @@ class StablePolicy(nn.Module):
         n = energy.n
         goal_t = as_tensor(goal, "goal", dtype=energy.weights.dtype).reshape(-1)
         if goal_t.shape != (n,):
-            raise ShapeError(f"goal: expected shape ({n},) like the energy, got {tuple(goal_t.shape)}")
+            raise ShapeError(
+                f"goal: expected shape ({n},) like the energy, got {tuple(goal_t.shape)}"
+            )
         ws = as_tensor(workspace, "workspace", dtype=energy.weights.dtype)
         if ws.shape != (2, n):
             raise ShapeError(f"workspace: expected shape (2, {n}), got {tuple(ws.shape)}")
         check_positive(sigma, "sigma")
+        if descent_cap is not None:
+            check_positive(descent_cap, "descent_cap")
         check_positive(escape_speed, "escape_speed")
         check_positive(stationary_tol, "stationary_tol")
         if max_speed is not None:
             check_positive(max_speed, "max_speed")
         if isinstance(min_descent_speed, str):
             if min_descent_speed != "auto":
-                raise ConfigError(f"min_descent_speed: expected a positive number, 'auto' or None, got {min_descent_speed!r}")
-            min_descent_speed = AUTO_DESCENT_FRACTION * float(escape_speed) if obstacles is not None else None
+                raise ConfigError(
+                    f"min_descent_speed: expected a positive number, 'auto' or None, got {min_descent_speed!r}"
+                )
+            min_descent_speed = (
+                AUTO_DESCENT_FRACTION * float(escape_speed) if obstacles is not None else None
+            )
         if min_descent_speed is not None:
             check_positive(min_descent_speed, "min_descent_speed")
         if min_descent_radius is None:
@@ -183,7 +198,9 @@ class StablePolicy(nn.Module):
         if chunk_size is not None:
             check_positive(chunk_size, "chunk_size", integer=True)
         if base_frame == "data" and isinstance(base, Controller):
-            raise ConfigError("base_frame: a Controller works on goal-relative states, expected 'goal', got 'data'")
+            raise ConfigError(
+                "base_frame: a Controller works on goal-relative states, expected 'goal', got 'data'"
+            )
         region_t = ws if region is None else as_tensor(region, "region", dtype=ws.dtype)
         if region_t.shape != (2, n):
             raise ShapeError(f"region: expected shape (2, {n}), got {tuple(region_t.shape)}")
@@ -193,6 +210,7 @@ class StablePolicy(nn.Module):
         self.register_buffer("_box", ws - goal_t)  # goal-relative training box
         self.register_buffer("_region", region_t - goal_t)  # goal-relative certified box
         self.sigma = float(sigma)
+        self.descent_cap = None if descent_cap is None else float(descent_cap)
         self.escape_speed = float(escape_speed)
         self.stationary_tol = float(stationary_tol)
         self.max_speed = None if max_speed is None else float(max_speed)
@@ -245,13 +263,34 @@ class StablePolicy(nn.Module):
         return self.energy_model.grad(x - self._goal.to(x.dtype))
 
     # -- the map ----------------------------------------------------------------------------
-    def stabilize(self, z: torch.Tensor, u: torch.Tensor, g: torch.Tensor | None = None) -> torch.Tensor:
+    def descent_margin(self, z: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """The margin ``m`` the policy guarantees, ``grad V . xdot <= -m``: ``(..., n), (..., n) -> (...)``.
+
+        ``m = |g| max(sigma h, s(z))`` with ``g = grad V(z)`` at goal-relative ``z``,
+        ``h = min(|g|, descent_cap)`` (``h = |g|`` without a cap) and ``s`` the descent
+        floor (0 without one).
+        """
+        gn = torch.linalg.vector_norm(g, dim=-1)
+        h = gn if self.descent_cap is None else gn.clamp_max(self.descent_cap)
+        margin = self.sigma * gn * h
+        s0 = self.min_descent_speed
+        if s0 is not None:  # descent floor: a larger margin, the same half-space projection
+            r0 = self.min_descent_radius or AUTO_DESCENT_RADIUS_FRACTION * float(
+                (self._box[1] - self._box[0]).max()
+            )
+            floor = s0 * (torch.linalg.vector_norm(z, dim=-1) / r0).clamp_max(1.0)
+            margin = torch.maximum(margin, floor * gn)
+        return margin
+
+    def stabilize(
+        self, z: torch.Tensor, u: torch.Tensor, g: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Project the base velocity ``u`` so that it descends ``V`` at goal-relative ``z``.
 
-        ``v = u - max(0, g.u + m) / |g|^2 g`` with ``g = grad V(z)`` and ``m = sigma |g|^2``
-        (the closest velocity to ``u`` with ``g.v <= -m``), or, with a descent floor
-        ``s(z) = min_descent_speed * min(1, |z| / min_descent_radius)``,
-        ``m = |g| max(sigma |g|, s(z))`` (then ``-g.v / |g| >= s(z)``); at a stationary point
+        ``v = u - max(0, g.u + m) / |g|^2 g`` with ``g = grad V(z)`` and ``m = sigma |g| h``,
+        ``h = min(|g|, descent_cap)`` (the closest velocity to ``u`` with ``g.v <= -m``), or,
+        with a descent floor ``s(z) = min_descent_speed * min(1, |z| / min_descent_radius)``,
+        ``m = |g| max(sigma h, s(z))`` (then ``-g.v / |g| >= s(z)``); at a stationary point
         of ``V`` away from the goal (``|g| < stationary_tol``) ``v`` is the Lemma 3.2
         escape; then ``|v|`` is clipped to ``max_speed`` if set.  A row of ``u`` with a
         NaN or inf entry is replaced by 0 first (so ``v = -sigma g`` there).  Branch-free
@@ -271,19 +310,20 @@ class StablePolicy(nn.Module):
         """
         if g is None:
             g = self.energy_model.grad(z)
-        u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, torch.zeros((), dtype=u.dtype, device=u.device))
+        u = torch.where(
+            torch.isfinite(u).all(-1, keepdim=True),
+            u,
+            torch.zeros((), dtype=u.dtype, device=u.device),
+        )
         g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
-        margin = self.sigma * g2  # (..., 1)
-        s0 = self.min_descent_speed
-        if s0 is not None:  # descent floor: a larger margin, the same half-space projection
-            r0 = self.min_descent_radius or AUTO_DESCENT_RADIUS_FRACTION * float((self._box[1] - self._box[0]).max())
-            floor = s0 * (torch.linalg.vector_norm(z, dim=-1, keepdim=True) / r0).clamp_max(1.0)  # (..., 1)
-            margin = torch.maximum(margin, floor * torch.linalg.vector_norm(g, dim=-1, keepdim=True))
+        margin = self.descent_margin(z, g).unsqueeze(-1)  # (..., 1)
         excess = torch.relu((g * u).sum(-1, keepdim=True) + margin)  # (..., 1)
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         v = u - (excess / g2.clamp_min(tiny)) * g
         r = self._goal_radius(z)
-        stationary = (g2 < self.stationary_tol**2) & ((z * z).sum(-1, keepdim=True) > r * r)  # (..., 1)
+        stationary = (g2 < self.stationary_tol**2) & (
+            (z * z).sum(-1, keepdim=True) > r * r
+        )  # (..., 1)
         v = self._escape(z, v, stationary)
         if self.max_speed is not None:
             speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
@@ -310,7 +350,9 @@ class StablePolicy(nn.Module):
             u = self.base(inp)
             if not isinstance(u, torch.Tensor) or u.shape != inp.shape:
                 got = tuple(u.shape) if isinstance(u, torch.Tensor) else type(u).__name__
-                raise ShapeError(f"base: expected an output of the input's shape {tuple(inp.shape)}, got {got}")
+                raise ShapeError(
+                    f"base: expected an output of the input's shape {tuple(inp.shape)}, got {got}"
+                )
         v = self.stabilize(z, u, g) if self.project else u
         if self.obstacles is not None:
             v = self.obstacles.filter(z, v)
@@ -340,7 +382,9 @@ class StablePolicy(nn.Module):
         v[mask] = self._escape_direction(z[mask])
         return v
 
-    def _escape_dense(self, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
+    def _escape_dense(
+        self, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor
+    ) -> torch.Tensor:
         # every state, no boolean indexing: what torch.cond traces
         return torch.where(stationary, self._escape_direction(z), v)
 
@@ -354,8 +398,13 @@ class StablePolicy(nn.Module):
         return self.escape_speed * d
 
     def extra_repr(self) -> str:
-        floor = "" if self.min_descent_speed is None else f", min_descent_speed={self.min_descent_speed:.3g}"
-        return f"n={self.n}, sigma={self.sigma:.3g}, max_speed={self.max_speed}{floor}"
+        floor = (
+            ""
+            if self.min_descent_speed is None
+            else f", min_descent_speed={self.min_descent_speed:.3g}"
+        )
+        cap = "" if self.descent_cap is None else f", descent_cap={self.descent_cap:.3g}"
+        return f"n={self.n}, sigma={self.sigma:.3g}{cap}, max_speed={self.max_speed}{floor}"
 
 
 def stabilize(
@@ -388,11 +437,13 @@ def stabilize(
         a :class:`~lsdtorch.controller.Controller`, ...), pointwise in the states.
     energy : Energy or StablePolicy
         The energy ``V``; from a fitted policy (``lsdtorch.fit(...).policy``) its energy,
-        goal, workspace, region, ``sigma``, ``escape_speed``, ``max_speed``, the descent
+        goal, workspace, region, ``sigma`` (with its ``descent_cap``), ``escape_speed``, ``max_speed``, the descent
         floor, ``dt`` and obstacles are the defaults.  The energy is copied, so converting the result with
         ``.to()`` never touches the original.
     sigma : float, optional
-        Descent rate; required with a bare :class:`Energy`.
+        Descent rate; required with a bare :class:`Energy`.  Given with a policy, it
+        replaces the policy's ``sigma`` and drops its ``descent_cap`` (plain
+        ``sigma ||grad V||^2``).
     max_speed : float, optional
         Bound on ``||xdot||`` (direction kept, so descent is kept).
     goal : array-like, shape (n,), optional
@@ -444,22 +495,31 @@ def stabilize(
     import copy
 
     if not isinstance(base, nn.Module):
-        raise ConfigError(f"base: expected an nn.Module mapping (..., n) -> (..., n), got {type(base).__name__}")
+        raise ConfigError(
+            f"base: expected an nn.Module mapping (..., n) -> (..., n), got {type(base).__name__}"
+        )
     check_choice(frame, "frame", BASE_FRAMES)
     source = energy if isinstance(energy, StablePolicy) else None
     if source is not None:
         energy = source.energy_model
     if not isinstance(energy, Energy):
-        raise ConfigError(f"energy: expected an Energy or a StablePolicy, got {type(energy).__name__}")
+        raise ConfigError(
+            f"energy: expected an Energy or a StablePolicy, got {type(energy).__name__}"
+        )
     n = energy.n
     if isinstance(base, Controller):
         frame = "goal"
         if base.n != n:
-            raise ShapeError(f"energy: expected dimension n={base.n} like the base Controller, got n={n}")
+            raise ShapeError(
+                f"energy: expected dimension n={base.n} like the base Controller, got n={n}"
+            )
     if dtype is None:
-        floats = [t.dtype for t in list(base.parameters()) + list(base.buffers()) if t.is_floating_point()]
+        floats = [
+            t.dtype for t in list(base.parameters()) + list(base.buffers()) if t.is_floating_point()
+        ]
         dtype = floats[0] if floats else energy.weights.dtype
     if source is not None:
+        cap = source.descent_cap if sigma is None else None
         sigma = source.sigma if sigma is None else sigma
         max_speed = source.max_speed if max_speed is None else max_speed
         escape_speed = source.escape_speed if escape_speed is None else escape_speed
@@ -471,9 +531,11 @@ def stabilize(
             min_descent_speed = source.min_descent_speed
         radius = source.min_descent_radius
     else:
-        radius = None
+        radius, cap = None, None
         if sigma is None:
-            raise ConfigError("sigma: required with a bare Energy (the descent rate, grad V . xdot <= -sigma |grad V|^2)")
+            raise ConfigError(
+                "sigma: required with a bare Energy (the descent rate, grad V . xdot <= -sigma |grad V|^2)"
+            )
         goal = torch.zeros(n, dtype=energy.weights.dtype) if goal is None else goal
         region, dt, obstacles = None, 0.01, None
         if workspace is None:
@@ -488,6 +550,7 @@ def stabilize(
         as_tensor(goal, "goal", dtype=dtype),
         as_tensor(workspace, "workspace", dtype=dtype),
         sigma=sigma,
+        descent_cap=cap,
         escape_speed=1.0 if escape_speed is None else escape_speed,
         stationary_tol=stationary_tol,
         max_speed=max_speed,
@@ -511,7 +574,11 @@ def _probe(policy: StablePolicy) -> None:
     inp = x if policy.base_frame == "data" else z
     try:
         with torch.no_grad():
-            u = policy.base(z, energy_grad=policy.energy_model.grad(z)) if isinstance(policy.base, Controller) else policy.base(inp)
+            u = (
+                policy.base(z, energy_grad=policy.energy_model.grad(z))
+                if isinstance(policy.base, Controller)
+                else policy.base(inp)
+            )
     except (RuntimeError, ValueError, IndexError) as e:
         raise ShapeError(
             f"base: failed on a probe batch of shape (2, {n}) (the energy's dimension is n={n}; "
@@ -519,4 +586,6 @@ def _probe(policy: StablePolicy) -> None:
         ) from e
     if not isinstance(u, torch.Tensor) or u.shape != (2, n):
         got = tuple(u.shape) if isinstance(u, torch.Tensor) else type(u).__name__
-        raise ShapeError(f"base: expected an output of shape (2, {n}) for an input of shape (2, {n}), got {got}")
+        raise ShapeError(
+            f"base: expected an output of shape (2, {n}) for an input of shape (2, {n}), got {got}"
+        )

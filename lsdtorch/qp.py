@@ -83,12 +83,18 @@ class Cuts:
         Which check produced them (e.g. ``"grid"``, ``"fine grid"``, ``"descent"``).
     n_violations : int
         Violations found (rows can be fewer when duplicates were dropped).
+    fallback : Cuts or None
+        Other rows for the same violations that a known point satisfies together with
+        every other fallback (e.g. energy cuts towards the goal, which the bowl
+        satisfies).  :func:`constraint_generation` swaps them in when the QP with
+        these rows is infeasible.
     """
 
     G: np.ndarray
     h: np.ndarray
     kind: str = ""
     n_violations: int = 0
+    fallback: Cuts | None = None
 
     @classmethod
     def none(cls, n_vars: int) -> Cuts:
@@ -115,6 +121,9 @@ class StageReport:
         The violation search came back empty before the iteration cap.
     qp_seconds, search_seconds, feature_seconds, total_seconds : float
         Time in PIQP, in the violation searches, building features/objective, in all.
+    fallbacks : int
+        Times an infeasible QP was repaired by swapping cuts for their
+        :attr:`Cuts.fallback` rows.
     evaluations : int
         Points at which the violation searches evaluated ``V`` / ``grad V`` / ``f``
         (grid nodes and sampled states per search, cells of the certificate, Newton
@@ -134,6 +143,7 @@ class StageReport:
     feature_seconds: float = 0.0
     total_seconds: float = 0.0
     evaluations: int = 0
+    fallbacks: int = 0
     cuts_by_kind: dict[str, int] = field(default_factory=dict)
     message: str = ""
 
@@ -142,7 +152,9 @@ class StageReport:
         kinds = ", ".join(f"{k}: {v}" for k, v in self.cuts_by_kind.items()) or "none"
         return (
             f"{self.name}: {self.iterations} IQP iterations, {self.constraints} constraints ({kinds}), "
-            f"{self.evaluations} evaluations, QP {self.qp_seconds:.3f} s, search {self.search_seconds:.3f} s, features {self.feature_seconds:.3f} s, "
+            f"{self.evaluations} evaluations, "
+            + (f"{self.fallbacks} fallbacks, " if self.fallbacks else "")
+            + f"QP {self.qp_seconds:.3f} s, search {self.search_seconds:.3f} s, features {self.feature_seconds:.3f} s, "
             f"total {self.total_seconds:.3f} s, {'converged' if self.converged else 'NOT converged: ' + self.message}"
         )
 
@@ -180,9 +192,7 @@ def constraint_generation(
     np.ndarray, shape (n_vars,)
         The last solution.
     """
-    n_vars = q.shape[0]
-    G = np.zeros((0, n_vars))
-    h = np.zeros(0)
+    batches: list[Cuts] = []
     theta = None
     bar = tqdm(
         total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP"
@@ -190,7 +200,7 @@ def constraint_generation(
     try:
         for _ in range(max_iter):
             t0 = time.perf_counter()
-            theta = solve_qp(P, q, G if len(h) else None, h if len(h) else None, A, b, lb, ub)
+            theta = _solve_with_fallbacks(P, q, batches, report, A, b, lb, ub)
             t1 = time.perf_counter()
             cuts = find_violations(theta)
             t2 = time.perf_counter()
@@ -198,17 +208,51 @@ def constraint_generation(
             report.qp_seconds += t1 - t0
             report.search_seconds += t2 - t1
             bar.update(1)
-            bar.set_postfix(constraints=len(h), new=len(cuts), kind=cuts.kind or "-")
+            bar.set_postfix(
+                constraints=sum(map(len, batches)), new=len(cuts), kind=cuts.kind or "-"
+            )
             if len(cuts) == 0:
                 report.converged = True
                 report.message = "no violation left"
                 break
-            G = np.vstack([G, cuts.G])
-            h = np.concatenate([h, cuts.h])
-            report.cuts_by_kind[cuts.kind] = report.cuts_by_kind.get(cuts.kind, 0) + len(cuts)
+            batches.append(cuts)
         else:
             report.message = f"reached max_iter={max_iter} QP solves with violations left"
     finally:
         bar.close()
-    report.constraints = len(h)
+    report.constraints = sum(map(len, batches))
+    for c in batches:
+        report.cuts_by_kind[c.kind] = report.cuts_by_kind.get(c.kind, 0) + len(c)
     return theta
+
+
+def _solve_with_fallbacks(
+    P: np.ndarray, q: np.ndarray, batches: list[Cuts], report: StageReport, A, b, lb, ub
+) -> np.ndarray:
+    """Solve with every batch's rows; while PIQP finds that infeasible, swap in fallbacks.
+
+    The newest batch is swapped first (its rows are the ones that just broke
+    feasibility), then all the others; ``batches`` is updated in place.
+    """
+    while True:
+        G = np.vstack([c.G for c in batches]) if batches else None
+        h = np.concatenate([c.h for c in batches]) if batches else None
+        try:
+            return solve_qp(
+                P,
+                q,
+                G if batches and len(h) else None,
+                h if batches and len(h) else None,
+                A,
+                b,
+                lb,
+                ub,
+            )
+        except QPSolveError as e:
+            pending = [i for i, c in enumerate(batches) if c.fallback is not None]
+            if "infeasible" not in str(e.status).lower() or not pending:
+                raise
+            swap = pending[-1:] if pending[-1] == len(batches) - 1 else pending
+            for i in swap:
+                batches[i] = batches[i].fallback
+            report.fallbacks += 1

@@ -27,7 +27,9 @@ def _step(policy: nn.Module, x: torch.Tensor, dt: torch.Tensor, method: str) -> 
 
 
 @torch.no_grad()
-def rollout(policy: nn.Module, x0, dt, n_steps: int | None = None, method: str = "euler") -> torch.Tensor:
+def rollout(
+    policy: nn.Module, x0, dt, n_steps: int | None = None, method: str = "euler"
+) -> torch.Tensor:
     """Integrate ``policy`` from ``x0``.
 
     Parameters

@@ -3,7 +3,11 @@
 :func:`verify_policy` looks, on a grid finer than the one the fit used and between
 its nodes, for everything that could stop a trajectory short of the goal:
 
-1. spurious discrete minima of ``V`` on the fine grid (eq. 4);
+1. spurious discrete minima of ``V`` on the fine grid (eq. 4), each followed by
+   saddle-free Newton descent: a node with no lower neighbour fails the check when
+   the descent from it settles in a strict minimum of ``V`` other than the goal (a
+   valley narrower than the grid, running diagonally to its axes, leaves nodes with no
+   lower neighbour and no minimum; those are counted, not failed);
 2. local minima of ``V`` between the nodes: every cell that a Lipschitz bound of
    ``grad V`` cannot clear of critical points is refined, and saddle-free Newton
    descent from what remains finds the minima (:func:`~lsdtorch.violations.spurious_minima`);
@@ -47,7 +51,13 @@ from torch import nn
 from .obstacles import Obstacles
 from .policy import StablePolicy
 from .rollout import converge
-from .violations import grid_local_minima, resolve_search, spurious_minima
+from .violations import (
+    _first_of_each,
+    grid_local_minima,
+    local_minima,
+    resolve_search,
+    spurious_minima,
+)
 from .workspace import Workspace
 
 __all__ = ["VerificationReport", "verify_policy"]
@@ -69,6 +79,9 @@ class VerificationReport:
         Cells the Lipschitz certificate evaluated (all levels).
     grid_minima : int
         Nodes (not the goal) with no lower neighbour.
+    grid_minima_confirmed : int
+        Strict local minima of ``V`` other than the goal in which saddle-free Newton
+        descent from those nodes settles (each is also listed in ``spurious_minima``).
     spurious_minima : list of list of float
         Local minima of ``V`` between nodes (data coordinates).
     goal_min_eigenvalue : float
@@ -102,6 +115,7 @@ class VerificationReport:
     grid_nodes: int = 0
     cells_tested: int = 0
     grid_minima: int = 0
+    grid_minima_confirmed: int = 0
     spurious_minima: list = field(default_factory=list)
     goal_min_eigenvalue: float = 0.0
     base_descent_violations: int = 0
@@ -126,7 +140,7 @@ class VerificationReport:
             self.energy_boundary_violations == 0
             and self.controller_boundary_violations == 0
             and self.rollouts_entered == 0
-            and self.grid_minima == 0
+            and self.grid_minima_confirmed == 0
             and not self.spurious_minima
             and self.goal_min_eigenvalue > 0
             and self.policy_descent_violations == 0
@@ -137,8 +151,10 @@ class VerificationReport:
     def failures(self) -> list[str]:
         """What failed, in words (empty when verified)."""
         out = []
-        if self.grid_minima:
-            out.append(f"{self.grid_minima} spurious minima of V on the {self.grid_eps:.3g}-grid")
+        if self.grid_minima_confirmed:
+            out.append(
+                f"{self.grid_minima_confirmed} spurious minima of V reached from nodes of the {self.grid_eps:.3g}-grid"
+            )
         if self.spurious_minima:
             out.append(
                 f"{len(self.spurious_minima)} local minima of V between nodes, first at {self.spurious_minima[0]}"
@@ -172,7 +188,8 @@ class VerificationReport:
     def summary(self) -> str:
         """One paragraph for logs."""
         where = (
-            f"{self.grid_nodes} nodes at eps={self.grid_eps:.3g}, {self.grid_minima} grid minima"
+            f"{self.grid_nodes} nodes at eps={self.grid_eps:.3g}, {self.grid_minima} grid minima "
+            f"({self.grid_minima_confirmed} minima reached from them)"
             if self.search == "grid"
             else f"adaptive: {self.grid_nodes} sampled states"
         )
@@ -255,7 +272,8 @@ def verify_policy(
         feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
         values = torch.cat([energy(c) for c in z.split(16384)])
         rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
-        rep.grid_minima = int(grid_local_minima(values, grid, feasible).sum())
+        nodes = grid_local_minima(values, grid, feasible)
+        rep.grid_minima = int(nodes.sum())
         size = eps
     else:  # the certificate covers the discrete check; descent at random states
         z = ws.sample(samples, torch.Generator().manual_seed(seed + 1)) - goal
@@ -268,6 +286,15 @@ def verify_policy(
     stats: dict[str, int] = {}
     spurious = spurious_minima(energy, cells, size, depth=depth, goal_radius=eps / 4, stats=stats)
     rep.cells_tested = stats.get("cells", 0)
+    if rep.grid_minima:
+        pts, lam = local_minima(energy, z[nodes], step=grid.eps / 2, grad_tol=1e-9)
+        pts = pts[(pts.norm(dim=-1) > eps / 4) & (lam > 0) & ws.contains(pts + goal)]
+        if obstacles is not None and len(pts):
+            pts = pts[obstacles.feasible_mask(pts)]
+        rep.grid_minima_confirmed = len(pts)
+        if len(pts):
+            spurious = torch.cat([spurious, pts])
+            spurious = spurious[_first_of_each(torch.round(spurious / (grid.eps / 10)))]
     if obstacles is not None and len(spurious):
         spurious = spurious[obstacles.feasible_mask(spurious)]
     rep.spurious_minima = (spurious + goal).tolist()

@@ -163,18 +163,20 @@ def descent_partners(
     grid: Grid,
     nodes: torch.Tensor,
     feasible: torch.Tensor | None = None,
-    hops: torch.Tensor | None = None,
+    rank: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """For each violating node, the neighbour that must end up lower than it.
 
     The partner is the lowest of the feasible neighbours one step *towards the goal*
     (``|k_j|`` decreasing along some axis): the bowl ``||x||^2`` satisfies every such
     cut, so the accumulated QP always stays feasible.  Where none of them is feasible
-    (an obstacle in the way) the lowest feasible neighbour is used.  With ``hops``
-    (:func:`feasible_hops`, for grids with obstacles) "towards the goal" means one hop
-    closer along the feasible nodes instead: the cuts then never form a cycle (the
-    hop count itself satisfies them all), which the ``|k_j|`` rule cannot promise
-    round a non-convex obstacle.
+    (an obstacle in the way) the lowest feasible neighbour is used.  With ``rank``
+    ``(N,)``, a node order that falls towards the goal, "towards the goal" means a
+    neighbour of lower rank instead: the cuts then never form a cycle (the rank itself
+    orders them).  Ranks in use are the hop count round obstacles
+    (:func:`feasible_hops`, where the ``|k_j|`` rule could cycle round a non-convex
+    obstacle; ``-1`` marks unreachable nodes) and the demonstration potential of
+    ``FitConfig(partners="demos")``.
 
     Returns
     -------
@@ -189,8 +191,8 @@ def descent_partners(
         [torch.stack([multi[:, j] > 0, multi[:, j] < 0], -1) for j in range(grid.n)], 1
     )
     toward = toward.reshape(len(nodes), -1)  # column 2j: step -1 (towards goal if k_j > 0)
-    if hops is not None:
-        toward = (hops[nb] >= 0) & (hops[nb] < hops[nodes][:, None])
+    if rank is not None:
+        toward = (rank[nb] >= 0) & (rank[nb] < rank[nodes][:, None])
     ok = valid if feasible is None else valid & feasible[nb]
     score = values[nb] + torch.where(toward, 0.0, 1e30)
     score = torch.where(ok, score, torch.full_like(score, float("inf")))

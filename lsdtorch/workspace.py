@@ -59,11 +59,15 @@ class Workspace:
         lo = as_tensor(lower, "lower", dtype=torch.float64).reshape(-1)
         hi = as_tensor(upper, "upper", dtype=torch.float64).reshape(-1)
         if lo.shape != hi.shape:
-            raise ShapeError(f"upper: expected shape {tuple(lo.shape)} like lower, got {tuple(hi.shape)}")
+            raise ShapeError(
+                f"upper: expected shape {tuple(lo.shape)} like lower, got {tuple(hi.shape)}"
+            )
         check_finite(lo, "lower")
         check_finite(hi, "upper")
         if not (lo < hi).all():
-            raise ShapeError(f"upper: expected every entry > lower, got lower={lo.tolist()}, upper={hi.tolist()}")
+            raise ShapeError(
+                f"upper: expected every entry > lower, got lower={lo.tolist()}, upper={hi.tolist()}"
+            )
         self.lower, self.upper = lo, hi
 
     @classmethod
@@ -111,10 +115,15 @@ class Workspace:
         check_positive(eps, "eps")
         goal = goal.to(torch.float64)
         if not self.contains(goal):
-            raise ShapeError(f"goal: expected a point inside the workspace {self.as_tensor().tolist()}, got {goal.tolist()}")
+            raise ShapeError(
+                f"goal: expected a point inside the workspace {self.as_tensor().tolist()}, got {goal.tolist()}"
+            )
         lo = torch.ceil((self.lower - goal) / eps - 1e-9).long()
         hi = torch.floor((self.upper - goal) / eps + 1e-9).long()
-        axes = [torch.arange(int(a), int(b) + 1, dtype=torch.float64) * eps for a, b in zip(lo, hi, strict=True)]
+        axes = [
+            torch.arange(int(a), int(b) + 1, dtype=torch.float64) * eps
+            for a, b in zip(lo, hi, strict=True)
+        ]
         shape = tuple(len(a) for a in axes)
         mesh = torch.meshgrid(*axes, indexing="ij")
         points = torch.stack([m.reshape(-1) for m in mesh], dim=-1)

@@ -36,6 +36,8 @@ def fitted(name: str):
         from lsdtorch import fit, load_lasa
 
         with warnings.catch_warnings():
-            warnings.simplefilter("error", category=UserWarning)  # an unverified fit fails the tests
+            warnings.simplefilter(
+                "error", category=UserWarning
+            )  # an unverified fit fails the tests
             _FITS[name] = fit(load_lasa(name), verbose=False)
     return _FITS[name]

@@ -21,7 +21,9 @@ def linear_system_demos(n_demos: int = 3, n_steps: int = 200, dt: float = 0.02) 
     Its Lyapunov function ``V = ||x||^2`` is known: ``x^T (A + A^T) x = -2 ||x||^2 < 0``.
     """
     A = torch.tensor([[-1.0, -2.0], [2.0, -1.0]], dtype=torch.float64)
-    starts = torch.tensor([[3.0, 0.5], [-2.0, 2.5], [0.5, -3.0], [-3.0, -1.0]], dtype=torch.float64)[:n_demos]
+    starts = torch.tensor(
+        [[3.0, 0.5], [-2.0, 2.5], [0.5, -3.0], [-3.0, -1.0]], dtype=torch.float64
+    )[:n_demos]
     t = torch.arange(n_steps, dtype=torch.float64) * dt
     expA = torch.linalg.matrix_exp(A * t[:, None, None])  # (T, 2, 2)
     pos = [(expA @ s).to(torch.float64) for s in starts]

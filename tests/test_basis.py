@@ -22,8 +22,15 @@ def test_weighted_contractions_match_features(gen):
     x = torch.randn(4, 6, 3, generator=gen, dtype=torch.float64)  # (..., n) with two batch dims
     w = torch.randn(9, generator=gen, dtype=torch.float64)
     torch.testing.assert_close(rbf.weighted_value(x, w), rbf.values(x) @ w, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(rbf.weighted_grad(x, w), torch.einsum("...kn,k->...n", rbf.gradients(x), w), rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(rbf.weighted_hessian(x, w), torch.einsum("...kij,k->...ij", rbf.hessians(x), w))
+    torch.testing.assert_close(
+        rbf.weighted_grad(x, w),
+        torch.einsum("...kn,k->...n", rbf.gradients(x), w),
+        rtol=1e-10,
+        atol=1e-12,
+    )
+    torch.testing.assert_close(
+        rbf.weighted_hessian(x, w), torch.einsum("...kij,k->...ij", rbf.hessians(x), w)
+    )
 
 
 def test_gradcheck_rbf_values():
@@ -51,7 +58,11 @@ def test_unbatched_in_unbatched_out():
 
 
 def test_grid_centers_cover_the_box():
-    c = grid_centers(torch.tensor([0.0, -1.0], dtype=torch.float64), torch.tensor([1.0, 1.0], dtype=torch.float64), 3)
+    c = grid_centers(
+        torch.tensor([0.0, -1.0], dtype=torch.float64),
+        torch.tensor([1.0, 1.0], dtype=torch.float64),
+        3,
+    )
     assert c.shape == (9, 2)
     torch.testing.assert_close(c.min(0).values, torch.tensor([0.0, -1.0], dtype=torch.float64))
     torch.testing.assert_close(c.max(0).values, torch.tensor([1.0, 1.0], dtype=torch.float64))

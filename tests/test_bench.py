@@ -28,7 +28,18 @@ SEDS_LIGHT = {"max_iter": 20, "subsample": 20}
 def cli_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("bench")
     js, policies = d / "results.json", d / "policies"
-    argv = ["bench", "lasa", "--shapes", ",".join(SHAPES), "--json", str(js), "--save-dir", str(policies), "--quiet", *LIGHT]
+    argv = [
+        "bench",
+        "lasa",
+        "--shapes",
+        ",".join(SHAPES),
+        "--json",
+        str(js),
+        "--save-dir",
+        str(policies),
+        "--quiet",
+        *LIGHT,
+    ]
     rc = main(argv)
     return rc, json.loads(js.read_text()), policies
 
@@ -53,12 +64,16 @@ def test_cli_json_has_every_field(cli_run, capsys):
         assert row["verified"] is True, row["failures"]
         assert len(row["sea_per_demo"]) == 7
         assert row["latency_ms_100k"] > 0
-        stage_sum = row["energy_qp_seconds"] + row["energy_search_seconds"] + row["energy_feature_seconds"]
+        stage_sum = (
+            row["energy_qp_seconds"] + row["energy_search_seconds"] + row["energy_feature_seconds"]
+        )
         assert stage_sum <= row["energy_total_seconds"] * (1 + 1e-6) + 1e-3
     means = data["means"]
     assert means["n_shapes"] == 2 and means["n_verified"] == 2
     assert math.isclose(means["sea_mm2"], sum(r["sea_mm2"] for r in data["shapes"]) / 2)
-    assert math.isclose(data["total_train_seconds"], sum(r["train_seconds"] for r in data["shapes"]))
+    assert math.isclose(
+        data["total_train_seconds"], sum(r["train_seconds"] for r in data["shapes"])
+    )
     assert data["all_verified"] is True
     assert data["command"].startswith("lsdtorch bench lasa --method lsd-iqp")
     assert data["machine"]["cpu_count"] >= 1 and data["machine"]["torch"] == torch.__version__
@@ -102,7 +117,9 @@ def test_baselines_run_through_the_same_scoring(method, overrides):
 
 
 def test_seds_is_deterministic_and_the_policy_is_saved(tmp_path):
-    a = bench_shape("Line", "seds", overrides=SEDS_LIGHT, latency=False, dtw=False, save_dir=tmp_path)
+    a = bench_shape(
+        "Line", "seds", overrides=SEDS_LIGHT, latency=False, dtw=False, save_dir=tmp_path
+    )
     b = bench_shape("Line", "seds", overrides=SEDS_LIGHT, latency=False, dtw=False)
     assert a.sea_mm2 == b.sea_mm2 and a.vrmse == b.vrmse
     model = torch.load(tmp_path / "Line.pt", weights_only=False)

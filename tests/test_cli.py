@@ -9,10 +9,28 @@ from lsdtorch.cli import EXIT_NOT_VERIFIED, main
 
 def test_train_lasa_writes_policy_figure_and_report(tmp_path, capsys):
     out, fig, js = tmp_path / "p.pt", tmp_path / "f.png", tmp_path / "r.json"
-    rc = main(["train", "lasa:Multi_Models_1", "--out", str(out), "--plot", str(fig), "--json", str(js), "--quiet", "--no-dtw"])
+    rc = main(
+        [
+            "train",
+            "lasa:Multi_Models_1",
+            "--out",
+            str(out),
+            "--plot",
+            str(fig),
+            "--json",
+            str(js),
+            "--quiet",
+            "--no-dtw",
+        ]
+    )
     text = capsys.readouterr().out
     assert rc == 0, text
-    assert "SEA:" in text and "learning time:" in text and "IQP iterations:" in text and "verified: yes" in text
+    assert (
+        "SEA:" in text
+        and "learning time:" in text
+        and "IQP iterations:" in text
+        and "verified: yes" in text
+    )
     assert out.is_file() and fig.stat().st_size > 10_000
     report = json.loads(js.read_text())
     assert report["verified"] is True and report["sea"] > 0
@@ -37,6 +55,11 @@ def test_unknown_shape_is_a_clear_error(tmp_path, capsys):
 
 
 def test_console_script_runs():
-    r = subprocess.run([sys.executable, "-m", "lsdtorch.cli", "--version"], capture_output=True, text=True, check=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "lsdtorch.cli", "--version"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert r.stdout.startswith("lsdtorch ")
     assert EXIT_NOT_VERIFIED == 3

@@ -29,7 +29,9 @@ def test_velocities_from_time_stamps():
     p = _line(50)
     d = Demonstrations([p], times=[torch.linspace(0, 1, 50, dtype=torch.float64)])
     # interior central differences of a straight line at constant speed are exact
-    torch.testing.assert_close(d.velocities[0][1:-1], torch.tensor([[-1.0, -2.0]], dtype=torch.float64).expand(48, 2))
+    torch.testing.assert_close(
+        d.velocities[0][1:-1], torch.tensor([[-1.0, -2.0]], dtype=torch.float64).expand(48, 2)
+    )
 
 
 def test_goal_relative_storage_and_shift():
@@ -37,7 +39,10 @@ def test_goal_relative_storage_and_shift():
     d = Demonstrations([p], dt=0.1)
     torch.testing.assert_close(d.goal, torch.tensor([5.0, 5.0], dtype=torch.float64))
     torch.testing.assert_close(d.positions[0][-1], torch.zeros(2, dtype=torch.float64))
-    with pytest.raises(DataError, match=r"positions\[0\]: expected every demonstration to end at the goal .* ends 7.071 away.*shift_to_goal=True"):
+    with pytest.raises(
+        DataError,
+        match=r"positions\[0\]: expected every demonstration to end at the goal .* ends 7.071 away.*shift_to_goal=True",
+    ):
         Demonstrations([p], dt=0.1, goal=[0.0, 0.0])
     shifted = Demonstrations([p], dt=0.1, goal=[0.0, 0.0], shift_to_goal=True)
     torch.testing.assert_close(shifted.positions[0][-1], torch.zeros(2, dtype=torch.float64))
@@ -47,20 +52,60 @@ def test_goal_relative_storage_and_shift():
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
-        ({"positions": [torch.tensor([[float("nan"), 0.0], [0.0, 0.0]])], "dt": 0.1}, DataError, r"positions\[0\]: expected finite values"),
-        ({"positions": [torch.zeros(5, 2, 2)], "dt": 0.1}, ShapeError, r"positions\[0\]: expected shape \(n_steps, n\), got shape \(5, 2, 2\)"),
+        (
+            {"positions": [torch.tensor([[float("nan"), 0.0], [0.0, 0.0]])], "dt": 0.1},
+            DataError,
+            r"positions\[0\]: expected finite values",
+        ),
+        (
+            {"positions": [torch.zeros(5, 2, 2)], "dt": 0.1},
+            ShapeError,
+            r"positions\[0\]: expected shape \(n_steps, n\), got shape \(5, 2, 2\)",
+        ),
         ({"positions": torch.zeros(5, 2), "dt": 0.1}, ShapeError, "got one 2-D array"),
-        ({"positions": [torch.zeros(1, 2)], "dt": 0.1}, DataError, "expected at least 2 points, got 1"),
-        ({"positions": [torch.ones(4, 2)], "dt": 0.1}, DataError, "expected a demonstration that moves"),
-        ({"positions": [_line()], "velocities": [torch.zeros(19, 2)], "dt": 0.1}, ShapeError, r"velocities\[0\]: expected shape \(20, 2\)"),
+        (
+            {"positions": [torch.zeros(1, 2)], "dt": 0.1},
+            DataError,
+            "expected at least 2 points, got 1",
+        ),
+        (
+            {"positions": [torch.ones(4, 2)], "dt": 0.1},
+            DataError,
+            "expected a demonstration that moves",
+        ),
+        (
+            {"positions": [_line()], "velocities": [torch.zeros(19, 2)], "dt": 0.1},
+            ShapeError,
+            r"velocities\[0\]: expected shape \(20, 2\)",
+        ),
         ({"positions": [_line()], "dt": 0.0}, Exception, "dt: expected a positive number, got 0.0"),
         ({"positions": [_line()], "dt": -1.0}, Exception, "dt: expected a positive number"),
-        ({"positions": [_line(), _line()], "dt": [0.1, 0.1, 0.1]}, ShapeError, "dt: expected one step or 2"),
-        ({"positions": [_line()], "times": [torch.zeros(20)]}, DataError, r"times\[0\]: expected strictly increasing"),
-        ({"positions": [_line()], "times": [torch.arange(19.0)]}, ShapeError, r"times\[0\]: expected 20 stamps"),
+        (
+            {"positions": [_line(), _line()], "dt": [0.1, 0.1, 0.1]},
+            ShapeError,
+            "dt: expected one step or 2",
+        ),
+        (
+            {"positions": [_line()], "times": [torch.zeros(20)]},
+            DataError,
+            r"times\[0\]: expected strictly increasing",
+        ),
+        (
+            {"positions": [_line()], "times": [torch.arange(19.0)]},
+            ShapeError,
+            r"times\[0\]: expected 20 stamps",
+        ),
         ({"positions": [_line()]}, DataError, "dt: expected a time step"),
-        ({"positions": [_line(), torch.zeros(4, 3)], "dt": 0.1}, ShapeError, r"positions\[1\]: expected shape \(n_steps, 2\)"),
-        ({"positions": [_line()], "dt": 0.1, "goal": [0.0, 0.0, 0.0]}, ShapeError, r"goal: expected shape \(2,\)"),
+        (
+            {"positions": [_line(), torch.zeros(4, 3)], "dt": 0.1},
+            ShapeError,
+            r"positions\[1\]: expected shape \(n_steps, 2\)",
+        ),
+        (
+            {"positions": [_line()], "dt": 0.1, "goal": [0.0, 0.0, 0.0]},
+            ShapeError,
+            r"goal: expected shape \(2,\)",
+        ),
     ],
 )
 def test_bad_demonstrations(kwargs, error, match):

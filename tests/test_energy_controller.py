@@ -19,8 +19,12 @@ def _energy(seed=0, n=2):
 def test_energy_grad_hessian_equal_autograd(n, gen):
     V = _energy(n=n)
     x = torch.randn(9, n, generator=gen, dtype=torch.float64)
-    torch.testing.assert_close(V.grad(x), torch.stack([jacrev(V)(xi) for xi in x]), rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(V.hessian(x), torch.stack([hessian(V)(xi) for xi in x]), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(
+        V.grad(x), torch.stack([jacrev(V)(xi) for xi in x]), rtol=1e-10, atol=1e-12
+    )
+    torch.testing.assert_close(
+        V.hessian(x), torch.stack([hessian(V)(xi) for xi in x]), rtol=1e-10, atol=1e-12
+    )
 
 
 def test_energy_is_linear_in_its_features(gen):

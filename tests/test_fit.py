@@ -28,13 +28,17 @@ def test_energy_conditions_on_the_training_grid(name, gen):
     p = r.policy
     V = p.energy_model
     zero = torch.zeros(1, 2, dtype=torch.float64)
-    torch.testing.assert_close(V(zero), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0)  # eq. 2
+    torch.testing.assert_close(
+        V(zero), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0
+    )  # eq. 2
     torch.testing.assert_close(V.grad(zero), zero, atol=1e-9, rtol=0)
     x = Workspace(p.region[0], p.region[1]).sample(5000, gen) - p.goal
     assert (V(x[x.norm(dim=-1) > 1e-6]) > 0).all()  # eq. 3 on random states
     ws = Workspace(p.region[0], p.region[1])
     grid = ws.grid(p.goal, r.config.eps or float(p.workspace.diff(dim=0).max()) / 30)
-    assert not grid_local_minima(V(grid.points), grid).any()  # eq. 4: no spurious minimum on the grid
+    assert not grid_local_minima(
+        V(grid.points), grid
+    ).any()  # eq. 4: no spurious minimum on the grid
 
 
 @pytest.mark.parametrize("name", MOTIONS)
@@ -48,7 +52,9 @@ def test_controller_descends_on_the_training_grid(name):
     moving = g.norm(dim=-1) > 1e-6
     assert ((g * f).sum(-1)[moving] < 0).all()  # eq. 5 on every training node
     v = p(grid.points + p.goal)  # and the stabilised policy, with margin
-    assert ((g * v).sum(-1)[moving] <= -0.999 * p.sigma * (g * g).sum(-1)[moving]).all()
+    gn = g.norm(dim=-1)
+    margin = p.sigma * gn * gn.clamp_max(p.descent_cap)  # FitConfig.descent_margin's rule
+    assert ((g * v).sum(-1)[moving] <= -0.999 * margin[moving]).all()
 
 
 @pytest.mark.parametrize("name", MOTIONS)
@@ -58,7 +64,9 @@ def test_every_rollout_reaches_the_goal(name, gen):
     box = Workspace(p.workspace[0], p.workspace[1]).padded(0.2)
     starts = box.sample(1000, gen)
     horizon = 1000 * p.dt
-    final, arrival, finite = converge(p, starts, p.goal, dt=horizon / 200, max_time=30 * horizon, tol=1e-3, method="rk4")
+    final, arrival, finite = converge(
+        p, starts, p.goal, dt=horizon / 200, max_time=30 * horizon, tol=1e-3, method="rk4"
+    )
     assert finite.all()
     dist = (final - p.goal).norm(dim=-1)
     assert float(dist.max()) < 1.0, f"{int((dist >= 1).sum())} starts ended farther than 1 mm"
@@ -85,7 +93,14 @@ def test_known_linear_system_is_learned_and_verified():
 def test_iteration_cap_is_reported_loudly():
     demos = linear_system_demos()
     with pytest.warns(NotVerifiedWarning, match="NOT verified"):
-        r = fit(demos, verbose=False, energy_centers=6, controller_centers=6, max_iter=1, verify_starts=8)
+        r = fit(
+            demos,
+            verbose=False,
+            energy_centers=6,
+            controller_centers=6,
+            max_iter=1,
+            verify_starts=8,
+        )
     assert not r.verified
     assert "max_iter=1" in r.controller.message or "max_iter=1" in r.energy.message
 
@@ -99,7 +114,11 @@ def test_iteration_cap_is_reported_loudly():
         ("energy_centers", 0, "energy_centers: expected a positive integer"),
         ("controller_centers", 2.5, "controller_centers: expected a positive integer"),
         ("alpha", 1.5, r"alpha: expected a number in \[0, 1\]"),
-        ("controller_structure", "dense", "controller_structure: expected one of 'diagonal', 'full'"),
+        (
+            "controller_structure",
+            "dense",
+            "controller_structure: expected one of 'diagonal', 'full'",
+        ),
         ("max_iter", 0, "max_iter: expected a positive integer"),
     ],
 )

@@ -47,7 +47,9 @@ def test_dtw_matches_a_naive_recursion(gen):
 def test_exact_policy_scores_zero():
     """xdot = -x reproduces its own Euler trajectory exactly: SEA and DTWD vanish."""
     dt = 0.01
-    demo = torch.stack([torch.tensor([2.0, 1.0], dtype=torch.float64) * (1 - dt) ** k for k in range(300)])
+    demo = torch.stack(
+        [torch.tensor([2.0, 1.0], dtype=torch.float64) * (1 - dt) ** k for k in range(300)]
+    )
 
     class Decay(torch.nn.Module):
         def forward(self, x):

@@ -35,8 +35,12 @@ def _fit(tag: str):
         demos = load_npz(DATA / f"{tag}demos.npz")
         obstacles = load_obstacles(DATA / f"{tag}obstacles.json")
         with warnings.catch_warnings():
-            warnings.simplefilter("error", category=UserWarning)  # an unverified fit fails the tests
-            result = fit(demos, obstacles=obstacles, verbose=False, verify_starts=0, verify_refine=2)
+            warnings.simplefilter(
+                "error", category=UserWarning
+            )  # an unverified fit fails the tests
+            result = fit(
+                demos, obstacles=obstacles, verbose=False, verify_starts=0, verify_refine=2
+            )
         _FITS[tag] = (demos, obstacles, result)
     return _FITS[tag]
 
@@ -77,7 +81,11 @@ def test_fit_is_verified_and_reports(layout):
     rep = result.verification
     assert result.verified, result.summary()
     assert result.energy.converged and result.controller.converged
-    assert rep.boundary_samples > 0 and rep.energy_boundary_violations == 0 and rep.controller_boundary_violations == 0
+    assert (
+        rep.boundary_samples > 0
+        and rep.energy_boundary_violations == 0
+        and rep.controller_boundary_violations == 0
+    )
     assert any("boundary" in k for k in result.energy.cuts_by_kind), result.energy.cuts_by_kind
     print(f"\n{result.summary()}")
 
@@ -87,12 +95,18 @@ def test_rollouts_converge_and_never_enter(layout):
     policy = result.policy
     x0 = feasible_starts(policy, N_STARTS)
     assert len(x0) == N_STARTS
-    done, entered, steps = euler_until_converged(policy, x0, policy.obstacles.max_step, MAX_TIME_S, TOL_MM)
-    print(f"\n{int(done.sum())}/{N_STARTS} within {TOL_MM} mm after {steps} Euler steps; {int(entered.sum())} entered an obstacle")
+    done, entered, steps = euler_until_converged(
+        policy, x0, policy.obstacles.max_step, MAX_TIME_S, TOL_MM
+    )
+    print(
+        f"\n{int(done.sum())}/{N_STARTS} within {TOL_MM} mm after {steps} Euler steps; {int(entered.sum())} entered an obstacle"
+    )
     assert int(entered.sum()) == 0
     # every rollout, both layouts: the descent floor (policy.min_descent_speed, on by default
     # with obstacles) keeps the flow from crawling where V is nearly flat (docs/obstacles.md)
-    assert bool(done.all()), f"{int((~done).sum())} of {N_STARTS} rollouts not within {TOL_MM} mm, e.g. from {x0[~done][:5].tolist()}"
+    assert bool(done.all()), (
+        f"{int((~done).sum())} of {N_STARTS} rollouts not within {TOL_MM} mm, e.g. from {x0[~done][:5].tolist()}"
+    )
 
 
 def test_descent_floor_is_on_and_only_tightens_descent(layout):
@@ -107,7 +121,8 @@ def test_descent_floor_is_on_and_only_tightens_descent(layout):
     gn = g.norm(dim=-1)
     floor = policy.min_descent_speed * (z.norm(dim=-1) / policy.min_descent_radius).clamp_max(1.0)
     rate = -(g * v).sum(-1)
-    assert bool((rate >= policy.sigma * gn**2 * (1 - 1e-9)).all())  # the paper's condition still holds
+    margin = policy.sigma * gn * gn.clamp_max(policy.descent_cap)  # FitConfig.descent_margin
+    assert bool((rate >= margin * (1 - 1e-9)).all())  # the descent condition still holds
     assert bool((rate >= floor * gn * (1 - 1e-9)).all())  # and the floor on the speed along -grad V
 
 
@@ -120,19 +135,31 @@ def test_no_spurious_minimum_on_the_feasible_grid(layout):
     feasible = policy.obstacles.feasible_mask(grid.points)
     values = policy.energy_model(grid.points)
     assert int(grid_local_minima(values, grid, feasible).sum()) == 0
-    assert energy_first_expansion(values, grid, feasible) is None  # Algorithm 2's reference expansion
+    assert (
+        energy_first_expansion(values, grid, feasible) is None
+    )  # Algorithm 2's reference expansion
 
 
 def test_equations_6_and_7_at_every_boundary_sample(layout):
     demos, _, result = layout
     policy = result.policy
     eps = result.verification.grid_eps * 2
-    for spacing in (eps / 2, eps / 4, eps / 8):  # training level 0, the verification's, training level 1
-        pts, nrm = boundary_samples(policy.obstacles, Workspace(*policy.region), policy.goal, spacing)
+    for spacing in (
+        eps / 2,
+        eps / 4,
+        eps / 8,
+    ):  # training level 0, the verification's, training level 1
+        pts, nrm = boundary_samples(
+            policy.obstacles, Workspace(*policy.region), policy.goal, spacing
+        )
         grad_n = (policy.energy_model.grad(pts) * nrm).sum(-1)
         f_n = (policy.base(pts) * nrm).sum(-1)
-        assert (grad_n < 0).all(), f"eq. (6) fails at {int((grad_n >= 0).sum())} of {len(pts)} samples (spacing {spacing:.3g})"
-        assert (f_n > 0).all(), f"eq. (7) fails at {int((f_n <= 0).sum())} of {len(pts)} samples (spacing {spacing:.3g})"
+        assert (grad_n < 0).all(), (
+            f"eq. (6) fails at {int((grad_n >= 0).sum())} of {len(pts)} samples (spacing {spacing:.3g})"
+        )
+        assert (f_n > 0).all(), (
+            f"eq. (7) fails at {int((f_n <= 0).sum())} of {len(pts)} samples (spacing {spacing:.3g})"
+        )
 
 
 def test_saved_policy_carries_obstacles_and_moves_them_with_the_goal(layout):
@@ -143,9 +170,14 @@ def test_saved_policy_carries_obstacles_and_moves_them_with_the_goal(layout):
     torch.save(policy, buf)
     buf.seek(0)
     loaded = torch.load(buf, weights_only=False)
-    assert isinstance(loaded.obstacles, Obstacles) and loaded.obstacles.max_step == policy.obstacles.max_step
+    assert (
+        isinstance(loaded.obstacles, Obstacles)
+        and loaded.obstacles.max_step == policy.obstacles.max_step
+    )
     torch.testing.assert_close(loaded(x), policy(x), rtol=0, atol=0)
-    torch.testing.assert_close(loaded.obstacles.vertices + loaded.goal, obstacles.vertices)  # goal-relative
+    torch.testing.assert_close(
+        loaded.obstacles.vertices + loaded.goal, obstacles.vertices
+    )  # goal-relative
     offset = torch.tensor([7.0, -3.0], dtype=torch.float64)
     loaded.goal = loaded.goal + offset
     torch.testing.assert_close(loaded(x + offset), policy(x))
@@ -183,8 +215,12 @@ def test_unreachable_region_is_refused():
 
 def test_demonstration_through_an_obstacle_is_refused():
     demos = load_npz(DATA / "demos.npz")
-    block = Obstacles([[[-60.0, -2.0], [-40.0, -2.0], [-40.0, 8.0], [-60.0, 8.0]]])  # on the sliding path
-    with pytest.raises(ValueError, match="demos: expected every demonstration point outside the obstacles"):
+    block = Obstacles(
+        [[[-60.0, -2.0], [-40.0, -2.0], [-40.0, 8.0], [-60.0, 8.0]]]
+    )  # on the sliding path
+    with pytest.raises(
+        ValueError, match="demos: expected every demonstration point outside the obstacles"
+    ):
         fit_energy(demos, FitConfig(verbose=False), obstacles=block)
 
 
@@ -197,11 +233,17 @@ def test_infeasible_obstacle_rows_say_so(monkeypatch):
 
     def infeasible_once_cut(P, q, G=None, h=None, *args, **kwargs):
         if G is not None:
-            raise QPSolveError("PIQP did not solve the QP: status Status.PIQP_PRIMAL_INFEASIBLE", status="infeasible")
+            raise QPSolveError(
+                "PIQP did not solve the QP: status Status.PIQP_PRIMAL_INFEASIBLE",
+                status="infeasible",
+            )
         return solve(P, q, G, h, *args, **kwargs)
 
     monkeypatch.setattr(qp, "solve_qp", infeasible_once_cut)
     demos = load_npz(DATA / "demos.npz")
     obstacles = load_obstacles(DATA / "obstacles.json")
-    with pytest.raises(QPSolveError, match="with obstacles: the QP has no solution once the boundary rows of eq. \\(6\\)"):
+    with pytest.raises(
+        QPSolveError,
+        match="with obstacles: the QP has no solution once the boundary rows of eq. \\(6\\)",
+    ):
         fit_energy(demos, FitConfig(verbose=False), obstacles=obstacles)

@@ -464,7 +464,9 @@ def test_filter_is_identity_far_away_and_bounds_the_approach():
     obs = _barrier()
     beta = 1 / (2 * obs.max_step)
     gen = torch.Generator().manual_seed(0)
-    x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * torch.tensor([150.0, 130.0]) - torch.tensor([120.0, 90.0])
+    x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * torch.tensor(
+        [150.0, 130.0]
+    ) - torch.tensor([120.0, 90.0])
     x = x[obs.feasible_mask(x)]
     v = torch.randn(len(x), 2, generator=gen, dtype=torch.float64) * 100
     w = obs.filter(x, v)
@@ -482,7 +484,9 @@ def test_filter_keeps_descent_where_grad_v_points_into_the_obstacle():
     x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * 150 - 100
     x = x[obs.feasible_mask(x)]
     n = obs.signed_distance_gradient(x)
-    g = -n + 0.3 * torch.randn(len(x), 2, generator=gen, dtype=torch.float64)  # grad V . n < 0 (eq. 6 near the boundary)
+    g = -n + 0.3 * torch.randn(
+        len(x), 2, generator=gen, dtype=torch.float64
+    )  # grad V . n < 0 (eq. 6 near the boundary)
     keep = (g * n).sum(-1) < 0
     v = -g + 2 * torch.randn(len(x), 2, generator=gen, dtype=torch.float64)
     keep &= (g * v).sum(-1) < 0
@@ -496,7 +500,9 @@ def test_filter_stops_an_adversarial_rollout_at_the_recommended_steps(method):
     from lsdtorch.rollout import rollout
 
     obs = _barrier(0.02)
-    target = torch.tensor([-40.0, -35.0], dtype=torch.float64)  # deep in the pocket: flows hit the arms and walls
+    target = torch.tensor(
+        [-40.0, -35.0], dtype=torch.float64
+    )  # deep in the pocket: flows hit the arms and walls
 
     class Into(torch.nn.Module):
         def forward(self, x):
@@ -507,7 +513,9 @@ def test_filter_stops_an_adversarial_rollout_at_the_recommended_steps(method):
     x0 = x0[obs.feasible_mask(x0)]
     dt = obs.max_step * (1.9 if method == "euler" else 1.0)
     with warnings.catch_warnings():
-        warnings.simplefilter("error", obstacles_module.ObstacleWarning)  # no state ever counts as inside
+        warnings.simplefilter(
+            "error", obstacles_module.ObstacleWarning
+        )  # no state ever counts as inside
         path = rollout(Into(), x0, dt, 150, method=method)
     assert not obs.contains(path).any()
     # and the segments between the states stay out too
@@ -521,7 +529,10 @@ def test_filter_is_differentiable_and_warns_inside():
     v = torch.tensor([[-300.0, 0.0], [0.0, -200.0]], dtype=torch.float64, requires_grad=True)
     torch.autograd.gradcheck(lambda a, b: obs.filter(a, b), (x, v))
     with pytest.warns(obstacles_module.ObstacleWarning):
-        w = obs.filter(torch.tensor([[-40.0, -50.0]], dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64))
+        w = obs.filter(
+            torch.tensor([[-40.0, -50.0]], dtype=torch.float64),
+            torch.zeros(1, 2, dtype=torch.float64),
+        )
     assert float(w[0, 1]) > 0  # out through the pocket floor (y = -45), the nearest face
     with pytest.raises(DataError, match="x0: expected states outside every obstacle"):
         obs.check_outside(torch.tensor([[-40.0, -50.0]]), "x0")

@@ -74,7 +74,9 @@ def test_goal_moved_mid_run(model, demos, home):
     torch.testing.assert_close(trial.rollout.goal[-1], torch.as_tensor(path[-1]))
     assert trial.position_error < 5e-3 and trial.yaw_error < 5.0 and trial.limit_violations == 0
     # the goal restored afterwards
-    torch.testing.assert_close(model.policies["pick"].goal, torch.tensor([0.55, 0.05], dtype=torch.float64))
+    torch.testing.assert_close(
+        model.policies["pick"].goal, torch.tensor([0.55, 0.05], dtype=torch.float64)
+    )
 
 
 def test_goal_set_before_rollout(model, demos, home):
@@ -112,7 +114,9 @@ def test_save_load_round_trip(model, home):
     buf.seek(0)
     loaded = torch.load(buf, weights_only=False)
     assert isinstance(loaded, JointSpacePolicy)
-    q = home + 0.05 * torch.randn(4, 7, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    q = home + 0.05 * torch.randn(
+        4, 7, generator=torch.Generator().manual_seed(3), dtype=torch.float64
+    )
     with torch.no_grad():
         torch.testing.assert_close(loaded(q), policy(q))
         a = policy.rollout(home, 0.02, 50, goal=torch.tensor([0.5, 0.0]))

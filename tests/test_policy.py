@@ -6,7 +6,7 @@ from conftest import fitted
 from problems import random_rbf
 
 from lsdtorch import Energy, StablePolicy, rollout
-from lsdtorch.exceptions import ShapeError
+from lsdtorch.exceptions import ConfigError, ShapeError
 
 
 class Adversary(torch.nn.Module):
@@ -22,9 +22,13 @@ class Adversary(torch.nn.Module):
 
 
 def _policy(base=None, **kw):
-    V = Energy(random_rbf(n=2, k=5), torch.tensor([1.0, 0.3, -0.2, 0.1, 0.4, -0.3], dtype=torch.float64))
+    V = Energy(
+        random_rbf(n=2, k=5), torch.tensor([1.0, 0.3, -0.2, 0.1, 0.4, -0.3], dtype=torch.float64)
+    )
     base = base or Adversary(V)
-    return StablePolicy(V, base, goal=[1.0, -1.0], workspace=[[-3.0, -4.0], [4.0, 3.0]], sigma=0.5, **kw)
+    return StablePolicy(
+        V, base, goal=[1.0, -1.0], workspace=[[-3.0, -4.0], [4.0, 3.0]], sigma=0.5, **kw
+    )
 
 
 def test_descent_holds_at_every_state_for_an_adversarial_base(gen):
@@ -33,8 +37,28 @@ def test_descent_holds_at_every_state_for_an_adversarial_base(gen):
     g = p.energy_grad(x)
     v = p(x)
     torch.testing.assert_close(
-        torch.minimum((g * v).sum(-1), -p.sigma * (g * g).sum(-1)), (g * v).sum(-1), rtol=1e-9, atol=1e-9
+        torch.minimum((g * v).sum(-1), -p.sigma * (g * g).sum(-1)),
+        (g * v).sum(-1),
+        rtol=1e-9,
+        atol=1e-9,
     )
+
+
+def test_descent_cap_limits_the_margin_where_v_is_steep(gen):
+    p = _policy(descent_cap=0.8)
+    x = 6 * torch.rand(100_000, 2, generator=gen, dtype=torch.float64) - 3
+    g, v = p.energy_grad(x), p(x)
+    gn = g.norm(dim=-1)
+    rate = -(g * v).sum(-1)
+    want = p.sigma * gn * gn.clamp_max(0.8)
+    # the adversary climbs V everywhere, so the projection is active: rate = margin exactly
+    torch.testing.assert_close(rate, want, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(p.descent_margin(x - p.goal, g), want)
+    steep = gn > 0.8
+    assert steep.any() and (~steep).any()
+    assert bool((want[steep] < p.sigma * gn[steep] ** 2).all())
+    with pytest.raises(ConfigError, match="descent_cap"):
+        _policy(descent_cap=0.0)
 
 
 def test_projection_is_the_identity_where_the_base_already_descends(gen):
@@ -64,8 +88,12 @@ def test_descent_floor_tightens_the_projection_and_vanishes_at_the_goal(gen):
     off = copy.deepcopy(p)
     off.min_descent_speed = None
     near = p.goal + 1e-3 * torch.randn(64, 2, generator=gen, dtype=torch.float64)
-    torch.testing.assert_close(p(p.goal[None]), off(p.goal[None]), rtol=0, atol=0)  # s(0) = 0: no change at the goal
-    torch.testing.assert_close(p(near), off(near), rtol=0, atol=0.02)  # s(z) = 4 |z| near it: continuous
+    torch.testing.assert_close(
+        p(p.goal[None]), off(p.goal[None]), rtol=0, atol=0
+    )  # s(0) = 0: no change at the goal
+    torch.testing.assert_close(
+        p(near), off(near), rtol=0, atol=0.02
+    )  # s(z) = 4 |z| near it: continuous
     with pytest.raises(Exception, match="min_descent_speed: expected a positive number"):
         _policy(min_descent_speed=0.0)
 
@@ -78,7 +106,9 @@ def test_stationary_point_escape_moves_along_negative_curvature():
         def forward(self, z):
             return torch.zeros_like(z)
 
-    p = StablePolicy(V, Zero(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.1, escape_speed=2.0)
+    p = StablePolicy(
+        V, Zero(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.1, escape_speed=2.0
+    )
 
     # place a fake stationary point: override grad to vanish at a point away from the goal
     class Saddle(Energy):
@@ -98,7 +128,9 @@ def test_goal_is_settable_and_moves_the_workspace():
     ws = p.workspace.clone()
     p.goal = torch.tensor([2.0, 0.0], dtype=torch.float64)
     torch.testing.assert_close(p.workspace, ws + torch.tensor([1.0, 1.0], dtype=torch.float64))
-    torch.testing.assert_close(p.energy(p.goal[None]), p.energy_model(torch.zeros(1, 2, dtype=torch.float64)))
+    torch.testing.assert_close(
+        p.energy(p.goal[None]), p.energy_model(torch.zeros(1, 2, dtype=torch.float64))
+    )
     with pytest.raises(ShapeError, match=r"goal: expected shape \(2,\)"):
         p.goal = torch.zeros(3)
 
@@ -113,7 +145,9 @@ def test_saved_policy_contract(tmp_path, gen):
     torch.testing.assert_close(q.energy(x), p.energy(x), rtol=0, atol=0)
     assert q(x).shape == (x.shape[0], 2) and q.energy(x).shape == (x.shape[0],)
     assert q.goal.shape == (2,) and q.workspace.shape == (2, 2)
-    torch.testing.assert_close(q.energy(q.goal[None]), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        q.energy(q.goal[None]), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0
+    )
     # state_dict round trip into a fresh copy
     fresh = torch.load(path, weights_only=False)
     with torch.no_grad():

@@ -50,3 +50,35 @@ def test_iteration_cap_leaves_report_unconverged():
     report = StageReport("toy")
     constraint_generation(P, q, oracle, report, max_iter=3, verbose=False)
     assert not report.converged and "max_iter=3" in report.message
+
+
+def test_infeasible_cuts_are_swapped_for_their_fallback():
+    """min |x - (2, 2)|^2 with x_0 + x_1 = 1, x >= 0: a cut x_0 >= 3 breaks feasibility;
+    its fallback x_0 >= 0.25 is taken instead, and the report says so."""
+    P, q = 2 * np.eye(2), np.array([-4.0, -4.0])
+    A, b = np.array([[1.0, 1.0]]), np.array([1.0])
+    calls = []
+
+    def find(theta):
+        calls.append(theta.copy())
+        if len(calls) == 1:
+            fallback = Cuts(np.array([[-1.0, 0.0]]), np.array([-0.25]), "x0 (fallback)", 1)
+            return Cuts(np.array([[-1.0, 0.0]]), np.array([-3.0]), "x0", 1, fallback)
+        return Cuts.none(2)
+
+    report = StageReport("toy")
+    theta = constraint_generation(P, q, find, report, A=A, b=b, lb=np.zeros(2), verbose=False)
+    np.testing.assert_allclose(theta, [0.5, 0.5], atol=1e-6)  # the fallback does not bind
+    assert report.fallbacks == 1 and report.converged
+    assert report.cuts_by_kind == {"x0 (fallback)": 1}
+    with pytest.raises(QPSolveError, match="INFEASIBLE"):  # no fallback: the error stands
+        constraint_generation(
+            P,
+            q,
+            lambda th: Cuts(np.array([[-1.0, 0.0]]), np.array([-3.0]), "x0", 1),
+            StageReport("toy"),
+            A=A,
+            b=b,
+            lb=np.zeros(2),
+            verbose=False,
+        )

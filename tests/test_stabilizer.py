@@ -25,7 +25,9 @@ def _energy(dtype=torch.float64):
 
 def _mlp(seed=0, dtype=torch.float64):
     torch.manual_seed(seed)
-    return torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2)).to(dtype)
+    return torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2)).to(
+        dtype
+    )
 
 
 class UpHill(torch.nn.Module):
@@ -60,7 +62,9 @@ def _descent_gap(policy, x):
 @pytest.mark.parametrize("max_speed", [None, 0.7])
 def test_descent_on_100k_states_for_an_up_hill_base(gen, max_speed):
     V = _energy()
-    policy = stabilize(UpHill(V), V, sigma=SIGMA, max_speed=max_speed, goal=[1.0, -1.0], frame="goal")
+    policy = stabilize(
+        UpHill(V), V, sigma=SIGMA, max_speed=max_speed, goal=[1.0, -1.0], frame="goal"
+    )
     x = _states(gen, 100_000) + policy.goal
     gap = _descent_gap(policy, x)
     g2 = (policy.energy_grad(x) ** 2).sum(-1)
@@ -74,7 +78,9 @@ def test_descent_on_100k_states_for_an_up_hill_base(gen, max_speed):
 
 def test_controller_base_matches_a_direct_stable_policy(gen):
     V = _energy()
-    ctrl = Controller(random_rbf(n=2, k=5, seed=3), V, weights=torch.randn(11, generator=gen, dtype=torch.float64))
+    ctrl = Controller(
+        random_rbf(n=2, k=5, seed=3), V, weights=torch.randn(11, generator=gen, dtype=torch.float64)
+    )
     direct = StablePolicy(V, ctrl, goal=[0.0, 0.0], workspace=[[-3, -3], [3, 3]], sigma=SIGMA)
     wrapped = stabilize(ctrl, direct)
     assert wrapped.base_frame == "goal"
@@ -89,7 +95,9 @@ def test_shapes_batched_chunked_and_unbatched(gen):
     x = _states(gen, 60).reshape(3, 20, 2)
     ref = policy(x)
     assert ref.shape == (3, 20, 2)
-    torch.testing.assert_close(torch.stack([policy(xi) for xi in x.reshape(-1, 2)]).reshape(3, 20, 2), ref)
+    torch.testing.assert_close(
+        torch.stack([policy(xi) for xi in x.reshape(-1, 2)]).reshape(3, 20, 2), ref
+    )
     policy.chunk_size = 7  # 60 states in chunks of 7
     torch.testing.assert_close(policy(x), ref, rtol=0, atol=0)
 
@@ -105,7 +113,9 @@ def test_gradcheck_through_the_wrapper_input_and_base_parameters(gen):
     params = tuple(p.detach().clone().requires_grad_() for p in net.parameters())
 
     def run(*ps):
-        return torch.func.functional_call(policy, {f"base.{k}": p for k, p in zip(names, ps, strict=True)}, (x.detach(),))
+        return torch.func.functional_call(
+            policy, {f"base.{k}": p for k, p in zip(names, ps, strict=True)}, (x.detach(),)
+        )
 
     assert torch.autograd.gradcheck(run, params)
 
@@ -131,7 +141,10 @@ def test_trains_end_to_end(gen):
 # -- the escape (Lemma 3.2), eager / compiled / exported ----------------------------------------
 def _saddle_policy():
     """V = ||x||^2 + 10 exp(-||x - (2, 0)||^2 / 2): stationary points on the x axis."""
-    V = Energy(GaussianRBF(torch.tensor([[2.0, 0.0]], dtype=torch.float64), 1.0), torch.tensor([1.0, 10.0], dtype=torch.float64))
+    V = Energy(
+        GaussianRBF(torch.tensor([[2.0, 0.0]], dtype=torch.float64), 1.0),
+        torch.tensor([1.0, 10.0], dtype=torch.float64),
+    )
 
     class Still(torch.nn.Module):
         def forward(self, z):
@@ -153,7 +166,9 @@ def _check_escape(v, policy, xs):
     d = v[0] / 2.0
     torch.testing.assert_close(d.norm(), torch.tensor(1.0, dtype=torch.float64))
     assert float(d @ H @ d) < 0  # V decreases along it to second order
-    torch.testing.assert_close(v[1], policy.stabilize(xs[1:], torch.zeros(1, 2, dtype=torch.float64))[0])
+    torch.testing.assert_close(
+        v[1], policy.stabilize(xs[1:], torch.zeros(1, 2, dtype=torch.float64))[0]
+    )
 
 
 def test_escape_eager_compiled_and_exported(tmp_path):
@@ -229,7 +244,12 @@ def test_exported_program_runs_without_lsdtorch(tmp_path, gen):
     )
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run(
-        [sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+        [sys.executable, "-c", script],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip() == "ok True"
@@ -238,12 +258,17 @@ def test_exported_program_runs_without_lsdtorch(tmp_path, gen):
 # -- bad input ------------------------------------------------------------------------------------
 def test_bad_base_and_energy():
     V = _energy()
-    with pytest.raises(ShapeError, match=r"base: expected an output of shape \(2, 2\) for an input of shape \(2, 2\), got \(2, 3\)"):
+    with pytest.raises(
+        ShapeError,
+        match=r"base: expected an output of shape \(2, 2\) for an input of shape \(2, 2\), got \(2, 3\)",
+    ):
         stabilize(torch.nn.Linear(2, 3).double(), V, sigma=SIGMA)
     with pytest.raises(ShapeError, match=r"base: failed on a probe batch of shape \(2, 2\).*n=2"):
         stabilize(torch.nn.Linear(3, 3).double(), V, sigma=SIGMA)  # a 3-D base, a 2-D energy
     ctrl3 = Controller(random_rbf(n=3, k=4), Energy(random_rbf(n=3, k=4)))
-    with pytest.raises(ShapeError, match=r"energy: expected dimension n=3 like the base Controller, got n=2"):
+    with pytest.raises(
+        ShapeError, match=r"energy: expected dimension n=3 like the base Controller, got n=2"
+    ):
         stabilize(ctrl3, V, sigma=SIGMA)
     with pytest.raises(ConfigError, match="sigma: required"):
         stabilize(_mlp(), V)

@@ -14,7 +14,15 @@ def _planted(policy: StablePolicy, where: torch.Tensor) -> StablePolicy:
     widths = torch.cat([V.rbf.widths, torch.tensor([1.0], dtype=torch.float64)])
     weights = torch.cat([V.weights.detach(), torch.tensor([-40.0], dtype=torch.float64)])
     broken = Energy(GaussianRBF(centers, widths), weights)
-    out = StablePolicy(broken, policy.base, policy.goal, policy.workspace, sigma=policy.sigma, dt=policy.dt, region=policy.region)
+    out = StablePolicy(
+        broken,
+        policy.base,
+        policy.goal,
+        policy.workspace,
+        sigma=policy.sigma,
+        dt=policy.dt,
+        region=policy.region,
+    )
     out.grid_eps = policy.grid_eps
     return out
 
@@ -52,3 +60,52 @@ def test_verify_rejects_a_missing_file(tmp_path):
         assert "expected an existing file" in str(e)
     else:  # pragma: no cover
         raise AssertionError("no error")
+
+
+def _trough_policy() -> StablePolicy:
+    """V = |x|^2 minus a narrow trough along the diagonal x = y through the goal.
+
+    The trough (width 0.05) is narrower than the check grid (0.1), so its nodes have no
+    lower axis neighbour although V falls along the trough to the goal: discrete grid
+    minima that are not minima of V.
+    """
+    t = torch.arange(-3.0, 3.0 + 1e-9, 0.015, dtype=torch.float64)
+    centers = torch.stack([t, t], -1) / 2**0.5
+    weights = torch.cat([torch.tensor([1.0]), torch.full((len(t),), -0.06)]).double()
+    V = Energy(GaussianRBF(centers, 0.05), weights)
+    base = lambda_module(lambda z: -V.grad(z))
+    box = torch.tensor([[-1.5, -1.5], [1.5, 1.5]], dtype=torch.float64)
+    return StablePolicy(V, base, torch.zeros(2, dtype=torch.float64), box, sigma=0.01)
+
+
+class lambda_module(torch.nn.Module):
+    def __init__(self, fn):
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, z):
+        return self.fn(z)
+
+
+def test_discrete_minima_without_a_minimum_of_v_are_counted_not_failed():
+    policy = _trough_policy()
+    report = verify_policy(policy, eps=0.1, refine=1, n_starts=0, search="grid")
+    assert report.grid_minima > 0, report.summary()  # the trough's nodes
+    assert report.grid_minima_confirmed == 0 and report.spurious_minima == [], report.summary()
+    assert report.verified, report.summary()
+    # a pit dug into the trough is a real minimum: found from the grid and failed
+    V = policy.energy_model
+    pit = torch.tensor([[0.7, 0.7]], dtype=torch.float64)
+    dug = Energy(
+        GaussianRBF(
+            torch.cat([V.rbf.centers, pit]), torch.cat([V.rbf.widths, torch.tensor([0.05])])
+        ),
+        torch.cat([V.weights.detach(), torch.tensor([-2.0], dtype=torch.float64)]),
+    )
+    broken = StablePolicy(
+        dug, lambda_module(lambda z: -dug.grad(z)), policy.goal, policy.workspace, sigma=0.01
+    )
+    report = verify_policy(broken, eps=0.1, refine=1, n_starts=0, search="grid")
+    assert report.grid_minima_confirmed >= 1 and not report.verified, report.summary()
+    found = torch.tensor(report.spurious_minima)
+    assert float((found - pit).norm(dim=-1).min()) < 0.05

@@ -40,7 +40,10 @@ def test_vectorised_search_agrees_with_algorithm_2(gen):
         # random bumpy energies: a bowl plus random Gaussian dents
         c = 6 * torch.rand(4, 2, generator=gen, dtype=torch.float64) - 3
         w = 3 * torch.randn(4, generator=gen, dtype=torch.float64)
-        V = Energy(GaussianRBF(c, 0.8 + torch.rand(4, generator=gen, dtype=torch.float64)), torch.cat([torch.tensor([0.3], dtype=torch.float64), w]))
+        V = Energy(
+            GaussianRBF(c, 0.8 + torch.rand(4, generator=gen, dtype=torch.float64)),
+            torch.cat([torch.tensor([0.3], dtype=torch.float64), w]),
+        )
         v = V(g.points) - V(torch.zeros(2, dtype=torch.float64))
         fast = bool(grid_local_minima(v, g).any())
         slow = energy_first_expansion(v, g) is not None
@@ -78,7 +81,9 @@ def test_local_minima_finds_a_pit_between_nodes():
     V = Energy(GaussianRBF(c, 0.12), torch.tensor([0.5, -0.5], dtype=torch.float64))
     g = _grid(eps=0.5)
     v = V(g.points)
-    assert not grid_local_minima(v - V(torch.zeros(2, dtype=torch.float64)), g).any()  # the grid misses it
+    assert not grid_local_minima(
+        v - V(torch.zeros(2, dtype=torch.float64)), g
+    ).any()  # the grid misses it
     # the cell certificate does not
     cells, half = critical_cells(V, g.points, 0.25, depth=4)
     assert half == 0.25 / 16 and 0 < len(cells) < 40  # only the goal's and the pit's cubes remain
@@ -96,10 +101,15 @@ def test_descent_violations():
 
 def test_local_lipschitz_bounds_the_hessian(gen):
     c = torch.randn(6, 2, generator=gen, dtype=torch.float64)
-    V = Energy(GaussianRBF(c, 0.3 + torch.rand(6, generator=gen, dtype=torch.float64)), torch.randn(7, generator=gen, dtype=torch.float64))
+    V = Energy(
+        GaussianRBF(c, 0.3 + torch.rand(6, generator=gen, dtype=torch.float64)),
+        torch.randn(7, generator=gen, dtype=torch.float64),
+    )
     centers = 2 * torch.randn(50, 2, generator=gen, dtype=torch.float64)
     half = 0.2
     L = local_lipschitz(V, centers, half)
-    x = centers[:, None, :] + half * (2 * torch.rand(50, 200, 2, generator=gen, dtype=torch.float64) - 1)
+    x = centers[:, None, :] + half * (
+        2 * torch.rand(50, 200, 2, generator=gen, dtype=torch.float64) - 1
+    )
     H = torch.linalg.matrix_norm(V.hessian(x), ord=2).amax(-1)
     assert (H <= L).all()

@@ -23,11 +23,15 @@ def _as_list(value, name: str) -> list[torch.Tensor]:
                 f"of shape {tuple(t.shape)} (wrap a single demonstration in a list)"
             )
         if t.ndim != 3:
-            raise ShapeError(f"{name}: expected shape (n_demos, n_steps, n), got shape {tuple(t.shape)}")
+            raise ShapeError(
+                f"{name}: expected shape (n_demos, n_steps, n), got shape {tuple(t.shape)}"
+            )
         return list(t.unbind(0))
     if isinstance(value, Sequence) and not isinstance(value, str):
         return [as_tensor(v, f"{name}[{k}]", dtype=torch.float64) for k, v in enumerate(value)]
-    raise DataError(f"{name}: expected a tensor/array or a list of them, got {type(value).__name__}")
+    raise DataError(
+        f"{name}: expected a tensor/array or a list of them, got {type(value).__name__}"
+    )
 
 
 class Demonstrations:
@@ -83,22 +87,30 @@ class Demonstrations:
         n = pos[0].shape[-1] if pos[0].ndim == 2 else None
         for k, p in enumerate(pos):
             if p.ndim != 2 or n is None or p.shape[-1] != n or n < 1:
-                raise ShapeError(f"positions[{k}]: expected shape (n_steps, {'n' if n is None else n}), got shape {tuple(p.shape)}")
+                raise ShapeError(
+                    f"positions[{k}]: expected shape (n_steps, {'n' if n is None else n}), got shape {tuple(p.shape)}"
+                )
             if p.shape[0] < 2:
                 raise DataError(f"positions[{k}]: expected at least 2 points, got {p.shape[0]}")
             check_finite(p, f"positions[{k}]")
             if float((p - p[0]).abs().max()) == 0.0:
-                raise DataError(f"positions[{k}]: expected a demonstration that moves, got {p.shape[0]} identical points")
+                raise DataError(
+                    f"positions[{k}]: expected a demonstration that moves, got {p.shape[0]} identical points"
+                )
         self.n = int(n)
 
         times_l = self._times(pos, dt, times)
         vel = _as_list(velocities, "velocities")
         if vel:
             if len(vel) != len(pos):
-                raise ShapeError(f"velocities: expected {len(pos)} demonstrations like positions, got {len(vel)}")
+                raise ShapeError(
+                    f"velocities: expected {len(pos)} demonstrations like positions, got {len(vel)}"
+                )
             for k, (p, v) in enumerate(zip(pos, vel, strict=True)):
                 if v.shape != p.shape:
-                    raise ShapeError(f"velocities[{k}]: expected shape {tuple(p.shape)} like positions[{k}], got {tuple(v.shape)}")
+                    raise ShapeError(
+                        f"velocities[{k}]: expected shape {tuple(p.shape)} like positions[{k}], got {tuple(v.shape)}"
+                    )
                 check_finite(v, f"velocities[{k}]")
         else:
             vel = [self._finite_difference(p, t) for p, t in zip(pos, times_l, strict=True)]
@@ -110,7 +122,9 @@ class Demonstrations:
         else:
             goal_t = as_tensor(goal, "goal", dtype=torch.float64).reshape(-1)
             if goal_t.shape != (self.n,):
-                raise ShapeError(f"goal: expected shape ({self.n},), got shape {tuple(goal_t.shape)}")
+                raise ShapeError(
+                    f"goal: expected shape ({self.n},), got shape {tuple(goal_t.shape)}"
+                )
             check_finite(goal_t, "goal")
         if goal_tol is None:
             goal_tol = 1e-3 * scale
@@ -136,26 +150,40 @@ class Demonstrations:
         if times is not None and dt is not None:
             raise DataError("dt: expected either dt or times, got both")
         if times is not None:
-            tl = _as_list(times, "times") if not isinstance(times, torch.Tensor) or times.ndim != 2 else list(times.to(torch.float64).unbind(0))
+            tl = (
+                _as_list(times, "times")
+                if not isinstance(times, torch.Tensor) or times.ndim != 2
+                else list(times.to(torch.float64).unbind(0))
+            )
             if len(tl) != len(pos):
                 raise ShapeError(f"times: expected {len(pos)} arrays like positions, got {len(tl)}")
             out = []
             for k, (t, p) in enumerate(zip(tl, pos, strict=True)):
                 t = t.reshape(-1)
                 if t.shape[0] != p.shape[0]:
-                    raise ShapeError(f"times[{k}]: expected {p.shape[0]} stamps like positions[{k}], got {t.shape[0]}")
+                    raise ShapeError(
+                        f"times[{k}]: expected {p.shape[0]} stamps like positions[{k}], got {t.shape[0]}"
+                    )
                 check_finite(t, f"times[{k}]")
                 steps = t.diff()
                 if (steps <= 0).any():
                     i = int((steps <= 0).nonzero()[0])
-                    raise DataError(f"times[{k}]: expected strictly increasing stamps, got step {float(steps[i]):.4g} at index {i}")
+                    raise DataError(
+                        f"times[{k}]: expected strictly increasing stamps, got step {float(steps[i]):.4g} at index {i}"
+                    )
                 out.append(t - t[0])
             return out
         if dt is None:
             raise DataError("dt: expected a time step (or times=...), got neither")
-        dts = list(dt) if isinstance(dt, Sequence | torch.Tensor) and not isinstance(dt, str) else [dt] * len(pos)
+        dts = (
+            list(dt)
+            if isinstance(dt, Sequence | torch.Tensor) and not isinstance(dt, str)
+            else [dt] * len(pos)
+        )
         if len(dts) != len(pos):
-            raise ShapeError(f"dt: expected one step or {len(pos)} (one per demonstration), got {len(dts)}")
+            raise ShapeError(
+                f"dt: expected one step or {len(pos)} (one per demonstration), got {len(dts)}"
+            )
         out = []
         for k, (d, p) in enumerate(zip(dts, pos, strict=True)):
             d = float(d)

@@ -26,7 +26,10 @@ __all__ = ["load_npz", "save_npz"]
 def _collect(data, key: str):
     if key in data:
         return data[key]
-    parts = sorted((k for k in data.files if k.startswith(key + "_") and k[len(key) + 1 :].isdigit()), key=lambda k: int(k[len(key) + 1 :]))
+    parts = sorted(
+        (k for k in data.files if k.startswith(key + "_") and k[len(key) + 1 :].isdigit()),
+        key=lambda k: int(k[len(key) + 1 :]),
+    )
     return [data[k] for k in parts] if parts else None
 
 
@@ -41,7 +44,9 @@ def load_npz(path: str | Path, **kwargs) -> Demonstrations:
     with np.load(path, allow_pickle=False) as data:
         positions = _collect(data, "positions")
         if positions is None:
-            raise DataError(f"{path}: expected key 'positions' or 'positions_0', 'positions_1', ...; found {sorted(data.files)}")
+            raise DataError(
+                f"{path}: expected key 'positions' or 'positions_0', 'positions_1', ...; found {sorted(data.files)}"
+            )
         velocities = _collect(data, "velocities")
         times = _collect(data, "times")
         dt = data["dt"] if "dt" in data else None
@@ -49,8 +54,12 @@ def load_npz(path: str | Path, **kwargs) -> Demonstrations:
             dt = float(dt) if np.ndim(dt) == 0 else [float(v) for v in dt]
         goal = data["goal"] if "goal" in data else kwargs.pop("goal", None)
     if velocities is None and times is None and dt is None:
-        raise DataError(f"{path}: expected one of 'velocities', 'times' or 'dt' besides the positions")
-    return Demonstrations(positions, velocities, dt=dt if times is None else None, times=times, goal=goal, **kwargs)
+        raise DataError(
+            f"{path}: expected one of 'velocities', 'times' or 'dt' besides the positions"
+        )
+    return Demonstrations(
+        positions, velocities, dt=dt if times is None else None, times=times, goal=goal, **kwargs
+    )
 
 
 def save_npz(path: str | Path, demos: Demonstrations) -> None:
