@@ -73,12 +73,14 @@ def _trough_policy() -> StablePolicy:
     centers = torch.stack([t, t], -1) / 2**0.5
     weights = torch.cat([torch.tensor([1.0]), torch.full((len(t),), -0.06)]).double()
     V = Energy(GaussianRBF(centers, 0.05), weights)
-    base = lambda_module(lambda z: -V.grad(z))
+    base = FunctionModule(lambda z: -V.grad(z))
     box = torch.tensor([[-1.5, -1.5], [1.5, 1.5]], dtype=torch.float64)
     return StablePolicy(V, base, torch.zeros(2, dtype=torch.float64), box, sigma=0.01)
 
 
-class lambda_module(torch.nn.Module):
+class FunctionModule(torch.nn.Module):
+    """``z -> fn(z)`` as a module (a base policy for the hand-built energies)."""
+
     def __init__(self, fn):
         super().__init__()
         self.fn = fn
@@ -103,7 +105,7 @@ def test_discrete_minima_without_a_minimum_of_v_are_counted_not_failed():
         torch.cat([V.weights.detach(), torch.tensor([-2.0], dtype=torch.float64)]),
     )
     broken = StablePolicy(
-        dug, lambda_module(lambda z: -dug.grad(z)), policy.goal, policy.workspace, sigma=0.01
+        dug, FunctionModule(lambda z: -dug.grad(z)), policy.goal, policy.workspace, sigma=0.01
     )
     report = verify_policy(broken, eps=0.1, refine=1, n_starts=0, search="grid")
     assert report.grid_minima_confirmed >= 1 and not report.verified, report.summary()
