@@ -36,7 +36,9 @@ from lsdtorch.metrics import reproduce, swept_error_area
 class KernelRegression(torch.nn.Module):
     """``f(x) = sum_j w_j(x) xi_dot_j`` with Gaussian weights of bandwidth ``h`` (data coordinates)."""
 
-    def __init__(self, points: torch.Tensor, velocities: torch.Tensor, h: float, goal: torch.Tensor):
+    def __init__(
+        self, points: torch.Tensor, velocities: torch.Tensor, h: float, goal: torch.Tensor
+    ):
         super().__init__()
         self.register_buffer("points", points)
         self.register_buffer("velocities", velocities)

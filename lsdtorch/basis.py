@@ -131,11 +131,21 @@ class GaussianRBF(nn.Module):
         check_last_dim(x, "x", self.n)
 
     def values(self, x: torch.Tensor) -> torch.Tensor:
-        """``phi_i(x)``: ``(..., n) -> (..., K)``."""
+        """``phi_i(x)``: ``(..., n) -> (..., K)``.
+
+        The exponent ``-|x - c_i|^2 / (2 s_i^2)`` is one matrix product of the augmented
+        ``[x, |x|^2, 1]`` with ``[c_i / s_i^2, -1 / (2 s_i^2), -|c_i|^2 / (2 s_i^2)]``
+        (one pass over the ``(..., K)`` result instead of four), clamped at 0 against
+        rounding.
+        """
         self._check(x)
         c = self.centers.to(x.dtype)
-        sq = (x * x).sum(-1, keepdim=True) - 2.0 * x @ c.T + (c * c).sum(-1)  # (..., K)
-        return torch.exp(-0.5 * sq.clamp_min(0.0) * self.inv_var.to(x.dtype))
+        iv = self.inv_var.to(x.dtype)
+        xa = torch.cat([x, (x * x).sum(-1, keepdim=True), torch.ones_like(x[..., :1])], -1)
+        ca = torch.cat(
+            [c * iv[:, None], (-0.5 * iv)[:, None], (-0.5 * iv * (c * c).sum(-1))[:, None]], -1
+        )
+        return torch.exp((xa @ ca.T).clamp_max(0.0))  # (..., K)
 
     def gradients(self, x: torch.Tensor) -> torch.Tensor:
         """``grad phi_i(x) = -(x - c_i) phi_i / s_i^2``: ``(..., n) -> (..., K, n)``."""

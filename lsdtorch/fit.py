@@ -316,8 +316,8 @@ class _Setup:
     obstacles: Obstacles | None = None  # goal-relative
     feasible: torch.Tensor | None = None  # constraint-grid nodes outside the obstacles, (N_g,) bool
     to_go: torch.Tensor | None = None  # arc length from each demo point to the goal, (N_d,)
+    tree: cKDTree | None = None  # of xi, for nearest()
     rank: torch.Tensor | None = None  # the partner order of the constraint grid, (N_g,) (rank_of)
-    _tree: cKDTree | None = None  # of xi, for potential()
 
     @classmethod
     def build(
@@ -371,7 +371,8 @@ class _Setup:
             obj = workspace.grid(goal, spacing).points
             if obs_rel is not None:
                 obj = obj[obs_rel.feasible_mask(obj)]
-        idx = _nearest(obj, xi)
+        tree = cKDTree(xi.numpy())
+        idx = _nearest(obj, tree)
         if (
             obs_rel is not None
         ):  # the nearest demonstration point in sight (not through an obstacle)
@@ -393,6 +394,7 @@ class _Setup:
             obs_rel,
             feasible,
             to_go,
+            tree,
         )
         if grid is not None:
             setup.rank = setup.rank_of(grid, feasible)
@@ -401,11 +403,13 @@ class _Setup:
     def centers(self, requested: int | None, stage: str) -> int:
         return centers_per_axis(self.demos.n, requested, stage)
 
+    def nearest(self, points: torch.Tensor) -> torch.Tensor:
+        """Index into ``xi`` of the nearest demonstration point: ``(P, n) -> (P,)`` (eq. 11)."""
+        return _nearest(points, self.tree)
+
     def potential(self, points: torch.Tensor) -> torch.Tensor:
         """The demonstration potential ``U`` (``FitConfig.partners``): ``(P, n) -> (P,)``."""
-        if self._tree is None:
-            self._tree = cKDTree(self.xi.numpy())
-        idx = _nearest(points, self._tree)
+        idx = self.nearest(points)
         return self.to_go[idx] + _OFF_DEMO_SLOPE * (points - self.xi[idx]).norm(dim=-1)
 
     def rank_of(self, grid: Grid, feasible: torch.Tensor | None) -> torch.Tensor | None:
@@ -494,9 +498,8 @@ def _thinned(positions: torch.Tensor, spacing: float) -> np.ndarray:
     return np.unique(np.r_[np.arange(0, len(positions), k), len(positions) - 1])
 
 
-def _nearest(points: torch.Tensor, reference: torch.Tensor | cKDTree) -> torch.Tensor:
-    """Index of the nearest row of ``reference`` (or of the tree built on it) for every row of ``points`` (eq. 11)."""
-    tree = reference if isinstance(reference, cKDTree) else cKDTree(reference.numpy())
+def _nearest(points: torch.Tensor, tree: cKDTree) -> torch.Tensor:
+    """Index of the nearest point of ``tree`` for every row of ``points`` (eq. 11)."""
     return torch.from_numpy(tree.query(points.numpy())[1]).long()
 
 
@@ -570,7 +573,7 @@ def _energy_rbf(setup: _Setup) -> GaussianRBF:
     widths = torch.full((len(centers),), c.energy_width * spacing, dtype=torch.float64)
     if c.energy_band > 0 and count > 1:
         fine = grid_centers(lo, hi, 2 * count - 1)
-        idx = _nearest(fine, setup.xi)
+        idx = setup.nearest(fine)
         near = (fine - setup.xi[idx]).norm(dim=-1) < c.energy_band * spacing
         new = torch.cdist(fine, centers).min(-1).values > 1e-9 * spacing
         band = fine[near & new]

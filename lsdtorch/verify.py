@@ -52,7 +52,7 @@ from .obstacles import Obstacles
 from .policy import StablePolicy
 from .rollout import converge
 from .violations import (
-    _first_of_each,
+    first_of_each,
     grid_local_minima,
     local_minima,
     resolve_search,
@@ -294,7 +294,7 @@ def verify_policy(
         rep.grid_minima_confirmed = len(pts)
         if len(pts):
             spurious = torch.cat([spurious, pts])
-            spurious = spurious[_first_of_each(torch.round(spurious / (grid.eps / 10)))]
+            spurious = spurious[first_of_each(torch.round(spurious / (grid.eps / 10)))]
     if obstacles is not None and len(spurious):
         spurious = spurious[obstacles.feasible_mask(spurious)]
     rep.spurious_minima = (spurious + goal).tolist()

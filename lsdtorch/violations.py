@@ -32,6 +32,7 @@ __all__ = [
     "SEARCHES",
     "critical_cells",
     "energy_defects",
+    "first_of_each",
     "descent_partners",
     "descent_violations",
     "energy_first_expansion",
@@ -436,7 +437,7 @@ def energy_defects(
         if len(flat):  # the flattest per eps-cell
             order = gn.argsort()
             flat = flat[order]
-            flat = flat[_first_of_each(torch.floor(flat / (eps * 2.0**-dedupe)))]
+            flat = flat[first_of_each(torch.floor(flat / (eps * 2.0**-dedupe)))]
     pts, lam = local_minima(energy, cells, step=max(half, eps / 16), grad_tol=1e-9)
     if stats is not None:
         stats["newton"] = stats.get("newton", 0) + 30 * len(cells)
@@ -495,12 +496,12 @@ def local_minima(
     pts = torch.cat(found)
     if len(pts) == 0:
         return pts, pts.new_zeros(0)
-    pts = pts[_first_of_each(torch.round(pts / (step / 10)))]
+    pts = pts[first_of_each(torch.round(pts / (step / 10)))]
     lam_min = torch.linalg.eigvalsh(energy.hessian(pts))[:, 0]
     return pts, lam_min
 
 
-def _first_of_each(keys: torch.Tensor) -> torch.Tensor:
+def first_of_each(keys: torch.Tensor) -> torch.Tensor:
     """Row index of the first occurrence of every distinct row of ``keys`` ``(m, n)``."""
     _, inverse = torch.unique(keys, dim=0, return_inverse=True)
     first = torch.full((int(inverse.max()) + 1,), len(keys), dtype=torch.long)
