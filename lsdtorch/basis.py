@@ -113,6 +113,18 @@ class GaussianRBF(nn.Module):
             )
         self.register_buffer("centers", centers.clone())
         self.register_buffer("inv_var", 1.0 / widths_t**2)
+        # the exponent's right factor (see values); it follows .to() like the others
+        self.register_buffer("exponent_factor", self._exponent_factor(), persistent=False)
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self.exponent_factor = self._exponent_factor()  # derived from the loaded centres
+
+    def _exponent_factor(self) -> torch.Tensor:
+        """``(n + 2, K)``: columns ``[c_i / s_i^2, -1 / (2 s_i^2), -|c_i|^2 / (2 s_i^2)]``."""
+        c, iv = self.centers, self.inv_var
+        rows = [c * iv[:, None], (-0.5 * iv)[:, None], (-0.5 * iv * (c * c).sum(-1))[:, None]]
+        return torch.cat(rows, -1).T.contiguous()
 
     @property
     def n(self) -> int:
@@ -134,18 +146,16 @@ class GaussianRBF(nn.Module):
         """``phi_i(x)``: ``(..., n) -> (..., K)``.
 
         The exponent ``-|x - c_i|^2 / (2 s_i^2)`` is one matrix product of the augmented
-        ``[x, |x|^2, 1]`` with ``[c_i / s_i^2, -1 / (2 s_i^2), -|c_i|^2 / (2 s_i^2)]``
-        (one pass over the ``(..., K)`` result instead of four), clamped at 0 against
-        rounding.
+        ``[x, |x|^2, 1]`` with the ``(n + 2, K)`` factor built once from the centres and
+        widths (one pass over the ``(..., K)`` result instead of four), clamped at 0
+        against rounding.
         """
         self._check(x)
-        c = self.centers.to(x.dtype)
-        iv = self.inv_var.to(x.dtype)
+        factor = self._buffers.get("exponent_factor")
+        if factor is None:  # a basis pickled before the factor was kept
+            factor = self._exponent_factor()
         xa = torch.cat([x, (x * x).sum(-1, keepdim=True), torch.ones_like(x[..., :1])], -1)
-        ca = torch.cat(
-            [c * iv[:, None], (-0.5 * iv)[:, None], (-0.5 * iv * (c * c).sum(-1))[:, None]], -1
-        )
-        return torch.exp((xa @ ca.T).clamp_max(0.0))  # (..., K)
+        return torch.exp((xa @ factor.to(x.dtype)).clamp_max(0.0))  # (..., K)
 
     def gradients(self, x: torch.Tensor) -> torch.Tensor:
         """``grad phi_i(x) = -(x - c_i) phi_i / s_i^2``: ``(..., n) -> (..., K, n)``."""

@@ -345,18 +345,13 @@ class _Setup:
             raise ConfigError(
                 f"eps: expected at most a quarter of the workspace's longest side ({length / 4:.4g}), got {eps:.4g}"
             )
-        # the objectives use demonstration points about eps / 8 apart along each path:
+        # the objectives use every k-th demonstration point (median step about eps / 16):
         # denser samples add rows the RBFs cannot resolve (LASA records every ~0.15 mm)
-        keep = [_thinned(p, eps / 16) for p in demos.positions]
-        offsets = np.cumsum([0] + [len(p) for p in demos.positions[:-1]])
-        rows = torch.cat([torch.from_numpy(o + k) for o, k in zip(offsets, keep, strict=True)])
-        xi, xi_dot = xi[rows], xi_dot[rows]
-        to_go = torch.cat(
-            [
-                _arc_length_to_go(p)[torch.from_numpy(k)]
-                for p, k in zip(demos.positions, keep, strict=True)
-            ]
-        )
+        keep = [torch.from_numpy(_thinned(p, eps / 16)) for p in demos.positions]
+        pairs = list(zip(demos.positions, demos.velocities, keep, strict=True))
+        xi = torch.cat([p[k] for p, _, k in pairs])
+        xi_dot = torch.cat([v[k] for _, v, k in pairs])
+        to_go = torch.cat([_arc_length_to_go(p)[k] for p, _, k in pairs])
         region = workspace.padded(config.guard)
         search = resolve_search(config.search, demos.n, obstacles is not None)
         grid = region.grid(goal, eps) if search == "grid" or obstacles is not None else None

@@ -235,19 +235,11 @@ def _solve_with_fallbacks(
     feasibility), then all the others; ``batches`` is updated in place.
     """
     while True:
-        G = np.vstack([c.G for c in batches]) if batches else None
-        h = np.concatenate([c.h for c in batches]) if batches else None
+        rows = [c for c in batches if len(c)]
+        G = np.vstack([c.G for c in rows]) if rows else None
+        h = np.concatenate([c.h for c in rows]) if rows else None
         try:
-            return solve_qp(
-                P,
-                q,
-                G if batches and len(h) else None,
-                h if batches and len(h) else None,
-                A,
-                b,
-                lb,
-                ub,
-            )
+            return solve_qp(P, q, G, h, A, b, lb, ub)
         except QPSolveError as e:
             pending = [i for i, c in enumerate(batches) if c.fallback is not None]
             if "infeasible" not in str(e.status).lower() or not pending:

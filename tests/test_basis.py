@@ -1,3 +1,5 @@
+import copy
+
 import pytest
 import torch
 from problems import random_rbf
@@ -80,3 +82,19 @@ def test_bad_input():
         rbf.values(torch.zeros(4, 3, dtype=torch.float64))
     with pytest.raises(ConfigError, match="per_dim"):
         grid_centers(torch.zeros(2), torch.ones(2), 0)
+
+
+def test_values_match_the_gaussian_formula_across_dtypes_and_loaded_state(gen):
+    rbf = GaussianRBF(
+        20 * torch.rand(7, 2, generator=gen, dtype=torch.float64) - 10,
+        torch.rand(7, generator=gen, dtype=torch.float64) + 0.5,
+    )
+    x = 30 * torch.rand(50, 2, generator=gen, dtype=torch.float64) - 15
+    want = torch.exp(-0.5 * ((x[:, None] - rbf.centers) ** 2).sum(-1) * rbf.inv_var)
+    torch.testing.assert_close(rbf.values(x), want, rtol=1e-10, atol=1e-12)
+    rbf32 = copy.deepcopy(rbf).to(torch.float32)  # .to() is in place on modules
+    torch.testing.assert_close(rbf32.values(x.float()), want.float(), rtol=1e-4, atol=1e-6)
+    # loading another basis's state re-derives the cached exponent factor
+    other = GaussianRBF(torch.zeros(7, 2, dtype=torch.float64), 2.0)
+    other.load_state_dict(rbf.state_dict())
+    torch.testing.assert_close(other.values(x), want, rtol=1e-10, atol=1e-12)
