@@ -15,8 +15,8 @@ from pathlib import Path
 
 import torch
 
+from lsdtorch.check.metrics import reproduce
 from lsdtorch.datasets import LASA_NAMES, load_lasa
-from lsdtorch.metrics import reproduce
 from lsdtorch.plotting import _plt, plot_policy
 
 

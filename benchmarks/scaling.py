@@ -34,7 +34,7 @@ warnings.simplefilter("ignore")
 from lsdtorch import fit, load_lasa, load_lasa_lifted
 n, k, search = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
 demos = {2: lambda: load_lasa("Angle"), 3: lambda: load_lasa_lifted("Angle", "Sine", 0), 4: lambda: load_lasa_lifted("Angle", "Sine", (0, 1))}[n]()
-from lsdtorch.workspace import Workspace
+from lsdtorch.check.workspace import Workspace
 xi = torch.cat(demos.positions)
 L = float(Workspace.around(torch.cat([xi, torch.zeros(1, n, dtype=xi.dtype)]), 0.2).size.max())
 r = fit(demos, eps=L / k, search=search, verify_search="adaptive", verbose=False)

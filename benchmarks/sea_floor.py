@@ -3,7 +3,7 @@
 The 7 demonstrations of a LASA motion pass the same places at different speeds, so any
 autonomous field ``xdot = f(x)`` that regresses their velocities reproduces an average
 timing.  This script scores two references with the same rollout and metric as
-``lsdtorch bench`` (:func:`lsdtorch.metrics.reproduce`, :func:`~lsdtorch.metrics.swept_error_area`):
+``lsdtorch bench`` (:func:`lsdtorch.check.metrics.reproduce`, :func:`~lsdtorch.check.metrics.swept_error_area`):
 
 * ``kernel h``: the Nadaraya-Watson regression of the demonstrated velocities with a
   Gaussian kernel of bandwidth ``h`` mm over every 4th demonstration point -- a
@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lsdtorch.check.metrics import reproduce, swept_error_area
 from lsdtorch.datasets import LASA_NAMES, load_lasa
-from lsdtorch.metrics import reproduce, swept_error_area
 
 
 class KernelRegression(torch.nn.Module):

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lsdtorch import fit
+from lsdtorch.check.rollout import rollout
 from lsdtorch.datasets import load_npz
-from lsdtorch.fit import fit
 from lsdtorch.obstacles import ObstacleWarning, load_obstacles
 from lsdtorch.plotting import _plt, plot_policy, save_figure
-from lsdtorch.rollout import rollout
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,7 +81,7 @@ def main(layout: str = "", out_dir: Path = ROOT / "outputs" / "obstacle") -> Non
     lo, hi = policy.region
     starts = lo + torch.rand(200, 2, generator=gen, dtype=torch.float64) * (hi - lo)
     starts = starts[shown.feasible_mask(starts)][:24]
-    paths = rollout(policy, starts, policy.obstacles.max_step, 1500)
+    paths = rollout(policy, starts, policy.barrier.max_step, 1500)
     entered = int(shown.contains(paths).any(-1).sum())
     final = (paths[:, -1] - policy.goal).norm(dim=-1)
     print(

@@ -1,7 +1,7 @@
 """Pick and place with novel goals on a simulated Franka Panda (paper §IV-B, Figs. 3-4).
 
 Trains, for each phase (pick, place), a stable task-space policy on the table plane
-``(x, y)`` from the eight demonstrations of ``data/pick_place/demos.npz`` (pooled relative
+``(x, y)`` from the eight demonstrations of the package's pick-and-place file (``data/pick_place/README.md``) (pooled relative
 to their goals), plus the dependent dimensions of eq. (20) -- the height ``z`` and the
 gripper yaw -- and drives the arm model ``data/robots/panda.urdf`` in joint space through
 the damped pseudo-inverse of its Jacobian (:class:`lsdtorch.robot.JointSpacePolicy`).
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lsdtorch import pick_place as pp
+from lsdtorch.experiments import pick_place as pp
 from lsdtorch.robot import PANDA_HOME
 
 OUT = Path("outputs/pick_place")

@@ -27,7 +27,7 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
 import lsdtorch  # noqa: E402
-from lsdtorch.rollout import converge  # noqa: E402
+from lsdtorch.check.rollout import converge  # noqa: E402
 
 SHAPE = "Angle"
 OUT = Path("outputs/stabilize_bc")

@@ -19,10 +19,10 @@ from pathlib import Path
 import torch
 
 import lsdtorch
-from lsdtorch.metrics import reproduce
+from lsdtorch.check.metrics import reproduce
+from lsdtorch.check.rollout import converge
+from lsdtorch.check.workspace import Workspace
 from lsdtorch.plotting import _plt, plot_policy
-from lsdtorch.rollout import converge
-from lsdtorch.workspace import Workspace
 
 
 def main(xy: str = "Angle", z: str = "Sine") -> None:

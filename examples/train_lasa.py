@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 import lsdtorch
-from lsdtorch.metrics import reproduce
+from lsdtorch.check.metrics import reproduce
 from lsdtorch.plotting import plot_policy, save_figure
 
 

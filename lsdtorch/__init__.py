@@ -16,6 +16,17 @@ phi    basis functions: a quadratic bowl and Gaussian radial basis functions
 xi     demonstrations ``xi^{t,n}`` with velocities ``xi_dot^{t,n}``
 eps    the grid spacing of the violation searches (Algorithms 2 and 3)
 
+Layers (each a subpackage; imports point downwards only)
+---------------------------------------------------------
+models       bases, Energy, Controller, StablePolicy, stabilize  (the nn.Modules)
+check        workspace and grids, the certificate searches, verify, rollouts, metrics
+learn        FitConfig, the two stages by constraint generation on PIQP, fit
+obstacles    polygon geometry, boundary samples, reachability, the runtime barrier
+robot        serial arms (pytorch-kinematics), the joint-space policy, dependent dims
+datasets, baselines, experiments, bench, cli, plotting, export  (applications)
+
+``docs/architecture.md`` draws the data flow and says where each equation lives.
+
 Examples
 --------
 >>> import lsdtorch
@@ -27,10 +38,8 @@ True
 
 __version__ = "0.1.0"
 
-from .basis import GaussianRBF
-from .controller import Controller
+from .check import Scores, VerificationReport, Workspace, converge, rollout, score, verify_policy
 from .datasets import LASA_NAMES, Demonstrations, load_lasa, load_lasa_lifted, load_npz, save_npz
-from .energy import Energy
 from .exceptions import (
     ConfigError,
     DataError,
@@ -40,13 +49,8 @@ from .exceptions import (
     ShapeError,
 )
 from .export import export_policy, load_exported
-from .fit import FitConfig, FitResult, fit, fit_controller, fit_energy
-from .metrics import Scores, score
-from .policy import StablePolicy, stabilize
-from .qp import StageReport
-from .rollout import converge, rollout
-from .verify import VerificationReport, verify_policy
-from .workspace import Workspace
+from .learn import FitConfig, FitResult, StageReport, fit, fit_controller, fit_energy
+from .models import Controller, Energy, GaussianRBF, StablePolicy, stabilize
 
 __all__ = [
     "LASA_NAMES",

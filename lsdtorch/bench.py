@@ -24,7 +24,7 @@ Methods
     iterations are in ``seds_lbfgs_iterations``); ``verified`` is its Lyapunov
     condition, ``max_k lambda_max(A_k + A_k^T) < 0``.
 
-All methods are scored by the same :func:`lsdtorch.metrics.score` (Euler reproduction from
+All methods are scored by the same :func:`lsdtorch.check.metrics.score` (Euler reproduction from
 each demonstration's first point with its own time steps).  Results are deterministic for
 a fixed ``seed`` and thread count; only the times vary.
 """
@@ -346,13 +346,13 @@ def bench_shape(
 
 
 def _score(policy, demos, dtw):
-    from .metrics import score
+    from .check.metrics import score
 
     return score(policy, demos, dtw=dtw)
 
 
 def _run_iqp(demos, row: ShapeResult, seed: int, overrides: dict, *, stability: bool):
-    from .fit import FitConfig, fit
+    from .learn import FitConfig, fit
 
     config = FitConfig(**{"seed": seed, **overrides, "verbose": False, "stability": stability})
     with warnings.catch_warnings():
@@ -426,7 +426,7 @@ def _check_overrides(method: str, overrides: dict | None) -> dict:
         if isinstance(step, bool) or not isinstance(step, int) or step < 1:
             raise ConfigError(f"subsample: expected a positive integer, got {step!r}")
         return overrides
-    from .fit import FitConfig
+    from .learn import FitConfig
 
     if "stability" in overrides:
         raise ConfigError(
@@ -586,7 +586,7 @@ def _method_config(method: str, seed: int, overrides: dict | None) -> dict:
     overrides = dict(overrides or {})
     if method == "seds":
         return {**SEDS_OPTIONS, **overrides, "seed": seed}
-    from .fit import FitConfig
+    from .learn import FitConfig
 
     try:
         cfg = FitConfig(

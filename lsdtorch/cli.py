@@ -59,8 +59,8 @@ def _train(args) -> int:
 
     import torch
 
-    from .fit import fit
-    from .metrics import reproduce, score
+    from .check.metrics import reproduce, score
+    from .learn import fit
     from .obstacles import ObstacleWarning
 
     out = Path(args.out)
@@ -191,8 +191,8 @@ def _bench(args) -> int:
 def _verify(args) -> int:
     import torch
 
-    from .policy import StablePolicy
-    from .verify import verify_policy
+    from .check import verify_policy
+    from .models import StablePolicy
 
     path = Path(args.policy)
     if not path.is_file():

@@ -1,7 +1,7 @@
 """Deploy a policy as a ``torch.export`` program: a ``.pt2`` file that needs torch only.
 
-:func:`export_policy` traces a policy (a :class:`~lsdtorch.policy.StablePolicy`, a
-:func:`~lsdtorch.policy.stabilize` result, a Controller -- any module ``(B, n) -> (B, n)``
+:func:`export_policy` traces a policy (a :class:`~lsdtorch.models.policy.StablePolicy`, a
+:func:`~lsdtorch.models.stabilize` result, a Controller -- any module ``(B, n) -> (B, n)``
 whose forward is export-safe) with a dynamic batch dimension and writes it with
 :func:`torch.export.save`.  On the robot or in the simulator::
 
@@ -41,7 +41,7 @@ def export_policy(
     Parameters
     ----------
     policy : nn.Module
-        ``(B, n) -> (B, n)``; e.g. a :class:`~lsdtorch.policy.StablePolicy`.
+        ``(B, n) -> (B, n)``; e.g. a :class:`~lsdtorch.models.policy.StablePolicy`.
     path : str or os.PathLike
         Where to write the program (by convention ``.pt2``).
     example_batch : torch.Tensor, shape (B, n), optional

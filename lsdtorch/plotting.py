@@ -60,7 +60,7 @@ def plot_policy(
     resolution : int
         Grid points per axis for the field.
     reproductions : list of torch.Tensor, optional
-        Trajectories ``(T, n)`` to draw in red (e.g. from :func:`lsdtorch.metrics.reproduce`).
+        Trajectories ``(T, n)`` to draw in red (e.g. from :func:`lsdtorch.check.metrics.reproduce`).
     dims : (int, int)
         The two coordinates to show; for ``n > 2`` the others are held at the goal's.
     obstacles : optional

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from lsdtorch.basis import GaussianRBF
 from lsdtorch.datasets import Demonstrations
+from lsdtorch.models.basis import GaussianRBF
 
 
 def random_rbf(n: int = 2, k: int = 7, seed: int = 0) -> GaussianRBF:

@@ -7,13 +7,14 @@ import torch
 from test_verify import _planted
 
 from lsdtorch import fit, verify_policy
-from lsdtorch.basis import GaussianRBF
+from lsdtorch.check.cells import energy_defects
+from lsdtorch.check.grid import resolve_search
+from lsdtorch.check.rollout import converge
+from lsdtorch.check.workspace import Workspace
 from lsdtorch.cli import EXIT_NOT_VERIFIED, main
 from lsdtorch.datasets import load_lasa, load_lasa_lifted
-from lsdtorch.energy import Energy
-from lsdtorch.rollout import converge
-from lsdtorch.violations import energy_defects, resolve_search
-from lsdtorch.workspace import Workspace
+from lsdtorch.models.basis import GaussianRBF
+from lsdtorch.models.energy import Energy
 
 _FITS: dict = {}
 

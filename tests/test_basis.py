@@ -5,8 +5,8 @@ import torch
 from problems import random_rbf
 from torch.func import hessian, jacrev
 
-from lsdtorch.basis import GaussianRBF, grid_centers, quadratic_bowl
 from lsdtorch.exceptions import ConfigError, ShapeError
+from lsdtorch.models.basis import GaussianRBF, grid_centers, quadratic_bowl
 
 
 @pytest.mark.parametrize("n", [1, 2, 3])

@@ -1,21 +1,21 @@
-"""Tests of lsdtorch.dependent (dependent dimensions y = h(x, g), eq. (20))."""
+"""Tests of lsdtorch.robot.dependent (dependent dimensions y = h(x, g), eq. (20))."""
 
 from __future__ import annotations
 
 import doctest
 import io
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from lsdtorch import dependent as dependent_module
-from lsdtorch.dependent import DependentModel, fit_dependent
 from lsdtorch.exceptions import ConfigError, ShapeError
+from lsdtorch.experiments.pick_place import demo_path as pick_place_demo_path
+from lsdtorch.robot import dependent as dependent_module
+from lsdtorch.robot.dependent import DependentModel, fit_dependent
 
 F64 = torch.float64
-DEMOS = Path(__file__).resolve().parents[1] / "data" / "pick_place" / "demos.npz"
+DEMOS = pick_place_demo_path()
 
 
 @pytest.fixture

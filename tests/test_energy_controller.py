@@ -3,9 +3,9 @@ import torch
 from problems import random_rbf
 from torch.func import hessian, jacrev
 
-from lsdtorch.controller import Controller
-from lsdtorch.energy import Energy
 from lsdtorch.exceptions import ConfigError, ShapeError
+from lsdtorch.models.controller import Controller
+from lsdtorch.models.energy import Energy
 
 
 def _energy(seed=0, n=2):

@@ -8,8 +8,8 @@ from conftest import fitted
 from problems import linear_system_demos
 
 from lsdtorch import FitConfig, NotVerifiedWarning, Workspace, converge, fit
+from lsdtorch.check.grid import grid_local_minima
 from lsdtorch.exceptions import ConfigError
-from lsdtorch.violations import grid_local_minima
 
 MOTIONS = ["Angle", "Sshape", "Multi_Models_1"]
 

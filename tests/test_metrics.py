@@ -1,8 +1,8 @@
 import numpy as np
 import torch
 
+from lsdtorch.check.metrics import dtw_distance, quad_areas, score, swept_error_area
 from lsdtorch.datasets import Demonstrations
-from lsdtorch.metrics import dtw_distance, quad_areas, score, swept_error_area
 
 
 def t(*rows):

@@ -1,7 +1,7 @@
 """Fits with obstacles (issue 4): both layouts of ``data/obstacle`` fitted once per module.
 
 Data are in millimetres, so "converged" means within 1 mm of the goal.  Rollouts use
-explicit Euler at ``dt = policy.obstacles.max_step`` (half the largest Euler step the
+explicit Euler at ``dt = policy.barrier.max_step`` (half the largest Euler step the
 runtime barrier covers, see ``docs/obstacles.md``); every state of every rollout is
 checked against the obstacles.
 """
@@ -15,12 +15,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from lsdtorch.check.grid import energy_first_expansion, grid_local_minima
+from lsdtorch.check.workspace import Workspace
 from lsdtorch.datasets import load_npz
 from lsdtorch.exceptions import DataError, QPSolveError
-from lsdtorch.fit import FitConfig, boundary_samples, fit, fit_energy
-from lsdtorch.obstacles import Obstacles, ObstacleWarning, load_obstacles
-from lsdtorch.violations import energy_first_expansion, grid_local_minima
-from lsdtorch.workspace import Workspace
+from lsdtorch.learn import FitConfig, fit, fit_energy
+from lsdtorch.obstacles import Obstacles, ObstacleWarning, load_obstacles, sample_boundary
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "obstacle"
 N_STARTS = 2000
@@ -96,7 +96,7 @@ def test_rollouts_converge_and_never_enter(layout):
     x0 = feasible_starts(policy, N_STARTS)
     assert len(x0) == N_STARTS
     done, entered, steps = euler_until_converged(
-        policy, x0, policy.obstacles.max_step, MAX_TIME_S, TOL_MM
+        policy, x0, policy.barrier.max_step, MAX_TIME_S, TOL_MM
     )
     print(
         f"\n{int(done.sum())}/{N_STARTS} within {TOL_MM} mm after {steps} Euler steps; {int(entered.sum())} entered an obstacle"
@@ -149,9 +149,9 @@ def test_equations_6_and_7_at_every_boundary_sample(layout):
         eps / 4,
         eps / 8,
     ):  # training level 0, the verification's, training level 1
-        pts, nrm = boundary_samples(
-            policy.obstacles, Workspace(*policy.region), policy.goal, spacing
-        )
+        pts, nrm = sample_boundary(policy.obstacles, spacing)
+        inside = Workspace(*policy.region).contains(pts + policy.goal)
+        pts, nrm = pts[inside], nrm[inside]
         grad_n = (policy.energy_model.grad(pts) * nrm).sum(-1)
         f_n = (policy.base(pts) * nrm).sum(-1)
         assert (grad_n < 0).all(), (
@@ -172,7 +172,7 @@ def test_saved_policy_carries_obstacles_and_moves_them_with_the_goal(layout):
     loaded = torch.load(buf, weights_only=False)
     assert (
         isinstance(loaded.obstacles, Obstacles)
-        and loaded.obstacles.max_step == policy.obstacles.max_step
+        and loaded.barrier.max_step == policy.barrier.max_step
     )
     torch.testing.assert_close(loaded(x), policy(x), rtol=0, atol=0)
     torch.testing.assert_close(
@@ -188,7 +188,7 @@ def test_start_inside_an_obstacle_is_pushed_out_and_said():
     policy = result.policy
     x0 = torch.tensor([[-40.0, -50.0]], dtype=torch.float64)  # inside the C's lower arm
     with pytest.raises(DataError, match="x0: expected states outside every obstacle .*got 1 of 1"):
-        policy.obstacles.check_outside(x0 - policy.goal, "x0")
+        policy.barrier.check_outside(x0 - policy.goal, "x0")
     with pytest.warns(ObstacleWarning, match="inside"):
         v = policy(x0)
     n = policy.obstacles.signed_distance_gradient(x0 - policy.goal)
@@ -227,7 +227,7 @@ def test_demonstration_through_an_obstacle_is_refused():
 def test_infeasible_obstacle_rows_say_so(monkeypatch):
     # The rows are homogeneous in the weights (a larger margin is met by scaling V), so a
     # structurally infeasible case is hard to build from data; make PIQP report it.
-    import lsdtorch.qp as qp
+    import lsdtorch.learn.qp as qp
 
     solve = qp.solve_qp
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import doctest
+import importlib
 import io
 import json
 import pickle
@@ -15,8 +16,16 @@ import torch
 from matplotlib.path import Path as MplPath
 
 import lsdtorch.obstacles as obstacles_module
+import lsdtorch.obstacles.geometry as geometry_module
 from lsdtorch.exceptions import ConfigError, DataError, ShapeError
-from lsdtorch.obstacles import Obstacles, Polygon, load_obstacles
+from lsdtorch.obstacles import (
+    ObstacleBarrier,
+    Obstacles,
+    Polygon,
+    goal_reachable,
+    load_obstacles,
+    sample_boundary,
+)
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "obstacle"
 
@@ -96,7 +105,7 @@ def test_signed_distance_matches_references(case):
     torch.testing.assert_close(sd, torch.from_numpy(ref), rtol=0, atol=1e-10)
     # Dense boundary sampling with spacing h: an upper bound within h / 2 of the truth.
     h = 0.05
-    pts, _ = obs.sample_boundary(h)
+    pts, _ = sample_boundary(obs, h)
     dense = (
         torch.cdist(torch.from_numpy(x), pts, compute_mode="donot_use_mm_for_euclid_dist")
         .min(1)
@@ -141,7 +150,7 @@ def test_boundary_counts_as_inside_with_tolerance():
 @pytest.mark.parametrize("case", range(3))
 def test_boundary_normals_are_unit_and_outward(case, include_vertices):
     obs = Obstacles(layouts()[case])
-    pts, nrm = obs.sample_boundary(0.5, include_vertices=include_vertices)
+    pts, nrm = sample_boundary(obs, 0.5, include_vertices=include_vertices)
     torch.testing.assert_close(nrm.norm(dim=-1), torch.ones(len(nrm), dtype=torch.float64))
     step = 1e-4
     assert (obs.signed_distance(pts + step * nrm) > 0).all()
@@ -156,15 +165,15 @@ def test_boundary_normals_are_unit_and_outward(case, include_vertices):
 
 def test_sample_boundary_vertices_and_spacing():
     obs = Obstacles([SQUARE])
-    pts, nrm = obs.sample_boundary(0.5)
+    pts, nrm = sample_boundary(obs, 0.5)
     assert pts.shape == (16, 2)
     assert pts[0].tolist() == [0.0, 0.0]
     torch.testing.assert_close(nrm[0], torch.tensor([-1.0, -1.0], dtype=torch.float64) / 2**0.5)
     torch.testing.assert_close(nrm[1], torch.tensor([0.0, -1.0], dtype=torch.float64))
-    pts2, _ = obs.sample_boundary(0.5, include_vertices=False)
+    pts2, _ = sample_boundary(obs, 0.5, include_vertices=False)
     torch.testing.assert_close(pts2[0], torch.tensor([0.25, 0.0], dtype=torch.float64))
     with pytest.raises(ConfigError, match="spacing"):
-        obs.sample_boundary(0.0)
+        sample_boundary(obs, 0.0)
 
 
 def test_closest_point_normal_and_distance_gradient():
@@ -196,7 +205,7 @@ def test_closest_point_normal_and_distance_gradient():
     torch.testing.assert_close(g[ok], fd[ok], rtol=0, atol=1e-6)
     assert torch.autograd.gradcheck(obs.signed_distance, (x[:20].clone().requires_grad_(True),))
     # On the boundary the gradient falls back to the outward normal.
-    pts, nrm = obs.sample_boundary(3.0, include_vertices=False)
+    pts, nrm = sample_boundary(obs, 3.0, include_vertices=False)
     torch.testing.assert_close(obs.signed_distance_gradient(pts), nrm)
     torch.testing.assert_close(obs.outward_normal(pts), nrm)
 
@@ -214,7 +223,7 @@ def test_orientation_clockwise_is_reversed_and_documented():
     a, b = Obstacles([SQUARE]), Obstacles([SQUARE[::-1]])
     torch.testing.assert_close(a.signed_distance(x), b.signed_distance(x))
     torch.testing.assert_close(a.outward_normal(x), b.outward_normal(x))
-    assert "counter-clockwise" in Polygon.__doc__ and "reversed" in obstacles_module.__doc__
+    assert "counter-clockwise" in Polygon.__doc__ and "reversed" in geometry_module.__doc__
 
 
 # ---------------------------------------------------------------- validation
@@ -326,16 +335,18 @@ def test_translated_relative_to_bounds_and_empty():
     x = torch.zeros(5, 2)
     assert not empty.contains(x).any() and empty.feasible_mask(x).all()
     assert torch.isinf(empty.signed_distance(x)).all()
-    assert empty.sample_boundary(1.0)[0].shape == (0, 2)
-    assert empty.goal_reachable([0, 0], [-1, -1], [1, 1], 0.5).all_reachable
+    assert sample_boundary(empty, 1.0)[0].shape == (0, 2)
+    assert goal_reachable(empty, [0, 0], [-1, -1], [1, 1], 0.5).all_reachable
     with pytest.raises(DataError, match="at least one polygon"):
         empty.bounds()
     with pytest.raises(DataError, match="at least one polygon"):
         empty.closest_boundary_point(x)
 
 
-def test_docstring_examples_run():
-    result = doctest.testmod(obstacles_module, raise_on_error=False, verbose=False)
+@pytest.mark.parametrize("module", ["geometry", "collection", "barrier"])
+def test_docstring_examples_run(module):
+    mod = importlib.import_module(f"lsdtorch.obstacles.{module}")
+    result = doctest.testmod(mod, raise_on_error=False, verbose=False)
     assert result.attempted > 0 and result.failed == 0
 
 
@@ -347,17 +358,17 @@ U_THROUGH_EDGE = [[2, -6], [6, -6], [6, 6], [2, 6], [2, 12], [-2, 12], [-2, -2],
 def test_goal_inside_or_on_obstacle_raises():
     obs = Obstacles([C_SHAPE])
     with pytest.raises(DataError, match=r"goal: .*\(-40, -15\), which lies inside polygons\[0\]"):
-        obs.goal_reachable([-40.0, -15.0], [-100, -100], [50, 50], 3.0)
+        goal_reachable(obs, [-40.0, -15.0], [-100, -100], [50, 50], 3.0)
     with pytest.raises(DataError, match=r"goal: .* lies on"):
-        obs.goal_reachable([-10.0, -30.0], [-100, -100], [50, 50], 3.0)
+        goal_reachable(obs, [-10.0, -30.0], [-100, -100], [50, 50], 3.0)
     with pytest.raises(DataError, match="within margin"):
-        obs.goal_reachable([-5.0, -30.0], [-100, -100], [50, 50], 3.0, margin=6.0)
+        goal_reachable(obs, [-5.0, -30.0], [-100, -100], [50, 50], 3.0, margin=6.0)
     with pytest.raises(DataError, match="goal: expected a point inside the workspace"):
-        obs.goal_reachable([80.0, 0.0], [-100, -100], [50, 50], 3.0)
+        goal_reachable(obs, [80.0, 0.0], [-100, -100], [50, 50], 3.0)
     with pytest.raises(ShapeError, match="workspace_upper"):
-        obs.goal_reachable([0.0, 0.0], [-100, -100], [-150, 50], 3.0)
+        goal_reachable(obs, [0.0, 0.0], [-100, -100], [-150, 50], 3.0)
     with pytest.raises(ConfigError, match="spacing"):
-        obs.goal_reachable([0.0, 0.0], [-100, -100], [50, 50], 0.0)
+        goal_reachable(obs, [0.0, 0.0], [-100, -100], [50, 50], 0.0)
 
 
 def test_reachability_flags_enclosed_region():
@@ -365,7 +376,7 @@ def test_reachability_flags_enclosed_region():
     # 6 < x <= 10, 2 < y < 10 ... is cut off (it touches the workspace boundary only).
     pocket = [[4, 1], [12, 1], [12, 3], [6, 3], [6, 7], [12, 7], [12, 9], [4, 9]]
     obs = Obstacles([pocket])
-    r = obs.goal_reachable([0.0, 0.0], [-10, -10], [10, 10], 0.5)
+    r = goal_reachable(obs, [0.0, 0.0], [-10, -10], [10, 10], 0.5)
     pts = r.points
     enclosed = (pts[..., 0] > 6) & (pts[..., 1] > 3) & (pts[..., 1] < 7)
     assert torch.equal(r.unreachable, enclosed)
@@ -374,7 +385,7 @@ def test_reachability_flags_enclosed_region():
     with pytest.raises(DataError, match=r"obstacles: .* cut off, e\.g\. at"):
         r.check()
     # A goal inside the cut-off region reaches only that region.
-    inner = obs.goal_reachable([8.0, 5.0], [-10, -10], [10, 10], 0.5)
+    inner = goal_reachable(obs, [8.0, 5.0], [-10, -10], [10, 10], 0.5)
     assert torch.equal(inner.reachable, enclosed)
     assert inner.fraction < 0.1
 
@@ -383,7 +394,7 @@ def test_reachability_thin_wall_cuts_links():
     # A 0.2-wide wall across the box between grid rows: no node lies in it, only links.
     wall = [[-20, 2.4], [20, 2.4], [20, 2.6], [-20, 2.6]]
     obs = Obstacles([wall])
-    r = obs.goal_reachable([0.0, 0.0], [-5, -5], [5, 5], 1.0)
+    r = goal_reachable(obs, [0.0, 0.0], [-5, -5], [5, 5], 1.0)
     assert r.feasible.all()
     above = r.points[..., 1] > 2.5
     assert torch.equal(r.reachable, ~above)
@@ -392,12 +403,12 @@ def test_reachability_thin_wall_cuts_links():
 
 
 def test_reachability_grid_matches_workspace_grid():
-    workspace = pytest.importorskip("lsdtorch.workspace")
+    workspace = pytest.importorskip("lsdtorch.check.workspace")
     if not hasattr(workspace, "Workspace"):
-        pytest.skip("lsdtorch.workspace.Workspace not available")
+        pytest.skip("lsdtorch.check.workspace.Workspace not available")
     goal = torch.tensor([0.3, -0.2], dtype=torch.float64)
     obs = Obstacles([C_SHAPE]).relative_to(-goal)  # any obstacles: only the grid matters
-    r = obs.goal_reachable(goal, [-100.0, -80.0], [40.0, 30.0], 3.0)
+    r = goal_reachable(obs, goal, [-100.0, -80.0], [40.0, 30.0], 3.0)
     grid = workspace.Workspace([-100.0, -80.0], [40.0, 30.0]).grid(goal, 3.0)
     assert tuple(r.points.shape[:2]) == grid.shape
     torch.testing.assert_close(r.points.reshape(-1, 2) - goal, grid.points, rtol=0, atol=1e-9)
@@ -441,7 +452,7 @@ def test_data_files_satisfy_their_claims(demos_file, obstacles_file, n_polygons)
         "obstacles.json": ([-120.0, -90.0], [30.0, 40.0]),
         "blocked_obstacles.json": ([-90.0, -25.0], [90.0, 110.0]),
     }[obstacles_file]
-    assert obs.goal_reachable(goal, lo, hi, 3.0).all_reachable
+    assert goal_reachable(obs, goal, lo, hi, 3.0).all_reachable
     # Straight lines from the starts: blocked for the blocked layout, and for the two lower
     # starts of the main layout (they face the pocket / the obstacle's underside).
     s = np.linspace(0, 1, 1001)[:, None]
@@ -456,30 +467,32 @@ def test_data_files_satisfy_their_claims(demos_file, obstacles_file, n_polygons)
 # ---------------------------------------------------------------- runtime barrier (filter)
 
 
-def _barrier(max_step: float = 0.02) -> Obstacles:
-    return Obstacles([C_SHAPE]).configure_barrier(max_step)
+def _barrier(max_step: float = 0.02) -> ObstacleBarrier:
+    return ObstacleBarrier(Obstacles([C_SHAPE]), max_step)
 
 
 def test_filter_is_identity_far_away_and_bounds_the_approach():
-    obs = _barrier()
-    beta = 1 / (2 * obs.max_step)
+    bar = _barrier()
+    obs = bar.obstacles
+    beta = 1 / (2 * bar.max_step)
     gen = torch.Generator().manual_seed(0)
     x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * torch.tensor(
         [150.0, 130.0]
     ) - torch.tensor([120.0, 90.0])
     x = x[obs.feasible_mask(x)]
     v = torch.randn(len(x), 2, generator=gen, dtype=torch.float64) * 100
-    w = obs.filter(x, v)
+    w = bar.filter(x, v)
     d = obs.signed_distance(x)
     n = obs.signed_distance_gradient(x)
-    far = d > 2 * obs.max_step * v.norm(dim=-1) + (-(n * v).sum(-1)).clamp_min(0) / beta
+    far = d > 2 * bar.max_step * v.norm(dim=-1) + (-(n * v).sum(-1)).clamp_min(0) / beta
     torch.testing.assert_close(w[far], v[far], rtol=0, atol=0)
     assert ((n * w).sum(-1) >= -beta * d - 1e-9).all()  # approach speed <= alpha d
     assert (w.norm(dim=-1) <= beta * d * (1 + 1e-12)).all()  # step cap
 
 
 def test_filter_keeps_descent_where_grad_v_points_into_the_obstacle():
-    obs = _barrier()
+    bar = _barrier()
+    obs = bar.obstacles
     gen = torch.Generator().manual_seed(1)
     x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * 150 - 100
     x = x[obs.feasible_mask(x)]
@@ -490,28 +503,29 @@ def test_filter_keeps_descent_where_grad_v_points_into_the_obstacle():
     keep = (g * n).sum(-1) < 0
     v = -g + 2 * torch.randn(len(x), 2, generator=gen, dtype=torch.float64)
     keep &= (g * v).sum(-1) < 0
-    w = obs.filter(x[keep], v[keep])
+    w = bar.filter(x[keep], v[keep])
     assert ((g[keep] * w).sum(-1) < 0).all()
 
 
 @pytest.mark.parametrize("method", ["euler", "rk4"])
 def test_filter_stops_an_adversarial_rollout_at_the_recommended_steps(method):
     """A base velocity that drives straight into the obstacle at 500 mm/s never gets in."""
-    from lsdtorch.rollout import rollout
+    from lsdtorch.check.rollout import rollout
 
-    obs = _barrier(0.02)
+    bar = _barrier(0.02)
+    obs = bar.obstacles
     target = torch.tensor(
         [-40.0, -35.0], dtype=torch.float64
     )  # deep in the pocket: flows hit the arms and walls
 
     class Into(torch.nn.Module):
         def forward(self, x):
-            return obs.filter(x, 500.0 * (target - x) / (target - x).norm(dim=-1, keepdim=True))
+            return bar.filter(x, 500.0 * (target - x) / (target - x).norm(dim=-1, keepdim=True))
 
     gen = torch.Generator().manual_seed(2)
     x0 = torch.rand(500, 2, generator=gen, dtype=torch.float64) * 150 - torch.tensor([120.0, 90.0])
     x0 = x0[obs.feasible_mask(x0)]
-    dt = obs.max_step * (1.9 if method == "euler" else 1.0)
+    dt = bar.max_step * (1.9 if method == "euler" else 1.0)
     with warnings.catch_warnings():
         warnings.simplefilter(
             "error", obstacles_module.ObstacleWarning
@@ -524,17 +538,17 @@ def test_filter_stops_an_adversarial_rollout_at_the_recommended_steps(method):
 
 
 def test_filter_is_differentiable_and_warns_inside():
-    obs = _barrier()
+    bar = _barrier()
     x = torch.tensor([[-5.0, -30.0], [-40.0, -5.0]], dtype=torch.float64, requires_grad=True)
     v = torch.tensor([[-300.0, 0.0], [0.0, -200.0]], dtype=torch.float64, requires_grad=True)
-    torch.autograd.gradcheck(lambda a, b: obs.filter(a, b), (x, v))
+    torch.autograd.gradcheck(lambda a, b: bar.filter(a, b), (x, v))
     with pytest.warns(obstacles_module.ObstacleWarning):
-        w = obs.filter(
+        w = bar.filter(
             torch.tensor([[-40.0, -50.0]], dtype=torch.float64),
             torch.zeros(1, 2, dtype=torch.float64),
         )
     assert float(w[0, 1]) > 0  # out through the pocket floor (y = -45), the nearest face
     with pytest.raises(DataError, match="x0: expected states outside every obstacle"):
-        obs.check_outside(torch.tensor([[-40.0, -50.0]]), "x0")
-    with pytest.raises(DataError, match="configure_barrier"):
-        Obstacles([C_SHAPE]).filter(x.detach(), v.detach())
+        bar.check_outside(torch.tensor([[-40.0, -50.0]]), "x0")
+    with pytest.raises(ConfigError, match="max_step"):
+        ObstacleBarrier(Obstacles([C_SHAPE]), 0.0)

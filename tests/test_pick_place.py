@@ -1,6 +1,6 @@
 """The pick-and-place experiment with the LEARNED policy (paper §IV-B).
 
-One fit of the pick phase (small config, :data:`lsdtorch.pick_place.FAST_CONFIG`) serves
+One fit of the pick phase (small config, :data:`lsdtorch.experiments.pick_place.FAST_CONFIG`) serves
 every test of the module.
 """
 
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from lsdtorch import pick_place as pp
-from lsdtorch.dependent import DependentModel
 from lsdtorch.exceptions import ConfigError, DataError
+from lsdtorch.experiments import pick_place as pp
 from lsdtorch.robot import PANDA_HOME, JointSpacePolicy
+from lsdtorch.robot.dependent import DependentModel
 
 PICK_CENTER = (0.525, 0.0)
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from lsdtorch.exceptions import QPSolveError
-from lsdtorch.qp import Cuts, StageReport, constraint_generation, solve_qp
+from lsdtorch.learn.qp import Cuts, StageReport, constraint_generation, solve_qp
 
 
 def test_hand_checked_qp():

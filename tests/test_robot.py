@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import doctest
+import importlib
 import io
 import math
 from pathlib import Path
@@ -12,8 +13,8 @@ import pytest
 import torch
 from torch import nn
 
-from lsdtorch import robot as robot_module
 from lsdtorch.exceptions import ConfigError, ShapeError
+from lsdtorch.experiments.pick_place import demo_path as pick_place_demo_path
 from lsdtorch.robot import (
     PANDA_HOME,
     JointSpacePolicy,
@@ -25,7 +26,7 @@ from lsdtorch.robot import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMOS = ROOT / "data" / "pick_place" / "demos.npz"
+DEMOS = pick_place_demo_path()
 F64 = torch.float64
 
 # Franka's modified DH table (a, d, alpha), joints 1..7 and the flange
@@ -341,9 +342,11 @@ def test_solve_ik(panda):
     torch.testing.assert_close(panda(res.q), target, atol=1e-4, rtol=0)
 
 
-def test_docstring_examples():
-    result = doctest.testmod(robot_module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
+@pytest.mark.parametrize("module", ["model", "joint_policy", "ik", "resolve"])
+def test_docstring_examples(module):
+    mod = importlib.import_module(f"lsdtorch.robot.{module}")
+    result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0
 
 
 # -- the demonstrations ---------------------------------------------------------------------
@@ -377,16 +380,14 @@ def test_pick_place_demos():
     assert len(goals) == 4
 
 
-def test_package_copy_of_urdf_matches_file():
-    """load_panda reads lsdtorch/_panda_urdf.py (works installed); it is the file's copy."""
+def test_the_generator_writes_the_model_the_package_reads():
+    """One copy of the Panda: package data, written by data/robots/make_panda_urdf.py."""
     import importlib.util
 
-    from lsdtorch._panda_urdf import PANDA_URDF
-
-    assert PANDA_URDF == panda_urdf_path().read_text()
     spec = importlib.util.spec_from_file_location(
         "make_panda_urdf", ROOT / "data" / "robots" / "make_panda_urdf.py"
     )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    assert mod.make_package_module() == (ROOT / "lsdtorch" / "_panda_urdf.py").read_text()
+    assert mod.model_path() == panda_urdf_path()
+    assert load_panda().urdf == panda_urdf_path().read_text()

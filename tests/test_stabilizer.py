@@ -12,8 +12,8 @@ from problems import random_rbf
 
 import lsdtorch
 from lsdtorch import Controller, Energy, StablePolicy, export_policy, load_exported, stabilize
-from lsdtorch.basis import GaussianRBF
 from lsdtorch.exceptions import ConfigError, ShapeError
+from lsdtorch.models.basis import GaussianRBF
 
 SIGMA = 0.5
 

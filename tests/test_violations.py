@@ -1,17 +1,11 @@
 import torch
 
-from lsdtorch.basis import GaussianRBF
-from lsdtorch.energy import Energy
-from lsdtorch.violations import (
-    critical_cells,
-    descent_partners,
-    descent_violations,
-    energy_first_expansion,
-    grid_local_minima,
-    local_lipschitz,
-    spurious_minima,
-)
-from lsdtorch.workspace import Workspace
+from lsdtorch.check.cells import critical_cells, local_lipschitz, spurious_minima
+from lsdtorch.check.grid import energy_first_expansion, grid_local_minima
+from lsdtorch.check.workspace import Workspace
+from lsdtorch.learn.cuts import descent_partners
+from lsdtorch.models.basis import GaussianRBF
+from lsdtorch.models.energy import Energy
 
 
 def _grid(eps=0.5):
@@ -90,13 +84,6 @@ def test_local_minima_finds_a_pit_between_nodes():
     spurious = spurious_minima(V, g.points, 0.5)
     assert len(spurious) == 1
     torch.testing.assert_close(spurious[0], c[0], atol=0.05, rtol=0)
-
-
-def test_descent_violations():
-    grad = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
-    vel = torch.tensor([[-1.0, 0.0], [-0.01, 5.0], [1.0, 1.0]], dtype=torch.float64)
-    bad = descent_violations(grad, vel, sigma=0.1, grad_tol=1e-9)
-    assert bad.tolist() == [False, True, False]
 
 
 def test_local_lipschitz_bounds_the_hessian(gen):

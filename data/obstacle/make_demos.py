@@ -40,10 +40,10 @@ from scipy.interpolate import CubicSpline
 
 HERE = Path(__file__).resolve().parent
 try:
-    from lsdtorch.obstacles import Obstacles
+    from lsdtorch.obstacles import Obstacles, goal_reachable, sample_boundary
 except ImportError:  # run from a source checkout without installing the package
     sys.path.insert(0, str(HERE.parents[1]))
-    from lsdtorch.obstacles import Obstacles
+    from lsdtorch.obstacles import Obstacles, goal_reachable, sample_boundary
 
 #: Required clearance between every demonstration point and every obstacle (mm).
 MARGIN_MM = 6.0
@@ -200,7 +200,7 @@ def build():
         obstacles = Obstacles(polys, units="mm", description=desc)
         demos = [smooth_demo(w) for w in ways]
         worst = check_demos(demos, obstacles, GOAL)
-        reach = obstacles.goal_reachable(GOAL, ws[0], ws[1], GRID_MM)
+        reach = goal_reachable(obstacles, GOAL, ws[0], ws[1], GRID_MM)
         reach.check()
         line = f"{tag or 'main '}layout: {len(demos)} demos, steps {[len(d[0]) for d in demos]}, "
         line += f"min clearance {worst:.2f} mm, {reach.n_feasible} feasible grid nodes all reach the goal"
@@ -229,7 +229,7 @@ def plot(layouts, path) -> None:
         for poly in obstacles.polygons:
             v = poly.vertices.numpy()
             ax.fill(v[:, 0], v[:, 1], color="0.6")
-        pts, nrm = obstacles.sample_boundary(5.0)
+        pts, nrm = sample_boundary(obstacles, 5.0)
         ax.quiver(pts[:, 0], pts[:, 1], nrm[:, 0], nrm[:, 1], scale=40, width=0.003, color="C3")
         for pos, _ in demos:
             ax.plot(pos[:, 0], pos[:, 1], "C0")

@@ -1,4 +1,4 @@
-"""Make ``demos.npz``: multi-modal pick-and-place demonstrations for a Panda arm.
+"""Make the pick-and-place file: multi-modal pick-and-place demonstrations for a Panda arm.
 
 The paper's experiment 2 (§IV-B) taught a Panda to pick a block from a table and place it,
 with "two demonstrations ... for both picking and placing at two different goal
@@ -42,7 +42,7 @@ Checks (the script stops with an error if one fails): every point lies at least
 ``CLEARANCE = 0.02 m`` above the table; every pose (position, yaw, tool pointing down) is
 reached by damped-least-squares inverse kinematics (:func:`lsdtorch.robot.solve_ik`) from
 the home configuration within 0.1 mm and 1 mrad, inside the joint limits, on the model
-``data/robots/panda.urdf``.
+``lsdtorch/robot/panda.urdf``.
 
 File format (``numpy.savez``; ``k = 0 .. n_demos - 1``): ``positions_<k>`` ``(n_steps_k, 3)``
 metres, ``times_<k>`` ``(n_steps_k,)`` seconds from 0, ``goal_<k>`` ``(3,)``, ``yaw_<k>``
@@ -246,7 +246,7 @@ def main() -> None:
         out[f"yaw_{k}"] = d["yaw"]
         out[f"mode_{k}"] = np.array(d["mode"])
         out[f"phase_{k}"] = np.array(d["phase"])
-    path = Path(__file__).with_name("demos.npz")
+    path = Path(__file__).resolve().parents[2] / "lsdtorch" / "experiments" / "data" / "pick_place_demos.npz"
     np.savez(path, **out)
     print(f"wrote {path}")
 

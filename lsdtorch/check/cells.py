@@ -1,260 +1,32 @@
-"""Violation searches: where the current weights break the stability conditions.
+"""The cell certificate: where ``V`` can have critical points, and its minima, between grid nodes.
 
-* Energy (paper Algorithm 2, eq. 4): a grid node other than the goal with no
-  strictly lower neighbour is a spurious discrete minimum.  The paper finds them one
-  at a time with an energy-first expansion from the goal; :func:`grid_local_minima`
-  finds *all* of them in one vectorised pass.  The two are equivalent: the expansion
-  pops nodes in increasing order of ``V`` along ascending paths from the goal, so it
-  meets a lower, unexpanded neighbour exactly when some node has no descending path
-  to the goal, i.e. when a spurious discrete minimum exists
-  (:func:`energy_first_expansion` is the reference the tests compare with).
-* Between the nodes: :func:`critical_cells` proves, cell by cell, that ``grad V``
-  cannot vanish inside (a Lipschitz bound of ``grad V`` from the RBF weights and
-  widths), splitting the cells it cannot clear; :func:`local_minima` then runs
-  saddle-free Newton descent from what is left and classifies where it stops by the
-  Hessian, so a pit far narrower than the grid spacing is still found
-  (:func:`spurious_minima` does both).
-* Controller (Algorithm 3, eq. 5): :func:`descent_violations` flags nodes where
-  ``grad V . f > -sigma ||grad V||^2``.
+* :func:`critical_cells` proves, cell by cell, that ``grad V`` cannot vanish inside (a
+  Lipschitz bound of ``grad V`` from the RBF weights and widths,
+  :func:`local_lipschitz`), splitting the cells it cannot clear;
+* :func:`local_minima` runs saddle-free Newton descent from what is left and classifies
+  where it stops by the Hessian, so a pit far narrower than the grid spacing is still
+  found;
+* :func:`spurious_minima` and :func:`energy_defects` do both (the latter also finds
+  states flatter than a slope floor).
+
+These are the searches "between the nodes" that the paper's grid-only Algorithm 2 leaves
+out (``docs/method.md``).
 """
 
 from __future__ import annotations
 
-import heapq
-
 import torch
 
-from ._validation import check_choice
-from .energy import Energy
-from .workspace import Grid
+from ..models.energy import Energy
 
 __all__ = [
-    "SEARCHES",
     "critical_cells",
     "energy_defects",
     "first_of_each",
-    "descent_partners",
-    "descent_violations",
-    "energy_first_expansion",
-    "feasible_hops",
-    "grid_local_minima",
+    "local_lipschitz",
     "local_minima",
-    "resolve_search",
     "spurious_minima",
-    "unravel",
 ]
-
-SEARCHES = ("auto", "grid", "adaptive")
-
-
-def resolve_search(search: str, n: int, obstacles: bool = False) -> str:
-    """``"grid"`` or ``"adaptive"`` for a ``search`` setting; ``"auto"`` is ``"grid"`` for
-    ``n <= 2`` or with obstacles and ``"adaptive"`` beyond (see :class:`~lsdtorch.FitConfig`)."""
-    check_choice(search, "search", SEARCHES)
-    if search != "auto":
-        return search
-    return "grid" if n <= 2 or obstacles else "adaptive"
-
-
-def unravel(index: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
-    """Flat C-order indices ``(k,)`` -> multi-indices ``(k, n)``."""
-    out = []
-    rem = index.clone()
-    for s in reversed(shape):
-        out.append(rem % s)
-        rem = rem // s
-    return torch.stack(out[::-1], dim=-1)
-
-
-def _strides(shape: tuple[int, ...]) -> list[int]:
-    strides, acc = [], 1
-    for s in reversed(shape):
-        strides.append(acc)
-        acc *= s
-    return strides[::-1]
-
-
-def _neighbours(grid: Grid) -> tuple[torch.Tensor, torch.Tensor]:
-    """Neighbour indices ``(N, 2n)`` (axis j: columns 2j (-1) and 2j+1 (+1)) and validity."""
-    idx = torch.arange(len(grid))
-    multi = unravel(idx, grid.shape)
-    cols, valid = [], []
-    for j, (s, stride) in enumerate(zip(grid.shape, _strides(grid.shape), strict=True)):
-        for step in (-1, 1):
-            k = multi[:, j] + step
-            ok = (k >= 0) & (k < s)
-            cols.append(torch.where(ok, idx + step * stride, idx))
-            valid.append(ok)
-    return torch.stack(cols, -1), torch.stack(valid, -1)
-
-
-def grid_local_minima(
-    values: torch.Tensor, grid: Grid, feasible: torch.Tensor | None = None, tol: float = 0.0
-) -> torch.Tensor:
-    """Nodes that break eq. (4) on the grid: no feasible neighbour lower by more than ``tol``.
-
-    Parameters
-    ----------
-    values : torch.Tensor, shape (n_nodes,)
-        ``V`` at the grid nodes.
-    grid : Grid
-    feasible : torch.Tensor, shape (n_nodes,), bool, optional
-        Nodes outside obstacles; infeasible nodes are never violations and never
-        count as lower neighbours.
-    tol : float
-        A neighbour counts as lower when ``V_nb < V - tol``.
-
-    Returns
-    -------
-    torch.Tensor, shape (n_nodes,), bool
-    """
-    big = torch.finfo(values.dtype).max
-    v = values if feasible is None else torch.where(feasible, values, torch.full_like(values, big))
-    vg = v.reshape(grid.shape)
-    has_lower = torch.zeros(grid.shape, dtype=torch.bool)
-    for j, s in enumerate(grid.shape):
-        if s < 2:
-            continue
-        upper = vg.narrow(j, 1, s - 1)
-        lower = vg.narrow(j, 0, s - 1)
-        # neighbour at +1 lower than me, and neighbour at -1 lower than me
-        has_lower.narrow(j, 0, s - 1).logical_or_(upper < lower - tol)
-        has_lower.narrow(j, 1, s - 1).logical_or_(lower < upper - tol)
-    bad = ~has_lower.reshape(-1)
-    if feasible is not None:
-        bad &= feasible
-    bad[grid.origin_index] = False
-    return bad
-
-
-def feasible_hops(grid: Grid, feasible: torch.Tensor) -> torch.Tensor:
-    """Breadth-first hop count from the goal over the feasible nodes (4-neighbours in 2-D).
-
-    Parameters
-    ----------
-    grid : Grid
-    feasible : torch.Tensor, shape (n_nodes,), bool
-
-    Returns
-    -------
-    torch.Tensor, shape (n_nodes,), long
-        Hops to the goal; ``-1`` for infeasible or unreachable nodes.
-    """
-    nb, valid = _neighbours(grid)
-    ok = valid & feasible[nb] & feasible[:, None]
-    hops = torch.full((len(grid),), -1, dtype=torch.long)
-    hops[grid.origin_index] = 0
-    frontier = torch.zeros(len(grid), dtype=torch.bool)
-    frontier[grid.origin_index] = True
-    level = 0
-    while frontier.any():
-        level += 1
-        reached = torch.zeros_like(frontier)
-        src = frontier.nonzero()[:, 0]
-        targets = nb[src][ok[src]]
-        reached[targets] = True
-        reached &= hops < 0
-        hops[reached] = level
-        frontier = reached
-    return hops
-
-
-def descent_partners(
-    values: torch.Tensor,
-    grid: Grid,
-    nodes: torch.Tensor,
-    feasible: torch.Tensor | None = None,
-    rank: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """For each violating node, the neighbour that must end up lower than it.
-
-    The partner is the lowest of the feasible neighbours one step *towards the goal*
-    (``|k_j|`` decreasing along some axis): the bowl ``||x||^2`` satisfies every such
-    cut, so the accumulated QP always stays feasible.  Where none of them is feasible
-    (an obstacle in the way) the lowest feasible neighbour is used.  With ``rank``
-    ``(N,)``, a node order that falls towards the goal, "towards the goal" means a
-    neighbour of lower rank instead: the cuts then never form a cycle (the rank itself
-    orders them).  Ranks in use are the hop count round obstacles
-    (:func:`feasible_hops`, where the ``|k_j|`` rule could cycle round a non-convex
-    obstacle; ``-1`` marks unreachable nodes) and the demonstration potential of
-    ``FitConfig(partners="demos")``.
-
-    Returns
-    -------
-    torch.Tensor, shape (len(nodes),), long
-        Partner indices; ``-1`` where a node has no feasible neighbour at all.
-    """
-    nb, valid = _neighbours(grid)
-    nb, valid = nb[nodes], valid[nodes]  # (k, 2n)
-    origin = unravel(torch.tensor([grid.origin_index]), grid.shape)[0]
-    multi = unravel(nodes, grid.shape) - origin  # (k, n), goal-relative integer coordinates
-    toward = torch.stack(
-        [torch.stack([multi[:, j] > 0, multi[:, j] < 0], -1) for j in range(grid.n)], 1
-    )
-    toward = toward.reshape(len(nodes), -1)  # column 2j: step -1 (towards goal if k_j > 0)
-    if rank is not None:
-        toward = (rank[nb] >= 0) & (rank[nb] < rank[nodes][:, None])
-    ok = valid if feasible is None else valid & feasible[nb]
-    score = values[nb] + torch.where(toward, 0.0, 1e30)
-    score = torch.where(ok, score, torch.full_like(score, float("inf")))
-    best = score.argmin(-1)
-    partner = nb.gather(1, best[:, None])[:, 0]
-    return torch.where(ok.any(-1), partner, torch.full_like(partner, -1))
-
-
-def energy_first_expansion(
-    values: torch.Tensor, grid: Grid, feasible: torch.Tensor | None = None
-) -> tuple[int, int] | None:
-    """Reference Algorithm 2 (lines 7-19): the first violation ``(node, neighbour)`` or ``None``.
-
-    An energy-first (Dijkstra-like) expansion from the goal over the feasible nodes;
-    sequential and slow, kept as the oracle for :func:`grid_local_minima`.
-    """
-    nb, valid = _neighbours(grid)
-    ok = valid if feasible is None else valid & feasible[nb]
-    v = values.tolist()
-    open_heap = [(v[grid.origin_index], grid.origin_index)]
-    in_open = {grid.origin_index}
-    closed = set()
-    while open_heap:
-        _, i = heapq.heappop(open_heap)
-        if i in closed:
-            continue
-        closed.add(i)
-        for c, good in zip(nb[i].tolist(), ok[i].tolist(), strict=True):
-            if not good or c in closed:
-                continue
-            if v[i] - v[c] >= 0:
-                return i, c
-            if c not in in_open:
-                in_open.add(c)
-                heapq.heappush(open_heap, (v[c], c))
-    n_feasible = len(grid) if feasible is None else int(feasible.sum())
-    if len(closed) < n_feasible:
-        # feasible nodes that the expansion never reached (cut off by obstacles)
-        unreached = [
-            i for i in range(len(grid)) if (feasible is None or feasible[i]) and i not in closed
-        ]
-        return unreached[0], unreached[0]
-    return None
-
-
-def descent_violations(
-    grad: torch.Tensor, velocity: torch.Tensor, sigma: float, grad_tol: float
-) -> torch.Tensor:
-    """Points that break ``grad V . f <= -sigma ||grad V||^2`` where ``||grad V|| > grad_tol``.
-
-    Parameters
-    ----------
-    grad, velocity : torch.Tensor, shape (N, n)
-        ``grad V(x)`` and ``f(x)``.
-
-    Returns
-    -------
-    torch.Tensor, shape (N,), bool
-    """
-    g2 = (grad * grad).sum(-1)
-    return ((grad * velocity).sum(-1) > -sigma * g2) & (g2 > grad_tol**2)
 
 
 def _envelope() -> tuple[torch.Tensor, float]:

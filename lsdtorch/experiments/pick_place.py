@@ -26,11 +26,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .datasets import Demonstrations
-from .dependent import DependentModel, fit_dependent
-from .exceptions import ConfigError, DataError
-from .fit import FitConfig, FitResult, fit
-from .robot import PANDA_HOME, JointRollout, JointSpacePolicy, SerialRobot, load_panda, solve_ik
+from ..datasets import Demonstrations
+from ..exceptions import ConfigError, DataError
+from ..learn import FitConfig, FitResult, fit
+from ..robot import (
+    PANDA_HOME,
+    DependentModel,
+    JointRollout,
+    JointSpacePolicy,
+    SerialRobot,
+    fit_dependent,
+    load_panda,
+    solve_ik,
+)
 
 __all__ = [
     "FAST_CONFIG",
@@ -67,13 +75,13 @@ FAST_CONFIG = dict(
 
 
 def demo_path() -> Path:
-    """Path of ``data/pick_place/demos.npz`` in a source checkout."""
-    return Path(__file__).resolve().parents[1] / "data" / "pick_place" / "demos.npz"
+    """Path of the demonstrations shipped in the package (``data/pick_place/README.md`` describes them)."""
+    return Path(__file__).resolve().parent / "data" / "pick_place_demos.npz"
 
 
 @dataclass(frozen=True)
 class PickPlaceDemo:
-    """One demonstration of ``demos.npz`` (see ``data/pick_place/README.md``)."""
+    """One demonstration of the pick-and-place file (see ``data/pick_place/README.md``)."""
 
     positions: np.ndarray
     """TCP positions, shape ``(n_steps, 3)``, metres."""
@@ -104,7 +112,7 @@ def load_pick_place(path: str | Path | None = None) -> list[PickPlaceDemo]:
     path = Path(path) if path is not None else demo_path()
     if not path.is_file():
         raise DataError(
-            f"path: expected the pick-and-place file (demos.npz), got {str(path)!r} (no such file)"
+            f"path: expected the pick-and-place file (an .npz), got {str(path)!r} (no such file)"
         )
     with np.load(path) as data:
         n = int(data["n_demos"])

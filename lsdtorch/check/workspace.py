@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ._validation import as_tensor, check_finite, check_positive
-from .exceptions import ShapeError
+from .._validation import as_tensor, check_finite, check_positive
+from ..exceptions import ShapeError
 
 __all__ = ["Grid", "Workspace"]
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._validation import check_last_dim
+from .._validation import check_last_dim
+from ..exceptions import ShapeError
 from .basis import GaussianRBF, quadratic_bowl
-from .exceptions import ShapeError
 
 __all__ = ["Energy"]
 
@@ -32,7 +32,7 @@ class Energy(nn.Module):
     Examples
     --------
     >>> import torch
-    >>> from lsdtorch.basis import GaussianRBF
+    >>> from lsdtorch.models.basis import GaussianRBF
     >>> rbf = GaussianRBF(torch.tensor([[1.0, 0.0]], dtype=torch.float64), 0.5)
     >>> V = Energy(rbf)
     >>> float(V(torch.tensor([3.0, 4.0], dtype=torch.float64)))

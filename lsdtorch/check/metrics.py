@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .datasets import Demonstrations
+from ..datasets import Demonstrations
 from .rollout import rollout
 
 __all__ = [

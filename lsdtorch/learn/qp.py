@@ -6,7 +6,7 @@ The QP in textbook form::
     subject to  G theta <= h,   A theta = b,   lb <= theta <= ub
 
 Algorithm 1 starts from the equality constraints alone and, after each solve, asks a
-violation search (Algorithms 2 and 3, :mod:`lsdtorch.violations`) for *all* the rows
+violation search (Algorithms 2 and 3, :mod:`lsdtorch.learn.energy_stage` and :mod:`lsdtorch.learn.controller_stage`) for *all* the rows
 that the current solution breaks; they are appended and the QP is solved again
 until the search finds none.  This is the only module that imports qpsolvers.
 """
@@ -19,11 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import qpsolvers
+import torch
 from tqdm.auto import tqdm
 
-from .exceptions import QPSolveError
+from ..exceptions import QPSolveError
 
-__all__ = ["Cuts", "StageReport", "constraint_generation", "solve_qp"]
+__all__ = ["Cuts", "StageReport", "constraint_generation", "least_squares", "solve_qp"]
 
 # PIQP settings tried in turn: its defaults first, then stronger regularisation and
 # more iterations (RBFs far from the data leave near-zero curvature, see DESIGN.md).
@@ -37,6 +38,32 @@ _PIQP_ATTEMPTS = (
         "preconditioner_iter": 20,
     },
 )
+
+
+def least_squares(
+    rows: list[tuple[torch.Tensor, torch.Tensor, float]], ridge: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``sum_k w_k / N_k ||R_k theta - t_k||^2 + ridge`` as ``(P, q)`` of ``1/2 theta^T P theta + q^T theta``.
+
+    Parameters
+    ----------
+    rows : list of (R, t, w)
+        ``R`` ``(N_k, n_vars)``, targets ``t`` ``(N_k,)``, weight ``w``; each term is a mean
+        over its rows, so the weights are the paper's ``alpha`` mixtures (eqs. 14 and 19).
+    ridge : float
+        Tikhonov weight on ``theta``, relative to the mean diagonal of ``P``.
+    """
+    P = 0.0
+    q = 0.0
+    for R, t, w in rows:
+        if len(R) == 0 or w == 0:
+            continue
+        P = P + (2 * w / len(R)) * R.T @ R
+        q = q - (2 * w / len(R)) * R.T @ t
+    P = P.numpy()
+    P = 0.5 * (P + P.T)
+    P[np.diag_indices_from(P)] += ridge * float(np.mean(np.diag(P)))
+    return P, q.numpy()
 
 
 def solve_qp(P, q, G=None, h=None, A=None, b=None, lb=None, ub=None) -> np.ndarray:
@@ -103,6 +130,25 @@ class Cuts:
 
     def __len__(self) -> int:
         return self.h.shape[0]
+
+    def merge(self, other: Cuts) -> Cuts:
+        """One batch of the rows of two searches (all violations per iteration)."""
+        if len(other) == 0:
+            return self
+        if len(self) == 0:
+            return other
+        fallback = None
+        if self.fallback is not None or other.fallback is not None:
+            mine = self if self.fallback is None else self.fallback
+            theirs = other if other.fallback is None else other.fallback
+            fallback = mine.merge(theirs)
+        return Cuts(
+            np.vstack([self.G, other.G]),
+            np.concatenate([self.h, other.h]),
+            f"{self.kind} + {other.kind}",
+            self.n_violations + other.n_violations,
+            fallback,
+        )
 
 
 @dataclass

@@ -19,8 +19,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._validation import as_tensor, check_finite, check_last_dim
-from .exceptions import ConfigError, ShapeError
+from .._validation import as_tensor, check_finite, check_last_dim
+from ..exceptions import ConfigError, ShapeError
 
 __all__ = ["GaussianRBF", "grid_centers", "quadratic_bowl"]
 

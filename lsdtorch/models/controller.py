@@ -11,10 +11,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._validation import check_choice, check_last_dim
+from .._validation import check_choice, check_last_dim
+from ..exceptions import ShapeError
 from .basis import GaussianRBF
 from .energy import Energy
-from .exceptions import ShapeError
 
 __all__ = ["Controller"]
 
@@ -39,7 +39,7 @@ class Controller(nn.Module):
     Examples
     --------
     >>> import torch
-    >>> from lsdtorch.basis import GaussianRBF
+    >>> from lsdtorch.models.basis import GaussianRBF
     >>> rbf = GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0)
     >>> f = Controller(rbf, Energy(rbf))
     >>> f(torch.tensor([1.0, 0.0], dtype=torch.float64))

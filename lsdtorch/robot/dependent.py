@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._validation import as_tensor, check_finite, check_positive
-from .exceptions import ConfigError, ShapeError
+from .._validation import as_tensor, check_finite, check_positive
+from ..exceptions import ConfigError, ShapeError
 
 __all__ = ["DependentModel", "fit_dependent"]
 
@@ -71,7 +71,7 @@ class DependentModel(nn.Module):
     Examples
     --------
     >>> import torch
-    >>> from lsdtorch.dependent import fit_dependent
+    >>> from lsdtorch.robot.dependent import fit_dependent
     >>> x = torch.rand(200, 2, dtype=torch.float64)
     >>> g = torch.zeros(200, 2, dtype=torch.float64)
     >>> h = fit_dependent(x, g, torch.sin(3 * x[:, :1]), n_centers=30, ridge=1e-8)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
+from .._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
 
 __all__ = ["converge", "rollout"]
 
@@ -35,7 +35,7 @@ def rollout(
     Parameters
     ----------
     policy : nn.Module
-        ``(B, n) -> (B, n)`` velocities, e.g. a :class:`~lsdtorch.policy.StablePolicy`.
+        ``(B, n) -> (B, n)`` velocities, e.g. a :class:`~lsdtorch.models.policy.StablePolicy`.
     x0 : torch.Tensor, shape (B, n) or (n,)
         Start states (data coordinates).
     dt : float or torch.Tensor, shape (n_steps,)

@@ -10,13 +10,13 @@ its nodes, for everything that could stop a trajectory short of the goal:
    lower neighbour and no minimum; those are counted, not failed);
 2. local minima of ``V`` between the nodes: every cell that a Lipschitz bound of
    ``grad V`` cannot clear of critical points is refined, and saddle-free Newton
-   descent from what remains finds the minima (:func:`~lsdtorch.violations.spurious_minima`);
+   descent from what remains finds the minima (:func:`~lsdtorch.check.cells.spurious_minima`);
 3. the goal is a strict minimum (``Hess V(0)`` positive definite);
 4. the descent condition ``grad V . f < 0`` of the base controller alone and of the
    stabilised policy, on the fine grid;
 5. rollouts from random starts in the certified region reach the goal.
 
-With obstacles (``policy.obstacles``, goal-relative) every check runs over the
+With obstacles (``policy.obstacles``, goal-relative, and its ``policy.barrier``) every check runs over the
 feasible states only (nodes and minima inside an obstacle do not count; starts are
 drawn outside the obstacles), and three more are made:
 
@@ -36,7 +36,7 @@ critical point of ``V`` in the region and so also covers 1; 4 is checked at
 
 The policy is *verified* when 1, 2, 3, 5, 6 and 7 pass and the stabilised policy satisfies
 4.  Where the base controller alone breaks 4 between the training nodes, the policy's
-runtime projection (:class:`~lsdtorch.policy.StablePolicy`) already restores it; the
+runtime projection (:class:`~lsdtorch.models.StablePolicy`) already restores it; the
 count is reported so you can see how often that happens.
 """
 
@@ -48,16 +48,12 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from .obstacles import Obstacles
-from .policy import StablePolicy
+from ..models.policy import StablePolicy
+from ..obstacles import ObstacleBarrier, Obstacles
+from ..obstacles.boundary import sample_boundary
+from .cells import first_of_each, local_minima, spurious_minima
+from .grid import grid_local_minima, resolve_search
 from .rollout import converge
-from .violations import (
-    first_of_each,
-    grid_local_minima,
-    local_minima,
-    resolve_search,
-    spurious_minima,
-)
 from .workspace import Workspace
 
 __all__ = ["VerificationReport", "verify_policy"]
@@ -261,7 +257,8 @@ def verify_policy(
     length = float((policy.workspace[1] - policy.workspace[0]).max())
     energy = policy.energy_model
 
-    obstacles = getattr(policy, "obstacles", None)
+    barrier = getattr(policy, "barrier", None)
+    obstacles = None if barrier is None else barrier.obstacles
     if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
         obstacles = None
     rep.search = resolve_search(search, len(goal), obstacles is not None)
@@ -316,7 +313,7 @@ def verify_policy(
     watch = policy
     if obstacles is not None:
         _check_obstacles(
-            rep, policy, obstacles, z[moving], g[moving], v[moving], eps / (2 * refine), ws, goal
+            rep, policy, barrier, z[moving], g[moving], v[moving], eps / (2 * refine), ws, goal
         )
         watch = _NoEntryWatch(policy, obstacles)
 
@@ -325,15 +322,11 @@ def verify_policy(
         starts = (
             ws.sample(n_starts, gen)
             if obstacles is None
-            else _feasible_starts(ws, obstacles, goal, n_starts, gen)
+            else _feasible_starts(ws, barrier, goal, n_starts, gen)
         )
         rep.tol = tol if tol is not None else 1e-3 * length
         horizon = horizon if horizon is not None else 1000 * policy.dt
-        dt = (
-            horizon / 200
-            if obstacles is None
-            else min(horizon / 200, obstacles.max_step or horizon / 200)
-        )
+        dt = horizon / 200 if obstacles is None else min(horizon / 200, barrier.max_step)
         final, arrival, finite = converge(
             watch, starts, goal, dt=dt, max_time=20 * horizon, tol=rep.tol, method="rk4"
         )
@@ -350,16 +343,16 @@ def verify_policy(
     return rep
 
 
-def _check_obstacles(rep, policy, obstacles, z, g, v, spacing, ws, goal) -> None:
+def _check_obstacles(rep, policy, barrier, z, g, v, spacing, ws, goal) -> None:
     """Eqs. (6)-(7) at boundary samples and the barrier's effect on descent at feasible nodes ``z``."""
-    pts, nrm = obstacles.sample_boundary(spacing)
+    pts, nrm = sample_boundary(barrier.obstacles, spacing)
     keep = ws.contains(pts.to(goal) + goal)
     pts, nrm = pts[keep].to(goal), nrm[keep].to(goal)
     rep.boundary_samples = len(pts)
     rep.energy_boundary_violations = int(((policy.energy_model.grad(pts) * nrm).sum(-1) >= 0).sum())
     rep.controller_boundary_violations = int(((policy.base(pts) * nrm).sum(-1) <= 0).sum())
     w = torch.cat(
-        [obstacles.filter(zc, vc) for zc, vc in zip(z.split(16384), v.split(16384), strict=True)]
+        [barrier.filter(zc, vc) for zc, vc in zip(z.split(16384), v.split(16384), strict=True)]
     )
     rep.barrier_active_nodes = int(
         ((w - v).norm(dim=-1) > 1e-12 * v.norm(dim=-1).clamp_min(1e-300)).sum()
@@ -368,13 +361,13 @@ def _check_obstacles(rep, policy, obstacles, z, g, v, spacing, ws, goal) -> None
 
 
 def _feasible_starts(
-    ws: Workspace, obstacles: Obstacles, goal: torch.Tensor, n: int, gen: torch.Generator
+    ws: Workspace, barrier: ObstacleBarrier, goal: torch.Tensor, n: int, gen: torch.Generator
 ) -> torch.Tensor:
     """``n`` uniform random starts in the box, outside every obstacle (rejection sampling)."""
     out, have = [], 0
     for _ in range(1000):
         x = ws.sample(2 * n, gen)
-        x = x[obstacles.feasible_mask(x - goal, obstacles.clearance)]
+        x = x[barrier.obstacles.feasible_mask(x - goal, barrier.clearance)]
         out.append(x)
         have += len(x)
         if have >= n:

@@ -1,0 +1,26 @@
+"""Checking a policy: the certificate searches, the independent verification, rollouts, metrics.
+
+- :mod:`~lsdtorch.check.workspace` -- :class:`Workspace` (a box) and its goal-aligned grids;
+- :mod:`~lsdtorch.check.grid` -- Algorithm 2 on a grid, vectorised, and grid graphs;
+- :mod:`~lsdtorch.check.cells` -- the Lipschitz cell certificate and Newton minima between
+  the nodes;
+- :mod:`~lsdtorch.check.rollout` -- batched integration;
+- :mod:`~lsdtorch.check.metrics` -- SEA, DTWD, velocity RMSE;
+- :mod:`~lsdtorch.check.verify` -- :func:`verify_policy`.
+"""
+
+from .metrics import Scores, score
+from .rollout import converge, rollout
+from .verify import VerificationReport, verify_policy
+from .workspace import Grid, Workspace
+
+__all__ = [
+    "Grid",
+    "Scores",
+    "VerificationReport",
+    "Workspace",
+    "converge",
+    "rollout",
+    "score",
+    "verify_policy",
+]

@@ -1,0 +1,28 @@
+"""Learning a stable policy from demonstrations: the paper's two stages by constraint generation.
+
+- :mod:`~lsdtorch.learn.config` -- :class:`FitConfig`, every choice of a fit;
+- :mod:`~lsdtorch.learn.problem` -- the shared set-up (workspace, region, grids, nearest
+  demonstration points);
+- :mod:`~lsdtorch.learn.energy_stage` -- stage 1, ``V`` (§III-B, Algorithm 2);
+- :mod:`~lsdtorch.learn.controller_stage` -- stage 2, ``f`` (§III-C, Algorithm 3);
+- :mod:`~lsdtorch.learn.cuts` -- the rows a search hands back to the QP;
+- :mod:`~lsdtorch.learn.qp` -- Algorithm 1 on PIQP (the only module that imports qpsolvers);
+- :mod:`~lsdtorch.learn.fit` -- :func:`fit`, both stages and the verification.
+"""
+
+from .config import FitConfig, centers_per_axis
+from .fit import FitResult, fit, fit_controller, fit_energy
+from .qp import Cuts, StageReport, constraint_generation, solve_qp
+
+__all__ = [
+    "Cuts",
+    "FitConfig",
+    "FitResult",
+    "StageReport",
+    "centers_per_axis",
+    "constraint_generation",
+    "fit",
+    "fit_controller",
+    "fit_energy",
+    "solve_qp",
+]

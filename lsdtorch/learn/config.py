@@ -1,0 +1,219 @@
+"""``FitConfig``: every choice of a fit, with defaults that serve the LASA benchmark."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from .._validation import check_choice, check_fraction, check_positive
+from ..check.grid import SEARCHES
+from ..exceptions import ConfigError
+from ..models.controller import STRUCTURES
+
+__all__ = ["PARTNERS", "FitConfig", "centers_per_axis"]
+
+PARTNERS = ("auto", "demos", "goal")
+
+
+def centers_per_axis(n: int, requested: int | None = None, stage: str = "controller") -> int:
+    """RBF centres per axis: ``requested``, or by the dimension and stage when ``None`` (see :class:`FitConfig`)."""
+    if requested is not None:
+        return requested
+    if stage == "energy" and n <= 2:
+        return 12
+    return {1: 10, 2: 10, 3: 6, 4: 4}.get(n, 3)
+
+
+@dataclass
+class FitConfig:
+    """All the choices of a fit, with defaults that serve the LASA benchmark.
+
+    Lengths are in data units unless they are fractions.
+
+    Attributes
+    ----------
+    eps : float or None
+        Grid spacing of the violation searches (Algorithms 2 and 3).  ``None``: the
+        longest side of the workspace / 30.
+    padding : float
+        The workspace is the demonstrations' bounding box grown by this fraction of its
+        size on every side.
+    guard : float
+        The constraints hold on the workspace grown by a further ``guard`` fraction
+        per side, so the guarantee reaches past where the objective looks.
+    energy_centers, controller_centers : int or None
+        RBF centres per axis (a regular grid over the workspace).  ``None``: by the
+        dimension ``n``, 10 for ``n <= 2`` (12 for the energy), 6 for ``n = 3``, 4 for
+        ``n = 4``, 3 beyond (about 100-250 centres in all).
+    energy_band : float
+        The energy also gets RBFs on the twice finer grid (half the width) at the nodes
+        within ``energy_band`` coarse spacings of a demonstration point; ``0``: none.
+    energy_width, controller_width : float
+        RBF standard deviation in units of the centre spacing.
+    controller_structure : {"diagonal", "full"}
+        How the controller weights act on the basis gradients (see :class:`Controller`).
+    alpha, beta : float
+        Energy objective: ``alpha J^lp + (1 - alpha) J^ld`` (eq. 14) with the position
+        term's target slope ``beta`` (eq. 12).
+    alpha_c : float
+        Controller objective: ``alpha_c J^cp + (1 - alpha_c) J^cd`` (eq. 19).
+    energy_margin : float
+        A cut asks ``V(node) - V(partner) >= energy_margin * step`` (a minimum slope).
+    hessian_margin : float
+        The Hessian of ``V`` at the goal is kept ``>= hessian_margin / L`` (L: the
+        longest side of the workspace), so the goal is a strict minimum.
+    descent_margin : float
+        Eq. (5) with a margin: the controller must satisfy
+        ``grad V . f <= -sigma ||grad V|| min(||grad V||, g_cap)`` with ``g_cap`` the
+        median ``||grad V||`` on the demonstrations and ``sigma = descent_margin *
+        (median demo speed) / g_cap``.  The speed it asks along ``-grad V / ||grad V||``
+        is ``sigma ||grad V||``, capped at ``descent_margin * (median demo speed)``: where
+        ``V`` is steep (a motion that starts at rest on a hill of ``V``) the margin does not
+        push the flow off the demonstration.
+    descent_floor : float
+        The fitted policy's ``min_descent_speed`` (:class:`StablePolicy`) as a fraction
+        of the median demonstration speed: its runtime projection keeps at least that
+        speed along ``-grad V / ||grad V||`` (ramping to 0 at the goal), so no flow crawls
+        where ``V`` is nearly flat.  ``0``: off (only the ``descent_margin`` descent).
+    approach_time : float
+        Off the demonstrations the controller's target (eq. 16) moves towards the
+        nearest demonstration point no slower than covering the distance in
+        ``approach_time`` times the demonstrations' duration (eq. 16 alone uses that
+        point's speed, which vanishes near the goal).
+    ridge : float
+        Tikhonov weight on the QP variables, relative to the mean diagonal of ``P``.
+    refine : int
+        After the grid is clean, the loop also checks a grid ``refine`` times finer and
+        the local minima of ``V`` found by Newton descent between the nodes.
+    max_iter : int
+        Cap on the QP solves per stage.
+    partners : {"auto", "demos", "goal"}
+        Which neighbour an energy cut asks to be lower than a spurious minimum.
+        ``"demos"``: the neighbour down the *demonstration potential*
+        ``U(x) = s(p) + 0.5 ||x - p||`` (``p``: the nearest demonstration point, ``s``:
+        its arc length still to go), so the cuts agree with the demonstrated flow (a
+        motion that starts near the goal and loops away keeps its loop).  ``"goal"``:
+        one step towards the goal along an axis, which the bowl ``||x||^2`` satisfies,
+        so the accumulated QP is feasible whatever the data; a QP that the
+        ``"demos"`` cuts make infeasible falls back to these (:attr:`Cuts.fallback`).
+        ``"auto"``: ``"demos"`` with the grid search, ``"goal"`` with the adaptive one
+        (whose slope floor settles more reliably with them).  Obstacles always use hop
+        counts round them (``docs/obstacles.md``).
+    search : {"auto", "grid", "adaptive"}
+        How violations are searched (``docs/method.md``, "Searching without the full
+        grid").  ``"grid"``: the paper's full ``eps``-grid (Algorithms 2 and 3), then
+        the ``refine``-times finer grid, then the cell certificate between the nodes.
+        ``"adaptive"``: no full grid -- the energy's critical points are bracketed by
+        the Lipschitz cell certificate started on cells ``2**coarse`` times coarser
+        than ``eps`` and refined only where ``grad V`` is small, and the controller's
+        descent is checked at a budget of grid nodes, the demonstrations and random
+        states.  ``"auto"``: ``"grid"`` for ``n <= 2`` (or with obstacles),
+        ``"adaptive"`` beyond.
+    coarse : int
+        Adaptive search: the first cells are ``2**coarse * eps`` wide (and refined
+        ``coarse`` more times, down to the grid search's finest cells).
+    point_budget : int
+        The most objective points (eqs. 11 and 16: grid nodes in the workspace) and,
+        in the adaptive search, controller check points per set; a grid whose nodes
+        would exceed it is made coarser.  In 2-D at the default ``eps`` it never binds.
+    max_cuts : int
+        Descent rows (eq. 5) added per controller iteration: the most violated ones
+        (relative to their margin) when more break it.  Keeps the QP to the rows that bind.
+    verify_refine : int
+        The independent verification grid is ``verify_refine`` times finer than ``eps``.
+    verify_starts : int
+        Rollouts from random starts in the constraint region for the verification.
+    verify_search : {"auto", "grid", "adaptive"}
+        The verification's search (:func:`~lsdtorch.verify_policy`); ``"auto"``: the
+        one the fit used.
+    seed : int
+        Seeds the verification's random starts.
+    verbose : bool
+        Progress bars and the loud warning on a failed verification.
+    stability : bool
+        ``False`` drops every stability constraint and the runtime projection: the
+        same bases and objectives fitted by one unconstrained QP.  This is the
+        *unconstrained baseline* (accuracy and time reference), never a policy to run
+        on a robot; its verification is still run and reported.
+    obstacle_margin : float
+        With obstacles: eq. (6) is asked as ``grad V . N <= -obstacle_margin`` and
+        eq. (7) as ``f . N >= obstacle_margin * (median demo speed)`` at every boundary
+        sample (``N``: outward normal, into the feasible states; see
+        ``docs/obstacles.md`` for the sign of eq. 6).
+    barrier_step : float or None
+        With obstacles: the largest RK4 step (Euler: twice it) for which the policy's
+        runtime barrier guarantees that no rollout enters an obstacle
+        (:class:`~lsdtorch.obstacles.ObstacleBarrier`).  ``None``: twice
+        the median demonstration time step.
+    """
+
+    eps: float | None = None
+    padding: float = 0.2
+    guard: float = 0.25
+    energy_centers: int | None = None
+    energy_width: float = 1.0
+    energy_band: float = 0.0
+    controller_centers: int | None = None
+    controller_width: float = 1.0
+    controller_structure: str = "diagonal"
+    alpha: float = 0.1
+    beta: float = 1.0
+    alpha_c: float = 0.1
+    energy_margin: float = 0.05
+    hessian_margin: float = 0.05
+    descent_margin: float = 0.05
+    descent_floor: float = 0.1
+    approach_time: float = 0.1
+    ridge: float = 1e-6
+    refine: int = 2
+    max_iter: int = 50
+    partners: str = "auto"
+    search: str = "auto"
+    coarse: int = 2
+    point_budget: int = 20000
+    max_cuts: int = 1000
+    verify_refine: int = 4
+    verify_starts: int = 256
+    verify_search: str = "auto"
+    seed: int = 0
+    verbose: bool = True
+    stability: bool = True
+    obstacle_margin: float = 0.05
+    barrier_step: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.eps is not None:
+            check_positive(self.eps, "eps")
+        for name in ("padding", "guard", "ridge", "descent_floor", "energy_band"):
+            check_positive(getattr(self, name), name, allow_zero=True)
+        for name in (
+            "energy_width",
+            "controller_width",
+            "beta",
+            "approach_time",
+            "energy_margin",
+            "hessian_margin",
+            "descent_margin",
+            "obstacle_margin",
+        ):
+            check_positive(getattr(self, name), name)
+        if self.barrier_step is not None:
+            check_positive(self.barrier_step, "barrier_step")
+        for name in ("energy_centers", "controller_centers"):
+            if getattr(self, name) is not None:
+                check_positive(getattr(self, name), name, integer=True)
+        for name in ("refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
+            check_positive(getattr(self, name), name, integer=True)
+        check_positive(self.coarse, "coarse", integer=True, allow_zero=True)
+        check_choice(self.search, "search", SEARCHES)
+        check_choice(self.partners, "partners", PARTNERS)
+        check_choice(self.verify_search, "verify_search", SEARCHES)
+        check_positive(self.verify_starts, "verify_starts", integer=True, allow_zero=True)
+        check_fraction(self.alpha, "alpha")
+        check_fraction(self.alpha_c, "alpha_c")
+        check_choice(self.controller_structure, "controller_structure", STRUCTURES)
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
+
+    def to_dict(self) -> dict:
+        """Plain dict (for reports and saved files)."""
+        return asdict(self)

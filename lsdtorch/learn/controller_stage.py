@@ -1,0 +1,253 @@
+"""Stage 2, the controller (paper §III-C): eqs. 16-19 under eq. 5 (and 7), by Algorithms 1 and 3.
+
+:func:`fit_controller_stage` is the driver; it reads as the algorithm:
+
+1. **bases** -- a grid of Gaussian RBFs over the workspace and ``grad V`` itself (eq. 15);
+2. **descent margin** -- eq. (5) is asked with a margin,
+   ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` (:func:`descent_margin`);
+3. **objective** -- towards the nearest demonstration (``J^cp``, eqs. 16-17) and along
+   the demonstrated velocities (``J^cd``, eq. 18), mixed by ``alpha_c`` (eq. 19);
+4. **constraints from the start** -- ``f(0) = 0``;
+5. **search and cut** -- :class:`ControllerSearch` checks eq. (5) (and (7)) at the
+   training nodes, then at a finer grid or at random states (Algorithm 3, all violations
+   at once, the most violated ``max_cuts`` of them per iteration).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..models.basis import GaussianRBF, grid_centers
+from ..models.controller import Controller
+from ..models.energy import Energy
+from .cuts import DENSE_BYTES, BoundaryRows
+from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
+from .qp import Cuts, StageReport, constraint_generation, least_squares
+
+__all__ = [
+    "ControllerSearch",
+    "DescentRows",
+    "controller_objective",
+    "descent_margin",
+    "fit_controller_stage",
+]
+
+
+def fit_controller_stage(
+    problem: Problem, energy: Energy
+) -> tuple[Controller, float, float, StageReport]:
+    """Learn ``f`` for a fixed ``V``; returns the controller, ``sigma``, ``cap`` and the report."""
+    c = problem.config
+    t_start = time.perf_counter()
+    report = StageReport("controller")
+    ctrl = Controller(controller_bases(problem), energy, c.controller_structure)
+    sigma, cap = descent_margin(problem, energy)
+    P, q = controller_objective(problem, ctrl)
+    A = ctrl.features(torch.zeros(1, problem.demos.n, dtype=torch.float64))[0].numpy()  # f(0) = 0
+    search = ControllerSearch(problem, ctrl, sigma, cap)
+    report.feature_seconds = time.perf_counter() - t_start
+    with obstacle_infeasibility(problem, "controller", "eq. (7)"):
+        theta = constraint_generation(
+            P, q, search, report, A=A, b=np.zeros(len(A)), max_iter=c.max_iter, verbose=c.verbose
+        )
+    ctrl.weights.copy_(torch.from_numpy(theta.copy()))
+    report.evaluations = sum(search.stats.values())
+    report.total_seconds = time.perf_counter() - t_start
+    return ctrl, sigma, cap, report
+
+
+def controller_bases(problem: Problem) -> GaussianRBF:
+    """A grid of ``controller_centers`` per axis over the workspace, widths in units of the spacing."""
+    c = problem.config
+    lo = problem.workspace.lower - problem.demos.goal
+    hi = problem.workspace.upper - problem.demos.goal
+    count = problem.centers(c.controller_centers, "controller")
+    spacing = float((hi - lo).max()) / max(count - 1, 1)
+    return GaussianRBF(grid_centers(lo, hi, count), c.controller_width * spacing)
+
+
+def descent_margin(problem: Problem, energy: Energy) -> tuple[float, float]:
+    """``sigma`` and ``cap`` of ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)``.
+
+    ``cap`` is the median ``||grad V||`` on the moving demonstration points and
+    ``sigma = descent_margin * (median demo speed) / cap`` (``FitConfig.descent_margin``).
+    """
+    gd = energy.grad(problem.xi)
+    speed = problem.xi_dot.norm(dim=-1)
+    moving = speed > 1e-9 * float(speed.max())
+    cap = float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
+    sigma = problem.config.descent_margin * float(speed[moving].median()) / cap
+    return sigma, cap
+
+
+def controller_objective(problem: Problem, ctrl: Controller) -> tuple[np.ndarray, np.ndarray]:
+    """``alpha_c J^cp + (1 - alpha_c) J^cd`` (eqs. 16-19) as the QP's ``(P, q)``, per point.
+
+    ``g(x)`` (eq. 16) points to the nearest demonstration point at its speed -- but never
+    slower than covering the distance in ``approach_time`` times the demonstrations'
+    median duration (demonstrations end at rest, so eq. 16 alone leaves a crawl around
+    the goal).
+    """
+    c, n = problem.config, problem.demos.n
+    offset = problem.near_points - problem.objective_points
+    u, ok = unit(offset)
+    dist = offset.norm(dim=-1)[ok]
+    duration = float(torch.tensor([float(t[-1]) for t in problem.demos.times]).median())
+    speed = problem.xi_dot.norm(dim=-1)
+    floor = torch.minimum(dist / (c.approach_time * duration), speed.max())
+    target_p = torch.maximum(problem.near_speed[ok], floor)[:, None] * u[ok]
+    F_o = ctrl.features(problem.objective_points[ok])  # (N_o, n, n_vars)
+    F_d = ctrl.features(problem.xi, ctrl.energy.grad(problem.xi))  # (N_d, n, n_vars)
+    P, q = least_squares(
+        [
+            (F_o.reshape(-1, ctrl.n_vars), target_p.reshape(-1), c.alpha_c),
+            (F_d.reshape(-1, ctrl.n_vars), problem.xi_dot.reshape(-1), 1 - c.alpha_c),
+        ],
+        c.ridge,
+    )
+    return P * n, q * n  # per point, not per coordinate
+
+
+class ControllerSearch:
+    """``theta -> Cuts``: violations of eq. (5) (and (7)) for the current controller weights.
+
+    Level 0 first (the training nodes; with obstacles also eq. (7) on the boundary); only
+    when it is clean, level 1 (a finer grid, or random states in the adaptive search).
+    """
+
+    def __init__(self, problem: Problem, ctrl: Controller, sigma: float, cap: float):
+        self.problem, self.ctrl, self.sigma, self.cap = problem, ctrl, sigma, cap
+        self.stats: dict[str, int] = {}
+        gd = ctrl.energy.grad(problem.xi)
+        self.grad_tol = 1e-6 * float(gd.norm(dim=-1).median())
+        self.coarse = self._rows(0)
+        self.fine: DescentRows | None = None
+        self.boundary = None
+        if problem.obstacles is not None:
+            energy = ctrl.energy
+            self.boundary = BoundaryRows(
+                problem,
+                lambda pts, nrm: torch.einsum(
+                    "pj,pjk->pk", nrm, ctrl.features(pts, energy.grad(pts))
+                ),
+                sign=-1.0,
+            )
+            speed = problem.xi_dot.norm(dim=-1)
+            moving = speed > 1e-9 * float(speed.max())
+            self.delta_b = problem.config.obstacle_margin * float(speed[moving].median())
+
+    def _rows(self, level: int) -> DescentRows:
+        return DescentRows(
+            self.ctrl,
+            descent_points(self.problem, level),
+            self.sigma,
+            self.cap,
+            self.grad_tol,
+            self.problem.config.max_cuts,
+            self.stats,
+        )
+
+    def __call__(self, theta: np.ndarray) -> Cuts:
+        th = torch.from_numpy(theta.copy())
+        if not self.problem.config.stability:
+            return Cuts.none(self.ctrl.n_vars)
+        cuts = self.coarse.cuts(th, "grid")
+        if self.boundary is not None:
+            cuts = cuts.merge(self.boundary.cuts(th, 0, self.delta_b, "boundary (eq. 7)"))
+        if len(cuts):
+            return cuts
+        if self.fine is None:
+            self.fine = self._rows(1)
+        kind = "fine grid" if self.problem.search == "grid" else "sampled states"
+        cuts = self.fine.cuts(th, kind)
+        if self.boundary is not None:
+            cuts = cuts.merge(self.boundary.cuts(th, 1, self.delta_b, "fine boundary (eq. 7)"))
+        return cuts
+
+
+def descent_points(problem: Problem, level: int) -> torch.Tensor:
+    """Where eq. (5) is checked (goal-relative, feasible only), ``level`` 0 first, then 1.
+
+    Grid search: the ``eps``-grid, then the ``refine``-times finer grid.  Adaptive:
+    a grid over the region at :func:`~lsdtorch.learn.problem.budget_spacing`, then
+    ``point_budget / 2`` uniform random states (seeded by ``config.seed``).
+    """
+    c, region, goal = problem.config, problem.region, problem.demos.goal
+    if problem.search == "grid":
+        pts = (
+            problem.grid.points if level == 0 else region.grid(goal, problem.eps / c.refine).points
+        )
+    elif level == 0:
+        pts = region.grid(goal, budget_spacing(region, problem.eps, c.point_budget)).points
+    else:
+        pts = region.sample(c.point_budget // 2, torch.Generator().manual_seed(c.seed)) - goal
+    if problem.obstacles is not None:
+        pts = pts[problem.obstacles.feasible_mask(pts)]
+    return pts
+
+
+class DescentRows:
+    """Eq. (5) ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` at fixed points, for any controller weights.
+
+    ``grad V(x)^T F(x)`` rows are kept when they fit in ``DENSE_BYTES`` (each check is
+    then one matrix-vector product); otherwise ``f`` is evaluated in chunks and rows
+    are formed only for the violators.  At most ``max_cuts`` rows are returned per
+    check, the most violated relative to their margin.
+    """
+
+    def __init__(
+        self,
+        ctrl: Controller,
+        points: torch.Tensor,
+        sigma: float,
+        cap: float,
+        grad_tol: float,
+        max_cuts: int,
+        stats: dict,
+    ):
+        g = torch.cat([ctrl.energy.grad(p) for p in points.split(65536)])
+        keep = g.norm(dim=-1) > grad_tol
+        self.ctrl, self.points, self.g = ctrl, points[keep], g[keep]
+        gn = self.g.norm(dim=-1)
+        self.margin = sigma * gn * gn.clamp_max(cap)
+        self.max_cuts, self.stats = max_cuts, stats
+        self.rows = (
+            self._rows(torch.arange(len(self.points)))
+            if len(self.points) * ctrl.n_vars * 8 <= DENSE_BYTES
+            else None
+        )
+
+    def _rows(self, index: torch.Tensor) -> torch.Tensor:
+        if not len(index):
+            return self.g.new_zeros(0, self.ctrl.n_vars)
+        return torch.cat(
+            [
+                torch.einsum("pj,pjk->pk", self.g[k], self.ctrl.features(self.points[k], self.g[k]))
+                for k in index.split(4096)
+            ]
+        )
+
+    def cuts(self, theta: torch.Tensor, kind: str) -> Cuts:
+        self.stats["nodes"] = self.stats.get("nodes", 0) + len(self.points)
+        if self.rows is not None:
+            value = self.rows @ theta
+        else:
+            self.ctrl.weights.copy_(theta)
+            value = torch.cat(
+                [
+                    (g * self.ctrl(p, g)).sum(-1)
+                    for p, g in zip(self.points.split(65536), self.g.split(65536), strict=True)
+                ]
+            )
+        excess = (value + self.margin) / self.margin
+        bad = (excess > 0).nonzero()[:, 0]
+        if len(bad) == 0:
+            return Cuts.none(len(theta))
+        n_bad = len(bad)
+        if n_bad > self.max_cuts:
+            bad = bad[excess[bad].topk(self.max_cuts).indices]
+        rows = self.rows[bad] if self.rows is not None else self._rows(bad)
+        return Cuts(rows.numpy(), (-self.margin[bad]).numpy(), kind, n_bad)

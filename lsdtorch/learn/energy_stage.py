@@ -1,0 +1,231 @@
+"""Stage 1, the energy (paper §III-B): eqs. 11-14 under eqs. 2-4 (and 6), by Algorithms 1 and 2.
+
+:func:`fit_energy_stage` is the driver; it reads as the algorithm:
+
+1. **bases** -- one bowl and a grid of Gaussian RBFs over the workspace (eq. 10);
+2. **objective** -- position tracking ``J^lp`` (eq. 12) and direction following ``J^ld``
+   (eq. 13), mixed by ``alpha`` (eq. 14);
+3. **constraints from the start** -- ``V(0) = 0`` (eq. 2), ``grad V(0) = 0`` and a positive
+   bowl weight;
+4. **search and cut** -- :class:`EnergySearch` finds every violation of eqs. (3)-(4) (and
+   (6)) for the current weights; the cuts go back into the QP (Algorithm 1) until none is
+   left.
+
+Sign convention (``docs/method.md``): ``-grad V`` points to the nearest demonstration
+point and along the demonstrated velocity.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..check.cells import energy_defects
+from ..models.basis import GaussianRBF, grid_centers
+from ..models.energy import Energy
+from .cuts import BoundaryRows, GridValues, grid_cuts, step_down
+from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
+from .qp import Cuts, StageReport, constraint_generation, least_squares
+
+__all__ = ["EnergySearch", "energy_bases", "energy_objective", "fit_energy_stage"]
+
+
+def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
+    """Learn ``V`` on a :class:`~lsdtorch.learn.problem.Problem` (see the module docstring)."""
+    c = problem.config
+    t_start = time.perf_counter()
+    report = StageReport("energy")
+    energy = Energy(energy_bases(problem))
+    P, q = energy_objective(problem, energy)
+    A, b, lb = origin_constraints(problem, energy)
+    search = EnergySearch(problem, energy)
+    report.feature_seconds = time.perf_counter() - t_start
+    with obstacle_infeasibility(problem, "energy", "eq. (6)"):
+        theta = constraint_generation(
+            P, q, search, report, A=A, b=b, lb=lb, max_iter=c.max_iter, verbose=c.verbose
+        )
+    energy.weights.copy_(torch.from_numpy(theta.copy()))
+    report.evaluations = sum(search.stats.values())
+    report.total_seconds = time.perf_counter() - t_start
+    return energy, report
+
+
+def energy_bases(problem: Problem) -> GaussianRBF:
+    """The energy's RBFs: a grid over the workspace, plus a twice finer band along the demonstrations.
+
+    The band (``FitConfig.energy_band``) gives ``V`` the resolution to rise where a
+    motion starts close to the goal and loops away before it comes back.
+    """
+    c = problem.config
+    lo = problem.workspace.lower - problem.demos.goal
+    hi = problem.workspace.upper - problem.demos.goal
+    count = problem.centers(c.energy_centers, "energy")
+    centers = grid_centers(lo, hi, count)
+    spacing = float((hi - lo).max()) / max(count - 1, 1)
+    widths = torch.full((len(centers),), c.energy_width * spacing, dtype=torch.float64)
+    if c.energy_band > 0 and count > 1:
+        fine = grid_centers(lo, hi, 2 * count - 1)
+        idx = problem.nearest(fine)
+        near = (fine - problem.xi[idx]).norm(dim=-1) < c.energy_band * spacing
+        new = torch.cdist(fine, centers).min(-1).values > 1e-9 * spacing
+        band = fine[near & new]
+        centers = torch.cat([centers, band])
+        widths = torch.cat([widths, widths.new_full((len(band),), c.energy_width * spacing / 2)])
+    return GaussianRBF(centers, widths)
+
+
+def energy_objective(problem: Problem, energy: Energy) -> tuple[np.ndarray, np.ndarray]:
+    """``alpha J^lp + (1 - alpha) J^ld`` (eqs. 12-14) as the QP's ``(P, q)``."""
+    c = problem.config
+    u, ok = unit(problem.near_points - problem.objective_points)
+    D_o = energy.grad_features(problem.objective_points[ok])  # (N_o, n, n_vars)
+    R_lp = -torch.einsum("pj,pjk->pk", u[ok], D_o)  # -grad V . (near(x) - x) / |...|
+    vhat, okd = unit(problem.xi_dot)
+    D_d = energy.grad_features(problem.xi[okd])  # (N_d, n, n_vars)
+    R_ld = -torch.einsum("pj,pjk->pk", vhat[okd], D_d)  # -grad V . xi_dot / |xi_dot|
+    return least_squares(
+        [
+            (R_lp, torch.full((len(R_lp),), c.beta, dtype=torch.float64), c.alpha),
+            (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.alpha),
+        ],
+        c.ridge,
+    )
+
+
+def origin_constraints(
+    problem: Problem, energy: Energy
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``V(0) = 0`` (eq. 2) and ``grad V(0) = 0`` as ``A theta = b``; the bowl weight ``>= lb``."""
+    zero = torch.zeros(1, problem.demos.n, dtype=torch.float64)
+    A = torch.cat([energy.value_features(zero), energy.grad_features(zero)[0]]).numpy()
+    lb = np.full(energy.n_vars, -np.inf)
+    lb[0] = 1e-3 / problem.length
+    return A, np.zeros(A.shape[0]), lb
+
+
+class EnergySearch:
+    """``theta -> Cuts``: every violation of the energy's conditions, cheapest check first.
+
+    1. the grid (Algorithm 2, vectorised; feasible nodes only) and eq. (6) on the
+       obstacle boundaries;
+    2. the goal is a strict minimum: ``lambda_min(Hess V(0)) >= hessian_margin / L``;
+    3. grid search only: a grid ``refine`` times finer (and finer boundary samples);
+    4. minima anywhere in the cells (the Lipschitz cell certificate and Newton descent),
+       with a slope floor in the adaptive search (which has no fine grid).
+
+    ``stats`` counts the evaluated points (``StageReport.evaluations``).
+    """
+
+    def __init__(self, problem: Problem, energy: Energy):
+        c = problem.config
+        self.problem, self.energy = problem, energy
+        self.stats: dict[str, int] = {}
+        self.delta = c.energy_margin * problem.eps  # a cut's least drop of V
+        self.kappa = c.hessian_margin / problem.length
+        self.H0 = energy.hessian_features(torch.zeros(1, problem.demos.n, dtype=torch.float64))[0]
+        self.grid_search = problem.search == "grid"
+        if self.grid_search:
+            self.coarse = GridValues(energy, problem.grid, problem.feasible, problem.rank)
+            self.fine = GridValues.finer(energy, problem, problem.eps / c.refine)
+            self.cells, self.cell_size, self.depth = problem.grid.points, problem.eps, 4
+        else:  # a grid within the point budget; cells 2**coarse times wider, refined that many more times
+            spacing = budget_spacing(problem.region, problem.eps, c.point_budget)
+            self.coarse = GridValues.finer(energy, problem, spacing)()
+            self.fine = None
+            self.cell_size = problem.eps * 2**c.coarse
+            self.cells = problem.region.grid(problem.demos.goal, self.cell_size).points
+            self.depth = 4 + c.coarse
+        self.boundary = None
+        if problem.obstacles is not None:
+            self.boundary = BoundaryRows(
+                problem,
+                lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, energy.grad_features(pts)),
+            )
+
+    def __call__(self, theta: np.ndarray) -> Cuts:
+        c = self.problem.config
+        th = torch.from_numpy(theta.copy())
+        self.energy.weights.copy_(th)
+        if not c.stability:
+            return Cuts.none(self.energy.n_vars)
+        cuts = grid_cuts(self.coarse, th, self.delta, "grid", self.stats)
+        if self.boundary is not None:
+            cuts = cuts.merge(self.boundary.cuts(th, 0, c.obstacle_margin, "boundary (eq. 6)"))
+        if len(cuts):
+            return cuts
+        cuts = self.goal_hessian_cut(th)
+        if len(cuts):
+            return cuts
+        if self.grid_search:
+            cuts = grid_cuts(self.fine(), th, self.delta / c.refine, "fine grid", self.stats)
+            if self.boundary is not None:
+                cuts = cuts.merge(
+                    self.boundary.cuts(th, 1, c.obstacle_margin, "fine boundary (eq. 6)")
+                )
+            if len(cuts):
+                return cuts
+        return self.between_nodes_cuts()
+
+    def goal_hessian_cut(self, theta: torch.Tensor) -> Cuts:
+        """``d^T Hess V(0) d >= kappa`` along the eigenvector of the smallest eigenvalue, if it is smaller."""
+        lam, vec = torch.linalg.eigh(torch.einsum("kij,k->ij", self.H0, theta))
+        if lam[0] >= self.kappa * (1 - 1e-6):
+            return Cuts.none(len(theta))
+        d = vec[:, 0]
+        row = -torch.einsum("i,kij,j->k", d, self.H0, d)
+        return Cuts(row[None].numpy(), np.array([-self.kappa]), "goal Hessian", 1)
+
+    def between_nodes_cuts(self) -> Cuts:
+        """Cuts at the local minima of ``V`` anywhere in the cells (cell certificate + Newton).
+
+        Each cut asks ``V`` to fall by ``delta / refine`` from a minimum to a point
+        ``eps / refine`` away down the partner order (:func:`~lsdtorch.learn.cuts.step_down`).
+        With the adaptive search's slope floor, states farther than ``eps`` from the
+        goal where ``||grad V|| < energy_margin`` get the cut ``d . grad V >= 2 energy_margin``
+        (``d``: the current ascent direction, or away from the goal where ``grad V`` vanishes).
+        """
+        problem, energy, c = self.problem, self.energy, self.problem.config
+        floor = 0.0 if self.grid_search else c.energy_margin
+        cells = self.cells
+        if (
+            problem.obstacles is not None
+        ):  # skip cells wholly inside an obstacle (V has its ridge there)
+            cells = cells[problem.obstacles.signed_distance(cells) > -0.75 * self.cell_size]
+        bad, flat = energy_defects(
+            energy,
+            cells,
+            self.cell_size,
+            depth=self.depth,
+            goal_radius=problem.eps / 4,
+            floor=floor,
+            floor_radius=problem.eps,
+            dedupe=c.coarse,
+            stats=self.stats,
+        )
+        if problem.obstacles is not None and len(flat):
+            flat = flat[problem.obstacles.feasible_mask(flat)]
+        slope = Cuts.none(energy.n_vars)
+        if len(flat):
+            d, ok = unit(energy.grad(flat))
+            d = torch.where(ok[:, None], d, unit(flat)[0])
+            rows = -torch.einsum("pj,pjk->pk", d, energy.grad_features(flat))
+            # twice the floor: slack for the states nearby
+            slope = Cuts(rows.numpy(), np.full(len(flat), -2 * floor), "slope floor", len(flat))
+        if problem.obstacles is not None and len(bad):
+            bad = bad[
+                problem.obstacles.feasible_mask(bad)
+            ]  # minima inside an obstacle do not matter
+        if len(bad) == 0:
+            return slope
+        delta = self.delta / c.refine
+
+        def cuts(partner: torch.Tensor, kind: str, fallback: Cuts | None = None) -> Cuts:
+            G = energy.value_features(partner) - energy.value_features(bad)
+            return Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad), fallback).merge(slope)
+
+        partner, goalward = step_down(problem, bad, problem.eps / c.refine)
+        if goalward is None:
+            return cuts(partner, "between nodes")
+        return cuts(partner, "between nodes", cuts(goalward, "between nodes (towards the goal)"))

@@ -1,0 +1,27 @@
+"""The learned models, all ``nn.Module``\\ s: bases, the energy ``V``, the controller ``f``,
+and the stable policy that descends ``V`` at every state.
+
+- :mod:`~lsdtorch.models.basis` -- the quadratic bowl and Gaussian RBFs ``phi`` (values,
+  gradients, Hessians; analytic);
+- :mod:`~lsdtorch.models.energy` -- :class:`Energy`, ``V(x)`` (paper eq. 10);
+- :mod:`~lsdtorch.models.controller` -- :class:`Controller`, ``f(x)`` (eq. 15);
+- :mod:`~lsdtorch.models.policy` -- :class:`StablePolicy`, ``x -> xdot`` with the runtime
+  projection and the Lemma 3.2 escape;
+- :mod:`~lsdtorch.models.stabilize` -- :func:`stabilize`, any base policy wrapped with an energy.
+"""
+
+from .basis import GaussianRBF, grid_centers, quadratic_bowl
+from .controller import Controller
+from .energy import Energy
+from .policy import StablePolicy
+from .stabilize import stabilize
+
+__all__ = [
+    "Controller",
+    "Energy",
+    "GaussianRBF",
+    "StablePolicy",
+    "grid_centers",
+    "quadratic_bowl",
+    "stabilize",
+]

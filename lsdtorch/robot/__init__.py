@@ -1,0 +1,29 @@
+"""The robot layer: from a task-space policy to a serial arm's joints.
+
+- :mod:`~lsdtorch.robot.model` -- :class:`SerialRobot` from a URDF (pytorch-kinematics),
+  :func:`load_panda`, :func:`load_robot`;
+- :mod:`~lsdtorch.robot.resolve` -- the resolved-rate law (damped pseudo-inverse, limits);
+- :mod:`~lsdtorch.robot.joint_policy` -- :class:`JointSpacePolicy`, ``q -> q_dot``;
+- :mod:`~lsdtorch.robot.ik` -- :func:`solve_ik`;
+- :mod:`~lsdtorch.robot.dependent` -- dependent dimensions ``y = h(x, g)`` (paper eq. 20).
+"""
+
+from .dependent import DependentModel, fit_dependent
+from .ik import IKResult, solve_ik
+from .joint_policy import JointRollout, JointSpacePolicy
+from .model import PANDA_HOME, SerialRobot, load_panda, load_robot, panda_urdf_path, yaw_of
+
+__all__ = [
+    "PANDA_HOME",
+    "DependentModel",
+    "IKResult",
+    "JointRollout",
+    "JointSpacePolicy",
+    "SerialRobot",
+    "fit_dependent",
+    "load_panda",
+    "load_robot",
+    "panda_urdf_path",
+    "solve_ik",
+    "yaw_of",
+]
