@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -149,14 +150,16 @@ def _per_joint(value, name: str, n: int) -> np.ndarray:
 
 
 def _blocks(blocks) -> np.ndarray:
-    b = np.asarray(blocks if blocks is not None else np.zeros((0, 2)), dtype=float)
-    if b.ndim == 1 and b.size in (2, 3):
-        b = b[None]
-    if b.ndim != 2 or b.shape[-1] not in (2, 3):
-        raise ShapeError(f"blocks: expected shape (n_blocks, 2) or (n_blocks, 3), got {b.shape}")
-    if b.shape[-1] == 2:
-        b = np.concatenate([b, np.full((len(b), 1), _BLOCK_HALF)], axis=-1)
-    return b
+    """Block centres ``(n_blocks, 3)`` from ``(x, y)`` (on the table) or ``(x, y, z)`` rows."""
+    rows = []
+    for c in [] if blocks is None else list(blocks):
+        c = np.asarray(c, dtype=float)
+        if c.shape not in ((2,), (3,)) or not np.isfinite(c).all():
+            raise ShapeError(
+                f"blocks: expected finite (x, y) or (x, y, z) centres, got one of shape {c.shape}"
+            )
+        rows.append(np.r_[c, _BLOCK_HALF] if c.shape == (2,) else c)
+    return np.reshape(rows, (-1, 3))
 
 
 def panda_spec(
@@ -646,6 +649,8 @@ def run_episode(
     pairs: set[tuple[str, str]] = set()
 
     def sample(k: int) -> None:
+        # mj_step leaves the poses of the state before its last step: recompute them
+        mujoco.mj_kinematics(model, data)
         q[k] = data.qpos[idx.qpos]
         qdot[k] = data.qvel[idx.dof]
         q_target[k] = data.act[idx.act]
@@ -747,7 +752,7 @@ def render_frames(
         Image size in pixels.
     camera : dict, optional
         Free-camera settings ``lookat`` (3,), ``distance``, ``azimuth``, ``elevation``
-        (degrees); a view of the table from the front right by default.
+        (degrees); the table seen from the front right by default.
     trace : bool, optional
         Draw the TCP path so far (blue) and the whole kinematic reference (grey) as dots.
 
@@ -770,15 +775,15 @@ def render_frames(
     except Exception as e:  # no GL context: mujoco.FatalError, OpenGL errors, ...
         raise RuntimeError(
             "offscreen rendering is unavailable here: MuJoCo could not create an OpenGL "
-            f"context with MUJOCO_GL={__import__('os').environ.get('MUJOCO_GL', '(unset)')!r} "
+            f"context with MUJOCO_GL={os.environ.get('MUJOCO_GL', '(unset)')!r} "
             "(try MUJOCO_GL=egl, or MUJOCO_GL=osmesa with libosmesa6 installed)"
         ) from e
     cam = mujoco.MjvCamera()
     settings = {
-        "lookat": (0.35, -0.15, 0.25),
-        "distance": 1.9,
-        "azimuth": 215.0,
-        "elevation": -28.0,
+        "lookat": (0.4, -0.2, 0.15),
+        "distance": 1.5,
+        "azimuth": 145.0,
+        "elevation": -30.0,
     }
     settings.update(camera or {})
     cam.lookat[:] = settings["lookat"]
@@ -804,7 +809,7 @@ def render_frames(
                     mujoco.mjv_initGeom(
                         scene.geoms[scene.ngeom],
                         type=mujoco.mjtGeom.mjGEOM_SPHERE,
-                        size=np.array([0.004, 0.0, 0.0]),
+                        size=np.array([0.005, 0.0, 0.0]),
                         pos=np.asarray(p, dtype=float),
                         mat=np.eye(3).ravel(),
                         rgba=np.asarray(rgba, dtype=np.float32),
