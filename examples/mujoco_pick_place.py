@@ -80,6 +80,7 @@ def score(result, demos, phase: str, goal) -> dict:
     angle = math.degrees(math.acos(float(np.clip(app @ pp.mode_direction(mode, goal), -1, 1))))
     yaw = abs((result.yaw[-1] - pp.mode_yaw(mode, goal) + math.pi) % (2 * math.pi) - math.pi)
     row = {"goal": goal, "mode": mode, "approach": angle, "yaw": math.degrees(yaw)}
+    row["clearance"] = float(result.position[:, 2].min())  # the table is at z = 0
     row.update(result.summary())
     row["success"] = (
         row["reach_error"] <= 5e-3
@@ -97,17 +98,18 @@ def table(rows: list[dict], title: str) -> str:
         f"**{title}**",
         "",
         "| goal x, y (m) | reach error (mm) | kinematic (mm) | path dev. (mm) "
-        "| lag dev. (mm) | yaw error (deg) | approach (deg) | contacts | limit viol. "
+        "| lag dev. (mm) | yaw error (deg) | approach (deg) | min. height (mm) "
+        "| contacts | limit viol. "
         "| torque sat. (%) | speed-limited cmds (%) | peak speed (% limit) "
         "| peak torque (% limit) | success |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['goal'][0]:.3f}, {r['goal'][1]:.3f} | {1e3 * r['reach_error']:.2f} "
             f"| {1e3 * r['reference_reach_error']:.2f} | {1e3 * r['path_deviation']:.1f} "
             f"| {1e3 * r['tracking_deviation']:.1f} | {r['yaw']:.2f} | {r['approach']:.1f} "
-            f"| {r['contact_steps']} | {r['limit_violations']} "
+            f"| {1e3 * r['clearance']:.1f} | {r['contact_steps']} | {r['limit_violations']} "
             f"| {100 * r['torque_saturation']:.2f} | {100 * r['velocity_saturation']:.1f} "
             f"| {100 * r['peak_speed_ratio']:.0f} | {100 * r['peak_torque_ratio']:.0f} "
             f"| {'yes' if r['success'] else 'NO'} |"
@@ -266,6 +268,18 @@ def main() -> None:
     pick_rows = [score(r, demos, "pick", g) for r, (g, _) in zip(picks, goals, strict=True)]
     place_rows = [score(r, demos, "place", g) for r, (_, g) in zip(places, goals, strict=True)]
 
+    # why the place strays from its kinematic path: its height model across the approach
+    place = model.policies["place"]
+    g = torch.tensor(PLACE_CENTER, dtype=torch.float64)
+    offsets = np.array([-10.0, -5.0, 0.0, 5.0, 10.0])  # mm, across the approach (x)
+    xs = g[0] + 1e-3 * torch.as_tensor(offsets)
+    probe = torch.stack([xs, torch.full_like(xs, float(g[1]) + 0.05)], -1)  # (5, 2)
+    with torch.no_grad():
+        h_z = 1e3 * place.position_model(probe, g)[:, 0].numpy()
+    x_error = max(
+        float(np.abs(r.position[:, 0] - r.reference_position[:, 0]).max()) for r in places
+    )
+
     plain = run_all(load_panda_mujoco(robot, feedforward=False))
     plain_rows = [score(r, demos, "pick", g) for r, (g, _) in zip(plain[0], goals, strict=True)]
     plain_rows += [score(r, demos, "place", g) for r, (_, g) in zip(plain[1], goals, strict=True)]
@@ -299,6 +313,13 @@ def main() -> None:
             f"{sum(r['contact_steps'] for r in both)}, limit violations "
             f"{sum(r['limit_violations'] for r in both)}, torque saturation "
             f"{span(both, 'torque_saturation', 100)}% of physics steps.",
+            "",
+            "**Why the places stray from their kinematic paths**: the place height model "
+            "`h_z(x - g)` is a narrow valley across the approach. 5 cm before the centre "
+            f"goal, at x offsets {', '.join(f'{o:+.0f}' for o in offsets)} mm it asks for "
+            f"heights of {', '.join(f'{h:.0f}' for h in h_z)} mm; the simulated arm is up "
+            f"to {1e3 * x_error:.1f} mm from the kinematic rollout in x (same instant), enough to lift the "
+            "height target by several centimetres during the descent.",
             "",
             "**Without the velocity feed-forward** (`feedforward=False`: dm-robotics-panda's "
             "servo `kp (q_target - q) - kd q_dot`), same 18 runs: reach error "
