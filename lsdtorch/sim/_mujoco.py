@@ -314,8 +314,8 @@ def load_panda_mujoco(robot: SerialRobot | None = None, **kwargs):
     Examples
     --------
     >>> from lsdtorch.sim import load_panda_mujoco
-    >>> model = load_panda_mujoco()  # doctest: +SKIP
-    >>> model.nu, model.opt.timestep  # 7 position + 7 velocity servos, the hand  # doctest: +SKIP
+    >>> model = load_panda_mujoco()
+    >>> model.nu, model.opt.timestep  # 7 position and 7 velocity servos, the hand
     (15, 0.002)
     """
     return panda_spec(robot, **kwargs).compile()
@@ -331,6 +331,26 @@ class SimResult:
     one sample per physics step (``n_physics = n_control * control_dt / timestep``), taken
     at the end of the step (``physics_time``), with the torque and contacts of that step.
     Arrays are numpy, float64, SI units (m, rad, s, N m).
+
+    Examples
+    --------
+    >>> import torch
+    >>> from torch import nn
+    >>> from lsdtorch.robot import PANDA_HOME, JointSpacePolicy, load_panda
+    >>> from lsdtorch.sim import load_panda_mujoco, run_episode
+    >>> class Toward(nn.Module):  # x_dot = -2 (x - goal), a task policy with a goal
+    ...     def __init__(self, goal):
+    ...         super().__init__()
+    ...         self.register_buffer("goal", torch.tensor(goal, dtype=torch.float64))
+    ...     def forward(self, x):
+    ...         return -2.0 * (x - self.goal)
+    >>> robot = load_panda()
+    >>> policy = JointSpacePolicy(Toward([0.4, -0.1, 0.3]), robot)
+    >>> result = run_episode(policy, PANDA_HOME, 4.0, model=load_panda_mujoco(robot))
+    >>> result.q.shape, result.torque.shape  # 25 Hz control, 2 ms physics steps
+    ((101, 7), (2000, 7))
+    >>> result.contact_steps, result.limit_violations, result.reach_error < 1e-3
+    (0, 0, True)
     """
 
     control_dt: float
