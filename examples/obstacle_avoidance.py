@@ -49,7 +49,7 @@ def main(layout: str = "", out_dir: Path = ROOT / "outputs" / "obstacle") -> Non
     result = fit(demos, obstacles=obstacles, verbose=False, verify_starts=256, verify_refine=2)
     print(result.summary())
     policy = result.policy
-    shown = policy.obstacles.translated(policy.goal)  # data coordinates
+    shown = policy.obstacles  # data coordinates
     plt = _plt()
 
     # the energy, with the ridge inside the obstacle (Fig. 5)
@@ -81,7 +81,7 @@ def main(layout: str = "", out_dir: Path = ROOT / "outputs" / "obstacle") -> Non
     lo, hi = policy.region
     starts = lo + torch.rand(200, 2, generator=gen, dtype=torch.float64) * (hi - lo)
     starts = starts[shown.feasible_mask(starts)][:24]
-    paths = rollout(policy, starts, policy.barrier.max_step, 1500)
+    paths = rollout(policy, starts, policy.max_step, 1500)
     entered = int(shown.contains(paths).any(-1).sum())
     final = (paths[:, -1] - policy.goal).norm(dim=-1)
     print(

@@ -43,6 +43,7 @@ from .datasets import LASA_NAMES, Demonstrations, load_lasa, load_lasa_lifted, l
 from .exceptions import (
     ConfigError,
     DataError,
+    DataWarning,
     LSDError,
     NotVerifiedWarning,
     QPSolveError,
@@ -57,6 +58,7 @@ __all__ = [
     "ConfigError",
     "Controller",
     "DataError",
+    "DataWarning",
     "Demonstrations",
     "Energy",
     "FitConfig",

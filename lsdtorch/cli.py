@@ -89,9 +89,7 @@ def _train(args) -> int:
     if args.plot:
         from .plotting import plot_policy, save_figure
 
-        shown = (
-            None if obstacles is None else result.policy.obstacles.translated(result.policy.goal)
-        )
+        shown = None if obstacles is None else result.policy.obstacles
         with warnings.catch_warnings():  # the field is drawn inside the obstacles too
             warnings.simplefilter("ignore", ObstacleWarning)
             ax = plot_policy(

@@ -9,6 +9,7 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "DataError",
+    "DataWarning",
     "LSDError",
     "NotVerifiedWarning",
     "QPSolveError",
@@ -42,3 +43,7 @@ class QPSolveError(LSDError, RuntimeError):
 
 class NotVerifiedWarning(UserWarning):
     """A fitted policy failed (part of) its stability verification."""
+
+
+class DataWarning(UserWarning):
+    """Input data were changed to be usable (e.g. demonstrations translated onto the goal)."""

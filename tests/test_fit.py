@@ -22,6 +22,12 @@ def test_fit_is_verified(name):
     assert r.energy.iterations >= 1 and r.controller.iterations >= 1
 
 
+def _training_grid(p):
+    """The training grid, in the policy's canonical frame (where V and f live)."""
+    eps = p.grid_eps / float(p.frame.length)
+    return Workspace(p._region[0], p._region[1]).grid(torch.zeros(2, dtype=torch.float64), eps)
+
+
 @pytest.mark.parametrize("name", MOTIONS)
 def test_energy_conditions_on_the_training_grid(name, gen):
     r = fitted(name)
@@ -32,10 +38,10 @@ def test_energy_conditions_on_the_training_grid(name, gen):
         V(zero), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0
     )  # eq. 2
     torch.testing.assert_close(V.grad(zero), zero, atol=1e-9, rtol=0)
-    x = Workspace(p.region[0], p.region[1]).sample(5000, gen) - p.goal
-    assert (V(x[x.norm(dim=-1) > 1e-6]) > 0).all()  # eq. 3 on random states
-    ws = Workspace(p.region[0], p.region[1])
-    grid = ws.grid(p.goal, r.config.eps or float(p.workspace.diff(dim=0).max()) / 30)
+    x = Workspace(p.region[0], p.region[1]).sample(5000, gen)
+    x = x[(x - p.goal).norm(dim=-1) > 1e-6]
+    assert (p.energy(x) > 0).all()  # eq. 3 on random states (data coordinates)
+    grid = _training_grid(p)
     assert not grid_local_minima(
         V(grid.points), grid
     ).any()  # eq. 4: no spurious minimum on the grid
@@ -45,16 +51,18 @@ def test_energy_conditions_on_the_training_grid(name, gen):
 def test_controller_descends_on_the_training_grid(name):
     r = fitted(name)
     p = r.policy
-    ws = Workspace(p.region[0], p.region[1])
-    grid = ws.grid(p.goal, float(p.workspace.diff(dim=0).max()) / 30)
-    g = p.energy_model.grad(grid.points)
-    f = p.base(grid.points)
+    z = _training_grid(p).points
+    g = p.energy_model.grad(z)
+    f = p.base(z)
     moving = g.norm(dim=-1) > 1e-6
     assert ((g * f).sum(-1)[moving] < 0).all()  # eq. 5 on every training node
-    v = p(grid.points + p.goal)  # and the stabilised policy, with margin
+    v = p.frame.velocity_to_canonical(p(p.frame.to_data(z)))  # the policy, with margin
     gn = g.norm(dim=-1)
     margin = p.sigma * gn * gn.clamp_max(p.descent_cap)  # FitConfig.descent_margin's rule
     assert ((g * v).sum(-1)[moving] <= -0.999 * margin[moving]).all()
+    # and descent in data coordinates: grad_x V . xdot < 0
+    x = p.frame.to_data(z)
+    assert ((p.energy_grad(x) * p(x)).sum(-1)[moving] < 0).all()
 
 
 @pytest.mark.parametrize("name", MOTIONS)

@@ -1,7 +1,7 @@
 """Fits with obstacles (issue 4): both layouts of ``data/obstacle`` fitted once per module.
 
 Data are in millimetres, so "converged" means within 1 mm of the goal.  Rollouts use
-explicit Euler at ``dt = policy.barrier.max_step`` (half the largest Euler step the
+explicit Euler at ``dt = policy.max_step`` (half the largest Euler step the
 runtime barrier covers, see ``docs/obstacles.md``); every state of every rollout is
 checked against the obstacles.
 """
@@ -54,24 +54,25 @@ def feasible_starts(policy, n: int, seed: int = 0) -> torch.Tensor:
     """``n`` uniform random starts in ``policy.region`` outside every obstacle."""
     gen = torch.Generator().manual_seed(seed)
     box = policy.region
+    obstacles = policy.obstacles  # data coordinates
     out = []
     while sum(len(o) for o in out) < n:
         x = box[0] + torch.rand(2 * n, 2, generator=gen, dtype=torch.float64) * (box[1] - box[0])
-        out.append(x[policy.obstacles.feasible_mask(x - policy.goal)])
+        out.append(x[obstacles.feasible_mask(x)])
     return torch.cat(out)[:n]
 
 
 @torch.no_grad()
 def euler_until_converged(policy, x: torch.Tensor, dt: float, max_time: float, tol: float):
     """Euler from ``x``; returns (converged mask, entered mask, steps) -- every state checked."""
-    goal = policy.goal
-    entered = policy.obstacles.contains(x - goal)
+    goal, obstacles = policy.goal, policy.obstacles
+    entered = obstacles.contains(x)
     done = (x - goal).norm(dim=-1) < tol
     steps = 0
     while steps < int(max_time / dt) and not done.all():
         x = x + dt * policy(x)
         steps += 1
-        entered |= policy.obstacles.contains(x - goal)
+        entered |= obstacles.contains(x)
         done |= (x - goal).norm(dim=-1) < tol
     return done, entered, steps
 
@@ -96,7 +97,7 @@ def test_rollouts_converge_and_never_enter(layout):
     x0 = feasible_starts(policy, N_STARTS)
     assert len(x0) == N_STARTS
     done, entered, steps = euler_until_converged(
-        policy, x0, policy.barrier.max_step, MAX_TIME_S, TOL_MM
+        policy, x0, policy.max_step, MAX_TIME_S, TOL_MM
     )
     print(
         f"\n{int(done.sum())}/{N_STARTS} within {TOL_MM} mm after {steps} Euler steps; {int(entered.sum())} entered an obstacle"
@@ -114,7 +115,7 @@ def test_descent_floor_is_on_and_only_tightens_descent(layout):
     policy = result.policy
     assert policy.min_descent_speed is not None and policy.min_descent_speed > 0
     x = feasible_starts(policy, 4096, seed=2)
-    z = x - policy.goal
+    z = policy.frame.to_canonical(x)  # the law works in the canonical frame
     with torch.no_grad():
         g = policy.energy_model.grad(z)
         v = policy.stabilize(z, policy.base(z, energy_grad=g), g)  # before the barrier
@@ -130,9 +131,9 @@ def test_no_spurious_minimum_on_the_feasible_grid(layout):
     demos, obstacles, result = layout
     policy, rep = result.policy, result.verification
     assert rep.grid_minima == 0 and rep.spurious_minima == []
-    eps = rep.grid_eps * 2  # the training spacing (verify_refine=2)
-    grid = Workspace(*policy.region).grid(policy.goal, eps)
-    feasible = policy.obstacles.feasible_mask(grid.points)
+    eps = rep.grid_eps * 2 / float(policy.frame.length)  # training spacing (verify_refine=2)
+    grid = Workspace(*policy._region).grid(torch.zeros(2, dtype=torch.float64), eps)  # canonical
+    feasible = policy.barrier.obstacles.feasible_mask(grid.points)
     values = policy.energy_model(grid.points)
     assert int(grid_local_minima(values, grid, feasible).sum()) == 0
     assert (
@@ -143,14 +144,14 @@ def test_no_spurious_minimum_on_the_feasible_grid(layout):
 def test_equations_6_and_7_at_every_boundary_sample(layout):
     demos, _, result = layout
     policy = result.policy
-    eps = result.verification.grid_eps * 2
+    eps = result.verification.grid_eps * 2 / float(policy.frame.length)  # canonical
     for spacing in (
         eps / 2,
         eps / 4,
         eps / 8,
     ):  # training level 0, the verification's, training level 1
-        pts, nrm = sample_boundary(policy.obstacles, spacing)
-        inside = Workspace(*policy.region).contains(pts + policy.goal)
+        pts, nrm = sample_boundary(policy.barrier.obstacles, spacing)  # canonical
+        inside = Workspace(*policy._region).contains(pts)
         pts, nrm = pts[inside], nrm[inside]
         grad_n = (policy.energy_model.grad(pts) * nrm).sum(-1)
         f_n = (policy.base(pts) * nrm).sum(-1)
@@ -172,11 +173,11 @@ def test_saved_policy_carries_obstacles_and_moves_them_with_the_goal(layout):
     loaded = torch.load(buf, weights_only=False)
     assert (
         isinstance(loaded.obstacles, Obstacles)
-        and loaded.barrier.max_step == policy.barrier.max_step
+        and loaded.barrier.max_step == policy.max_step
     )
     torch.testing.assert_close(loaded(x), policy(x), rtol=0, atol=0)
     torch.testing.assert_close(
-        loaded.obstacles.vertices + loaded.goal, obstacles.vertices
+        loaded.obstacles.vertices, obstacles.vertices
     )  # goal-relative
     offset = torch.tensor([7.0, -3.0], dtype=torch.float64)
     loaded.goal = loaded.goal + offset
@@ -188,10 +189,10 @@ def test_start_inside_an_obstacle_is_pushed_out_and_said():
     policy = result.policy
     x0 = torch.tensor([[-40.0, -50.0]], dtype=torch.float64)  # inside the C's lower arm
     with pytest.raises(DataError, match="x0: expected states outside every obstacle .*got 1 of 1"):
-        policy.barrier.check_outside(x0 - policy.goal, "x0")
+        policy.barrier.check_outside(policy.frame.to_canonical(x0), "x0")
     with pytest.warns(ObstacleWarning, match="inside"):
         v = policy(x0)
-    n = policy.obstacles.signed_distance_gradient(x0 - policy.goal)
+    n = policy.obstacles.signed_distance_gradient(x0)
     assert float((v * n).sum()) > 0  # moving out
 
 

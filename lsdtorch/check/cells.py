@@ -15,11 +15,14 @@ out (``docs/method.md``).
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..models.energy import Energy
 
 __all__ = [
+    "covering_cells",
     "critical_cells",
     "energy_defects",
     "first_of_each",
@@ -29,32 +32,50 @@ __all__ = [
 ]
 
 
-def _envelope() -> tuple[torch.Tensor, float]:
-    """``G(rho) = sup_{r >= rho} max(1, r^2 - 1) exp(-r^2 / 2)`` on a table (step 1/64).
+def covering_cells(
+    lower: torch.Tensor, upper: torch.Tensor, radius: float, size: float, max_cells: int = 1 << 14
+) -> tuple[torch.Tensor, float, int]:
+    """Cubes that cover the box ``[lower, upper]`` and the cube ``[-radius, radius]^n`` (goal-relative).
 
-    ``||Hess phi|| <= G(rho) / s^2`` at distance ``rho * s`` from a Gaussian's centre.
+    Beyond :meth:`~lsdtorch.models.Energy.bowl_radius` the bowl dominates and ``V`` has no
+    critical point, so cells covering that ball (and the box) make the certificate hold
+    on all of ``R^n``.  Cell centres sit on the goal-aligned grid of side ``size * 2**k``
+    with the smallest ``k >= 0`` that keeps their number within ``max_cells`` (refine
+    them ``k`` more times to reach cells of side ``size``).
+
+    Returns
+    -------
+    centers : torch.Tensor, shape (C, n)
+    side : float
+        ``size * 2**k``.
+    k : int
     """
-    step = 1.0 / 64
-    rho = torch.arange(0, 12 + step, step, dtype=torch.float64)
-    g = torch.maximum(torch.ones_like(rho), rho**2 - 1) * torch.exp(-0.5 * rho**2)
-    return g.flip(0).cummax(0).values.flip(0), step
-
-
-_G, _G_STEP = _envelope()
+    r = torch.as_tensor(radius, dtype=lower.dtype)
+    lo = torch.minimum(lower, -r)
+    hi = torch.maximum(upper, r)
+    k = 0
+    while float(torch.prod(torch.ceil((hi - lo) / (size * 2**k)) + 1)) > max_cells:
+        k += 1
+    side = size * 2**k
+    axes = [
+        side
+        * torch.arange(
+            math.floor(float(a) / side - 0.5),
+            math.ceil(float(b) / side + 0.5) + 1,
+            dtype=lower.dtype,
+        )
+        for a, b in zip(lo, hi, strict=True)
+    ]  # node j covers [j side - side / 2, j side + side / 2]: the nodes reach past both ends
+    mesh = torch.meshgrid(*axes, indexing="ij")
+    return torch.stack([m.reshape(-1) for m in mesh], -1), side, k
 
 
 def local_lipschitz(energy: Energy, centers: torch.Tensor, half: float) -> torch.Tensor:
-    """Upper bounds of ``||Hess V||_2`` over the cubes ``centers +- half`` (shape ``(C,)``)."""
-    w = energy.weights.detach().to(centers.dtype)
-    s = energy.rbf.widths.to(centers.dtype)
-    r_min = (
-        torch.cdist(centers, energy.rbf.centers.to(centers.dtype)) - half * centers.shape[-1] ** 0.5
-    ).clamp_min(0)
-    idx = (
-        (r_min / s / _G_STEP).floor().long().clamp(max=len(_G) - 1)
-    )  # rounding down keeps it an upper bound
-    bound = _G.to(centers.dtype)[idx] * (w[1:].abs() / s**2)  # (C, K)
-    return 2 * w[0].abs() + bound.sum(-1)
+    """Upper bounds of ``||Hess V||_2`` over the cubes ``centers +- half`` (shape ``(C,)``).
+
+    The cube lies in the ball of radius ``half sqrt(n)``: :meth:`Energy.hessian_bound`.
+    """
+    return energy.hessian_bound(centers, half * centers.shape[-1] ** 0.5)
 
 
 def critical_cells(

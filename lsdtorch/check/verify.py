@@ -1,24 +1,33 @@
 """The stability certificate of a trained policy, checked independently of the fit.
 
-:func:`verify_policy` looks, on a grid finer than the one the fit used and between
-its nodes, for everything that could stop a trajectory short of the goal:
+Everything is checked in the policy's canonical frame (``policy.frame``), so the verdict
+does not depend on the units of the data.  :func:`verify_policy` looks for everything
+that could stop a trajectory short of the goal, anywhere in ``R^n``:
 
-1. spurious discrete minima of ``V`` on the fine grid (eq. 4), each followed by
-   saddle-free Newton descent: a node with no lower neighbour fails the check when
-   the descent from it settles in a strict minimum of ``V`` other than the goal (a
-   valley narrower than the grid, running diagonally to its axes, leaves nodes with no
-   lower neighbour and no minimum; those are counted, not failed);
-2. local minima of ``V`` between the nodes: every cell that a Lipschitz bound of
-   ``grad V`` cannot clear of critical points is refined, and saddle-free Newton
-   descent from what remains finds the minima (:func:`~lsdtorch.check.cells.spurious_minima`);
+1. spurious discrete minima of ``V`` on a grid finer than the training one over the
+   constraint region (eq. 4), each followed by saddle-free Newton descent: a node with no
+   lower neighbour fails the check when the descent from it settles in a strict minimum
+   of ``V`` other than the goal (a valley narrower than the grid, running diagonally to
+   its axes, leaves nodes with no lower neighbour and no minimum; those are counted, not
+   failed);
+2. local minima of ``V`` anywhere: beyond the radius of
+   :meth:`~lsdtorch.models.Energy.bowl_radius` the bowl dominates (``z . grad V > 0``,
+   proven from bounds on the RBF gradients), and inside it every cell that a Lipschitz
+   bound of ``grad V`` cannot clear of critical points is refined, and saddle-free Newton
+   descent from what remains finds the minima (:func:`~lsdtorch.check.cells.spurious_minima`
+   on :func:`~lsdtorch.check.cells.covering_cells`): a minimum just outside the
+   workspace is found like one inside;
 3. the goal is a strict minimum (``Hess V(0)`` positive definite);
 4. the descent condition ``grad V . f < 0`` of the base controller alone and of the
-   stabilised policy, on the fine grid;
-5. rollouts from random starts in the certified region reach the goal.
+   policy's law, at the check states; and, with a control period ``dt``, one Euler step
+   ``V(x + dt xdot) < V(x)``;
+5. rollouts reach the goal: from random starts in the constraint region, in the
+   training box padded by 50% and from up to ten times its size (the worst arrival time
+   is reported against the longest demonstration).
 
-With obstacles (``policy.obstacles``, goal-relative, and its ``policy.barrier``) every check runs over the
-feasible states only (nodes and minima inside an obstacle do not count; starts are
-drawn outside the obstacles), and three more are made:
+With obstacles (``policy.obstacles`` and ``policy.barrier``, canonical) every check runs
+over the feasible states only (nodes and minima inside an obstacle do not count; starts
+are drawn outside the obstacles, in the region), and three more are made:
 
 6. eq. (6) ``grad V . N < 0`` and eq. (7) ``f . N > 0`` (base controller) at boundary
    samples every ``eps / (2 refine)``;
@@ -31,17 +40,20 @@ drawn outside the obstacles), and three more are made:
 ``search="adaptive"`` (the default beyond 2-D) makes 1 and 4 scale past full grids:
 no fine grid is enumerated; 2 starts on cells ``2**coarse`` times wider than ``eps``
 (refined that many more times, to the same finest cells), which brackets every
-critical point of ``V`` in the region and so also covers 1; 4 is checked at
-``samples`` uniform random states.
+critical point of ``V`` and so also covers 1; 4 is checked at ``samples`` uniform random
+states of the region.
 
-The policy is *verified* when 1, 2, 3, 5, 6 and 7 pass and the stabilised policy satisfies
-4.  Where the base controller alone breaks 4 between the training nodes, the policy's
-runtime projection (:class:`~lsdtorch.models.StablePolicy`) already restores it; the
-count is reported so you can see how often that happens.
+The policy is *verified* when 1-3, 5-7 pass and the policy's law satisfies 4.  Where the
+base controller alone breaks 4 between the training nodes, the runtime law
+(:class:`~lsdtorch.models.DescentLaw`) already restores it; the count is reported so you
+can see how often that happens.  Together: ``V`` has no minimum but the goal in ``R^n``,
+is radially unbounded (``w_0 > 0``) and decreases along every trajectory, so every
+trajectory from a non-stationary start -- any start, in any units -- converges to the goal.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -51,7 +63,7 @@ from torch import nn
 from ..models.policy import StablePolicy
 from ..obstacles import ObstacleBarrier, Obstacles
 from ..obstacles.boundary import sample_boundary
-from .cells import first_of_each, local_minima, spurious_minima
+from .cells import covering_cells, first_of_each, local_minima, spurious_minima
 from .grid import grid_local_minima, resolve_search
 from .rollout import converge
 from .workspace import Workspace
@@ -104,6 +116,22 @@ class VerificationReport:
     barrier_active_nodes, barrier_descent_violations : int
         Feasible check-grid nodes where the runtime barrier changes the velocity, and
         where the full policy (barrier included) does not descend ``V``.
+    certified_radius : float
+        Beyond this distance from the goal (data units) ``V`` provably has no critical
+        point (:meth:`~lsdtorch.models.Energy.bowl_radius`); the cell certificate covered
+        the ball of this radius, so its verdict holds on all of ``R^n``.
+    dt : float or None
+        The policy's control period (data time), when it states one.
+    discrete_descent_violations : int
+        Checked states where one step of ``dt`` does not lower ``V``:
+        ``V(x + dt xdot) >= V(x)``.
+    padded_rollouts, padded_converged, far_rollouts, far_converged : int
+        Rollouts from the training box grown by half its size on every side, and from up
+        to ten times its size, and how many reached the goal.
+    horizon : float
+        The duration the rollout budget is measured in (the longest demonstration).
+    worst_arrival : float
+        The latest arrival within ``tol`` over all converged rollouts (data time).
     """
 
     search: str = "grid"
@@ -128,6 +156,15 @@ class VerificationReport:
     rollouts_entered: int = 0
     barrier_active_nodes: int = 0
     barrier_descent_violations: int = 0
+    certified_radius: float = float("inf")
+    dt: float | None = None
+    discrete_descent_violations: int = 0
+    padded_rollouts: int = 0
+    padded_converged: int = 0
+    far_rollouts: int = 0
+    far_converged: int = 0
+    horizon: float = 0.0
+    worst_arrival: float = 0.0
 
     @property
     def verified(self) -> bool:
@@ -141,7 +178,11 @@ class VerificationReport:
             and self.goal_min_eigenvalue > 0
             and self.policy_descent_violations == 0
             and self.converged == self.rollouts
+            and self.padded_converged == self.padded_rollouts
+            and self.far_converged == self.far_rollouts
             and self.non_finite == 0
+            and self.discrete_descent_violations == 0
+            and math.isfinite(self.certified_radius)
         )
 
     def failures(self) -> list[str]:
@@ -169,6 +210,20 @@ class VerificationReport:
             )
         if self.non_finite:
             out.append(f"{self.non_finite} rollouts became non-finite")
+        if self.padded_converged < self.padded_rollouts:
+            out.append(
+                f"{self.padded_rollouts - self.padded_converged} of {self.padded_rollouts} rollouts from the padded box did not reach the goal"
+            )
+        if self.far_converged < self.far_rollouts:
+            out.append(
+                f"{self.far_rollouts - self.far_converged} of {self.far_rollouts} rollouts from far starts did not reach the goal"
+            )
+        if self.discrete_descent_violations:
+            out.append(
+                f"{self.discrete_descent_violations} states where a step of dt={self.dt:.3g} does not lower V"
+            )
+        if not math.isfinite(self.certified_radius):
+            out.append("no radius bounds the critical points of V (bowl weight <= 0)")
         if self.energy_boundary_violations:
             out.append(
                 f"eq. (6) grad V . N < 0 fails at {self.energy_boundary_violations} of {self.boundary_samples} boundary samples"
@@ -196,6 +251,15 @@ class VerificationReport:
             f"{self.base_descent_violations} nodes (corrected at run time), policy at {self.policy_descent_violations}; "
             f"rollouts {self.converged}/{self.rollouts} reached the goal (tol {self.tol:.3g})"
         )
+        if self.far_rollouts:
+            head += (
+                f", {self.padded_converged}/{self.padded_rollouts} from the box padded 50%, "
+                f"{self.far_converged}/{self.far_rollouts} from up to 10x its size; worst arrival "
+                f"{self.worst_arrival:.3g} ({self.worst_arrival / max(self.horizon, 1e-300):.2f} x the longest demonstration)"
+            )
+        head += f"; no critical point of V beyond {self.certified_radius:.3g} from the goal (certificate on all of R^n)"
+        if self.dt is not None:
+            head += f"; one step of dt={self.dt:.3g} lowers V at all but {self.discrete_descent_violations} checked states"
         if self.boundary_samples:
             head += (
                 f"; obstacles: {self.boundary_samples} boundary samples, eq. (6) fails at {self.energy_boundary_violations}, "
@@ -210,7 +274,7 @@ class VerificationReport:
 def verify_policy(
     policy: StablePolicy,
     *,
-    eps: float,
+    eps: float | None = None,
     refine: int = 4,
     n_starts: int = 256,
     seed: int = 0,
@@ -223,21 +287,29 @@ def verify_policy(
 ) -> VerificationReport:
     """Check a policy's certificate (see the module docstring).
 
+    Everything is checked in the policy's canonical frame (``policy.frame``); lengths and
+    times given or reported here are in data units.
+
     Parameters
     ----------
     policy : StablePolicy
-    eps : float
-        The training grid spacing; the check grid is ``eps / refine``.
+    eps : float, optional
+        The training grid spacing (data units); the check grid is ``eps / refine``.
+        Default: the policy's (``policy.grid_eps``).
     refine : int
     n_starts : int
-        Random rollout starts in ``region``.
+        Random rollout starts in ``region``; a quarter as many again in the training box
+        grown by half its size on every side, and a quarter at up to ten times its size.
     seed : int
     horizon : float, optional
-        Demonstration duration; rollouts run up to ``20 * horizon``.  Default ``1000 * policy.dt``.
+        The longest demonstration's duration (data time); rollouts run up to
+        ``20 * horizon``.  Default ``1000 * policy.dt`` (or ``1000`` canonical time steps).
     tol : float, optional
-        Convergence radius; default ``1e-3`` times the longest side of the workspace.
+        Convergence radius (data units); default ``1e-3`` times the longest side of the workspace.
     region : torch.Tensor, shape (2, n), optional
-        Box (data coordinates) to check; default ``policy.region``.
+        Box (data coordinates) of the grid checks and of the rollout starts; default the
+        policy's constraint region.  The cell certificate covers it and the ball beyond
+        which ``V`` provably has no critical point.
     search : {"auto", "grid", "adaptive"}
         ``"auto"``: ``"grid"`` in 2-D (or with obstacles), ``"adaptive"`` beyond.
     coarse : int
@@ -251,41 +323,53 @@ def verify_policy(
     """
     t0 = time.perf_counter()
     rep = VerificationReport()
-    goal = policy.goal.to(torch.float64)
-    box = (policy.region if region is None else region).to(torch.float64)
-    ws = Workspace(box[0], box[1])
-    length = float((policy.workspace[1] - policy.workspace[0]).max())
+    frame = policy.frame
+    L, T = float(frame.length), float(frame.time)
+    if eps is None:
+        eps = (
+            getattr(policy, "grid_eps", None)
+            or L * float((policy._box[1] - policy._box[0]).max()) / 30
+        )
+    eps_c = eps / L
+    box = policy._region if region is None else frame.box_to_canonical(region.to(torch.float64))
+    ws = Workspace(box[0].to(torch.float64), box[1].to(torch.float64))
+    zero = torch.zeros(policy.n, dtype=torch.float64)
+    side = float((policy._box[1] - policy._box[0]).max())
     energy = policy.energy_model
 
     barrier = getattr(policy, "barrier", None)
     obstacles = None if barrier is None else barrier.obstacles
     if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
         obstacles = None
-    rep.search = resolve_search(search, len(goal), obstacles is not None)
+    rep.search = resolve_search(search, policy.n, obstacles is not None)
     depth = 4 + max(refine - 1, 0).bit_length()
     if rep.search == "grid":
-        grid = ws.grid(goal, eps / refine)
+        grid = ws.grid(zero, eps_c / refine)
         z = grid.points
         feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
         values = torch.cat([energy(c) for c in z.split(16384)])
-        rep.grid_eps, rep.grid_nodes = grid.eps, len(grid)
+        rep.grid_eps, rep.grid_nodes = grid.eps * L, len(grid)
         nodes = grid_local_minima(values, grid, feasible)
         rep.grid_minima = int(nodes.sum())
-        size = eps
+        size = eps_c
     else:  # the certificate covers the discrete check; descent at random states
-        z = ws.sample(samples, torch.Generator().manual_seed(seed + 1)) - goal
+        z = ws.sample(samples, torch.Generator().manual_seed(seed + 1))
         feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
         rep.grid_nodes = len(z)
-        size, depth = eps * 2**coarse, depth + coarse
-    cells = ws.grid(goal, size).points
+        size, depth = eps_c * 2**coarse, depth + coarse
+    radius = energy.bowl_radius()
+    rep.certified_radius = radius * L
+    cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)
     if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
         cells = cells[obstacles.signed_distance(cells) > -0.75 * size]
     stats: dict[str, int] = {}
-    spurious = spurious_minima(energy, cells, size, depth=depth, goal_radius=eps / 4, stats=stats)
+    spurious = spurious_minima(
+        energy, cells, size, depth=depth + extra, goal_radius=eps_c / 4, stats=stats
+    )
     rep.cells_tested = stats.get("cells", 0)
     if rep.grid_minima:
         pts, lam = local_minima(energy, z[nodes], step=grid.eps / 2, grad_tol=1e-9)
-        pts = pts[(pts.norm(dim=-1) > eps / 4) & (lam > 0) & ws.contains(pts + goal)]
+        pts = pts[(pts.norm(dim=-1) > eps_c / 4) & (lam > 0)]
         if obstacles is not None and len(pts):
             pts = pts[obstacles.feasible_mask(pts)]
         rep.grid_minima_confirmed = len(pts)
@@ -294,63 +378,105 @@ def verify_policy(
             spurious = spurious[first_of_each(torch.round(spurious / (grid.eps / 10)))]
     if obstacles is not None and len(spurious):
         spurious = spurious[obstacles.feasible_mask(spurious)]
-    rep.spurious_minima = (spurious + goal).tolist()
-    rep.goal_min_eigenvalue = float(
-        torch.linalg.eigvalsh(energy.hessian(torch.zeros_like(goal)))[0]
-    )
+    rep.spurious_minima = frame.to_data(spurious).tolist()
+    rep.goal_min_eigenvalue = float(torch.linalg.eigvalsh(energy.hessian(zero))[0])
 
     g = torch.cat([energy.grad(c) for c in z.split(16384)])
     gn = g.norm(dim=-1)
     moving = gn > 1e-6 * float(gn.median())
     if feasible is not None:
         moving &= feasible
-    u = torch.cat([policy.base(c) for c in z.split(16384)])
+    x = frame.to_data(z)
+    u = torch.cat(
+        [
+            policy.base_velocity(xc, zc, gc)
+            for xc, zc, gc in zip(x.split(16384), z.split(16384), g.split(16384), strict=True)
+        ]
+    )
     rep.base_descent_violations = int((((g * u).sum(-1) >= 0) & moving).sum())
     v = torch.cat(
         [policy.stabilize(zc, uc) for zc, uc in zip(z.split(16384), u.split(16384), strict=True)]
     )
     rep.policy_descent_violations = int((((g * v).sum(-1) >= 0) & moving).sum())
+    if policy.dt is not None:
+        rep.dt = policy.dt
+        step = float(policy.law.dt)
+        drop = torch.cat(
+            [
+                energy(zc + step * vc) - energy(zc)
+                for zc, vc in zip(z.split(16384), v.split(16384), strict=True)
+            ]
+        )
+        rep.discrete_descent_violations = int(((drop >= 0) & moving).sum())
     watch = policy
     if obstacles is not None:
         _check_obstacles(
-            rep, policy, barrier, z[moving], g[moving], v[moving], eps / (2 * refine), ws, goal
+            rep, policy, barrier, z[moving], g[moving], v[moving], eps_c / (2 * refine), ws
         )
         watch = _NoEntryWatch(policy, obstacles)
 
     if n_starts:
         gen = torch.Generator().manual_seed(seed)
-        starts = (
-            ws.sample(n_starts, gen)
-            if obstacles is None
-            else _feasible_starts(ws, barrier, goal, n_starts, gen)
-        )
-        rep.tol = tol if tol is not None else 1e-3 * length
-        horizon = horizon if horizon is not None else 1000 * policy.dt
-        dt = horizon / 200 if obstacles is None else min(horizon / 200, barrier.max_step)
-        final, arrival, finite = converge(
-            watch, starts, goal, dt=dt, max_time=20 * horizon, tol=rep.tol, method="rk4"
-        )
+        training = Workspace(policy._box[0].double(), policy._box[1].double())
+        sets = {
+            "region": ws,
+            "padded": training.padded(0.5),
+            "far": training.padded(4.5),  # ten times the training box
+        }
+        counts = {"region": n_starts, "padded": max(n_starts // 4, 1), "far": max(n_starts // 4, 1)}
         if obstacles is not None:
-            watch(final)  # the last states too
-            rep.rollouts_entered = int(watch.entered.sum())
-        rep.arrival_times = arrival
-        rep.rollouts = n_starts
-        rep.non_finite = int((~finite).sum())
-        rep.converged = int((torch.isfinite(arrival) & finite).sum())
-        d = (final - goal).norm(dim=-1)
-        rep.max_final_distance = float(d[finite].max()) if finite.any() else float("inf")
+            sets = {"region": ws}
+        starts = {
+            k: (
+                b.sample(counts[k], gen)
+                if obstacles is None
+                else _feasible_starts(b, barrier, counts[k], gen)
+            )
+            for k, b in sets.items()
+        }
+        rep.tol = tol if tol is not None else 1e-3 * side * L
+        h = (horizon / T) if horizon is not None else 1000 * (float(policy.law.dt) or 1e-3)
+        rep.horizon = h * T
+        dt = h / 200 if obstacles is None else min(h / 200, barrier.max_step)
+        for kind, z0 in starts.items():
+            final, arrival, finite = converge(
+                watch,
+                frame.to_data(z0),
+                policy.goal,
+                dt=dt * T,
+                max_time=20 * h * T,
+                tol=rep.tol,
+                method="rk4",
+            )
+            ok = torch.isfinite(arrival) & finite
+            if kind == "region":
+                if obstacles is not None:
+                    watch(final)  # the last states too
+                    rep.rollouts_entered = int(watch.entered.sum())
+                rep.arrival_times = arrival
+                rep.rollouts = len(z0)
+                rep.non_finite = int((~finite).sum())
+                rep.converged = int(ok.sum())
+                d = (final - policy.goal).norm(dim=-1)
+                rep.max_final_distance = float(d[finite].max()) if finite.any() else float("inf")
+            else:
+                setattr(rep, f"{kind}_rollouts", len(z0))
+                setattr(rep, f"{kind}_converged", int(ok.sum()))
+            if ok.any():
+                rep.worst_arrival = max(rep.worst_arrival, float(arrival[ok].max()))
     rep.seconds = time.perf_counter() - t0
     return rep
 
 
-def _check_obstacles(rep, policy, barrier, z, g, v, spacing, ws, goal) -> None:
+def _check_obstacles(rep, policy, barrier, z, g, v, spacing, ws) -> None:
     """Eqs. (6)-(7) at boundary samples and the barrier's effect on descent at feasible nodes ``z``."""
     pts, nrm = sample_boundary(barrier.obstacles, spacing)
-    keep = ws.contains(pts.to(goal) + goal)
-    pts, nrm = pts[keep].to(goal), nrm[keep].to(goal)
+    keep = ws.contains(pts.to(ws.lower))
+    pts, nrm = pts[keep].to(ws.lower), nrm[keep].to(ws.lower)
     rep.boundary_samples = len(pts)
     rep.energy_boundary_violations = int(((policy.energy_model.grad(pts) * nrm).sum(-1) >= 0).sum())
-    rep.controller_boundary_violations = int(((policy.base(pts) * nrm).sum(-1) <= 0).sum())
+    u = policy.base_velocity(policy.frame.to_data(pts), pts, policy.energy_model.grad(pts))
+    rep.controller_boundary_violations = int(((u * nrm).sum(-1) <= 0).sum())
     w = torch.cat(
         [barrier.filter(zc, vc) for zc, vc in zip(z.split(16384), v.split(16384), strict=True)]
     )
@@ -361,13 +487,13 @@ def _check_obstacles(rep, policy, barrier, z, g, v, spacing, ws, goal) -> None:
 
 
 def _feasible_starts(
-    ws: Workspace, barrier: ObstacleBarrier, goal: torch.Tensor, n: int, gen: torch.Generator
+    ws: Workspace, barrier: ObstacleBarrier, n: int, gen: torch.Generator
 ) -> torch.Tensor:
-    """``n`` uniform random starts in the box, outside every obstacle (rejection sampling)."""
+    """``n`` uniform random canonical starts in the box, outside every obstacle (rejection sampling)."""
     out, have = [], 0
     for _ in range(1000):
         x = ws.sample(2 * n, gen)
-        x = x[barrier.obstacles.feasible_mask(x - goal, barrier.clearance)]
+        x = x[barrier.obstacles.feasible_mask(x, barrier.clearance)]
         out.append(x)
         have += len(x)
         if have >= n:
@@ -384,6 +510,6 @@ class _NoEntryWatch(nn.Module):
         self.entered: torch.Tensor | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        hit = self.obstacles.contains(x - self.policy.goal.to(x))
+        hit = self.obstacles.contains(self.policy.frame.to_canonical(x).to(self.obstacles.vertices))
         self.entered = hit if self.entered is None else self.entered | hit
         return self.policy(x)

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import torch
 
 from .._validation import as_tensor, check_finite, check_positive
-from ..exceptions import DataError, ShapeError
+from ..exceptions import DataError, DataWarning, ShapeError
 
-__all__ = ["Demonstrations"]
+__all__ = ["END_TOLERANCE", "Demonstrations"]
+
+#: How far a demonstration may end from the goal, as a fraction of the data scale (the
+#: largest distance of a point from the goal), and still be translated onto it.
+END_TOLERANCE = 0.05
 
 
 def _as_list(value, name: str) -> list[torch.Tensor]:
@@ -52,13 +57,16 @@ class Demonstrations:
     times : list of array, each shape (n_steps_k,), optional
         Time stamps, strictly increasing.  One of ``times`` and ``dt`` is required.
     goal : array, shape (n,), optional
-        The goal.  Default: the common end point of the demonstrations.
+        The goal.  Default: the mean of the demonstrations' end points.
     goal_tol : float, optional
-        How far (data units) a demonstration may end from the goal.  Default:
-        ``1e-3`` times the size of the data.
+        How far (data units) a demonstration may end from the goal and still be used.
+        Default: ``END_TOLERANCE`` (5%) of the data scale, the largest distance of a
+        demonstration point from the goal.  A demonstration that ends off the goal but
+        within it is translated onto the goal (recorded data: sensor noise, a subsampling
+        that drops the exact end), and a :class:`~lsdtorch.exceptions.DataWarning` says
+        which and by how much; one that ends farther away raises :class:`DataError`.
     shift_to_goal : bool
-        Translate each demonstration so that it ends exactly at the goal instead of
-        raising when it does not.
+        Translate every demonstration onto the goal, however far it ends (no warning).
 
     Examples
     --------
@@ -115,7 +123,6 @@ class Demonstrations:
         else:
             vel = [self._finite_difference(p, t) for p, t in zip(pos, times_l, strict=True)]
 
-        scale = float(torch.cat(pos).abs().max()) or 1.0
         ends = torch.stack([p[-1] for p in pos])
         if goal is None:
             goal_t = ends.mean(0)
@@ -126,20 +133,32 @@ class Demonstrations:
                     f"goal: expected shape ({self.n},), got shape {tuple(goal_t.shape)}"
                 )
             check_finite(goal_t, "goal")
+        scale = float((torch.cat(pos) - goal_t).norm(dim=-1).max()) or 1.0
         if goal_tol is None:
-            goal_tol = 1e-3 * scale
+            goal_tol = END_TOLERANCE * scale
         check_positive(goal_tol, "goal_tol", allow_zero=True)
         miss = (ends - goal_t).norm(dim=-1)
-        if shift_to_goal:
-            pos = [p - (p[-1] - goal_t) for p in pos]
-        elif (miss > goal_tol).any():
+        if not shift_to_goal and (miss > goal_tol).any():
             k = int(miss.argmax())
             raise DataError(
                 f"positions[{k}]: expected every demonstration to end at the goal {goal_t.tolist()} "
-                f"(within goal_tol={goal_tol:.3g}), but it ends {float(miss[k]):.4g} away "
-                f"({int((miss > goal_tol).sum())} of {len(pos)} miss); pass shift_to_goal=True to "
-                f"translate each demonstration onto the goal"
+                f"(within goal_tol={goal_tol:.3g}, {goal_tol / scale:.1%} of the data scale {scale:.4g}), "
+                f"but it ends {float(miss[k]):.4g} away ({int((miss > goal_tol).sum())} of {len(pos)} miss); "
+                f"pass shift_to_goal=True to translate each demonstration onto the goal, or a larger goal_tol"
             )
+        off = miss > 1e-9 * scale
+        if off.any():
+            if not shift_to_goal:
+                which = off.nonzero()[:, 0].tolist()
+                warnings.warn(
+                    f"Demonstrations: {len(which)} of {len(pos)} demonstrations end off the goal "
+                    f"{[round(float(c), 6) for c in goal_t]} (by up to {float(miss.max()):.4g}, "
+                    f"{float(miss.max()) / scale:.2%} of the data scale; goal_tol={goal_tol:.3g}); "
+                    f"translated onto it: demonstrations {which}",
+                    DataWarning,
+                    stacklevel=2,
+                )
+            pos = [p - (p[-1] - goal_t) for p in pos]
         self.goal = goal_t
         self.positions = [p - goal_t for p in pos]
         self.velocities = vel

@@ -9,6 +9,8 @@ from ..check.grid import SEARCHES
 from ..exceptions import ConfigError
 from ..models.controller import STRUCTURES
 
+AXES = ("principal", "data")
+
 __all__ = ["PARTNERS", "FitConfig", "centers_per_axis"]
 
 PARTNERS = ("auto", "demos", "goal")
@@ -79,8 +81,11 @@ class FitConfig:
         nearest demonstration point no slower than covering the distance in
         ``approach_time`` times the demonstrations' duration (eq. 16 alone uses that
         point's speed, which vanishes near the goal).
-    ridge : float
-        Tikhonov weight on the QP variables, relative to the mean diagonal of ``P``.
+    energy_ridge, controller_ridge : float
+        Tikhonov weight on each stage's QP variables, relative to the median diagonal
+        of its ``P`` (so it is scale-free): the energy's keeps the RBFs with little data
+        support near zero (a smooth ``V`` whose certificate is cheap), the controller's
+        only regularises PIQP.
     refine : int
         After the grid is clean, the loop also checks a grid ``refine`` times finer and
         the local minima of ``V`` found by Newton descent between the nodes.
@@ -139,6 +144,20 @@ class FitConfig:
         eq. (7) as ``f . N >= obstacle_margin * (median demo speed)`` at every boundary
         sample (``N``: outward normal, into the feasible states; see
         ``docs/obstacles.md`` for the sign of eq. 6).
+    axes : {"principal", "data"}
+        Axes of the canonical frame the fit runs in (:mod:`lsdtorch.learn.frame`): the
+        principal axes of the demonstrations (the same fit whatever the data's
+        orientation) or the data's own axes.  Either way the frame centres the goal and
+        scales lengths by the data and times by the demonstrations' duration.
+    rate : float
+        ``gamma`` of the policy's rate ``dV/dt <= -gamma V`` (:class:`~lsdtorch.models.DescentLaw`),
+        per median demonstration duration; 0 turns it off.  Gentle by default: a
+        demonstration starts at rest, and a rate it does not show itself would pull the
+        flow off it.  :func:`~lsdtorch.stabilize` around a fitted policy asks at least
+        :data:`~lsdtorch.models.stabilize.STABILIZE_RATE` of any other base.
+    speed_bound : float
+        The policy's speed bound, in units of the fastest demonstrated speed (the rate
+        never asks more along ``-grad V``).
     barrier_step : float or None
         With obstacles: the largest RK4 step (Euler: twice it) for which the policy's
         runtime barrier guarantees that no rollout enters an obstacle
@@ -163,7 +182,8 @@ class FitConfig:
     descent_margin: float = 0.05
     descent_floor: float = 0.1
     approach_time: float = 0.1
-    ridge: float = 1e-6
+    energy_ridge: float = 0.05
+    controller_ridge: float = 3e-5
     refine: int = 2
     max_iter: int = 50
     partners: str = "auto"
@@ -178,12 +198,23 @@ class FitConfig:
     verbose: bool = True
     stability: bool = True
     obstacle_margin: float = 0.05
+    axes: str = "principal"
+    rate: float = 0.5
+    speed_bound: float = 2.0
     barrier_step: float | None = None
 
     def __post_init__(self) -> None:
         if self.eps is not None:
             check_positive(self.eps, "eps")
-        for name in ("padding", "guard", "ridge", "descent_floor", "energy_band"):
+        for name in (
+            "padding",
+            "guard",
+            "energy_ridge",
+            "controller_ridge",
+            "descent_floor",
+            "energy_band",
+            "rate",
+        ):
             check_positive(getattr(self, name), name, allow_zero=True)
         for name in (
             "energy_width",
@@ -194,6 +225,7 @@ class FitConfig:
             "hessian_margin",
             "descent_margin",
             "obstacle_margin",
+            "speed_bound",
         ):
             check_positive(getattr(self, name), name)
         if self.barrier_step is not None:
@@ -211,6 +243,7 @@ class FitConfig:
         check_fraction(self.alpha, "alpha")
         check_fraction(self.alpha_c, "alpha_c")
         check_choice(self.controller_structure, "controller_structure", STRUCTURES)
+        check_choice(self.axes, "axes", AXES)
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
 

@@ -106,7 +106,7 @@ def controller_objective(problem: Problem, ctrl: Controller) -> tuple[np.ndarray
             (F_o.reshape(-1, ctrl.n_vars), target_p.reshape(-1), c.alpha_c),
             (F_d.reshape(-1, ctrl.n_vars), problem.xi_dot.reshape(-1), 1 - c.alpha_c),
         ],
-        c.ridge,
+        c.controller_ridge,
     )
     return P * n, q * n  # per point, not per coordinate
 

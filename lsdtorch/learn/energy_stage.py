@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from ..check.cells import energy_defects
+from ..check.cells import covering_cells, energy_defects
 from ..models.basis import GaussianRBF, grid_centers
 from ..models.energy import Energy
 from .cuts import BoundaryRows, GridValues, grid_cuts, step_down
@@ -90,7 +90,7 @@ def energy_objective(problem: Problem, energy: Energy) -> tuple[np.ndarray, np.n
             (R_lp, torch.full((len(R_lp),), c.beta, dtype=torch.float64), c.alpha),
             (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.alpha),
         ],
-        c.ridge,
+        c.energy_ridge,
     )
 
 
@@ -112,8 +112,10 @@ class EnergySearch:
        obstacle boundaries;
     2. the goal is a strict minimum: ``lambda_min(Hess V(0)) >= hessian_margin / L``;
     3. grid search only: a grid ``refine`` times finer (and finer boundary samples);
-    4. minima anywhere in the cells (the Lipschitz cell certificate and Newton descent),
-       with a slope floor in the adaptive search (which has no fine grid).
+    4. minima anywhere in ``R^n`` (the Lipschitz cell certificate over the region and the
+       ball beyond which the bowl dominates, :meth:`~lsdtorch.models.Energy.bowl_radius`,
+       and Newton descent), with a slope floor in the adaptive search (which has no fine
+       grid).
 
     ``stats`` counts the evaluated points (``StageReport.evaluations``).
     """
@@ -129,13 +131,12 @@ class EnergySearch:
         if self.grid_search:
             self.coarse = GridValues(energy, problem.grid, problem.feasible, problem.rank)
             self.fine = GridValues.finer(energy, problem, problem.eps / c.refine)
-            self.cells, self.cell_size, self.depth = problem.grid.points, problem.eps, 4
+            self.cell_size, self.depth = problem.eps, 4
         else:  # a grid within the point budget; cells 2**coarse times wider, refined that many more times
             spacing = budget_spacing(problem.region, problem.eps, c.point_budget)
             self.coarse = GridValues.finer(energy, problem, spacing)()
             self.fine = None
             self.cell_size = problem.eps * 2**c.coarse
-            self.cells = problem.region.grid(problem.demos.goal, self.cell_size).points
             self.depth = 4 + c.coarse
         self.boundary = None
         if problem.obstacles is not None:
@@ -188,16 +189,21 @@ class EnergySearch:
         """
         problem, energy, c = self.problem, self.energy, self.problem.config
         floor = 0.0 if self.grid_search else c.energy_margin
-        cells = self.cells
-        if (
-            problem.obstacles is not None
-        ):  # skip cells wholly inside an obstacle (V has its ridge there)
-            cells = cells[problem.obstacles.signed_distance(cells) > -0.75 * self.cell_size]
+        # the region and the ball beyond which the bowl dominates: no minimum anywhere else
+        region = problem.region
+        cells, size, extra = covering_cells(
+            region.lower - problem.demos.goal,
+            region.upper - problem.demos.goal,
+            energy.bowl_radius(),
+            self.cell_size,
+        )
+        if problem.obstacles is not None:  # cells wholly inside an obstacle: V has its ridge there
+            cells = cells[problem.obstacles.signed_distance(cells) > -0.75 * size]
         bad, flat = energy_defects(
             energy,
             cells,
-            self.cell_size,
-            depth=self.depth,
+            size,
+            depth=self.depth + extra,
             goal_radius=problem.eps / 4,
             floor=floor,
             floor_radius=problem.eps,

@@ -7,6 +7,7 @@ Everything trains in float64.  The stages are :mod:`lsdtorch.learn.energy_stage`
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -19,11 +20,19 @@ from ..datasets import Demonstrations
 from ..exceptions import ConfigError, NotVerifiedWarning
 from ..models.controller import Controller
 from ..models.energy import Energy
+from ..models.frame import Frame
 from ..models.policy import StablePolicy
+from ..models.stabilize import default_step_cell
 from ..obstacles import ObstacleBarrier, Obstacles
 from .config import FitConfig
 from .controller_stage import fit_controller_stage
 from .energy_stage import fit_energy_stage
+from .frame import (
+    candidate_frames,
+    canonical_demonstrations,
+    canonical_frame,
+    canonical_obstacles,
+)
 from .problem import Problem
 from .qp import StageReport
 
@@ -87,19 +96,22 @@ def fit_energy(
     demos : Demonstrations
     config : FitConfig, optional
     workspace : Workspace, optional
-        Default: the demonstrations' bounding box padded by ``config.padding``.
+        Data coordinates.  Default: the demonstrations' bounding box (in the canonical
+        frame) padded by ``config.padding``.
     obstacles : Obstacles, optional
         Polygons in data coordinates (see :func:`fit`).
 
     Returns
     -------
     energy : Energy
-        Goal-relative.
+        On canonical states ``z = frame.to_canonical(x)``, ``frame = canonical_frame(demos, config.axes)``
+        (:func:`lsdtorch.learn.frame.canonical_frame`).
     report : StageReport
     """
     config = config or FitConfig()
     with torch.no_grad():
-        return fit_energy_stage(Problem.build(demos, config, workspace, obstacles))
+        problem, _ = _canonical_problem(demos, config, workspace, obstacles)
+        return fit_energy_stage(problem)
 
 
 def fit_controller(
@@ -111,11 +123,13 @@ def fit_controller(
 ) -> tuple[Controller, float, float, StageReport]:
     """Learn ``f`` (paper §III-C): eqs. 16-19 under eq. 5 (and 7) by Algorithms 1 and 3.
 
+    ``energy`` on canonical states as :func:`fit_energy` returns it; ``workspace`` and
     ``obstacles`` (data coordinates, optional) as in :func:`fit`.
 
     Returns
     -------
     controller : Controller
+        On canonical states.
     sigma, cap : float
         The descent margin it was trained to:
         ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` (``FitConfig.descent_margin``).
@@ -123,7 +137,8 @@ def fit_controller(
     """
     config = config or FitConfig()
     with torch.no_grad():
-        return fit_controller_stage(Problem.build(demos, config, workspace, obstacles), energy)
+        problem, _ = _canonical_problem(demos, config, workspace, obstacles)
+        return fit_controller_stage(problem, energy)
 
 
 def fit(
@@ -135,6 +150,11 @@ def fit(
 ) -> FitResult:
     """Learn a stable policy from demonstrations: energy, controller, verification.
 
+    The fit runs in the demonstrations' canonical frame (:mod:`lsdtorch.learn.frame`:
+    goal at the origin, unit data scale and duration, principal axes), so data in any
+    units, translated or rotated, give the same policy up to that transform; the policy
+    takes and returns data coordinates.
+
     Parameters
     ----------
     demos : Demonstrations
@@ -143,11 +163,13 @@ def fit(
         Defaults serve LASA; keyword ``overrides`` replace single fields
         (``fit(demos, eps=2.0)``).
     workspace : Workspace, optional
+        Data coordinates; default: the demonstrations' bounding box (canonical axes)
+        padded by ``config.padding``.
     obstacles : Obstacles, optional
         Polygons in data coordinates (2-D only).  The feasible set excludes their
         interiors; eq. (6) ``grad V . N < 0`` and eq. (7) ``f . N > 0`` are enforced on
-        boundary samples by constraint generation; the policy carries them
-        goal-relative (``policy.obstacles``, moving with the goal) with a runtime
+        boundary samples by constraint generation; the policy carries them in its
+        canonical frame (``policy.obstacles``, moving with the goal) with a runtime
         barrier (``policy.barrier``, ``docs/obstacles.md``).  Raises :class:`~lsdtorch.exceptions.DataError`
         for a goal inside or on an obstacle or obstacles that cut part of the region
         off from the goal, :class:`~lsdtorch.exceptions.QPSolveError` (saying so) when
@@ -177,36 +199,14 @@ def fit(
         config = FitConfig(**{**config.to_dict(), **overrides})
     t0 = time.perf_counter()
     with torch.no_grad():
-        problem = Problem.build(demos, config, workspace, obstacles)
-        energy, e_report = fit_energy_stage(problem)
+        problem, frame, energy, e_report = _best_energy(demos, config, workspace, obstacles)
         ctrl, sigma, cap, c_report = fit_controller_stage(problem, energy)
+        policy = stable_policy(problem, frame, energy, ctrl, sigma, cap)
     seconds = time.perf_counter() - t0
-    speeds = problem.xi_dot.norm(dim=-1)
-    dts = torch.cat(demos.dts())
-    barrier = None
-    if problem.obstacles is not None:
-        barrier = ObstacleBarrier(problem.obstacles, config.barrier_step or 2 * float(dts.median()))
-    escape_speed = float(speeds.median()) or 1.0
-    policy = StablePolicy(
-        energy,
-        ctrl,
-        demos.goal,
-        problem.workspace.as_tensor(),
-        sigma=sigma,
-        descent_cap=cap,
-        escape_speed=escape_speed,
-        min_descent_speed=config.descent_floor * escape_speed
-        if config.descent_floor > 0 and config.stability
-        else None,
-        dt=float(dts.median()),
-        region=problem.region.as_tensor(),
-        barrier=barrier,
-        project=config.stability,
-    )
     verification = verify_policy(
         policy,
         refine=config.verify_refine,
-        eps=problem.eps,
+        eps=problem.eps * float(frame.length),
         n_starts=config.verify_starts,
         seed=config.seed,
         horizon=float(max(t[-1] for t in demos.times)),
@@ -214,9 +214,106 @@ def fit(
         coarse=config.coarse,
     )
     result = FitResult(policy, e_report, c_report, verification, config, seconds)
-    policy.grid_eps = problem.eps  # lets `lsdtorch verify` re-check at the training resolution
-    policy.search = problem.search  # ... with the same kind of search
     if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()
         warnings.warn(msg, NotVerifiedWarning, stacklevel=2)
     return result
+
+
+def _best_energy(demos, config, workspace, obstacles):
+    """Stage 1 in each of the :func:`~lsdtorch.learn.frame.candidate_frames`; the one whose
+    certified energy has the lowest objective (eq. 14) wins.  Returns its problem, frame,
+    energy and report (the report's seconds count every candidate)."""
+    best = None
+    spent = 0.0
+    for frame in candidate_frames(demos, config.axes):
+        problem, _ = _canonical_problem(demos, config, workspace, obstacles, frame)
+        energy, report = fit_energy_stage(problem)
+        spent += report.total_seconds
+        key = (not report.converged, report.objective)
+        if best is None or key < best[0]:
+            best = (key, problem, frame, energy, report)
+    _, problem, frame, energy, report = best
+    report.total_seconds = spent
+    return problem, frame, energy, report
+
+
+def _canonical_problem(
+    demos: Demonstrations,
+    config: FitConfig,
+    workspace: Workspace | None,
+    obstacles,
+    frame: Frame | None = None,
+) -> tuple[Problem, Frame]:
+    """The fit's :class:`Problem` in ``frame`` (default: the canonical frame of ``demos``)."""
+    if not isinstance(demos, Demonstrations):
+        raise ConfigError(
+            f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
+        )
+    frame = canonical_frame(demos, config.axes) if frame is None else frame
+    if workspace is not None:
+        if not isinstance(workspace, Workspace):
+            raise ConfigError(
+                f"workspace: expected lsdtorch.Workspace or None, got {type(workspace).__name__}"
+            )
+        if workspace.n != demos.n:
+            raise ConfigError(
+                f"workspace: expected dimension {demos.n} like the demonstrations, got {workspace.n}"
+            )
+        box = frame.box_to_canonical(workspace.as_tensor())
+        workspace = Workspace(box[0], box[1])
+    if obstacles is not None and isinstance(obstacles, Obstacles) and obstacles.n_polygons:
+        obstacles = canonical_obstacles(obstacles, frame)
+    if config.eps is not None:  # data units -> canonical
+        config = dataclasses.replace(config, eps=config.eps / float(frame.length))
+    problem = Problem.build(
+        canonical_demonstrations(demos, frame), config, workspace, obstacles, float(frame.length)
+    )
+    return problem, frame
+
+
+def stable_policy(
+    problem: Problem, frame: Frame, energy: Energy, ctrl: Controller, sigma: float, cap: float
+) -> StablePolicy:
+    """The fitted policy: the stages' energy and controller under the descent law of ``config``.
+
+    In the canonical frame: the escape at the median demonstration speed, the descent
+    floor, the rate ``gamma = config.rate`` (per median duration), the speed bound
+    ``config.speed_bound`` times the fastest demonstration speed, and descent in discrete
+    time at the median demonstration step (with a step table over the region padded by
+    half its size).
+    """
+    config = problem.config
+    speeds = problem.xi_dot.norm(dim=-1)
+    dt = float(torch.cat(problem.demos.dts()).median())  # canonical
+    T = float(frame.time)
+    escape_speed = float(speeds.median()) or 1.0
+    barrier = None
+    if problem.obstacles is not None:
+        step = config.barrier_step / T if config.barrier_step else 2 * dt
+        barrier = ObstacleBarrier(problem.obstacles, step)
+    stable = config.stability
+    policy = StablePolicy(
+        energy,
+        ctrl,
+        workspace=problem.workspace.as_tensor(),
+        region=problem.region.as_tensor(),
+        frame=frame,
+        sigma=sigma,
+        descent_cap=cap,
+        escape_speed=escape_speed,
+        min_descent_speed=config.descent_floor * escape_speed
+        if config.descent_floor > 0 and stable
+        else None,
+        rate=config.rate if stable else 0.0,
+        max_speed=config.speed_bound * float(speeds.max()) if stable else None,
+        dt=dt * T if stable else None,
+        barrier=barrier,
+        project=stable,
+    )
+    if stable:
+        box = problem.region.padded(0.5).as_tensor()
+        policy.law.build_step_table(energy, box, default_step_cell(energy))
+    policy.grid_eps = problem.eps * float(frame.length)  # `lsdtorch verify` re-checks at it
+    policy.search = problem.search  # ... with the same kind of search
+    return policy

@@ -56,7 +56,10 @@ class Problem:
         config: FitConfig,
         workspace: Workspace | None,
         obstacles: Obstacles | None = None,
+        unit: float = 1.0,
     ) -> Problem:
+        """The set-up of a fit on (canonical) ``demos``; ``unit`` is the data length of one
+        of their length units, for messages in the user's units."""
         if not isinstance(demos, Demonstrations):
             raise ConfigError(
                 f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
@@ -73,7 +76,8 @@ class Problem:
         eps = config.eps if config.eps is not None else length / 30
         if eps > length / 4:
             raise ConfigError(
-                f"eps: expected at most a quarter of the workspace's longest side ({length / 4:.4g}), got {eps:.4g}"
+                f"eps: expected at most a quarter of the workspace's longest side "
+                f"({length / 4 * unit:.4g}), got {eps * unit:.4g}"
             )
         # the objectives use every k-th demonstration point (median step about eps / 16):
         # denser samples add rows the RBFs cannot resolve (LASA records every ~0.15 mm)

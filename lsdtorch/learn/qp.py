@@ -43,7 +43,7 @@ _PIQP_ATTEMPTS = (
 def least_squares(
     rows: list[tuple[torch.Tensor, torch.Tensor, float]], ridge: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``sum_k w_k / N_k ||R_k theta - t_k||^2 + ridge`` as ``(P, q)`` of ``1/2 theta^T P theta + q^T theta``.
+    """``sum_k w_k / N_k ||R_k theta - t_k||^2`` plus a ridge, as ``(P, q)`` of ``1/2 theta^T P theta + q^T theta``.
 
     Parameters
     ----------
@@ -51,7 +51,8 @@ def least_squares(
         ``R`` ``(N_k, n_vars)``, targets ``t`` ``(N_k,)``, weight ``w``; each term is a mean
         over its rows, so the weights are the paper's ``alpha`` mixtures (eqs. 14 and 19).
     ridge : float
-        Tikhonov weight on ``theta``, relative to the mean diagonal of ``P``.
+        Tikhonov weight on ``theta``, relative to the median diagonal of ``P`` (robust
+        to a few columns of another scale, such as the bowl's; scale-free).
     """
     P = 0.0
     q = 0.0
@@ -62,7 +63,7 @@ def least_squares(
         q = q - (2 * w / len(R)) * R.T @ t
     P = P.numpy()
     P = 0.5 * (P + P.T)
-    P[np.diag_indices_from(P)] += ridge * float(np.mean(np.diag(P)))
+    P[np.diag_indices_from(P)] += ridge * float(np.median(np.diag(P)))
     return P, q.numpy()
 
 
@@ -178,6 +179,8 @@ class StageReport:
         Rows added per kind of check.
     message : str
         Why the stage stopped.
+    objective : float
+        ``1/2 theta^T P theta + q^T theta`` at the last solution.
     """
 
     name: str
@@ -192,6 +195,7 @@ class StageReport:
     fallbacks: int = 0
     cuts_by_kind: dict[str, int] = field(default_factory=dict)
     message: str = ""
+    objective: float = float("nan")
 
     def summary(self) -> str:
         """One line for logs."""
@@ -266,6 +270,8 @@ def constraint_generation(
             report.message = f"reached max_iter={max_iter} QP solves with violations left"
     finally:
         bar.close()
+    if theta is not None:
+        report.objective = float(0.5 * theta @ P @ theta + q @ theta)
     report.constraints = sum(map(len, batches))
     for c in batches:
         report.cuts_by_kind[c.kind] = report.cuts_by_kind.get(c.kind, 0) + len(c)

@@ -5,20 +5,26 @@ and the stable policy that descends ``V`` at every state.
   gradients, Hessians; analytic);
 - :mod:`~lsdtorch.models.energy` -- :class:`Energy`, ``V(x)`` (paper eq. 10);
 - :mod:`~lsdtorch.models.controller` -- :class:`Controller`, ``f(x)`` (eq. 15);
-- :mod:`~lsdtorch.models.policy` -- :class:`StablePolicy`, ``x -> xdot`` with the runtime
-  projection and the Lemma 3.2 escape;
+- :mod:`~lsdtorch.models.frame` -- :class:`Frame`, data coordinates to the canonical frame;
+- :mod:`~lsdtorch.models.descent` -- :class:`DescentLaw`, the runtime projection, rate,
+  speed and step bounds, and the Lemma 3.2 escape;
+- :mod:`~lsdtorch.models.policy` -- :class:`StablePolicy`, ``x -> xdot``: frame, base, law;
 - :mod:`~lsdtorch.models.stabilize` -- :func:`stabilize`, any base policy wrapped with an energy.
 """
 
 from .basis import GaussianRBF, grid_centers, quadratic_bowl
 from .controller import Controller
+from .descent import DescentLaw
 from .energy import Energy
+from .frame import Frame
 from .policy import StablePolicy
 from .stabilize import stabilize
 
 __all__ = [
     "Controller",
+    "DescentLaw",
     "Energy",
+    "Frame",
     "GaussianRBF",
     "StablePolicy",
     "grid_centers",

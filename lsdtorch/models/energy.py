@@ -8,6 +8,8 @@ allowed.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -15,7 +17,32 @@ from .._validation import check_last_dim
 from ..exceptions import ShapeError
 from .basis import GaussianRBF, quadratic_bowl
 
-__all__ = ["Energy"]
+__all__ = ["Energy", "hessian_envelope"]
+
+#: ``G`` peaks at ``rho = sqrt(3)`` with ``2 exp(-3/2)``; ``exp(-rho^2 / 2)`` reaches that value here.
+_G_PEAK = 2 * math.exp(-1.5)
+_G_KNEE = math.sqrt(-2 * math.log(_G_PEAK))
+
+
+def hessian_envelope(rho: torch.Tensor) -> torch.Tensor:
+    """``G(rho) = sup_{r >= rho} max(1, r^2 - 1) exp(-r^2 / 2)``, in closed form, elementwise.
+
+    ``||Hess phi(x)|| = max(1, r^2 - 1) exp(-r^2 / 2) / s^2`` for a Gaussian at distance
+    ``r s`` from its centre, so ``G(rho) / s^2`` bounds it at every distance ``>= rho s``:
+    ``exp(-rho^2/2)`` up to ``rho = 1.27``, then the peak value ``2 exp(-3/2)`` of
+    ``(r^2 - 1) exp(-r^2/2)`` (at ``r = sqrt 3``), then that function itself.
+    """
+    near = torch.exp(-0.5 * rho * rho)
+    far = (rho * rho - 1) * near
+    mid = torch.full_like(rho, _G_PEAK)
+    return torch.where(rho <= _G_KNEE, near, torch.where(rho <= math.sqrt(3.0), mid, far))
+
+
+def _grad_envelope(rho: torch.Tensor) -> torch.Tensor:
+    """``H(rho) = sup_{r >= rho} r exp(-r^2 / 2)``: ``|grad phi| <= H(|x - c| / s) / s``."""
+    return torch.where(
+        rho <= 1, torch.full_like(rho, math.exp(-0.5)), rho * torch.exp(-0.5 * rho * rho)
+    )
 
 
 class Energy(nn.Module):
@@ -98,6 +125,61 @@ class Energy(nn.Module):
     def hessian_features(self, x: torch.Tensor) -> torch.Tensor:
         """``d Hess V / d theta``: ``(..., n) -> (..., K + 1, n, n)``."""
         return torch.cat([quadratic_bowl(x)[2].unsqueeze(-3), self.rbf.hessians(x)], dim=-3)
+
+    def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``V(x)`` and ``grad V(x)`` from one pass over the RBFs: ``(..., n) -> (...), (..., n)``."""
+        check_last_dim(x, "x", self.n)
+        w0, w = self._w(x)
+        phi = self.rbf.values(x)  # (..., K)
+        a = phi * (self.rbf.inv_var.to(x.dtype) * w)  # (..., K)
+        value = w0 * (x * x).sum(-1) + phi @ w
+        grad = 2.0 * w0 * x + a @ self.rbf.centers.to(x.dtype) - a.sum(-1, keepdim=True) * x
+        return value, grad
+
+    def hessian_bound(self, points: torch.Tensor, radius) -> torch.Tensor:
+        """Upper bounds of ``||Hess V||_2`` over the balls ``|y - points| <= radius``: ``(P, n) -> (P,)``.
+
+        ``||Hess phi_i(y)|| <= G(|y - c_i| / s_i) / s_i^2`` with the decreasing envelope
+        :func:`hessian_envelope`, so over a ball ``G`` is taken at the nearest distance
+        ``(|x - c_i| - radius)_+``; ``radius`` is a float or a ``(P,)`` tensor.
+        """
+        w = self.weights.detach().to(points.dtype)
+        s = self.rbf.widths.to(points.dtype)
+        d = torch.cdist(points, self.rbf.centers.to(points.dtype))  # (P, K)
+        r = torch.as_tensor(radius, dtype=points.dtype)
+        r = r[:, None] if r.ndim == 1 else r
+        rho = (d - r).clamp_min(0) / s
+        return 2 * w[0].abs() + hessian_envelope(rho) @ (w[1:].abs() / s**2)
+
+    def bowl_radius(self) -> float:
+        """A radius ``R`` beyond which the bowl dominates: ``x . grad V(x) > 0`` for ``|x| >= R``.
+
+        ``x . grad V >= |x| (2 w_0 |x| - sum_i |w_i| H((|x| - |c_i|)_+ / s_i) / s_i)`` with
+        ``|grad phi_i| <= H(|x - c_i| / s_i) / s_i`` and the decreasing envelope
+        ``H(rho) = sup_{r >= rho} r exp(-r^2 / 2)``; the bracket grows with ``|x|``, so the
+        smallest ``R`` where it is positive (found by bisection) bounds every critical point
+        of ``V``: none lies outside the ball of radius ``R``.  ``inf`` when ``w_0 <= 0``.
+        """
+        w = self.weights.detach().double()
+        w0, wi = float(w[0]), w[1:].abs()
+        if w0 <= 0:
+            return math.inf
+        c = self.rbf.centers.detach().double().norm(dim=-1)
+        s = self.rbf.widths.detach().double()
+
+        def excess(R: float) -> float:
+            rho = (R - c).clamp_min(0) / s
+            return 2 * w0 * R - float((wi * _grad_envelope(rho) / s).sum())
+
+        lo, hi = 0.0, float(c.max() + s.max())
+        while excess(hi) <= 0:
+            hi *= 2
+        if excess(lo) > 0:
+            return 0.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if excess(mid) > 0 else (mid, hi)
+        return hi
 
     def lipschitz_grad(self) -> float:
         """An upper bound on the Lipschitz constant of ``grad V`` (on all of R^n).

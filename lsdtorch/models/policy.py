@@ -1,31 +1,26 @@
-"""The stable policy: a velocity field that provably descends a learned energy.
+"""The stable policy: a velocity field that provably descends a learned energy, at every state.
 
-``StablePolicy`` wraps an :class:`~lsdtorch.models.energy.Energy` ``V`` and any base policy
-``u`` (the learned :class:`~lsdtorch.models.controller.Controller`, or a network of your own)
-and returns, at every state (not only on the training grid),
+``StablePolicy`` maps a data-coordinate state ``x`` to a velocity ``xdot``:
 
-.. math::
+1. the :class:`~lsdtorch.models.frame.Frame` takes ``x`` to canonical coordinates
+   ``z = R^T (x - x*) / L`` (goal at the origin, unit data scale and time; identity for a
+   policy built by hand);
+2. the base policy ``u`` -- the learned :class:`~lsdtorch.models.controller.Controller`,
+   or any network (:func:`~lsdtorch.models.stabilize`) -- proposes a velocity;
+3. the :class:`~lsdtorch.models.descent.DescentLaw` makes it descend the energy ``V``:
+   ``grad V . zdot <= -|grad V| rho(z)`` by a closed-form projection, with the
+   stationary-point escape of the paper's Lemma 3.2, a speed bound, a rate
+   ``dV/dt <= -gamma V`` and descent in discrete time at the control period ``dt``;
+4. the obstacle barrier, if any, keeps the flow out of obstacles;
+5. the frame takes the velocity back to data units.
 
-    \\dot x = u - \\frac{\\max(0,\\ \\nabla V \\cdot u + \\sigma \\|\\nabla V\\|^2)}
-                      {\\|\\nabla V\\|^2} \\nabla V ,
-
-so that ``grad V . xdot <= -sigma ||grad V||^2`` holds everywhere (a closed-form
-projection onto a half-space; the identity wherever ``u`` already descends fast
-enough).  With a ``descent_cap`` ``c`` (what :func:`~lsdtorch.fit` sets) the margin is
-``sigma ||grad V|| min(||grad V||, c)``: the speed asked along ``-grad V / ||grad V||``
-stops growing where ``V`` is steeper than ``c``.  Where ``grad V`` vanishes away from the goal (a saddle or maximum of
-``V``) it moves along the Hessian eigenvector of the smallest eigenvalue, the
-escape direction of the paper's Lemma 3.2.  With ``V``'s only minimum at the goal,
-every trajectory from a non-stationary start converges to the goal.
-
-Optionally (on by default for policies with obstacles) the half-space is tightened
-to ``grad V . xdot <= -||grad V|| max(sigma ||grad V||, s(x))``: the speed *along*
-``-grad V / ||grad V||`` is at least ``s(x) = min_descent_speed * min(1, ||x - x*|| /
-min_descent_radius)``.  That is a stronger descent condition, not a weaker one, and
-it keeps the flow from crawling where ``V`` is nearly flat (``docs/obstacles.md``).
+With ``V``'s only minimum at the goal (what :func:`~lsdtorch.fit` certifies, on all of
+``R^n``) every trajectory from a non-stationary start converges to the goal.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -33,7 +28,9 @@ from torch import nn
 from .._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
 from ..exceptions import ConfigError, ShapeError
 from .controller import Controller
+from .descent import DescentLaw, _tracing
 from .energy import Energy
+from .frame import Frame
 
 __all__ = ["StablePolicy"]
 
@@ -47,13 +44,30 @@ AUTO_DESCENT_FRACTION = 0.1
 AUTO_DESCENT_RADIUS_FRACTION = 0.05
 
 
-def _tracing() -> bool:
-    """True under ``torch.compile`` / ``torch.export``: take the branch-free, loop-free path."""
-    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
+class _LawValue:
+    """A :class:`DescentLaw` buffer seen as a float (``None`` for its "off" value)."""
 
+    def __init__(self, off: float | None = None):
+        self.off = off
 
-def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
-    return v.clone()
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, policy, owner=None):
+        if policy is None:
+            return self
+        v = float(getattr(policy.law, self.name))
+        return None if self.off is not None and v == self.off else v
+
+    def __set__(self, policy, value) -> None:
+        if value is None:
+            if self.off is None:
+                raise ConfigError(f"{self.name}: expected a positive number, got None")
+            value = self.off
+        else:
+            check_positive(value, self.name, allow_zero=self.name == "rate")
+        buf = getattr(policy.law, self.name)
+        buf.fill_(float(value))
 
 
 class StablePolicy(nn.Module):
@@ -62,73 +76,71 @@ class StablePolicy(nn.Module):
     Parameters
     ----------
     energy : Energy
-        ``V``, goal-relative, ``V(0) = 0``.
+        ``V``, on canonical (goal-relative) states, ``V(0) = 0``.
     base : nn.Module
-        Base velocity field ``(..., n) -> (..., n)`` on goal-relative states.
-    goal : array-like, shape (n,)
-        The goal ``x*`` in data coordinates (settable later: ``policy.goal = ...``).
+        Base velocity field ``(..., n) -> (..., n)`` on goal-relative states (see ``base_frame``).
+    goal : array-like, shape (n,), optional
+        The goal ``x*`` in data coordinates (settable later: ``policy.goal = ...``); the
+        canonical frame is then the identity about it.  Give either ``goal`` or ``frame``.
     workspace : array-like, shape (2, n)
-        Lower and upper corners of the training region, in data coordinates at ``goal``;
-        the region moves with the goal.
+        Lower and upper corners of the training box, in data coordinates at ``goal`` (with
+        ``frame``: in canonical coordinates); the box moves with the goal.
     sigma : float
-        Descent rate: ``grad V . xdot <= -sigma ||grad V||^2``.
+        Descent rate: ``grad V . zdot <= -sigma |grad V| min(|grad V|, descent_cap)``.
     descent_cap : float, optional
-        Cap ``c`` on the margin's second ``||grad V||``:
-        ``grad V . xdot <= -sigma ||grad V|| min(||grad V||, c)``.  Default: no cap.
+        ``c`` of that margin.  Default: no cap.
     escape_speed : float
         Speed of the Lemma 3.2 escape at stationary points of ``V``.
     stationary_tol : float
         ``||grad V||`` below which a state (not the goal) counts as stationary.
     max_speed : float, optional
-        Clip ``||xdot||`` to this (direction kept, so descent is kept).
+        Bound on ``|zdot|`` that keeps the descent (:class:`DescentLaw`, step 3).
     min_descent_speed : float, "auto" or None
-        ``s_0``: the projection also asks ``grad V . xdot <= -s(z) ||grad V||`` with
-        ``s(z) = s_0 min(1, ||z|| / min_descent_radius)`` -- a floor on the speed along
-        ``-grad V / ||grad V||`` that vanishes linearly at the goal.  It only tightens the
-        descent condition (``grad V . xdot <= -sigma ||grad V||^2`` still holds) and is the
-        identity wherever the base already descends that fast.  ``"auto"`` (default):
-        ``AUTO_DESCENT_FRACTION * escape_speed`` when ``barrier`` is given (obstacles
-        force saddles of ``V`` in the feasible set, where ``sigma ||grad V||^2`` alone lets
-        the flow crawl), else ``None`` (off).
+        ``s_0``: a floor ``s_0 min(1, |z| / min_descent_radius)`` on the speed along
+        ``-grad V / |grad V|``.  ``"auto"`` (default): ``AUTO_DESCENT_FRACTION *
+        escape_speed`` when ``barrier`` is given (obstacles force saddles of ``V`` in the
+        feasible set), else off.
     min_descent_radius : float, optional
-        Distance to the goal within which the floor ramps down to 0 (data units);
-        default ``AUTO_DESCENT_RADIUS_FRACTION`` times the largest side of ``workspace``.
-    dt : float
-        The time step of the demonstrations (a sensible default for rollouts).
+        Default ``AUTO_DESCENT_RADIUS_FRACTION`` times the largest side of ``workspace``.
+    rate : float
+        ``gamma`` of ``dV/dt <= -gamma V`` (0: off), with ``rate_speed`` the most speed it
+        may ask along ``-grad V / |grad V|`` (default ``max_speed``).
+    rate_speed : float, optional
+    dt : float, optional
+        The control period (data time units) at which the policy also descends in
+        discrete time, ``V(x + dt xdot) < V(x)`` (:class:`DescentLaw`, step 4).  Needs
+        ``max_speed`` to use the local Hessian bound (:meth:`DescentLaw.build_step_table`,
+        which ``fit`` and :func:`stabilize` call); default: continuous time only.
     region : array-like, shape (2, n), optional
-        The box on which the fit enforced and verified the conditions (data
-        coordinates at ``goal``); default ``workspace``.
+        The box where the fit enforced the stage conditions on its grid (same coordinates
+        as ``workspace``); default ``workspace``.
     barrier : ObstacleBarrier, optional
-        The runtime barrier round goal-relative obstacles
-        (:class:`~lsdtorch.obstacles.ObstacleBarrier`), applied last: it keeps
-        trajectories out of them.
+        The runtime barrier round canonical obstacles
+        (:class:`~lsdtorch.obstacles.ObstacleBarrier`), applied after the law.
     project : bool
-        Apply the descent projection and the escape (default).  ``False`` gives the
-        bare base policy in data coordinates -- *not* stable; used for the
-        unconstrained baseline only.
+        Apply the law (default).  ``False`` gives the bare base policy -- *not* stable;
+        used for the unconstrained baseline only.
     base_frame : {"goal", "data"}
-        What the base sees: goal-relative states ``x - x*`` (default; a
-        :class:`~lsdtorch.models.controller.Controller` must) or the data-coordinate states
-        ``x`` themselves (a network trained on raw states; see :func:`stabilize`).
+        What a base other than a :class:`Controller` sees: goal-relative states
+        ``x - x*`` (default) or the data-coordinate states ``x``; its output is a
+        data-unit velocity.  A :class:`Controller` sees canonical states.
     chunk_size : int or None
-        Evaluate batches of more than ``chunk_size`` states (flattened) in chunks of
-        that many (eager mode only; cache-sized ``(chunk, K)`` temporaries are faster
-        than one big pass).  ``None``: one pass.
+        Evaluate batches of more than ``chunk_size`` states in chunks of that many (eager
+        mode only; cache-sized ``(chunk, K)`` temporaries are faster).  ``None``: one pass.
+    frame : Frame, optional
+        The canonical frame (``fit`` sets it from the demonstrations); give either it or ``goal``.
 
     Notes
     -----
     Non-finite base outputs: a state whose base velocity has a NaN or inf entry gets
-    ``u = 0`` in its place, so its velocity is the pure descent ``-sigma grad V``
-    (the fallback is export-safe; :meth:`stabilize` documents it).
+    ``u = 0`` in its place, so its velocity is pure descent.
 
     Examples
     --------
     >>> import torch
-    >>> from lsdtorch.models.basis import GaussianRBF
-    >>> from lsdtorch.models.energy import Energy
+    >>> from lsdtorch.models import Energy, GaussianRBF
     >>> V = Energy(GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0))
-    >>> up_hill = lambda z: 2 * z  # a base policy that climbs V = ||x||^2
-    >>> class Up(torch.nn.Module):
+    >>> class Up(torch.nn.Module):  # a base policy that climbs V = ||x||^2
     ...     def forward(self, z):
     ...         return 2 * z
     >>> policy = StablePolicy(V, Up(), goal=[1.0, 1.0], workspace=[[0, 0], [2, 2]], sigma=0.1)
@@ -137,18 +149,20 @@ class StablePolicy(nn.Module):
     True
     """
 
-    base_frame: str = "goal"  # class defaults: policies pickled before these options existed
-    chunk_size: int | None = 4096
-    min_descent_speed: float | None = None
-    min_descent_radius: float | None = None
-    descent_cap: float | None = None
+    sigma = _LawValue()
+    descent_cap = _LawValue(math.inf)
+    escape_speed = _LawValue()
+    stationary_tol = _LawValue()
+    min_descent_speed = _LawValue(0.0)
+    min_descent_radius = _LawValue()
+    rate = _LawValue()
 
     def __init__(
         self,
         energy: Energy,
         base: nn.Module,
-        goal,
-        workspace,
+        goal=None,
+        workspace=None,
         *,
         sigma: float,
         descent_cap: float | None = None,
@@ -157,44 +171,29 @@ class StablePolicy(nn.Module):
         max_speed: float | None = None,
         min_descent_speed: float | str | None = "auto",
         min_descent_radius: float | None = None,
-        dt: float = 0.01,
+        rate: float = 0.0,
+        rate_speed: float | None = None,
+        dt: float | None = None,
         region=None,
         barrier: nn.Module | None = None,
         project: bool = True,
         base_frame: str = "goal",
         chunk_size: int | None = 4096,
+        frame: Frame | None = None,
     ):
         super().__init__()
         n = energy.n
-        goal_t = as_tensor(goal, "goal", dtype=energy.weights.dtype).reshape(-1)
-        if goal_t.shape != (n,):
-            raise ShapeError(
-                f"goal: expected shape ({n},) like the energy, got {tuple(goal_t.shape)}"
-            )
+        frame = _frame(goal, frame, n, energy.weights.dtype)
+        if workspace is None:
+            raise ShapeError(f"workspace: expected shape (2, {n}), got None")
         ws = as_tensor(workspace, "workspace", dtype=energy.weights.dtype)
         if ws.shape != (2, n):
             raise ShapeError(f"workspace: expected shape (2, {n}), got {tuple(ws.shape)}")
-        check_positive(sigma, "sigma")
-        if descent_cap is not None:
-            check_positive(descent_cap, "descent_cap")
-        check_positive(escape_speed, "escape_speed")
-        check_positive(stationary_tol, "stationary_tol")
-        if max_speed is not None:
-            check_positive(max_speed, "max_speed")
-        if isinstance(min_descent_speed, str):
-            if min_descent_speed != "auto":
-                raise ConfigError(
-                    f"min_descent_speed: expected a positive number, 'auto' or None, got {min_descent_speed!r}"
-                )
-            min_descent_speed = (
-                AUTO_DESCENT_FRACTION * float(escape_speed) if barrier is not None else None
-            )
-        if min_descent_speed is not None:
-            check_positive(min_descent_speed, "min_descent_speed")
-        if min_descent_radius is None:
-            min_descent_radius = AUTO_DESCENT_RADIUS_FRACTION * float((ws[1] - ws[0]).max())
-        check_positive(min_descent_radius, "min_descent_radius")
-        check_positive(dt, "dt")
+        region_t = ws if region is None else as_tensor(region, "region", dtype=ws.dtype)
+        if region_t.shape != (2, n):
+            raise ShapeError(f"region: expected shape (2, {n}), got {tuple(region_t.shape)}")
+        if goal is not None:  # boxes in data coordinates at the goal
+            ws, region_t = ws - frame.origin, region_t - frame.origin
         check_choice(base_frame, "base_frame", BASE_FRAMES)
         if chunk_size is not None:
             check_positive(chunk_size, "chunk_size", integer=True)
@@ -202,34 +201,42 @@ class StablePolicy(nn.Module):
             raise ConfigError(
                 "base_frame: a Controller works on goal-relative states, expected 'goal', got 'data'"
             )
-        region_t = ws if region is None else as_tensor(region, "region", dtype=ws.dtype)
-        if region_t.shape != (2, n):
-            raise ShapeError(f"region: expected shape (2, {n}), got {tuple(region_t.shape)}")
+        if isinstance(min_descent_speed, str):
+            if min_descent_speed != "auto":
+                raise ConfigError(
+                    f"min_descent_speed: expected a positive number, 'auto' or None, got {min_descent_speed!r}"
+                )
+            check_positive(escape_speed, "escape_speed")
+            min_descent_speed = (
+                AUTO_DESCENT_FRACTION * float(escape_speed) if barrier is not None else None
+            )
+        side = float((ws[1] - ws[0]).max())
+        if min_descent_radius is None:
+            min_descent_radius = AUTO_DESCENT_RADIUS_FRACTION * side
         self.energy_model = energy
         self.base = base
-        self.register_buffer("_goal", goal_t.clone())
-        self.register_buffer("_box", ws - goal_t)  # goal-relative training box
-        self.register_buffer("_region", region_t - goal_t)  # goal-relative certified box
-        self.sigma = float(sigma)
-        self.descent_cap = None if descent_cap is None else float(descent_cap)
-        self.escape_speed = float(escape_speed)
-        self.stationary_tol = float(stationary_tol)
-        self.max_speed = None if max_speed is None else float(max_speed)
-        self.min_descent_speed = None if min_descent_speed is None else float(min_descent_speed)
-        self.min_descent_radius = float(min_descent_radius)
-        self.dt = float(dt)
+        self.frame = frame
+        self.law = DescentLaw(
+            sigma=sigma,
+            descent_cap=descent_cap,
+            min_descent_speed=min_descent_speed,
+            min_descent_radius=min_descent_radius,
+            rate=rate,
+            rate_speed=rate_speed,
+            max_speed=max_speed,
+            dt=None if dt is None else _positive(dt, "dt") / float(frame.time),
+            escape_speed=escape_speed,
+            stationary_tol=stationary_tol,
+            goal_radius=1e-6 * side,
+        )
+        self.register_buffer("_box", ws.clone())  # canonical training box
+        self.register_buffer("_region", region_t.clone())  # canonical constraint region
         self.barrier = barrier
         self.project = bool(project)
         self.base_frame = base_frame
         self.chunk_size = chunk_size
-        self._goal_radius(ws)  # cache it now: a Python float, export-safe
 
     # -- the contract ---------------------------------------------------------------------
-    @property
-    def obstacles(self):
-        """The goal-relative :class:`~lsdtorch.obstacles.Obstacles` of the barrier, or ``None``."""
-        return None if self.barrier is None else self.barrier.obstacles
-
     @property
     def n(self) -> int:
         """State dimension."""
@@ -238,103 +245,96 @@ class StablePolicy(nn.Module):
     @property
     def goal(self) -> torch.Tensor:
         """The goal ``x*``, shape ``(n,)``, data coordinates.  Assign to move it."""
-        return self._goal
+        return self.frame.origin
 
     @goal.setter
     def goal(self, value) -> None:
-        g = as_tensor(value, "goal", dtype=self._goal.dtype, device=self._goal.device).reshape(-1)
+        o = self.frame.origin
+        g = as_tensor(value, "goal", dtype=o.dtype, device=o.device).reshape(-1)
         if g.shape != (self.n,):
             raise ShapeError(f"goal: expected shape ({self.n},), got {tuple(g.shape)}")
         check_finite(g, "goal")
-        self._goal.copy_(g)
+        o.copy_(g)
 
     @property
     def workspace(self) -> torch.Tensor:
-        """``(2, n)``: lower and upper corners of the training region around the current goal."""
-        return self._box + self._goal
+        """``(2, n)``: the training box around the current goal, data coordinates.
+
+        With a rotated frame, the smallest axis-aligned box that holds it.
+        """
+        return self.frame.box_to_data(self._box)
 
     @property
     def region(self) -> torch.Tensor:
-        """``(2, n)``: the box where the fit enforced and verified the conditions, around the goal."""
-        return self._region + self._goal
+        """``(2, n)``: the box where the fit enforced the stage conditions on its grid.
+
+        Data coordinates around the current goal (with a rotated frame, the smallest
+        axis-aligned box that holds it).  The stability certificate of
+        :func:`~lsdtorch.check.verify_policy` is not limited to it: it covers every
+        critical point of ``V`` in ``R^n``.
+        """
+        return self.frame.box_to_data(self._region)
+
+    @property
+    def obstacles(self):
+        """The obstacles in data coordinates around the current goal, or ``None``.
+
+        A new :class:`~lsdtorch.obstacles.Obstacles` each time (the barrier keeps them in
+        the canonical frame: ``policy.barrier.obstacles``).
+        """
+        if self.barrier is None:
+            return None
+        canonical = self.barrier.obstacles
+        polys = [self.frame.to_data(p.vertices.to(self.frame.origin)) for p in canonical.polygons]
+        return type(canonical)(polys, description=canonical.description)
+
+    @property
+    def max_step(self) -> float | None:
+        """The largest RK4 step (data time; Euler: twice it) for which the obstacle barrier
+        keeps every rollout out of the obstacles, or ``None`` without obstacles."""
+        return None if self.barrier is None else self.barrier.max_step * float(self.frame.time)
+
+    @property
+    def dt(self) -> float | None:
+        """The control period (data time units) of the discrete-time guarantee, or ``None``."""
+        step = float(self.law.dt)
+        return None if step == 0 else step * float(self.frame.time)
+
+    @property
+    def max_speed(self) -> float | None:
+        """The speed bound in data units, or ``None``."""
+        s = float(self.law.max_speed)
+        return None if math.isinf(s) else s * float(self.frame.length / self.frame.time)
 
     def energy(self, x: torch.Tensor) -> torch.Tensor:
-        """``V(x - x*)``: ``(..., n) -> (...)``, zero at the goal."""
+        """``V(z(x))``: ``(..., n) -> (...)``, zero at the goal (dimensionless)."""
         check_last_dim(x, "x", self.n)
-        return self.energy_model(x - self._goal.to(x.dtype))
+        return self.energy_model(self.frame.to_canonical(x))
 
     def energy_grad(self, x: torch.Tensor) -> torch.Tensor:
-        """``grad V(x - x*)``: ``(..., n) -> (..., n)``."""
+        """``grad_x V``, data coordinates: ``(..., n) -> (..., n)``."""
         check_last_dim(x, "x", self.n)
-        return self.energy_model.grad(x - self._goal.to(x.dtype))
+        return self.frame.gradient_to_data(self.energy_model.grad(self.frame.to_canonical(x)))
 
     # -- the map ----------------------------------------------------------------------------
-    def descent_margin(self, z: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        """The margin ``m`` the policy guarantees, ``grad V . xdot <= -m``: ``(..., n), (..., n) -> (...)``.
-
-        ``m = |g| max(sigma h, s(z))`` with ``g = grad V(z)`` at goal-relative ``z``,
-        ``h = min(|g|, descent_cap)`` (``h = |g|`` without a cap) and ``s`` the descent
-        floor (0 without one).
-        """
-        gn = torch.linalg.vector_norm(g, dim=-1)
-        h = gn if self.descent_cap is None else gn.clamp_max(self.descent_cap)
-        margin = self.sigma * gn * h
-        s0 = self.min_descent_speed
-        if s0 is not None:  # descent floor: a larger margin, the same half-space projection
-            r0 = self.min_descent_radius or AUTO_DESCENT_RADIUS_FRACTION * float(
-                (self._box[1] - self._box[0]).max()
-            )
-            floor = s0 * (torch.linalg.vector_norm(z, dim=-1) / r0).clamp_max(1.0)
-            margin = torch.maximum(margin, floor * gn)
-        return margin
+    def descent_margin(
+        self, z: torch.Tensor, g: torch.Tensor, value: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The margin ``m`` the law asks at canonical ``z``: ``grad V . zdot <= -m`` (:class:`DescentLaw`)."""
+        if value is None and float(self.law.rate) > 0:
+            value = self.energy_model(z)
+        return self.law.descent_margin(z, g, value)
 
     def stabilize(
         self, z: torch.Tensor, u: torch.Tensor, g: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Project the base velocity ``u`` so that it descends ``V`` at goal-relative ``z``.
+        """The law at canonical states: base velocity ``u`` at ``z`` ``(..., n)`` -> ``zdot``.
 
-        ``v = u - max(0, g.u + m) / |g|^2 g`` with ``g = grad V(z)`` and ``m = sigma |g| h``,
-        ``h = min(|g|, descent_cap)`` (the closest velocity to ``u`` with ``g.v <= -m``), or,
-        with a descent floor ``s(z) = min_descent_speed * min(1, |z| / min_descent_radius)``,
-        ``m = |g| max(sigma h, s(z))`` (then ``-g.v / |g| >= s(z)``); at a stationary point
-        of ``V`` away from the goal (``|g| < stationary_tol``) ``v`` is the Lemma 3.2
-        escape; then ``|v|`` is clipped to ``max_speed`` if set.  A row of ``u`` with a
-        NaN or inf entry is replaced by 0 first (so ``v = -sigma g`` there).  Branch-free
-        apart from the escape, which is a ``torch.cond`` under ``torch.compile`` and
-        ``torch.export``; differentiable in ``z`` and ``u``.  ``docs/stabilizer.md``
-        derives it.
-
-        Parameters
-        ----------
-        z, u : torch.Tensor, shape (..., n)
-        g : torch.Tensor, shape (..., n), optional
-            ``grad V(z)`` when already known.
-
-        Returns
-        -------
-        torch.Tensor, shape (..., n)
+        ``g = grad V(z)`` may be passed when known.  Differentiable in ``z`` and ``u``;
+        ``docs/stabilizer.md`` derives it.
         """
-        if g is None:
-            g = self.energy_model.grad(z)
-        u = torch.where(
-            torch.isfinite(u).all(-1, keepdim=True),
-            u,
-            torch.zeros((), dtype=u.dtype, device=u.device),
-        )
-        g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
-        margin = self.descent_margin(z, g).unsqueeze(-1)  # (..., 1)
-        excess = torch.relu((g * u).sum(-1, keepdim=True) + margin)  # (..., 1)
-        tiny = torch.finfo(z.dtype).tiny ** 0.5
-        v = u - (excess / g2.clamp_min(tiny)) * g
-        r = self._goal_radius(z)
-        stationary = (g2 < self.stationary_tol**2) & (
-            (z * z).sum(-1, keepdim=True) > r * r
-        )  # (..., 1)
-        v = self._escape(z, v, stationary)
-        if self.max_speed is not None:
-            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-            v = v * (self.max_speed / speed.clamp_min(self.max_speed))
-        return v
+        value, grad = self.energy_model.value_and_grad(z)
+        return self.law(self.energy_model, z, u, value, grad if g is None else g)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``xdot``: ``(..., n)`` data-coordinate states -> ``(..., n)`` velocities."""
@@ -347,67 +347,50 @@ class StablePolicy(nn.Module):
         return self._forward(x)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = x - self._goal.to(x.dtype)
-        g = self.energy_model.grad(z)
-        if isinstance(self.base, Controller):
-            u = self.base(z, energy_grad=g)
-        else:
-            inp = x if self.base_frame == "data" else z
-            u = self.base(inp)
-            if not isinstance(u, torch.Tensor) or u.shape != inp.shape:
-                got = tuple(u.shape) if isinstance(u, torch.Tensor) else type(u).__name__
-                raise ShapeError(
-                    f"base: expected an output of the input's shape {tuple(inp.shape)}, got {got}"
-                )
-        v = self.stabilize(z, u, g) if self.project else u
+        z = self.frame.to_canonical(x)
+        value, g = self.energy_model.value_and_grad(z)
+        u = self.base_velocity(x, z, g)
+        v = self.law(self.energy_model, z, u, value, g) if self.project else u
         if self.barrier is not None:
             v = self.barrier.filter(z, v)
-        return v
+        return self.frame.velocity_to_data(v)
 
-    def _goal_radius(self, z: torch.Tensor) -> float:
-        r = self.__dict__.get("_goal_radius_cache")
-        if r is None:  # the goal-relative box only changes with .to(); a float is export-safe
-            r = 1e-6 * float((self._box[1] - self._box[0]).max())
-            self.__dict__["_goal_radius_cache"] = r
-        return r
-
-    def _load_from_state_dict(self, *args, **kwargs):
-        super()._load_from_state_dict(*args, **kwargs)
-        self.__dict__.pop("_goal_radius_cache", None)  # a new box may have come in
-        self._goal_radius(self._box)
-
-    def _escape(self, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
-        """Lemma 3.2: at a stationary point (``stationary``, shape (..., 1)) move along the most
-        negative curvature of ``V``.  The Hessian is only computed when some state needs it."""
-        if _tracing():
-            return torch.cond(stationary.any(), self._escape_dense, _keep, (z, v, stationary))
-        if not bool(stationary.any()):
-            return v
-        mask = stationary.squeeze(-1)
-        v = v.clone()
-        v[mask] = self._escape_direction(z[mask])
-        return v
-
-    def _escape_dense(
-        self, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor
+    def base_velocity(
+        self, x: torch.Tensor, z: torch.Tensor, g: torch.Tensor | None = None
     ) -> torch.Tensor:
-        # every state, no boolean indexing: what torch.cond traces
-        return torch.where(stationary, self._escape_direction(z), v)
-
-    def _escape_direction(self, z: torch.Tensor) -> torch.Tensor:
-        """``escape_speed`` times the Hessian eigenvector of the smallest eigenvalue, ``(..., n)``."""
-        H = self.energy_model.hessian(z)  # (..., n, n)
-        _, vec = torch.linalg.eigh(H)
-        d = vec[..., 0]
-        # both signs decrease V to second order; a deterministic one: d . z <= 0.
-        d = torch.where((d * z).sum(-1, keepdim=True) > 0, -d, d)
-        return self.escape_speed * d
+        """The base's velocity at ``x`` (data) / ``z`` (canonical), in canonical units."""
+        if isinstance(self.base, Controller):
+            return self.base(z, energy_grad=g)
+        inp = x if self.base_frame == "data" else x - self.frame.origin.to(x.dtype)
+        u = self.base(inp)
+        if not isinstance(u, torch.Tensor) or u.shape != inp.shape:
+            got = tuple(u.shape) if isinstance(u, torch.Tensor) else type(u).__name__
+            raise ShapeError(
+                f"base: expected an output of the input's shape {tuple(inp.shape)}, got {got}"
+            )
+        return self.frame.velocity_to_canonical(u)
 
     def extra_repr(self) -> str:
-        floor = (
-            ""
-            if self.min_descent_speed is None
-            else f", min_descent_speed={self.min_descent_speed:.3g}"
-        )
-        cap = "" if self.descent_cap is None else f", descent_cap={self.descent_cap:.3g}"
-        return f"n={self.n}, sigma={self.sigma:.3g}{cap}, max_speed={self.max_speed}{floor}"
+        return f"n={self.n}, project={self.project}, base_frame={self.base_frame!r}"
+
+
+def _positive(value, name: str) -> float:
+    check_positive(value, name)
+    return float(value)
+
+
+def _frame(goal, frame: Frame | None, n: int, dtype: torch.dtype) -> Frame:
+    """The policy's frame: the one given, or the identity about ``goal``."""
+    if frame is not None:
+        if goal is not None:
+            raise ConfigError("goal: expected either goal or frame, got both")
+        if not isinstance(frame, Frame) or frame.n != n:
+            raise ConfigError(f"frame: expected a Frame of dimension {n}, got {frame!r}")
+        return frame
+    if goal is None:
+        raise ConfigError("goal: expected the goal (n,) or a frame, got neither")
+    g = as_tensor(goal, "goal", dtype=dtype).reshape(-1)
+    if g.shape != (n,):
+        raise ShapeError(f"goal: expected shape ({n},) like the energy, got {tuple(g.shape)}")
+    check_finite(g, "goal")
+    return Frame(g)

@@ -7,6 +7,7 @@ has the math.
 from __future__ import annotations
 
 import copy
+import math
 
 import torch
 from torch import nn
@@ -17,7 +18,13 @@ from .controller import Controller
 from .energy import Energy
 from .policy import BASE_FRAMES, StablePolicy
 
-__all__ = ["stabilize"]
+__all__ = ["STABILIZE_RATE", "stabilize"]
+
+#: The rate ``gamma`` (per canonical time unit, the demonstrations' median duration) that
+#: :func:`stabilize` asks of a base wrapped round a fitted policy, at least: ``V`` falls by
+#: ``exp(-gamma)`` per duration, so from anywhere in the training box a trajectory comes
+#: within a thousandth of the data scale of the goal in about three durations.
+STABILIZE_RATE = 4.0
 
 
 def stabilize(
@@ -31,50 +38,64 @@ def stabilize(
     escape_speed: float | None = None,
     stationary_tol: float = 1e-9,
     min_descent_speed: float | str | None = "auto",
+    rate: float | None = None,
+    dt: float | None = None,
     frame: str = "data",
     dtype: torch.dtype | None = None,
 ) -> StablePolicy:
     """Wrap any base policy with a learned energy: the drop-in stabilizer, in one line.
 
-    The result is a :class:`StablePolicy` ``x -> xdot`` that runs ``base``, then
-    projects its output so that ``grad V . xdot <= -sigma ||grad V||^2`` at every
-    state where ``grad V != 0``, escapes stationary points of ``V`` (Lemma 3.2) and
-    clips the speed to ``max_speed`` if given.  It is differentiable in the input and
-    in ``base``'s parameters (train ``base`` end to end through it); the energy is
-    fixed.  ``docs/stabilizer.md`` has the math.
+    The result is a :class:`StablePolicy` ``x -> xdot`` that runs ``base``, then applies
+    the :class:`~lsdtorch.models.descent.DescentLaw`: ``grad V . xdot < 0`` at every state
+    where ``grad V != 0`` (with the margin, rate and floor below), the Lemma 3.2 escape at
+    stationary points of ``V``, the speed bound and, at the control period ``dt``,
+    descent in discrete time.  It is differentiable in the input and in ``base``'s
+    parameters (train ``base`` end to end through it); the energy is fixed.
+    ``docs/stabilizer.md`` has the math.
 
     Parameters
     ----------
     base : nn.Module
         The base policy, ``(..., n) -> (..., n)`` (a behaviour-cloning MLP, an RL actor,
-        a :class:`~lsdtorch.models.controller.Controller`, ...), pointwise in the states.
+        a :class:`~lsdtorch.models.controller.Controller`, ...), pointwise in the states,
+        data units in and out.
     energy : Energy or StablePolicy
-        The energy ``V``; from a fitted policy (``lsdtorch.fit(...).policy``) its energy,
-        goal, workspace, region, ``sigma`` (with its ``descent_cap``), ``escape_speed``, ``max_speed``, the descent
-        floor, ``dt`` and the obstacle barrier are the defaults.  The energy is copied, so converting the result with
-        ``.to()`` never touches the original.
+        The energy ``V``.  From a fitted policy (``lsdtorch.fit(...).policy``) its frame
+        (units, axes), goal, boxes, descent law (margin, cap, floor, **rate**, speed bound,
+        ``dt`` and its step table) and obstacle barrier are the defaults: any base wrapped
+        round a fitted policy inherits its arrival rate.  The energy is copied, so
+        converting the result with ``.to()`` never touches the original.
     sigma : float, optional
-        Descent rate; required with a bare :class:`Energy`.  Given with a policy, it
-        replaces the policy's ``sigma`` and drops its ``descent_cap`` (plain
-        ``sigma ||grad V||^2``).
+        Descent rate (in the policy's canonical frame); required with a bare
+        :class:`Energy`.  Given with a policy, it replaces the policy's ``sigma`` and drops
+        its ``descent_cap`` (plain ``sigma ||grad V||^2``).
     max_speed : float, optional
-        Bound on ``||xdot||`` (direction kept, so descent is kept).
+        Bound on ``||xdot||`` (data units), keeping the descent.
     goal : array-like, shape (n,), optional
         ``x*`` in data coordinates (default: the policy's, or the origin).
     workspace : array-like, shape (2, n), optional
-        Box of the region of interest (default: the policy's, or the RBF centres'
-        bounding box grown by three widths, around ``goal``).
+        Box of the region of interest, data coordinates (default: the policy's, or the RBF
+        centres' bounding box grown by three widths, around ``goal``).
     escape_speed : float, optional
-        Speed at stationary points (default: the policy's, or 1).
+        Speed at stationary points (default: the policy's, or 1; canonical units).
     stationary_tol : float
         ``||grad V||`` under which a state away from the goal is stationary.
     min_descent_speed : float, "auto" or None
         Floor on the speed along ``-grad V / ||grad V||`` (see :class:`StablePolicy`);
         ``"auto"``: the policy's (and its ``min_descent_radius``), or for a bare energy
         :class:`StablePolicy`'s rule (off without obstacles).
+    rate : float, optional
+        ``gamma`` of ``dV/dt <= -gamma V`` (1 / data time units); default: the policy's,
+        but round a fitted policy (one with a control period ``dt``) at least
+        :data:`STABILIZE_RATE` per median demonstration duration, so that a foreign base
+        arrives in about the demonstrations' time; off for a bare energy.
+    dt : float, optional
+        Control period (data time units) of the discrete-time descent; default: the
+        policy's, or none for a bare energy.  With a bare energy it needs ``max_speed``
+        for the local step bound (else the global Hessian bound is used).
     frame : {"data", "goal"}
         ``base`` sees data-coordinate states ``x`` (default) or goal-relative ``x - x*``
-        (always "goal" for a Controller).
+        (a Controller always sees the canonical states).
     dtype : torch.dtype, optional
         The dtype of the result (default: that of ``base``'s floating parameters, else
         the energy's).
@@ -96,13 +117,12 @@ def stabilize(
     Examples
     --------
     >>> import torch
-    >>> from lsdtorch.models.basis import GaussianRBF
-    >>> from lsdtorch.models.energy import Energy
+    >>> from lsdtorch.models import Energy, GaussianRBF
     >>> V = Energy(GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0))  # ||x||^2
     >>> net = torch.nn.Linear(2, 2).double()            # any policy, here untrained
     >>> policy = stabilize(net, V, sigma=0.1, max_speed=2.0)
     >>> x = torch.randn(5, 2, dtype=torch.float64)
-    >>> bool(((2 * x * policy(x)).sum(-1) <= -0.1 * (2 * x).pow(2).sum(-1) + 1e-12).all())
+    >>> bool(((2 * x * policy(x)).sum(-1) <= 0).all())
     True
     """
     if not isinstance(base, nn.Module):
@@ -129,51 +149,118 @@ def stabilize(
             t.dtype for t in list(base.parameters()) + list(base.buffers()) if t.is_floating_point()
         ]
         dtype = floats[0] if floats else energy.weights.dtype
+    energy = copy.deepcopy(energy)
     if source is not None:
-        cap = source.descent_cap if sigma is None else None
-        sigma = source.sigma if sigma is None else sigma
-        max_speed = source.max_speed if max_speed is None else max_speed
-        escape_speed = source.escape_speed if escape_speed is None else escape_speed
-        goal = source.goal if goal is None else goal
-        region = source.region if workspace is None else None
-        workspace = source.workspace if workspace is None else workspace
-        dt, barrier = source.dt, copy.deepcopy(source.barrier)
-        if isinstance(min_descent_speed, str) and min_descent_speed == "auto":
-            min_descent_speed = source.min_descent_speed
-        radius = source.min_descent_radius
+        policy = _around_policy(
+            source, base, energy, sigma, max_speed, goal, workspace, escape_speed,
+            min_descent_speed, rate, dt, frame,
+        )  # fmt: skip
     else:
-        radius, cap = None, None
         if sigma is None:
             raise ConfigError(
                 "sigma: required with a bare Energy (the descent rate, grad V . xdot <= -sigma |grad V|^2)"
             )
         goal = torch.zeros(n, dtype=energy.weights.dtype) if goal is None else goal
-        region, dt, barrier = None, 0.01, None
         if workspace is None:
             c, s = energy.rbf.centers.detach(), energy.rbf.widths.detach()
             lo, hi = (c - 3 * s[:, None]).amin(0), (c + 3 * s[:, None]).amax(0)
             g = as_tensor(goal, "goal", dtype=c.dtype).reshape(-1)
             workspace = torch.stack([lo, hi]) + (g if g.shape == (n,) else 0)
-    energy = copy.deepcopy(energy).to(dtype)
+        policy = StablePolicy(
+            energy,
+            base,
+            as_tensor(goal, "goal", dtype=energy.weights.dtype),
+            as_tensor(workspace, "workspace", dtype=energy.weights.dtype),
+            sigma=sigma,
+            escape_speed=1.0 if escape_speed is None else escape_speed,
+            stationary_tol=stationary_tol,
+            max_speed=max_speed,
+            min_descent_speed=min_descent_speed,
+            rate=0.0 if rate is None else rate,
+            dt=dt,
+            base_frame=frame,
+        )
+        if dt is not None and max_speed is not None:
+            policy.law.build_step_table(energy, policy._box, default_step_cell(energy))
+    policy = policy.to(dtype)
+    _probe(policy)
+    return policy
+
+
+def default_step_cell(energy: Energy) -> float:
+    """Cells of a step table: half the narrowest RBF width."""
+    return 0.5 * float(energy.rbf.widths.min())
+
+
+def _around_policy(
+    source: StablePolicy, base, energy, sigma, max_speed, goal, workspace, escape_speed,
+    min_descent_speed, rate, dt, frame,
+) -> StablePolicy:  # fmt: skip
+    """A :class:`StablePolicy` round ``base`` with the frame, boxes, law and barrier of ``source``."""
+    fr = copy.deepcopy(source.frame)
+    if goal is not None:
+        g = as_tensor(goal, "goal", dtype=fr.origin.dtype).reshape(-1)
+        if g.shape != (source.n,):
+            raise ShapeError(f"goal: expected shape ({source.n},), got {tuple(g.shape)}")
+        fr.origin.copy_(g)
+    box, region = source._box, source._region
+    if workspace is not None:
+        ws = as_tensor(workspace, "workspace", dtype=fr.origin.dtype)
+        if ws.shape != (2, source.n):
+            raise ShapeError(f"workspace: expected shape (2, {source.n}), got {tuple(ws.shape)}")
+        box = region = fr.box_to_canonical(ws)
+    law = source.law
+    T, L = float(fr.time), float(fr.length)
     policy = StablePolicy(
         energy,
         base,
-        as_tensor(goal, "goal", dtype=dtype),
-        as_tensor(workspace, "workspace", dtype=dtype),
-        sigma=sigma,
-        descent_cap=cap,
-        escape_speed=1.0 if escape_speed is None else escape_speed,
-        stationary_tol=stationary_tol,
-        max_speed=max_speed,
-        min_descent_speed=min_descent_speed,
-        min_descent_radius=radius,
-        dt=dt,
-        region=None if region is None else as_tensor(region, "region", dtype=dtype),
-        barrier=barrier,
+        workspace=box,
+        region=region,
+        frame=fr,
+        sigma=float(law.sigma) if sigma is None else sigma,
+        descent_cap=source.descent_cap if sigma is None else None,
+        escape_speed=float(law.escape_speed) if escape_speed is None else escape_speed,
+        stationary_tol=float(law.stationary_tol),
+        max_speed=_canonical_speed(law, max_speed, T / L),
+        min_descent_speed=source.min_descent_speed
+        if isinstance(min_descent_speed, str) and min_descent_speed == "auto"
+        else min_descent_speed,
+        min_descent_radius=float(law.min_descent_radius),
+        rate=_default_rate(source) if rate is None else float(rate) * T,
+        rate_speed=None if math.isinf(float(law.rate_speed)) else float(law.rate_speed),
+        dt=source.dt if dt is None else dt,
+        barrier=copy.deepcopy(source.barrier),
         base_frame=frame,
-    ).to(dtype)
-    _probe(policy)
+    )
+    same_reach = policy.dt == source.dt and policy.max_speed == source.max_speed
+    if source.law.step_table.numel() and same_reach:
+        for name in (
+            "step_table",
+            "step_lower",
+            "step_cell",
+            "step_shape",
+            "step_far",
+            "step_reach",
+        ):
+            setattr(policy.law, name, getattr(source.law, name).clone())
+    elif policy.dt is not None and policy.max_speed is not None:
+        policy.law.build_step_table(energy, policy._box, default_step_cell(energy))
     return policy
+
+
+def _default_rate(source: StablePolicy) -> float:
+    """The source's rate, but at least :data:`STABILIZE_RATE` round a fitted policy (one that
+    states its control period, so its canonical time unit is the demonstrations' duration)."""
+    rate = float(source.law.rate)
+    return max(rate, STABILIZE_RATE) if source.dt is not None else rate
+
+
+def _canonical_speed(law, max_speed: float | None, factor: float) -> float | None:
+    """``max_speed`` (data units) in the canonical frame, or the law's own bound."""
+    if max_speed is not None:
+        return float(max_speed) * factor
+    s = float(law.max_speed)
+    return None if math.isinf(s) else s
 
 
 def _probe(policy: StablePolicy) -> None:
@@ -181,8 +268,8 @@ def _probe(policy: StablePolicy) -> None:
     n = policy.n
     lo, hi = policy.workspace
     x = torch.stack([policy.goal, (lo + hi) / 2])  # (2, n)
-    z = x - policy.goal
-    inp = x if policy.base_frame == "data" else z
+    z = policy.frame.to_canonical(x)
+    inp = x if policy.base_frame == "data" else x - policy.goal
     try:
         with torch.no_grad():
             u = (

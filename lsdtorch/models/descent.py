@@ -1,0 +1,370 @@
+"""The runtime descent law: a base velocity made to descend the energy, at every state.
+
+Given a goal-relative (canonical) state ``z``, a base velocity ``u`` and the energy's value
+``V = V(z)`` and gradient ``g = grad V(z)``, :class:`DescentLaw` returns the velocity
+
+1. **projection** onto the half-space ``g . v <= -m(z)`` (closed form, the identity where
+   ``u`` already descends fast enough): ``v = u - max(0, g . u + m) / |g|^2 g``, with the
+   margin ``m = |g| rho(z)`` and the speed ``rho`` asked along ``-g / |g|``
+
+   .. math::
+
+       \\rho = \\max\\big(\\sigma \\min(|g|, c),\\; s_0 \\min(1, |z| / r_0),\\;
+                     \\min(\\gamma V / |g|,\\; s_\\gamma)\\big) :
+
+   the fit's margin (``sigma``, ``descent_cap`` ``c``), a descent floor (``min_descent_speed``
+   ``s_0``, ramping to 0 within ``min_descent_radius`` ``r_0`` of the goal) and a **rate**
+   ``gamma`` (``dV/dt <= -gamma V`` wherever the speed it needs stays below ``s_gamma``:
+   exponential arrival, with a bounded speed where ``|g|`` is small near saddles);
+2. **escape** (paper Lemma 3.2): at a stationary point of ``V`` away from the goal
+   (``|g| < stationary_tol``), ``escape_speed`` along the Hessian eigenvector of the
+   smallest eigenvalue;
+3. **speed bound** ``|v| <= max_speed`` that keeps the descent: the part of ``v`` across
+   ``g`` is shortened first, the part along ``-g`` only down to ``max_speed``;
+4. **discrete-time descent** at the control period ``dt``: with ``K`` a bound on
+   ``||Hess V||`` over the ball the step can reach, ``V(z + dt v) <= V(z) + dt g . v +
+   K dt^2 |v|^2 / 2``, so ``V(z + dt v) < V(z)`` whenever ``K dt |v|^2 / 2 < (1 - delta)
+   |g . v|``; the part across ``g`` is shortened to make it so, then the part along
+   ``-g`` (where even a pure descent step would overshoot).  ``K`` comes from
+   :meth:`~lsdtorch.models.Energy.hessian_bound`: a table over cells of a box (built by
+   :meth:`DescentLaw.build_step_table`) and a bound for everything outside it.
+
+Every piece is closed form and branch-free but the escape (a ``torch.cond`` under
+``torch.compile`` / ``torch.export``); the result is differentiable in ``z`` and ``u``.
+Every hyperparameter is a buffer, so ``state_dict()`` holds them (``inf``/``0`` mean "off").
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .._validation import check_positive
+from .energy import Energy, hessian_envelope
+
+__all__ = ["DescentLaw"]
+
+#: ``V(z + dt v) <= V(z) - delta dt |g . v|`` is what the step bound keeps (a slack below 1).
+STEP_SLACK = 0.1
+
+#: Most cells of a step table (the box is covered more coarsely beyond).
+MAX_TABLE_CELLS = 1 << 16
+
+
+def _tracing() -> bool:
+    """True under ``torch.compile`` / ``torch.export``: take the branch-free path."""
+    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
+
+
+def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
+    return v.clone()
+
+
+def _off(value: float | None, off: float) -> float:
+    return off if value is None else float(value)
+
+
+class DescentLaw(nn.Module):
+    """The velocity law of a stable policy, in the policy's canonical coordinates.
+
+    Parameters
+    ----------
+    sigma : float
+        Descent rate of the fit's margin, ``g . v <= -sigma |g| min(|g|, descent_cap)``.
+    descent_cap : float, optional
+        ``c``; default: no cap.
+    min_descent_speed : float, optional
+        ``s_0`` of the descent floor; default: off.
+    min_descent_radius : float
+        ``r_0`` (positive).
+    rate : float
+        ``gamma >= 0`` of ``dV/dt <= -gamma V``; 0: off.
+    rate_speed : float, optional
+        ``s_gamma``: the most speed along ``-g / |g|`` the rate may ask; default
+        ``max_speed`` (no limit when that is unset too).
+    max_speed : float, optional
+        Bound on ``|v|``; default: none.
+    dt : float, optional
+        The control period for the discrete-time descent; default: none (continuous time only).
+    escape_speed : float
+        Speed of the Lemma 3.2 escape.
+    stationary_tol : float
+        ``|g|`` below which a state away from the goal counts as stationary.
+    goal_radius : float
+        States closer to the goal than this are never "stationary".
+
+    Examples
+    --------
+    >>> import torch
+    >>> from lsdtorch.models import Energy, GaussianRBF
+    >>> V = Energy(GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0))  # ||z||^2
+    >>> law = DescentLaw(sigma=0.1, min_descent_radius=0.1, goal_radius=1e-9)
+    >>> z = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    >>> v = law(V, z, torch.tensor([[3.0, 1.0]], dtype=torch.float64))  # climbs V: corrected
+    >>> bool((V.grad(z) * v).sum() <= -0.1 * 4.0 + 1e-12)
+    True
+    """
+
+    sigma: torch.Tensor
+    descent_cap: torch.Tensor
+    min_descent_speed: torch.Tensor
+    min_descent_radius: torch.Tensor
+    rate: torch.Tensor
+    rate_speed: torch.Tensor
+    max_speed: torch.Tensor
+    dt: torch.Tensor
+    escape_speed: torch.Tensor
+    stationary_tol: torch.Tensor
+    goal_radius: torch.Tensor
+
+    def __init__(
+        self,
+        *,
+        sigma: float,
+        descent_cap: float | None = None,
+        min_descent_speed: float | None = None,
+        min_descent_radius: float,
+        rate: float = 0.0,
+        rate_speed: float | None = None,
+        max_speed: float | None = None,
+        dt: float | None = None,
+        escape_speed: float = 1.0,
+        stationary_tol: float = 1e-9,
+        goal_radius: float,
+    ):
+        super().__init__()
+        check_positive(sigma, "sigma")
+        for name, value in (
+            ("descent_cap", descent_cap),
+            ("min_descent_speed", min_descent_speed),
+            ("rate_speed", rate_speed),
+            ("max_speed", max_speed),
+            ("dt", dt),
+        ):
+            if value is not None:
+                check_positive(value, name)
+        check_positive(min_descent_radius, "min_descent_radius")
+        check_positive(rate, "rate", allow_zero=True)
+        check_positive(escape_speed, "escape_speed")
+        check_positive(stationary_tol, "stationary_tol")
+        check_positive(goal_radius, "goal_radius", allow_zero=True)
+        values = {
+            "sigma": float(sigma),
+            "descent_cap": _off(descent_cap, math.inf),
+            "min_descent_speed": _off(min_descent_speed, 0.0),
+            "min_descent_radius": float(min_descent_radius),
+            "rate": float(rate),
+            "rate_speed": _off(rate_speed, math.inf),
+            "max_speed": _off(max_speed, math.inf),
+            "dt": _off(dt, 0.0),
+            "escape_speed": float(escape_speed),
+            "stationary_tol": float(stationary_tol),
+            "goal_radius": float(goal_radius),
+        }
+        for name, value in values.items():
+            self.register_buffer(name, torch.tensor(value, dtype=torch.float64))
+        # the step table (build_step_table): K per cell of a box, K_far outside
+        self.register_buffer("step_table", torch.zeros(0, dtype=torch.float64))
+        self.register_buffer("step_lower", torch.zeros(0, dtype=torch.float64))
+        self.register_buffer("step_cell", torch.tensor(1.0, dtype=torch.float64))
+        self.register_buffer("step_shape", torch.zeros(0, dtype=torch.long))
+        self.register_buffer("step_far", torch.tensor(math.inf, dtype=torch.float64))
+        self.register_buffer("step_reach", torch.tensor(0.0, dtype=torch.float64))
+
+    def extra_repr(self) -> str:
+        parts = [f"sigma={float(self.sigma):.3g}"]
+        for name in ("descent_cap", "min_descent_speed", "rate", "max_speed", "dt"):
+            v = float(getattr(self, name))
+            if v not in (0.0, math.inf):
+                parts.append(f"{name}={v:.3g}")
+        return ", ".join(parts)
+
+    # -- the step table -------------------------------------------------------------------
+    def build_step_table(self, energy: Energy, box: torch.Tensor, cell: float) -> DescentLaw:
+        """Tabulate ``K`` (the Hessian bound of the step bound) on cells of side ``cell`` over ``box`` ``(2, n)``.
+
+        Needs ``dt`` and ``max_speed``: a step moves at most ``dt * max_speed``, so each
+        cell's bound covers the cell grown by that much; outside the box one bound holds
+        for every state.  Call it again whenever the energy's weights change (in place;
+        returns ``self``).
+        """
+        if float(self.dt) <= 0 or not math.isfinite(float(self.max_speed)):
+            raise ValueError("build_step_table: needs a dt and a finite max_speed")
+        check_positive(cell, "cell")
+        box = box.detach().to(torch.float64)
+        n = box.shape[1]
+        reach = float(self.dt * self.max_speed)
+        size = box[1] - box[0]
+        count = torch.ceil(size / cell).long().clamp_min(1)
+        while int(count.prod()) > MAX_TABLE_CELLS:
+            cell *= 2.0 ** (1.0 / n) * 1.05
+            count = torch.ceil(size / cell).long().clamp_min(1)
+        axes = [
+            box[0, j] + cell * (torch.arange(int(count[j]), dtype=torch.float64) + 0.5)
+            for j in range(n)
+        ]
+        centres = torch.stack([m.reshape(-1) for m in torch.meshgrid(*axes, indexing="ij")], -1)
+        half_diag = 0.5 * cell * n**0.5
+        K = torch.cat([energy.hessian_bound(c, half_diag + reach) for c in centres.split(4096)])
+        self.step_table = K
+        self.step_lower = box[0].clone()
+        self.step_cell = torch.tensor(float(cell), dtype=torch.float64)
+        self.step_shape = count
+        self.step_far = torch.tensor(_outside_bound(energy, box, reach), dtype=torch.float64)
+        self.step_reach = torch.tensor(reach, dtype=torch.float64)
+        return self
+
+    def step_hessian_bound(self, energy: Energy, z: torch.Tensor) -> torch.Tensor:
+        """``K(z)`` of the step bound: ``(..., n) -> (...)``.
+
+        The table's cell (or its outside bound) where the table covers the reach of one
+        step (``dt * max_speed`` no larger than when it was built), else the global
+        :meth:`~lsdtorch.models.Energy.lipschitz_grad`.
+        """
+        dtype = z.dtype
+        w = energy.weights.to(dtype)
+        s2 = energy.rbf.inv_var.to(dtype)
+        K_all = 2 * w[0].abs() + (w[1:].abs() * s2).sum()
+        if self.step_table.numel() == 0:
+            return K_all.expand(z.shape[:-1])
+        lo = self.step_lower.to(dtype)
+        idx = torch.floor((z - lo) / self.step_cell.to(dtype)).long()  # (..., n)
+        shape = self.step_shape
+        inside = ((idx >= 0) & (idx < shape)).all(-1)
+        strides = torch.cat([torch.cumprod(shape.flip(0), 0).flip(0)[1:], shape.new_ones(1)])
+        flat = (torch.minimum(idx.clamp_min(0), shape - 1) * strides).sum(-1)
+        K = torch.where(inside, self.step_table.to(dtype)[flat], self.step_far.to(dtype))
+        valid = self.dt * self.max_speed <= self.step_reach * (1 + 1e-12)
+        return torch.where(valid.to(z.device), K, K_all)
+
+    # -- the law --------------------------------------------------------------------------
+    def speed_along(
+        self, z: torch.Tensor, gn: torch.Tensor, value: torch.Tensor | None
+    ) -> torch.Tensor:
+        """``rho``: the speed asked along ``-g / |g|`` (module docstring): ``(..., n), (...) -> (...)``."""
+        dt = z.dtype
+        rho = self.sigma.to(dt) * gn.clamp_max(self.descent_cap.to(dt))
+        floor = self.min_descent_speed.to(dt) * (
+            torch.linalg.vector_norm(z, dim=-1) / self.min_descent_radius.to(dt)
+        ).clamp_max(1.0)
+        rho = torch.maximum(rho, floor)
+        if value is not None:
+            tiny = torch.finfo(dt).tiny ** 0.5
+            want = self.rate.to(dt) * value.clamp_min(0) / gn.clamp_min(tiny)
+            rho = torch.maximum(rho, want.clamp_max(self._rate_speed(dt)))
+        return rho
+
+    def descent_margin(
+        self, z: torch.Tensor, g: torch.Tensor, value: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``m = |g| rho``, the law guarantees ``g . v <= -m`` (before the bounds of steps 3-4)."""
+        gn = torch.linalg.vector_norm(g, dim=-1)
+        return gn * self.speed_along(z, gn, value)
+
+    def _rate_speed(self, dtype: torch.dtype) -> torch.Tensor:
+        s = self.rate_speed.to(dtype)
+        return torch.where(torch.isfinite(s), s, self.max_speed.to(dtype))
+
+    def forward(
+        self,
+        energy: Energy,
+        z: torch.Tensor,
+        u: torch.Tensor,
+        value: torch.Tensor | None = None,
+        g: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Apply the law (module docstring): ``z, u (..., n)`` -> ``v (..., n)``.
+
+        ``value`` (``V(z)``) and ``g`` (``grad V(z)``) may be passed when known (both or
+        neither).  A row of ``u`` with a NaN or inf entry is replaced by 0 first (so ``v``
+        is pure descent there).
+        """
+        if value is None or g is None:
+            value, g = energy.value_and_grad(z)
+        u = torch.where(
+            torch.isfinite(u).all(-1, keepdim=True),
+            u,
+            torch.zeros((), dtype=u.dtype, device=u.device),
+        )
+        tiny = torch.finfo(z.dtype).tiny ** 0.5
+        g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
+        gn = g2.sqrt()
+        margin = (gn[..., 0] * self.speed_along(z, gn[..., 0], value)).unsqueeze(-1)
+        excess = torch.relu((g * u).sum(-1, keepdim=True) + margin)
+        v = u - (excess / g2.clamp_min(tiny)) * g  # 1. projection
+        v = self._bounded(energy, z, v, g, gn)  # 3.-4.
+        r = self.goal_radius.to(z.dtype)
+        stationary = (gn < self.stationary_tol.to(z.dtype)) & (
+            (z * z).sum(-1, keepdim=True) > r * r
+        )
+        return self._escape(energy, z, v, stationary)  # 2. (exactly at stationary points)
+
+    def _bounded(
+        self, energy: Energy, z: torch.Tensor, v: torch.Tensor, g: torch.Tensor, gn: torch.Tensor
+    ) -> torch.Tensor:
+        """Steps 3-4: ``|v| <= max_speed`` and ``V(z + dt v) < V(z)``, keeping the descent.
+
+        "No bound" is a huge finite speed rather than ``inf``, so that no ``inf * 0`` turns
+        a gradient into NaN.
+        """
+        dtype = z.dtype
+        tiny = torch.finfo(dtype).tiny ** 0.5
+        huge = torch.finfo(dtype).max ** 0.25
+        ghat = g / gn.clamp_min(tiny)
+        a = -(ghat * v).sum(-1, keepdim=True)  # speed along -g (>= rho >= 0)
+        w = v + a * ghat  # the part across g
+        wn = torch.linalg.vector_norm(w, dim=-1, keepdim=True)
+        S = self.max_speed.to(dtype).clamp_max(huge)
+        step = self.dt.to(dtype)
+        K = self.step_hessian_bound(energy, z).unsqueeze(-1).clamp_min(tiny)
+        # q: the largest speed along -g at which a step still descends ("huge" without dt)
+        q = torch.where(
+            step > 0,
+            2 * (1 - STEP_SLACK) * gn / (K * step.clamp_min(tiny)),
+            torch.full_like(gn, huge),
+        ).clamp_max(huge)
+        a_new = torch.minimum(a, torch.minimum(S.expand_as(a), q))
+        room = torch.minimum(S * S - a_new * a_new, a_new * (q - a_new))
+        positive = room > 0
+        w_max = torch.where(positive, torch.sqrt(torch.where(positive, room, 1.0)), 0.0)
+        shrink = torch.where(wn > w_max, w_max / wn.clamp_min(tiny), torch.ones_like(wn))
+        return w * shrink - a_new * ghat
+
+    def _escape(
+        self, energy: Energy, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor
+    ) -> torch.Tensor:
+        """Lemma 3.2 at the ``stationary`` rows ``(..., 1)``; the Hessian only where needed."""
+
+        def dense(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
+            return torch.where(stationary, self._escape_direction(z, energy.hessian(z)), v)
+
+        if _tracing():
+            return torch.cond(stationary.any(), dense, _keep, (z, v, stationary))
+        if not bool(stationary.any()):
+            return v
+        mask = stationary.squeeze(-1)
+        v = v.clone()
+        v[mask] = self._escape_direction(z[mask], energy.hessian(z[mask]))
+        return v
+
+    def _escape_direction(self, z: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+        """``escape_speed`` times the eigenvector of the smallest eigenvalue, sign with ``d . z <= 0``."""
+        _, vec = torch.linalg.eigh(H)
+        d = vec[..., 0]
+        d = torch.where((d * z).sum(-1, keepdim=True) > 0, -d, d)
+        return self.escape_speed.to(z.dtype) * d
+
+
+def _outside_bound(energy: Energy, box: torch.Tensor, reach: float) -> float:
+    """``K`` for every state outside ``box``: the balls of radius ``reach`` around them stay
+    at least ``d_i - reach`` from each centre ``c_i``, ``d_i`` its distance to the box's outside."""
+    w = energy.weights.detach().double()
+    c = energy.rbf.centers.detach().double()
+    s = energy.rbf.widths.detach().double()
+    inside = ((c >= box[0]) & (c <= box[1])).all(-1)
+    depth = torch.minimum(c - box[0], box[1] - c).amin(-1)
+    d = torch.where(inside, depth, torch.zeros_like(depth))
+    rho = (d - reach).clamp_min(0) / s
+    return float(2 * w[0].abs() + (hessian_envelope(rho) * w[1:].abs() / s**2).sum())
