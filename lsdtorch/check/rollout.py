@@ -94,10 +94,14 @@ def converge(
     tol: float,
     method: str = "rk4",
     check_every: int = 25,
+    shrink: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Integrate until every state is within ``tol`` of ``goal`` or ``max_time`` passes.
 
-    Memory stays ``O(B n)``: no trajectory is stored.
+    Memory stays ``O(B n)``: no trajectory is stored.  With ``shrink`` (default) a state
+    stops at the first check within ``tol`` and only the others are integrated on (the
+    policy then sees batches of changing size); ``shrink=False`` integrates every row to
+    the end.
 
     Parameters
     ----------
@@ -121,13 +125,23 @@ def converge(
     finite = torch.ones(x.shape[0], dtype=torch.bool)
     n_steps = int(max_time / dt + 0.5)
     h = torch.tensor(dt, dtype=x.dtype)
+    active = torch.arange(x.shape[0])  # rows still on their way (arrived ones stay put)
+    xa = x
     for k in range(1, n_steps + 1):
-        x = _step(policy, x, h, method)
+        xa = _step(policy, xa, h, method)
         if k % check_every == 0 or k == n_steps:
-            finite &= torch.isfinite(x).all(-1)
-            x = torch.where(finite[:, None], x, torch.zeros_like(x) + float("nan"))
-            inside = ((x - goal).norm(dim=-1) < tol) & torch.isinf(arrival)
-            arrival[inside] = k * dt
-            if (~torch.isinf(arrival) | ~finite).all():
+            ok = torch.isfinite(xa).all(-1)
+            finite[active[~ok]] = False
+            x[active] = torch.where(ok[:, None], xa, torch.full_like(xa, float("nan")))
+            inside = ok & ((xa - goal).norm(dim=-1) < tol)
+            arrival[active[inside & torch.isinf(arrival[active])]] = k * dt
+            if shrink:
+                keep = ok & ~inside
+                active, xa = active[keep], xa[keep]
+            elif (~torch.isinf(arrival) | ~finite).all():
                 break
+            if len(active) == 0:
+                break
+    if len(active):
+        x[active] = xa
     return x, arrival, finite

@@ -438,32 +438,38 @@ def verify_policy(
         h = (horizon / T) if horizon is not None else 1000 * (float(policy.law.dt) or 1e-3)
         rep.horizon = h * T
         dt = h / 200 if obstacles is None else min(h / 200, barrier.max_step)
-        for kind, z0 in starts.items():
-            final, arrival, finite = converge(
-                watch,
-                frame.to_data(z0),
-                policy.goal,
-                dt=dt * T,
-                max_time=20 * h * T,
-                tol=rep.tol,
-                method="rk4",
-            )
-            ok = torch.isfinite(arrival) & finite
+        z0 = torch.cat(list(starts.values()))  # one batch: the sets share every step
+        final, arrival, finite = converge(
+            watch,
+            frame.to_data(z0),
+            policy.goal,
+            dt=dt * T,
+            max_time=20 * h * T,
+            tol=rep.tol,
+            method="rk4",
+            shrink=obstacles is None,  # the no-entry watch follows the rows of the batch
+        )
+        ok = torch.isfinite(arrival) & finite
+        if ok.any():
+            rep.worst_arrival = float(arrival[ok].max())
+        if obstacles is not None:
+            watch(final)  # the last states too
+            rep.rollouts_entered = int(watch.entered.sum())
+        at = 0
+        for kind, zk in starts.items():
+            part = slice(at, at + len(zk))
+            at += len(zk)
             if kind == "region":
-                if obstacles is not None:
-                    watch(final)  # the last states too
-                    rep.rollouts_entered = int(watch.entered.sum())
-                rep.arrival_times = arrival
-                rep.rollouts = len(z0)
-                rep.non_finite = int((~finite).sum())
-                rep.converged = int(ok.sum())
-                d = (final - policy.goal).norm(dim=-1)
-                rep.max_final_distance = float(d[finite].max()) if finite.any() else float("inf")
+                rep.arrival_times = arrival[part]
+                rep.rollouts = len(zk)
+                rep.non_finite = int((~finite[part]).sum())
+                rep.converged = int(ok[part].sum())
+                d = (final[part] - policy.goal).norm(dim=-1)
+                fin = finite[part]
+                rep.max_final_distance = float(d[fin].max()) if fin.any() else float("inf")
             else:
-                setattr(rep, f"{kind}_rollouts", len(z0))
-                setattr(rep, f"{kind}_converged", int(ok.sum()))
-            if ok.any():
-                rep.worst_arrival = max(rep.worst_arrival, float(arrival[ok].max()))
+                setattr(rep, f"{kind}_rollouts", len(zk))
+                setattr(rep, f"{kind}_converged", int(ok[part].sum()))
     rep.seconds = time.perf_counter() - t0
     return rep
 
