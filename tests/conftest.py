@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import pytest
 import torch
 
-torch.set_num_threads(2)
+# 2 threads on the 2-core CI machine; LSDTORCH_TEST_THREADS=1 when the machine is shared
+# (oversubscribed OpenMP threads slow every small op down by an order of magnitude)
+torch.set_num_threads(int(os.environ.get("LSDTORCH_TEST_THREADS", "2")))
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

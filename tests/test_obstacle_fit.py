@@ -96,9 +96,7 @@ def test_rollouts_converge_and_never_enter(layout):
     policy = result.policy
     x0 = feasible_starts(policy, N_STARTS)
     assert len(x0) == N_STARTS
-    done, entered, steps = euler_until_converged(
-        policy, x0, policy.max_step, MAX_TIME_S, TOL_MM
-    )
+    done, entered, steps = euler_until_converged(policy, x0, policy.max_step, MAX_TIME_S, TOL_MM)
     print(
         f"\n{int(done.sum())}/{N_STARTS} within {TOL_MM} mm after {steps} Euler steps; {int(entered.sum())} entered an obstacle"
     )
@@ -171,14 +169,9 @@ def test_saved_policy_carries_obstacles_and_moves_them_with_the_goal(layout):
     torch.save(policy, buf)
     buf.seek(0)
     loaded = torch.load(buf, weights_only=False)
-    assert (
-        isinstance(loaded.obstacles, Obstacles)
-        and loaded.barrier.max_step == policy.max_step
-    )
+    assert isinstance(loaded.obstacles, Obstacles) and loaded.barrier.max_step == policy.max_step
     torch.testing.assert_close(loaded(x), policy(x), rtol=0, atol=0)
-    torch.testing.assert_close(
-        loaded.obstacles.vertices, obstacles.vertices
-    )  # goal-relative
+    torch.testing.assert_close(loaded.obstacles.vertices, obstacles.vertices)  # goal-relative
     offset = torch.tensor([7.0, -3.0], dtype=torch.float64)
     loaded.goal = loaded.goal + offset
     torch.testing.assert_close(loaded(x + offset), policy(x))

@@ -91,8 +91,11 @@ def critical_cells(
     """Cubes ``centers +- half`` that may hold a critical point of ``V``, refined ``depth`` times.
 
     A cube is cleared when ``||grad V(centre)|| > L * half * sqrt(n)`` with ``L`` the
-    :func:`local_lipschitz` bound: then ``grad V`` cannot vanish in it.  Uncleared
-    cubes are split into ``2^n`` halves and tested again.
+    :func:`local_lipschitz` bound, or -- second order, sharper where the RBFs' absolute
+    bounds are loose -- when ``||grad V(c)|| > ||Hess V(c)|| r + M_3 r^2 / 2`` with
+    ``r = half sqrt(n)`` and ``M_3`` a bound on the third derivative over the cube
+    (:meth:`~lsdtorch.models.Energy.third_derivative_bound`): then ``grad V`` cannot
+    vanish in it.  Uncleared cubes are split into ``2^n`` halves and tested again.
 
     With ``floor > 0`` a cube wholly outside the ball ``||x|| <= floor_radius`` is
     cleared only when ``||grad V(centre)|| > L * half * sqrt(n) + floor``, i.e. when
@@ -120,10 +123,21 @@ def critical_cells(
         g = torch.cat([energy.grad(c) for c in centers.split(16384)])
         L = torch.cat([local_lipschitz(energy, c, half) for c in centers.split(4096)])
         reach = half * n**0.5
-        need = L * reach
-        if floor > 0:
-            need = need + floor * (centers.norm(dim=-1) - reach > floor_radius)
-        centers = centers[g.norm(dim=-1) <= need]
+        extra = 0.0 if floor <= 0 else floor * (centers.norm(dim=-1) - reach > floor_radius)
+        gn = g.norm(dim=-1)
+        open_ = gn <= L * reach + extra  # the first-order test cannot clear these
+        if open_.any():  # the second-order test, where the Hessian at the centre is known
+            c = centers[open_]
+            H = torch.cat([energy.hessian(k) for k in c.split(4096)])
+            Hn = torch.linalg.matrix_norm(H, ord=2)
+            M3 = torch.cat([energy.third_derivative_bound(k, reach) for k in c.split(4096)])
+            second = Hn * reach + 0.5 * M3 * reach**2
+            if floor > 0:
+                second = second + extra[open_]
+            still = gn[open_] <= second
+            open_ = open_.clone()
+            open_[open_.nonzero()[:, 0]] = still
+        centers = centers[open_]
         if level < depth:
             centers = (centers[:, None, :] + 0.5 * half * corners).reshape(-1, n)
             half *= 0.5
@@ -275,8 +289,13 @@ def local_minima(
     found = []
     for x in seeds.split(chunk):
         x = x.clone()
-        for _ in range(n_iter):
+        for it in range(n_iter):
             g = energy.grad(x)  # (S, n)
+            done = g.norm(dim=-1) < grad_tol  # converged: a step would not move them
+            found.append(x[done])
+            x, g = x[~done], g[~done]
+            if len(x) == 0:
+                break
             lam, vec = torch.linalg.eigh(energy.hessian(x))  # (S, n), (S, n, n)
             coef = (vec.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1) / lam.abs().clamp_min(
                 1e-12
@@ -284,8 +303,10 @@ def local_minima(
             dx = -(vec @ coef.unsqueeze(-1)).squeeze(-1)
             norm = dx.norm(dim=-1, keepdim=True)
             x = x + dx * (step / norm.clamp_min(step))
-        done = energy.grad(x).norm(dim=-1) < grad_tol
-        found.append(x[done])
+            if it % 5 == 4:  # seeds that met follow one path from there: keep one of each
+                x = x[first_of_each(torch.round(x / (step * 1e-3)))]
+        if len(x):
+            found.append(x[energy.grad(x).norm(dim=-1) < grad_tol])
     pts = torch.cat(found)
     if len(pts) == 0:
         return pts, pts.new_zeros(0)

@@ -181,6 +181,8 @@ class StageReport:
         Why the stage stopped.
     objective : float
         ``1/2 theta^T P theta + q^T theta`` at the last solution.
+    free_objective : float
+        The same at the first solution (equalities and bounds only, no cut).
     """
 
     name: str
@@ -196,6 +198,7 @@ class StageReport:
     cuts_by_kind: dict[str, int] = field(default_factory=dict)
     message: str = ""
     objective: float = float("nan")
+    free_objective: float = float("nan")
 
     def summary(self) -> str:
         """One line for logs."""
@@ -251,6 +254,8 @@ def constraint_generation(
         for _ in range(max_iter):
             t0 = time.perf_counter()
             theta = _solve_with_fallbacks(P, q, batches, report, A, b, lb, ub)
+            if not batches:  # the objective with the equalities alone: the cuts' cost is above it
+                report.free_objective = float(0.5 * theta @ P @ theta + q @ theta)
             t1 = time.perf_counter()
             cuts = find_violations(theta)
             t2 = time.perf_counter()

@@ -8,6 +8,7 @@ allowed.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -36,6 +37,29 @@ def hessian_envelope(rho: torch.Tensor) -> torch.Tensor:
     far = (rho * rho - 1) * near
     mid = torch.full_like(rho, _G_PEAK)
     return torch.where(rho <= _G_KNEE, near, torch.where(rho <= math.sqrt(3.0), mid, far))
+
+
+_G3_KNEE = 3.0**0.25  # where (r^3 + 3 r) exp(-r^2 / 2) peaks
+
+
+def _third_envelope(rho: torch.Tensor) -> torch.Tensor:
+    """``G_3(rho) = sup_{r >= rho} (r^3 + 3 r) exp(-r^2 / 2)``, elementwise."""
+    peak = (_G3_KNEE**3 + 3 * _G3_KNEE) * math.exp(-0.5 * _G3_KNEE**2)
+    far = (rho**3 + 3 * rho) * torch.exp(-0.5 * rho * rho)
+    return torch.where(rho <= _G3_KNEE, torch.full_like(rho, peak), far)
+
+
+#: The tabulated envelope's resolution (entries per unit of rho) and range (beyond: 0).
+_TABLE_STEPS = 64
+_TABLE_RANGE = 12
+
+
+@functools.cache
+def _envelope_table(dtype: torch.dtype, device) -> torch.Tensor:
+    """``G`` at ``rho = k / _TABLE_STEPS``, ``k = 0 .. _TABLE_RANGE * _TABLE_STEPS``; 0 beyond
+    (``G(12) < 1e-29``)."""
+    rho = torch.arange(_TABLE_RANGE * _TABLE_STEPS + 1, dtype=torch.float64) / _TABLE_STEPS
+    return torch.cat([hessian_envelope(rho), rho.new_zeros(1)]).to(dtype=dtype, device=device)
 
 
 def _grad_envelope(rho: torch.Tensor) -> torch.Tensor:
@@ -149,7 +173,23 @@ class Energy(nn.Module):
         r = torch.as_tensor(radius, dtype=points.dtype)
         r = r[:, None] if r.ndim == 1 else r
         rho = (d - r).clamp_min(0) / s
-        return 2 * w[0].abs() + hessian_envelope(rho) @ (w[1:].abs() / s**2)
+        # the envelope tabulated at rho rounded down (it decreases, so this bounds it): a gather
+        table = _envelope_table(points.dtype, points.device)
+        idx = (rho * _TABLE_STEPS).floor().long().clamp_max(len(table) - 1)
+        return 2 * w[0].abs() + table[idx] @ (w[1:].abs() / s**2)
+
+    def third_derivative_bound(self, points: torch.Tensor, radius) -> torch.Tensor:
+        """Upper bounds of the third derivative's norm over the balls ``|y - points| <= radius``.
+
+        The bowl's third derivative vanishes; a Gaussian's is at most
+        ``G_3(|y - c_i| / s_i) / s_i^3`` with ``G_3(rho) = sup_{r >= rho} (r^3 + 3 r) exp(-r^2 / 2)``.
+        ``(P, n) -> (P,)``.
+        """
+        w = self.weights.detach().to(points.dtype)
+        s = self.rbf.widths.to(points.dtype)
+        d = torch.cdist(points, self.rbf.centers.to(points.dtype))  # (P, K)
+        rho = (d - torch.as_tensor(radius, dtype=points.dtype)).clamp_min(0) / s
+        return _third_envelope(rho) @ (w[1:].abs() / s**3)
 
     def bowl_radius(self) -> float:
         """A radius ``R`` beyond which the bowl dominates: ``x . grad V(x) > 0`` for ``|x| >= R``.
