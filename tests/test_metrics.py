@@ -46,16 +46,16 @@ def test_dtw_matches_a_naive_recursion(gen):
 
 def test_exact_policy_scores_zero():
     """xdot = -x reproduces its own Euler trajectory exactly: SEA and DTWD vanish."""
-    dt = 0.01
+    dt = 0.05  # 600 steps: the demonstration ends at the goal to 1e-13 (no translation)
     demo = torch.stack(
-        [torch.tensor([2.0, 1.0], dtype=torch.float64) * (1 - dt) ** k for k in range(300)]
+        [torch.tensor([2.0, 1.0], dtype=torch.float64) * (1 - dt) ** k for k in range(600)]
     )
 
     class Decay(torch.nn.Module):
         def forward(self, x):
             return -x
 
-    d = Demonstrations([demo], dt=dt, goal=[0.0, 0.0], goal_tol=0.2)
+    d = Demonstrations([demo], dt=dt, goal=[0.0, 0.0])
     s = score(Decay(), d)
     assert s.sea < 1e-20 and s.dtwd < 1e-12
     assert s.vrmse < 0.02  # finite differences of the demonstration vs the exact field

@@ -169,7 +169,7 @@ def test_saved_policy_carries_obstacles_and_moves_them_with_the_goal(layout):
     torch.save(policy, buf)
     buf.seek(0)
     loaded = torch.load(buf, weights_only=False)
-    assert isinstance(loaded.obstacles, Obstacles) and loaded.barrier.max_step == policy.max_step
+    assert isinstance(loaded.obstacles, Obstacles) and loaded.max_step == policy.max_step
     torch.testing.assert_close(loaded(x), policy(x), rtol=0, atol=0)
     torch.testing.assert_close(loaded.obstacles.vertices, obstacles.vertices)  # goal-relative
     offset = torch.tensor([7.0, -3.0], dtype=torch.float64)

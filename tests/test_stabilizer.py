@@ -98,8 +98,11 @@ def test_shapes_batched_chunked_and_unbatched(gen):
     torch.testing.assert_close(
         torch.stack([policy(xi) for xi in x.reshape(-1, 2)]).reshape(3, 20, 2), ref
     )
-    policy.chunk_size = 7  # 60 states in chunks of 7
-    torch.testing.assert_close(policy(x), ref, rtol=0, atol=0)
+    pieces = torch.cat([policy(c) for c in x.reshape(-1, 2).split(7)]).reshape(3, 20, 2)
+    policy.chunk_size = 7  # 60 states in chunks of 7: exactly the pieces, evaluated one by one
+    torch.testing.assert_close(policy(x), pieces, rtol=0, atol=0)
+    # and the whole batch up to rounding (a BLAS matmul may sum in another order per size)
+    torch.testing.assert_close(policy(x), ref, rtol=1e-13, atol=1e-15)
 
 
 # -- differentiable ------------------------------------------------------------------------------

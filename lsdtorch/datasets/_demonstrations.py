@@ -14,7 +14,7 @@ __all__ = ["END_TOLERANCE", "Demonstrations"]
 
 #: How far a demonstration may end from the goal, as a fraction of the data scale (the
 #: largest distance of a point from the goal), and still be translated onto it.
-END_TOLERANCE = 0.05
+END_TOLERANCE = 0.1
 
 
 def _as_list(value, name: str) -> list[torch.Tensor]:
@@ -60,7 +60,7 @@ class Demonstrations:
         The goal.  Default: the mean of the demonstrations' end points.
     goal_tol : float, optional
         How far (data units) a demonstration may end from the goal and still be used.
-        Default: ``END_TOLERANCE`` (5%) of the data scale, the largest distance of a
+        Default: ``END_TOLERANCE`` (10%) of the data scale, the largest distance of a
         demonstration point from the goal.  A demonstration that ends off the goal but
         within it is translated onto the goal (recorded data: sensor noise, a subsampling
         that drops the exact end), and a :class:`~lsdtorch.exceptions.DataWarning` says

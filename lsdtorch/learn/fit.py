@@ -22,7 +22,6 @@ from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
 from ..models.policy import StablePolicy
-from ..models.stabilize import default_step_cell
 from ..obstacles import ObstacleBarrier, Obstacles
 from .config import FitConfig
 from .controller_stage import fit_controller_stage
@@ -311,9 +310,6 @@ def stable_policy(
         barrier=barrier,
         project=stable,
     )
-    if stable:
-        box = problem.region.padded(0.5).as_tensor()
-        policy.law.build_step_table(energy, box, default_step_cell(energy))
     policy.grid_eps = problem.eps * float(frame.length)  # `lsdtorch verify` re-checks at it
     policy.search = problem.search  # ... with the same kind of search
     return policy

@@ -21,13 +21,16 @@ Given a goal-relative (canonical) state ``z``, a base velocity ``u`` and the ene
    smallest eigenvalue;
 3. **speed bound** ``|v| <= max_speed`` that keeps the descent: the part of ``v`` across
    ``g`` is shortened first, the part along ``-g`` only down to ``max_speed``;
-4. **discrete-time descent** at the control period ``dt``: with ``K`` a bound on
-   ``||Hess V||`` over the ball the step can reach, ``V(z + dt v) <= V(z) + dt g . v +
-   K dt^2 |v|^2 / 2``, so ``V(z + dt v) < V(z)`` whenever ``K dt |v|^2 / 2 < (1 - delta)
-   |g . v|``; the part across ``g`` is shortened to make it so, then the part along
-   ``-g`` (where even a pure descent step would overshoot).  ``K`` comes from
-   :meth:`~lsdtorch.models.Energy.hessian_bound`: a table over cells of a box (built by
-   :meth:`DescentLaw.build_step_table`) and a bound for everything outside it.
+4. **discrete-time descent** at the control period ``dt``: Taylor's theorem with a bound
+   ``M_3`` on the third derivative over the ball the step can reach gives
+   ``V(z + h) <= V(z) + g . h + K |h|^2 / 2`` with ``K = ||Hess V(z)||_F + M_3 |h|_max / 3``
+   (:meth:`~lsdtorch.models.Energy.hessian` at ``z``,
+   :meth:`~lsdtorch.models.Energy.third_derivative_bound` over the ball of radius
+   ``|h|_max = dt min(|v|, max_speed)``), so ``V(z + dt v) < V(z)`` whenever
+   ``K dt |v|^2 / 2 < (1 - delta) |g . v|``; the part across ``g`` is shortened to make it
+   so, then the part along ``-g`` (where even a pure descent step would overshoot).  The
+   bound is local (the curvature at ``z``, not over a region), so it slows the flow only
+   where a step of ``dt`` really could climb.
 
 Every piece is closed form and branch-free but the escape (a ``torch.cond`` under
 ``torch.compile`` / ``torch.export``); the result is differentiable in ``z`` and ``u``.
@@ -42,16 +45,12 @@ import torch
 from torch import nn
 
 from .._validation import check_positive
-from .energy import Energy, hessian_envelope
+from .energy import Energy
 
 __all__ = ["DescentLaw"]
 
 #: ``V(z + dt v) <= V(z) - delta dt |g . v|`` is what the step bound keeps (a slack below 1).
 STEP_SLACK = 0.1
-
-#: Most cells of a step table (the box is covered more coarsely beyond).
-MAX_TABLE_CELLS = 1 << 16
-
 
 def _tracing() -> bool:
     """True under ``torch.compile`` / ``torch.export``: take the branch-free path."""
@@ -165,13 +164,6 @@ class DescentLaw(nn.Module):
         }
         for name, value in values.items():
             self.register_buffer(name, torch.tensor(value, dtype=torch.float64))
-        # the step table (build_step_table): K per cell of a box, K_far outside
-        self.register_buffer("step_table", torch.zeros(0, dtype=torch.float64))
-        self.register_buffer("step_lower", torch.zeros(0, dtype=torch.float64))
-        self.register_buffer("step_cell", torch.tensor(1.0, dtype=torch.float64))
-        self.register_buffer("step_shape", torch.zeros(0, dtype=torch.long))
-        self.register_buffer("step_far", torch.tensor(math.inf, dtype=torch.float64))
-        self.register_buffer("step_reach", torch.tensor(0.0, dtype=torch.float64))
 
     def extra_repr(self) -> str:
         parts = [f"sigma={float(self.sigma):.3g}"]
@@ -181,63 +173,21 @@ class DescentLaw(nn.Module):
                 parts.append(f"{name}={v:.3g}")
         return ", ".join(parts)
 
-    # -- the step table -------------------------------------------------------------------
-    def build_step_table(self, energy: Energy, box: torch.Tensor, cell: float) -> DescentLaw:
-        """Tabulate ``K`` (the Hessian bound of the step bound) on cells of side ``cell`` over ``box`` ``(2, n)``.
+    def step_curvature(
+        self, energy: Energy, z: torch.Tensor, reach: torch.Tensor
+    ) -> torch.Tensor:
+        """``K`` of the step bound at ``z``: ``V(z + h) <= V(z) + g . h + K |h|^2 / 2`` for ``|h| <= reach``.
 
-        Needs ``dt`` and ``max_speed``: a step moves at most ``dt * max_speed``, so each
-        cell's bound covers the cell grown by that much; outside the box one bound holds
-        for every state.  Call it again whenever the energy's weights change (in place;
-        returns ``self``).
+        ``K = ||Hess V(z)||_F + M_3 reach / 3``, ``M_3`` bounding the third derivative over
+        the ball of radius ``reach`` around ``z`` (Taylor's theorem with the Lagrange
+        remainder).  ``z (..., n)``, ``reach (..., 1)`` -> ``(..., 1)``.
         """
-        if float(self.dt) <= 0 or not math.isfinite(float(self.max_speed)):
-            raise ValueError("build_step_table: needs a dt and a finite max_speed")
-        check_positive(cell, "cell")
-        box = box.detach().to(torch.float64)
-        n = box.shape[1]
-        reach = float(self.dt * self.max_speed)
-        size = box[1] - box[0]
-        count = torch.ceil(size / cell).long().clamp_min(1)
-        while int(count.prod()) > MAX_TABLE_CELLS:
-            cell *= 2.0 ** (1.0 / n) * 1.05
-            count = torch.ceil(size / cell).long().clamp_min(1)
-        axes = [
-            box[0, j] + cell * (torch.arange(int(count[j]), dtype=torch.float64) + 0.5)
-            for j in range(n)
-        ]
-        centres = torch.stack([m.reshape(-1) for m in torch.meshgrid(*axes, indexing="ij")], -1)
-        half_diag = 0.5 * cell * n**0.5
-        K = torch.cat([energy.hessian_bound(c, half_diag + reach) for c in centres.split(4096)])
-        self.step_table = K
-        self.step_lower = box[0].clone()
-        self.step_cell = torch.tensor(float(cell), dtype=torch.float64)
-        self.step_shape = count
-        self.step_far = torch.tensor(_outside_bound(energy, box, reach), dtype=torch.float64)
-        self.step_reach = torch.tensor(reach, dtype=torch.float64)
-        return self
-
-    def step_hessian_bound(self, energy: Energy, z: torch.Tensor) -> torch.Tensor:
-        """``K(z)`` of the step bound: ``(..., n) -> (...)``.
-
-        The table's cell (or its outside bound) where the table covers the reach of one
-        step (``dt * max_speed`` no larger than when it was built), else the global
-        :meth:`~lsdtorch.models.Energy.lipschitz_grad`.
-        """
-        dtype = z.dtype
-        w = energy.weights.to(dtype)
-        s2 = energy.rbf.inv_var.to(dtype)
-        K_all = 2 * w[0].abs() + (w[1:].abs() * s2).sum()
-        if self.step_table.numel() == 0:
-            return K_all.expand(z.shape[:-1])
-        lo = self.step_lower.to(dtype)
-        idx = torch.floor((z - lo) / self.step_cell.to(dtype)).long()  # (..., n)
-        shape = self.step_shape
-        inside = ((idx >= 0) & (idx < shape)).all(-1)
-        strides = torch.cat([torch.cumprod(shape.flip(0), 0).flip(0)[1:], shape.new_ones(1)])
-        flat = (torch.minimum(idx.clamp_min(0), shape - 1) * strides).sum(-1)
-        K = torch.where(inside, self.step_table.to(dtype)[flat], self.step_far.to(dtype))
-        valid = self.dt * self.max_speed <= self.step_reach * (1 + 1e-12)
-        return torch.where(valid.to(z.device), K, K_all)
+        n = z.shape[-1]
+        H = energy.hessian(z)
+        curvature = torch.linalg.matrix_norm(H).unsqueeze(-1)  # Frobenius >= spectral
+        flat = reach.detach().reshape(-1)
+        M3 = energy.third_derivative_bound(z.detach().reshape(-1, n), flat)
+        return curvature + (M3 * flat / 3).reshape(reach.shape)
 
     # -- the law --------------------------------------------------------------------------
     def speed_along(
@@ -318,13 +268,12 @@ class DescentLaw(nn.Module):
         wn = torch.linalg.vector_norm(w, dim=-1, keepdim=True)
         S = self.max_speed.to(dtype).clamp_max(huge)
         step = self.dt.to(dtype)
-        K = self.step_hessian_bound(energy, z).unsqueeze(-1).clamp_min(tiny)
-        # q: the largest speed along -g at which a step still descends ("huge" without dt)
-        q = torch.where(
-            step > 0,
-            2 * (1 - STEP_SLACK) * gn / (K * step.clamp_min(tiny)),
-            torch.full_like(gn, huge),
-        ).clamp_max(huge)
+        # q: the largest speed along -g at which a step of dt still descends ("huge" without dt)
+        q = torch.full_like(gn, huge)
+        if _tracing() or float(self.dt) > 0:
+            K = self.step_curvature(energy, z, step * torch.minimum(a.hypot(wn), S))
+            bound = 2 * (1 - STEP_SLACK) * gn / (K.clamp_min(tiny) * step.clamp_min(tiny))
+            q = torch.where(step > 0, bound.clamp_max(huge), q)
         a_new = torch.minimum(a, torch.minimum(S.expand_as(a), q))
         room = torch.minimum(S * S - a_new * a_new, a_new * (q - a_new))
         positive = room > 0
@@ -355,16 +304,3 @@ class DescentLaw(nn.Module):
         d = vec[..., 0]
         d = torch.where((d * z).sum(-1, keepdim=True) > 0, -d, d)
         return self.escape_speed.to(z.dtype) * d
-
-
-def _outside_bound(energy: Energy, box: torch.Tensor, reach: float) -> float:
-    """``K`` for every state outside ``box``: the balls of radius ``reach`` around them stay
-    at least ``d_i - reach`` from each centre ``c_i``, ``d_i`` its distance to the box's outside."""
-    w = energy.weights.detach().double()
-    c = energy.rbf.centers.detach().double()
-    s = energy.rbf.widths.detach().double()
-    inside = ((c >= box[0]) & (c <= box[1])).all(-1)
-    depth = torch.minimum(c - box[0], box[1] - c).amin(-1)
-    d = torch.where(inside, depth, torch.zeros_like(depth))
-    rho = (d - reach).clamp_min(0) / s
-    return float(2 * w[0].abs() + (hessian_envelope(rho) * w[1:].abs() / s**2).sum())

@@ -183,13 +183,19 @@ class Energy(nn.Module):
 
         The bowl's third derivative vanishes; a Gaussian's is at most
         ``G_3(|y - c_i| / s_i) / s_i^3`` with ``G_3(rho) = sup_{r >= rho} (r^3 + 3 r) exp(-r^2 / 2)``.
-        ``(P, n) -> (P,)``.
+        ``radius`` is a float or a ``(P,)`` tensor; ``(P, n) -> (P,)``.
         """
         w = self.weights.detach().to(points.dtype)
         s = self.rbf.widths.to(points.dtype)
-        d = torch.cdist(points, self.rbf.centers.to(points.dtype))  # (P, K)
-        rho = (d - torch.as_tensor(radius, dtype=points.dtype)).clamp_min(0) / s
-        return _third_envelope(rho) @ (w[1:].abs() / s**3)
+        c = self.rbf.centers.to(points.dtype)
+        # |y - c|^2 expanded (no (P, K, n) temporary; cdist's shape-dependent paths would
+        # put guards on the batch size under torch.export)
+        d2 = (points * points).sum(-1, keepdim=True) - 2 * points @ c.T + (c * c).sum(-1)
+        d = d2.clamp_min(0).sqrt()  # (P, K)
+        r = torch.as_tensor(radius, dtype=points.dtype, device=points.device)
+        r = r[:, None] if r.ndim == 1 else r
+        rho = (d - r).clamp_min(0) / s
+        return (_third_envelope(rho) * (w[1:].abs() / s**3)).sum(-1)
 
     def bowl_radius(self) -> float:
         """A radius ``R`` beyond which the bowl dominates: ``x . grad V(x) > 0`` for ``|x| >= R``.

@@ -108,9 +108,9 @@ class StablePolicy(nn.Module):
     rate_speed : float, optional
     dt : float, optional
         The control period (data time units) at which the policy also descends in
-        discrete time, ``V(x + dt xdot) < V(x)`` (:class:`DescentLaw`, step 4).  Needs
-        ``max_speed`` to use the local Hessian bound (:meth:`DescentLaw.build_step_table`,
-        which ``fit`` and :func:`stabilize` call); default: continuous time only.
+        discrete time, ``V(x + dt xdot) < V(x)`` (:class:`DescentLaw`, step 4: the
+        Hessian at ``x`` and a third-derivative bound over the ball one step can reach);
+        default: continuous time only.
     region : array-like, shape (2, n), optional
         The box where the fit enforced the stage conditions on its grid (same coordinates
         as ``workspace``); default ``workspace``.

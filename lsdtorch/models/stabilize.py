@@ -180,16 +180,9 @@ def stabilize(
             dt=dt,
             base_frame=frame,
         )
-        if dt is not None and max_speed is not None:
-            policy.law.build_step_table(energy, policy._box, default_step_cell(energy))
     policy = policy.to(dtype)
     _probe(policy)
     return policy
-
-
-def default_step_cell(energy: Energy) -> float:
-    """Cells of a step table: half the narrowest RBF width."""
-    return 0.5 * float(energy.rbf.widths.min())
 
 
 def _around_policy(
@@ -232,19 +225,6 @@ def _around_policy(
         barrier=copy.deepcopy(source.barrier),
         base_frame=frame,
     )
-    same_reach = policy.dt == source.dt and policy.max_speed == source.max_speed
-    if source.law.step_table.numel() and same_reach:
-        for name in (
-            "step_table",
-            "step_lower",
-            "step_cell",
-            "step_shape",
-            "step_far",
-            "step_reach",
-        ):
-            setattr(policy.law, name, getattr(source.law, name).clone())
-    elif policy.dt is not None and policy.max_speed is not None:
-        policy.law.build_step_table(energy, policy._box, default_step_cell(energy))
     return policy
 
 
