@@ -52,6 +52,7 @@ __all__ = ["DescentLaw"]
 #: ``V(z + dt v) <= V(z) - delta dt |g . v|`` is what the step bound keeps (a slack below 1).
 STEP_SLACK = 0.1
 
+
 def _tracing() -> bool:
     """True under ``torch.compile`` / ``torch.export``: take the branch-free path."""
     return torch.compiler.is_compiling() or torch.compiler.is_exporting()
@@ -173,9 +174,7 @@ class DescentLaw(nn.Module):
                 parts.append(f"{name}={v:.3g}")
         return ", ".join(parts)
 
-    def step_curvature(
-        self, energy: Energy, z: torch.Tensor, reach: torch.Tensor
-    ) -> torch.Tensor:
+    def step_curvature(self, energy: Energy, z: torch.Tensor, reach: torch.Tensor) -> torch.Tensor:
         """``K`` of the step bound at ``z``: ``V(z + h) <= V(z) + g . h + K |h|^2 / 2`` for ``|h| <= reach``.
 
         ``K = ||Hess V(z)||_F + M_3 reach / 3``, ``M_3`` bounding the third derivative over
