@@ -39,8 +39,10 @@ True
 __version__ = "0.1.0"
 
 from .check import Scores, VerificationReport, Workspace, converge, rollout, score, verify_policy
+from .checkpoint import load, register_safe_classes, save
 from .datasets import LASA_NAMES, Demonstrations, load_lasa, load_lasa_lifted, load_npz, save_npz
 from .exceptions import (
+    CheckpointError,
     ConfigError,
     DataError,
     DataWarning,
@@ -53,8 +55,11 @@ from .export import export_policy, load_exported
 from .learn import FitConfig, FitResult, StageReport, fit, fit_controller, fit_energy
 from .models import Controller, Energy, GaussianRBF, StablePolicy, stabilize
 
+register_safe_classes()  # plain torch.load(path) (weights_only=True) reads lsdtorch modules
+
 __all__ = [
     "LASA_NAMES",
+    "CheckpointError",
     "ConfigError",
     "Controller",
     "DataError",
@@ -79,11 +84,13 @@ __all__ = [
     "fit",
     "fit_controller",
     "fit_energy",
+    "load",
     "load_exported",
     "load_lasa",
     "load_lasa_lifted",
     "load_npz",
     "rollout",
+    "save",
     "save_npz",
     "score",
     "stabilize",

@@ -7,6 +7,7 @@ Every error is an :class:`LSDError`; the ones about bad input are also
 from __future__ import annotations
 
 __all__ = [
+    "CheckpointError",
     "ConfigError",
     "DataError",
     "DataWarning",
@@ -31,6 +32,10 @@ class DataError(LSDError, ValueError):
 
 class ConfigError(LSDError, ValueError):
     """A configuration value is out of range or unknown."""
+
+
+class CheckpointError(LSDError, ValueError):
+    """A checkpoint cannot be saved or loaded safely (bad file, refused pickle, unknown class)."""
 
 
 class QPSolveError(LSDError, RuntimeError):

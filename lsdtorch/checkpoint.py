@@ -1,0 +1,572 @@
+"""Safe checkpoints: ``lsdtorch.save`` / ``lsdtorch.load``, and plain ``torch.load`` of lsdtorch modules.
+
+Two ways to store a trained policy, both safe to load from an untrusted source:
+
+1. **The recommended format**, :func:`save` / :func:`load`: a *config* (JSON: format and
+   library versions, and for every module of the tree its class name, its plain
+   attributes -- the hyperparameters that are not tensors -- and the names, shapes and
+   dtypes of its parameters and buffers) plus the *tensors* (the ``state_dict``).  With
+   :mod:`safetensors` installed the file is a ``.safetensors`` file whose metadata holds
+   the config; otherwise a torch file that holds only a JSON string and tensors (read with
+   ``weights_only=True``).  Neither is a pickle of code: loading builds only classes of
+   lsdtorch, of ``torch.nn`` (``Linear``, ``Sequential``, ...) and those the caller names
+   (``classes=``), sets their recorded attributes and copies the tensors in -- no
+   constructor, no ``__reduce__`` and no user code runs.  :func:`build` makes the module
+   from the config alone (tensors zero), so that ``load_state_dict`` into it reproduces
+   the saved module's outputs exactly.
+2. **Whole-module pickles**, ``torch.save(policy, path)`` and plain ``torch.load(path)``:
+   importing :mod:`lsdtorch` registers lsdtorch's own module classes
+   (:data:`SAFE_CLASSES`) with :func:`torch.serialization.add_safe_globals`, so torch's
+   default ``weights_only=True`` loads every module lsdtorch makes.  Without
+   ``import lsdtorch`` first, ``torch.load`` raises ``UnpicklingError`` naming an lsdtorch
+   class ("Unsupported global: ... lsdtorch.models.policy.StablePolicy"): import it.  A
+   policy that wraps a network of your own (:func:`~lsdtorch.stabilize`) needs its classes
+   too: ``with torch.serialization.safe_globals([MyNet, nn.Linear, ...]): torch.load(path)``.
+
+:func:`load` reads both, and any file that ``weights_only`` refuses (a pickle that would
+import something else -- possibly run code) raises :class:`~lsdtorch.exceptions.CheckpointError`
+without running it; ``trusted=True`` unpickles such a file anyway (with a warning), for
+old checkpoints from a source you trust.
+
+Examples
+--------
+>>> import torch, tempfile, os
+>>> from lsdtorch.models import Energy, GaussianRBF, stabilize
+>>> V = Energy(GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0))
+>>> policy = stabilize(torch.nn.Linear(2, 2).double(), V, sigma=0.1)
+>>> path = os.path.join(tempfile.mkdtemp(), "policy.lsd")
+>>> save(policy, path)
+>>> again = load(path)
+>>> x = torch.randn(4, 2, dtype=torch.float64)
+>>> torch.equal(again(x), policy(x))
+True
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import os
+import warnings
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .exceptions import CheckpointError
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "SAFE_CLASSES",
+    "build",
+    "load",
+    "read_config",
+    "register_safe_classes",
+    "save",
+]
+
+#: The ``format`` entry of a checkpoint's config.
+FORMAT = "lsdtorch-checkpoint"
+#: Bumped when the layout of the config changes incompatibly.
+FORMAT_VERSION = 1
+
+#: Where the config lives: the safetensors metadata key, and the torch file's dict key.
+_CONFIG_KEY = "lsdtorch_config"
+_TENSORS_KEY = "tensors"
+
+#: ``"module:qualname"`` of every lsdtorch class a saved module tree may hold (registered
+#: for ``torch.load(weights_only=True)`` at ``import lsdtorch``; built by :func:`load`).
+_SAFE_NAMES = (
+    "lsdtorch.models.basis:GaussianRBF",
+    "lsdtorch.models.controller:Controller",
+    "lsdtorch.models.descent:DescentLaw",
+    "lsdtorch.models.energy:Energy",
+    "lsdtorch.models.frame:Frame",
+    "lsdtorch.models.policy:StablePolicy",
+    "lsdtorch.obstacles.barrier:ObstacleBarrier",
+    "lsdtorch.obstacles.collection:Obstacles",
+    "lsdtorch.robot.dependent:DependentModel",
+    "lsdtorch.robot.joint_policy:JointSpacePolicy",
+    "lsdtorch.robot.model:SerialRobot",
+    "lsdtorch.baselines._seds:SEDS",
+)
+
+#: Attributes every ``nn.Module`` has (internals, not part of a config).
+_MODULE_INTERNALS = frozenset(vars(nn.Module()))
+
+#: Module prefixes whose classes :func:`load` builds without being asked (data only).
+_TORCH_NN = "torch.nn.modules."
+
+
+def _resolve(spec: str) -> type:
+    module, qualname = spec.split(":")
+    obj: object = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj  # type: ignore[return-value]
+
+
+def _safe_classes() -> tuple[type, ...]:
+    out = []
+    for spec in _SAFE_NAMES:
+        try:
+            out.append(_resolve(spec))
+        except (ImportError, AttributeError):  # an optional layer that is not installed
+            continue
+    return tuple(out)
+
+
+SAFE_CLASSES: tuple[type, ...] = ()
+"""The lsdtorch classes registered for ``torch.load(weights_only=True)`` (filled at import)."""
+
+
+def register_safe_classes() -> tuple[type, ...]:
+    """Register lsdtorch's module classes with :func:`torch.serialization.add_safe_globals`.
+
+    Called by ``import lsdtorch``; only lsdtorch's own classes are added (no ``torch.nn``
+    class, no builtin).  Returns them.
+    """
+    global SAFE_CLASSES
+    if not SAFE_CLASSES:
+        SAFE_CLASSES = _safe_classes()
+        torch.serialization.add_safe_globals(list(SAFE_CLASSES))
+    return SAFE_CLASSES
+
+
+# -- values <-> JSON ----------------------------------------------------------------------
+def _encode(value, where: str):
+    """A plain attribute as JSON (tuples, dtypes and non-finite floats tagged)."""
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else {"__float__": repr(value)}
+    if isinstance(value, tuple):
+        return {"__tuple__": [_encode(v, f"{where}[{i}]") for i, v in enumerate(value)]}
+    if isinstance(value, list):
+        return [_encode(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, dict) and all(isinstance(k, str) for k in value):
+        return {"__dict__": {k: _encode(v, f"{where}[{k!r}]") for k, v in value.items()}}
+    if isinstance(value, torch.dtype):
+        return {"__dtype__": str(value).removeprefix("torch.")}
+    raise CheckpointError(
+        f"save: {where}: expected a plain attribute (None, bool, int, float, str, tuple, list, "
+        f"dict of str, torch.dtype), got {type(value).__name__}; keep tensors as buffers and "
+        "other state out of the module"
+    )
+
+
+def _decode(value):
+    if isinstance(value, list):
+        return [_decode(v) for v in value]
+    if isinstance(value, dict):
+        if "__tuple__" in value:
+            return tuple(_decode(v) for v in value["__tuple__"])
+        if "__float__" in value:
+            return float(value["__float__"])
+        if "__dict__" in value:
+            return {k: _decode(v) for k, v in value["__dict__"].items()}
+        if "__dtype__" in value:
+            dtype = getattr(torch, value["__dtype__"], None)
+            if not isinstance(dtype, torch.dtype):
+                raise CheckpointError(f"load: unknown dtype {value['__dtype__']!r}")
+            return dtype
+        raise CheckpointError(f"load: malformed config value {value!r}")
+    return value
+
+
+def _class_name(cls: type) -> str:
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+# -- module tree -> config + tensors --------------------------------------------------------
+def _describe(module: nn.Module, path: str, seen: dict[int, str], tensors: dict) -> dict:
+    if id(module) in seen:
+        return {"ref": seen[id(module)]}
+    seen[id(module)] = path
+    cls = type(module)
+    where = f"{cls.__name__} at {path or '<root>'!r}"
+    state = module.__getstate__() if "__getstate__" in vars(cls) else vars(module)
+    attrs = {}
+    for k, v in state.items():
+        if k in _MODULE_INTERNALS or (k.startswith("_") and v is None):
+            continue  # a private None is a cache (e.g. SerialRobot's chain), rebuilt on use
+        if isinstance(v, nn.Module | torch.Tensor):
+            raise CheckpointError(
+                f"save: {where}: attribute {k!r} is a {type(v).__name__} outside the module's "
+                "parameters, buffers and submodules"
+            )
+        attrs[k] = _encode(v, f"{where}.{k}")
+    prefix = f"{path}." if path else ""
+    entries = {}
+    for kind, table in (("parameter", module._parameters), ("buffer", module._buffers)):
+        for name, t in table.items():
+            if t is None:
+                entries[name] = {"kind": kind, "none": True}
+                continue
+            entries[name] = {
+                "kind": kind,
+                "shape": list(t.shape),
+                "dtype": str(t.dtype).removeprefix("torch."),
+                "requires_grad": bool(t.requires_grad),
+                "persistent": name not in module._non_persistent_buffers_set,
+            }
+            tensors[prefix + name] = t.detach().to("cpu").contiguous().clone()
+    node = {"class": _class_name(cls), "attributes": attrs, "tensors": entries}
+    if cls.get_extra_state is not nn.Module.get_extra_state:
+        node["extra_state"] = _encode(module.get_extra_state(), f"{where} extra state")
+    node["children"] = {
+        name: None if child is None else _describe(child, prefix + name, seen, tensors)
+        for name, child in module._modules.items()
+    }
+    return node
+
+
+def _config_and_tensors(obj) -> tuple[dict, dict[str, torch.Tensor]]:
+    tensors: dict[str, torch.Tensor] = {}
+    seen: dict[int, str] = {}
+    if isinstance(obj, nn.Module):
+        root = {"module": _describe(obj, "", seen, tensors)}
+    elif (
+        isinstance(obj, Mapping)
+        and obj
+        and all(isinstance(k, str) and isinstance(v, nn.Module) for k, v in obj.items())
+    ):
+        root = {"modules": {k: _describe(v, k, seen, tensors) for k, v in obj.items()}}
+    else:
+        raise CheckpointError(
+            f"obj: expected an nn.Module or a non-empty dict of str -> nn.Module, got {type(obj).__name__}"
+        )
+    from . import __version__
+
+    config = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "lsdtorch": __version__,
+        "torch": torch.__version__.split("+")[0],
+        **root,
+    }
+    return config, tensors
+
+
+def _have_safetensors() -> bool:
+    try:
+        import safetensors.torch  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def save(obj, path: str | os.PathLike, *, format: str = "auto") -> None:
+    """Save a module (or a dict of modules) as a config and its tensors: the recommended format.
+
+    Parameters
+    ----------
+    obj : nn.Module or dict of str -> nn.Module
+        A :class:`~lsdtorch.StablePolicy`, a :func:`~lsdtorch.stabilize` policy, a
+        :class:`~lsdtorch.robot.JointSpacePolicy`, the pick-and-place ``model.policies``,
+        any module whose state is tensors (parameters, buffers) and plain attributes.
+        Shared submodules (a controller's energy) are stored once and shared again on load.
+    path : str or os.PathLike
+        The file (any name; ``.safetensors`` or ``.lsd`` are good ones).
+    format : {"auto", "safetensors", "torch"}
+        ``"safetensors"``: a safetensors file, the config in its metadata (needs the
+        ``safetensors`` package); ``"torch"``: a torch file holding only the config (a JSON
+        string) and the tensors; ``"auto"`` (default): safetensors when installed.
+
+    Raises
+    ------
+    CheckpointError
+        ``obj`` holds state that is neither a tensor nor a plain attribute (e.g. a
+        function), named with its path.
+    ConfigError
+        An unknown ``format``.
+
+    Examples
+    --------
+    See the module docstring.
+    """
+    from ._validation import check_choice
+
+    check_choice(format, "format", ("auto", "safetensors", "torch"))
+    config, tensors = _config_and_tensors(obj)
+    text = json.dumps(config)
+    path = Path(path)
+    if format == "safetensors" or (format == "auto" and _have_safetensors()):
+        try:
+            from safetensors.torch import save_file
+        except ImportError as e:
+            raise CheckpointError(
+                "format: 'safetensors' needs the safetensors package (pip install safetensors)"
+            ) from e
+        save_file(tensors, str(path), metadata={_CONFIG_KEY: text})
+    else:
+        torch.save({_CONFIG_KEY: text, _TENSORS_KEY: tensors}, path)
+
+
+# -- reading ---------------------------------------------------------------------------------
+def _kind(path: Path) -> str:
+    with open(path, "rb") as f:
+        head = f.read(10)
+    if head[:2] == b"PK":
+        return "zip"  # torch's zip format
+    if len(head) >= 9 and head[8:9] == b"{":
+        return "safetensors"  # 8-byte header length, then the JSON header
+    return "pickle"  # torch's legacy format or a bare pickle
+
+
+def _open(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"path: expected an existing checkpoint file, got {str(p)!r}")
+    return p
+
+
+def _read(path: Path):
+    """``(config, tensors)`` of a file in the recommended format, else ``(None, object)`` of
+    a whole-module file loaded with ``weights_only=True``."""
+    if _kind(path) == "safetensors":
+        try:
+            from safetensors import safe_open
+        except ImportError as e:
+            raise CheckpointError(
+                f"{path}: a safetensors checkpoint; reading it needs the safetensors package "
+                "(pip install safetensors)"
+            ) from e
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            if _CONFIG_KEY not in meta:
+                raise CheckpointError(
+                    f"{path}: a safetensors file without an lsdtorch config (not written by "
+                    "lsdtorch.save); load its tensors with safetensors.torch.load_file"
+                )
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+        return _parse(meta[_CONFIG_KEY], path), tensors
+    register_safe_classes()
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # UnpicklingError, or what torch raises for a refused global
+        raise CheckpointError(
+            f"{path}: refused to unpickle it -- it needs {_refused(e)}, which a safe load does "
+            "not import (it could run code).  If the file comes from a source you trust "
+            "(e.g. an old whole-module torch.save), lsdtorch.load(path, trusted=True) "
+            "unpickles it; for a policy round a network of your own, torch.load it inside "
+            "torch.serialization.safe_globals([...your classes...])"
+        ) from e
+    if isinstance(obj, dict) and _CONFIG_KEY in obj:
+        return _parse(obj[_CONFIG_KEY], path), obj.get(_TENSORS_KEY, {})
+    return None, obj
+
+
+def _refused(e: Exception) -> str:
+    msg = str(e)
+    marker = "Unsupported global: GLOBAL "
+    if marker in msg:
+        name = msg.split(marker, 1)[1].split()[0]
+        return f"the global {name}"
+    return "something outside what torch's weights_only unpickler allows"
+
+
+def _parse(text: str, path) -> dict:
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: the lsdtorch config is not valid JSON: {e}") from e
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: expected an {FORMAT!r} config, got {str(text)[:80]!r}")
+    version = config.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: format_version {version!r} is newer than this lsdtorch reads "
+            f"({FORMAT_VERSION}); upgrade lsdtorch"
+        )
+    return config
+
+
+def read_config(path: str | os.PathLike) -> dict:
+    """The config of a checkpoint written by :func:`save` (nothing is built)."""
+    config, _ = _read(_open(path))
+    if config is None:
+        raise CheckpointError(f"{path}: a whole-module file, not an lsdtorch.save checkpoint")
+    return config
+
+
+# -- config -> modules -----------------------------------------------------------------------
+def _allowed(extra: Iterable[type]) -> dict[str, type]:
+    register_safe_classes()
+    allowed = {_class_name(c): c for c in SAFE_CLASSES}
+    for c in extra:
+        if not (isinstance(c, type) and issubclass(c, nn.Module)):
+            raise CheckpointError(f"classes: expected nn.Module subclasses, got {c!r}")
+        allowed[_class_name(c)] = c
+    return allowed
+
+
+def _lookup(name: str, allowed: dict[str, type]) -> type:
+    if name in allowed:
+        return allowed[name]
+    module, _, qualname = name.partition(":")
+    if module.startswith(_TORCH_NN) and "." not in qualname:
+        cls = getattr(importlib.import_module(module), qualname, None)
+        if isinstance(cls, type) and issubclass(cls, nn.Module):
+            return cls
+    raise CheckpointError(
+        f"load: the checkpoint holds a module of class {name.replace(':', '.')}, which is "
+        f"neither lsdtorch's nor torch.nn's; pass it if you trust it: "
+        f"lsdtorch.load(path, classes=[{qualname or name}])"
+    )
+
+
+def _build(node: dict, tensors, allowed, made: dict[str, nn.Module], path: str) -> nn.Module:
+    if "ref" in node:
+        if node["ref"] not in made:
+            raise CheckpointError(f"load: dangling module reference {node['ref']!r}")
+        return made[node["ref"]]
+    cls = _lookup(node["class"], allowed)
+    module = cls.__new__(cls)
+    nn.Module.__init__(module)
+    made[path] = module
+    for k, v in node.get("attributes", {}).items():
+        object.__setattr__(module, k, _decode(v))
+    prefix = f"{path}." if path else ""
+    for name, spec in node.get("tensors", {}).items():
+        if spec.get("none"):
+            t = None
+        else:
+            dtype = _decode({"__dtype__": spec["dtype"]})
+            t = tensors(prefix + name, spec["shape"], dtype)
+        if spec["kind"] == "parameter":
+            module._parameters[name] = (
+                None if t is None else nn.Parameter(t, requires_grad=spec["requires_grad"])
+            )
+        else:
+            module._buffers[name] = t
+            if not spec.get("persistent", True):
+                module._non_persistent_buffers_set.add(name)
+    for name, child in node.get("children", {}).items():
+        module._modules[name] = (
+            None if child is None else _build(child, tensors, allowed, made, prefix + name)
+        )
+    if "extra_state" in node:
+        module.set_extra_state(_decode(node["extra_state"]))
+    if "__setstate__" in vars(cls):  # e.g. SerialRobot: reset its caches
+        module.__setstate__(dict(module.__dict__))
+    return module
+
+
+def _from_config(config: dict, tensors, classes: Iterable[type]):
+    allowed = _allowed(classes)
+    made: dict[str, nn.Module] = {}
+    if "module" in config:
+        return _build(config["module"], tensors, allowed, made, "")
+    if "modules" in config:
+        return {k: _build(v, tensors, allowed, made, k) for k, v in config["modules"].items()}
+    raise CheckpointError("load: the config holds neither 'module' nor 'modules'")
+
+
+def build(config: dict, *, classes: Iterable[type] = ()):
+    """The module (or dict of modules) a config describes, its tensors zero.
+
+    ``module.load_state_dict(saved.state_dict())`` then reproduces the saved module's
+    outputs exactly: every hyperparameter is a tensor of the ``state_dict`` or a plain
+    attribute of the config.
+
+    Parameters
+    ----------
+    config : dict
+        From :func:`read_config`.
+    classes : iterable of type
+        Module classes outside lsdtorch and ``torch.nn`` that the config may name.
+    """
+
+    def zeros(key, shape, dtype):
+        return torch.zeros(shape, dtype=dtype)
+
+    return _from_config(config, zeros, classes)
+
+
+def load(
+    path: str | os.PathLike,
+    *,
+    classes: Iterable[type] = (),
+    trusted: bool = False,
+    map_location=None,
+):
+    """Load a checkpoint safely: an :func:`save` file, or a whole-module ``torch.save`` of lsdtorch modules.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    classes : iterable of type
+        Module classes of your own (e.g. the network inside a :func:`~lsdtorch.stabilize`
+        policy) that the checkpoint may hold; lsdtorch's and ``torch.nn``'s need no naming.
+        They are built from their recorded attributes and tensors (``__init__`` is not called).
+    trusted : bool
+        Unpickle a file that a safe load refuses (with ``weights_only=False``: it *can run
+        code*), with a warning.  Only for files from a source you trust.
+    map_location : optional
+        As for :func:`torch.load` (default: the CPU).
+
+    Returns
+    -------
+    nn.Module or dict of str -> nn.Module
+        What was saved.
+
+    Raises
+    ------
+    CheckpointError
+        A missing or malformed file; a pickle that needs a global torch's ``weights_only``
+        unpickler refuses (nothing of it runs); a module class outside lsdtorch,
+        ``torch.nn`` and ``classes``.
+
+    Examples
+    --------
+    See the module docstring.
+    """
+    p = _open(path)
+    try:
+        config, data = _read(p)
+    except CheckpointError:
+        if not trusted or _kind(p) == "safetensors":
+            raise
+        warnings.warn(
+            f"lsdtorch.load: unpickling {p} with weights_only=False (trusted=True): this runs "
+            "whatever code the file holds; re-save it with lsdtorch.save",
+            UserWarning,
+            stacklevel=2,
+        )
+        obj = torch.load(p, map_location=map_location or "cpu", weights_only=False)
+        return obj
+    if config is None:
+        if isinstance(data, nn.Module) or isinstance(data, dict):
+            warnings.warn(
+                f"lsdtorch.load: {p} is a whole-module torch.save file (loaded with "
+                "weights_only=True); lsdtorch.save (config + tensors) is the recommended format",
+                UserWarning,
+                stacklevel=2,
+            )
+        return data if map_location is None else _moved(data, map_location)
+
+    def stored(key, shape, dtype):
+        if key not in data:
+            raise CheckpointError(f"{p}: tensor {key!r} is missing")
+        t = data[key]
+        if list(t.shape) != list(shape) or t.dtype != dtype:
+            raise CheckpointError(
+                f"{p}: tensor {key!r}: expected shape {tuple(shape)} and {dtype}, got "
+                f"{tuple(t.shape)} and {t.dtype}"
+            )
+        return t.clone()
+
+    obj = _from_config(config, stored, classes)
+    return obj if map_location is None else _moved(obj, map_location)
+
+
+def _moved(obj, map_location):
+    if isinstance(obj, nn.Module):
+        return obj.to(map_location)
+    if isinstance(obj, dict):
+        return {k: _moved(v, map_location) for k, v in obj.items()}
+    return obj
