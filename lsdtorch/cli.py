@@ -1,8 +1,11 @@
 """The ``lsdtorch`` command line.
 
-``lsdtorch verify policy.pt [--resolution R] [--starts N]``
+``lsdtorch verify policy.pt [--resolution R] [--starts N] [--trusted]``
     Check a saved policy on a grid ``R`` times finer than its training grid, between
-    the nodes, and from ``N`` random starts; exit 0 when verified, 3 when not.
+    the nodes, and from ``N`` random starts; exit 0 when verified, 3 when not.  The file
+    is loaded safely (:func:`lsdtorch.load`: an ``lsdtorch.save`` checkpoint or a
+    whole-module ``torch.save`` read with ``weights_only=True``); a pickle that would
+    import anything else is refused unless ``--trusted``.
 
 ``lsdtorch train lasa:<Shape> --out policy.pt [--plot fig.png]``
     Train one LASA motion (or ``lsdtorch train demos.npz``), print SEA, training time,
@@ -187,17 +190,25 @@ def _bench(args) -> int:
 
 
 def _verify(args) -> int:
-    import torch
+    import warnings
 
     from .check import verify_policy
+    from .checkpoint import load
+    from .exceptions import CheckpointError
     from .models import StablePolicy
 
     path = Path(args.policy)
     if not path.is_file():
         raise SystemExit(
-            f"lsdtorch: policy: expected an existing file saved with torch.save, got {str(path)!r}"
+            "lsdtorch: policy: expected an existing file saved with lsdtorch.save or "
+            f"torch.save, got {str(path)!r}"
         )
-    policy = torch.load(path, weights_only=False)
+    try:
+        with warnings.catch_warnings():  # a whole-module torch.save file is fine here
+            warnings.filterwarnings("ignore", "lsdtorch.load: .* is a whole-module")
+            policy = load(path, trusted=args.trusted)
+    except CheckpointError as e:
+        raise SystemExit(f"lsdtorch: policy: {e}") from e
     if not isinstance(policy, StablePolicy):
         raise SystemExit(
             f"lsdtorch: policy: expected a saved lsdtorch StablePolicy, got {type(policy).__name__}"
@@ -294,7 +305,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(func=_bench)
 
     verify = sub.add_parser("verify", help="check a saved policy's stability certificate")
-    verify.add_argument("policy", help="a policy saved with torch.save (e.g. by 'lsdtorch train')")
+    verify.add_argument(
+        "policy", help="a policy saved with lsdtorch.save or torch.save (e.g. by 'lsdtorch train')"
+    )
+    verify.add_argument(
+        "--trusted",
+        action="store_true",
+        help="unpickle a file that a safe load refuses (it can run code: trusted files only)",
+    )
     verify.add_argument(
         "--resolution",
         type=int,

@@ -107,19 +107,89 @@ def export_policy(
     return program
 
 
-def load_exported(path: str | os.PathLike) -> nn.Module:
-    """Load a program written by :func:`export_policy` as a callable module.
+def load_exported(path: str | os.PathLike, *, trusted: bool = False) -> nn.Module:
+    """Load a program written by :func:`export_policy` as a callable module, safely.
 
-    Equivalent to ``torch.export.load(path).module()`` -- which is all a deployment
-    without lsdtorch needs.
+    ``torch.export.load(path).module()`` -- all a deployment without lsdtorch needs --
+    unpickles some parts of an archive with ``weights_only=False`` when they are not plain
+    tensors (pickled weights, custom objects, sample inputs that a weights-only load
+    refuses): a crafted ``.pt2`` file can run code through it.  This function first checks
+    that every such part loads with ``weights_only=True`` (an archive
+    :func:`export_policy` writes has none but the sample inputs, which do) and refuses
+    the file otherwise.
 
     Parameters
     ----------
     path : str or os.PathLike
+    trusted : bool
+        Skip the check (for archives from a source you trust).
 
     Returns
     -------
     nn.Module
         ``(B, n) -> (B, n)``.
+
+    Raises
+    ------
+    CheckpointError
+        A part of the archive would need an unsafe unpickling, or the file is not a
+        ``torch.export`` archive.
     """
+    if not trusted:
+        _check_archive(os.fspath(path))
     return torch.export.load(os.fspath(path)).module()
+
+
+def _check_archive(path: str) -> None:
+    """Raise :class:`CheckpointError` where ``torch.export.load`` would unpickle unsafely."""
+    import io
+    import json
+    import zipfile
+
+    from .exceptions import CheckpointError
+
+    def refuse(why: str):
+        raise CheckpointError(
+            f"load_exported: {path}: {why}; torch.export.load would unpickle it with "
+            "weights_only=False (it could run code).  load_exported(path, trusted=True) "
+            "loads it anyway, for archives from a source you trust"
+        )
+
+    try:
+        archive = zipfile.ZipFile(path)
+    except (OSError, zipfile.BadZipFile) as e:
+        raise CheckpointError(
+            f"load_exported: path: expected a torch.export archive (.pt2), got {path!r}: {e}"
+        ) from e
+    with archive:
+        names = set(archive.namelist())
+
+        def weights_only(member: str) -> None:
+            try:
+                torch.load(io.BytesIO(archive.read(member)), weights_only=True)
+            except Exception as e:
+                refuse(f"{member} is a pickle that a weights-only load refuses ({e})")
+
+        for name in sorted(names):
+            parts = name.split("/")
+            if len(parts) < 3 or parts[-3] != "data":
+                continue
+            folder, leaf = parts[-2], parts[-1]
+            if folder == "sample_inputs":
+                weights_only(name)
+            elif folder in ("weights", "constants") and leaf.endswith(".pt"):
+                refuse(f"{name} is a legacy pickled {folder} file")
+            elif folder in ("weights", "constants") and leaf.endswith("_config.json"):
+                try:
+                    entries = json.loads(archive.read(name))["config"]
+                except (ValueError, KeyError, TypeError) as e:
+                    refuse(f"{name} is not a valid payload config ({e})")
+                base = name.rsplit("/", 1)[0]
+                for fqn, meta in entries.items():
+                    member = f"{base}/{meta.get('path_name', '')}"
+                    if meta.get("path_name", "").startswith(("custom_obj", "opaque_obj")):
+                        refuse(f"{fqn} is a custom object ({member})")
+                    if meta.get("use_pickle"):
+                        if member not in names:
+                            refuse(f"{fqn}: {member} is missing")
+                        weights_only(member)

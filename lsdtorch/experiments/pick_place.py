@@ -114,7 +114,7 @@ def load_pick_place(path: str | Path | None = None) -> list[PickPlaceDemo]:
         raise DataError(
             f"path: expected the pick-and-place file (an .npz), got {str(path)!r} (no such file)"
         )
-    with np.load(path) as data:
+    with np.load(path, allow_pickle=False) as data:
         n = int(data["n_demos"])
         return [
             PickPlaceDemo(
