@@ -349,7 +349,7 @@ def _read(path: Path):
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # UnpicklingError, or what torch raises for a refused global
         raise CheckpointError(
-            f"{path}: refused to unpickle it -- it needs {_refused(e)}, which a safe load does "
+            f"{path}: refused to unpickle it -- it needs {_refused(e, path)}, which a safe load does "
             "not import (it could run code).  If the file comes from a source you trust "
             "(e.g. an old whole-module torch.save), lsdtorch.load(path, trusted=True) "
             "unpickles it; for a policy round a network of your own, torch.load it inside "
@@ -360,13 +360,38 @@ def _read(path: Path):
     return None, obj
 
 
-def _refused(e: Exception) -> str:
-    msg = str(e)
-    marker = "Unsupported global: GLOBAL "
-    if marker in msg:
-        name = msg.split(marker, 1)[1].split()[0]
-        return f"the global {name}"
-    return "something outside what torch's weights_only unpickler allows"
+def _refused(e: Exception, path: Path) -> str:
+    """What a refused file needs, named without unpickling it."""
+    names: list[str] = []
+    try:
+        if _kind(path) == "zip":
+            names = torch.serialization.get_unsafe_globals_in_checkpoint(path)
+        else:
+            names = _pickle_globals(path.read_bytes())
+    except Exception:  # a malformed file: say what torch said
+        names = []
+    allowed = {f"{c.__module__}.{c.__qualname__}" for c in SAFE_CLASSES}
+    names = [n for n in dict.fromkeys(names) if n not in allowed]
+    if names:
+        shown = ", ".join(names[:5]) + (", ..." if len(names) > 5 else "")
+        return f"the global{'s' if len(names) > 1 else ''} {shown}"
+    first = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+    return f"something torch's weights_only unpickler refuses ({first[:120]})"
+
+
+def _pickle_globals(data: bytes) -> list[str]:
+    """``module.name`` of every GLOBAL / STACK_GLOBAL of a bare pickle (read, not run)."""
+    import pickletools
+
+    out, strings = [], []
+    for op, arg, _ in pickletools.genops(data):
+        if op.name == "GLOBAL":
+            out.append(str(arg).replace(" ", "."))
+        elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+            out.append(f"{strings[-2]}.{strings[-1]}")
+        elif isinstance(arg, str):
+            strings.append(arg)
+    return out
 
 
 def _parse(text: str, path) -> dict:
