@@ -6,6 +6,7 @@ A policy with obstacles applies it last (:class:`~lsdtorch.models.policy.StableP
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import torch
@@ -77,10 +78,42 @@ class ObstacleBarrier(nn.Module):
             clearance = 0.0 if size is None else 1e-6 * float(size.max())
         check_positive(clearance, "clearance", allow_zero=True)
         self.obstacles = obstacles
-        self.max_step = float(max_step)
-        self.rate = None if rate is None else float(rate)
-        self.clearance = float(clearance)
+        like = obstacles.vertices
+        # buffers, so that state_dict() holds what decides the output (rate NaN: beta)
+        for name, value in (
+            ("_max_step", float(max_step)),
+            ("_rate", math.nan if rate is None else float(rate)),
+            ("_clearance", float(clearance)),
+        ):
+            self.register_buffer(name, torch.tensor(value, dtype=torch.float64, device=like.device))
         self.warn_inside = bool(warn_inside)
+
+    @property
+    def max_step(self) -> float:
+        """The largest integration step the no-entry guarantee covers (time units)."""
+        return float(self._max_step)
+
+    @property
+    def rate(self) -> float | None:
+        """``alpha`` of the barrier, or ``None`` for the default ``beta = 1 / (2 max_step)``."""
+        r = float(self._rate)
+        return None if math.isnan(r) else r
+
+    @property
+    def clearance(self) -> float:
+        """``d_min``, the distance the states keep from the obstacles (data units)."""
+        return float(self._clearance)
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        if "_max_step" not in self._buffers:  # pickled when these were plain attributes
+            rate = self.__dict__.pop("rate", None)
+            for name, value in (
+                ("_max_step", self.__dict__.pop("max_step")),
+                ("_rate", math.nan if rate is None else rate),
+                ("_clearance", self.__dict__.pop("clearance")),
+            ):
+                self._buffers[name] = torch.tensor(float(value), dtype=torch.float64)
 
     def extra_repr(self) -> str:
         return f"max_step={self.max_step:.4g}, clearance={self.clearance:.3g}"
@@ -163,8 +196,9 @@ class ObstacleBarrier(nn.Module):
         if v.shape != x.shape:
             raise ShapeError(f"v: expected shape {tuple(x.shape)} like x, got {tuple(v.shape)}")
         u = v.reshape(-1, 2)
-        beta = 1.0 / (2.0 * self.max_step)
-        alpha = beta if self.rate is None else self.rate
+        beta = (0.5 / self._max_step).to(u)  # () tensors: no host sync on a GPU
+        rate = self._rate.to(u)
+        alpha = torch.where(torch.isnan(rate), beta, rate)
         d, ins, e, t, c = obs._query(p)
         d = torch.where(ins, -d, d)  # (B,) signed distance, differentiable in p
         with torch.no_grad():
@@ -174,7 +208,7 @@ class ObstacleBarrier(nn.Module):
         n = torch.where(
             (d.abs() <= DEFAULT_TOL)[:, None], n, r / d.abs().clamp_min(DEFAULT_TOL)[:, None]
         )
-        s = d - self.clearance  # (B,)
+        s = d - self._clearance.to(d)  # (B,)
         lam = torch.relu(-(n * u).sum(-1) - alpha * s)  # (B,)
         w = u + lam[:, None] * n  # (B, 2)
         outside = s > 0
