@@ -403,3 +403,20 @@ def test_load_exported_refuses_an_archive_with_a_live_pickle(tmp_path):
     with pytest.raises(CheckpointError, match="sample_inputs.*weights-only load refuses"):
         lsdtorch.load_exported(tmp_path / "e.pt2")
     assert not marker.exists()
+
+
+def test_plain_torch_load_without_lsdtorch_names_the_class(tmp_path):
+    import subprocess
+    import sys
+
+    torch.save(plain_policy(), tmp_path / "p.pt")
+    code = (
+        "import sys, torch\n"
+        "try:\n"
+        f"    torch.load({str(tmp_path / 'p.pt')!r})\n"
+        "except Exception as e:\n"
+        "    print(type(e).__name__, 'lsdtorch.models.policy.StablePolicy' in str(e))\n"
+        "print('lsdtorch' in sys.modules)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split() == ["UnpicklingError", "True", "False"], r.stdout + r.stderr

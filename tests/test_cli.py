@@ -34,7 +34,7 @@ def test_train_lasa_writes_policy_figure_and_report(tmp_path, capsys):
     assert out.is_file() and fig.stat().st_size > 10_000
     report = json.loads(js.read_text())
     assert report["verified"] is True and report["sea"] > 0
-    p = torch.load(out, weights_only=False)
+    p = torch.load(out)  # the default weights_only=True reads it (import lsdtorch registers)
     assert p(torch.zeros(3, 2, dtype=torch.float64)).shape == (3, 2)
 
 

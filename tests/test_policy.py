@@ -142,7 +142,7 @@ def test_saved_policy_contract(tmp_path, gen):
     p = fitted("Multi_Models_1").policy
     path = tmp_path / "policy.pt"
     torch.save(p, path)
-    q = torch.load(path, weights_only=False)
+    q = torch.load(path)  # torch's default, weights_only=True
     x = workspace_sample(p, gen)
     torch.testing.assert_close(q(x), p(x), rtol=0, atol=0)
     torch.testing.assert_close(q.energy(x), p.energy(x), rtol=0, atol=0)
@@ -152,7 +152,7 @@ def test_saved_policy_contract(tmp_path, gen):
         q.energy(q.goal[None]), torch.zeros(1, dtype=torch.float64), atol=1e-9, rtol=0
     )
     # state_dict round trip into a fresh copy
-    fresh = torch.load(path, weights_only=False)
+    fresh = torch.load(path)
     with torch.no_grad():
         for t in fresh.state_dict().values():
             t.zero_()
