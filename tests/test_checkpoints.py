@@ -205,8 +205,10 @@ def test_config_is_json_with_versions_and_class_names(tmp_path):
     assert cfg["lsdtorch"] == lsdtorch.__version__ and cfg["torch"]
     root = cfg["module"]
     assert root["class"] == "lsdtorch.models.policy:StablePolicy"
-    bar = root["children"]["barrier"]["attributes"]
-    assert bar["max_step"] == 0.05 and bar["rate"] == 3.0 and bar["clearance"] == 0.01
+    bar = root["children"]["barrier"]
+    assert bar["attributes"] == {"warn_inside": True}
+    assert {"_max_step", "_rate", "_clearance"} <= set(bar["tensors"])  # buffers, in the state_dict
+    assert bar["children"]["obstacles"]["attributes"]["units"] == "mm"
     law = root["children"]["law"]["tensors"]
     assert law["sigma"] == {
         "kind": "buffer", "shape": [], "dtype": "float64", "requires_grad": False,

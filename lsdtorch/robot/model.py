@@ -55,7 +55,7 @@ def _read_urdf(urdf: str | os.PathLike) -> str:
         path = Path(urdf)
         if not path.is_file():
             raise ConfigError(
-                f"urdf: expected URDF/MJCF text or the path of a model file, got {str(urdf)!r} (no such file)"
+                f"urdf: expected URDF text or the path of a URDF or MJCF file, got {str(urdf)!r} (no such file)"
             )
         return mjcf_to_urdf(path) if is_mjcf(path) else path.read_text()
     if not isinstance(urdf, str):
