@@ -422,3 +422,14 @@ def test_plain_torch_load_without_lsdtorch_names_the_class(tmp_path):
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.stdout.split() == ["UnpicklingError", "True", "False"], r.stdout + r.stderr
+
+
+def test_docstring_examples():
+    import doctest
+
+    from lsdtorch import checkpoint
+    from lsdtorch.robot import formats
+
+    for module in (checkpoint, formats):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module.__name__

@@ -112,7 +112,7 @@ def test_save_load_round_trip(model, home):
     buf = io.BytesIO()
     torch.save(policy, buf)
     buf.seek(0)
-    loaded = torch.load(buf, weights_only=False)
+    loaded = torch.load(buf)  # weights_only=True (the default) reads it
     assert isinstance(loaded, JointSpacePolicy)
     q = home + 0.05 * torch.randn(
         4, 7, generator=torch.Generator().manual_seed(3), dtype=torch.float64
@@ -123,7 +123,7 @@ def test_save_load_round_trip(model, home):
         b = loaded.rollout(home, 0.02, 50, goal=torch.tensor([0.5, 0.0]))
     torch.testing.assert_close(a.q, b.q)
     # state_dict round trip into a copy whose weights were zeroed
-    copy = torch.load(io.BytesIO(buf.getvalue()), weights_only=False)
+    copy = torch.load(io.BytesIO(buf.getvalue()))
     for p in copy.parameters():
         p.data.zero_()
     copy.load_state_dict(policy.state_dict())

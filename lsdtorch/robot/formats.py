@@ -131,23 +131,22 @@ def mjcf_to_urdf(model: str | os.PathLike, *, name: str | None = None) -> str:
     Examples
     --------
     >>> xml = '''<mujoco><worldbody><body name="link1" pos="0 0 0.3">
-    ...   <joint name="j1" axis="0 0 1" range="-1 1"/>
+    ...   <joint name="j1" axis="0 0 1" range="-1 1"/><geom size="0.05" mass="1"/>
     ...   <site name="tip" pos="0.5 0 0"/></body></worldbody></mujoco>'''
     >>> urdf = mjcf_to_urdf(xml)
     >>> '<joint name="j1" type="revolute">' in urdf and '<link name="tip"/>' in urdf
     True
     """
     mujoco = _mujoco()
+    is_path = isinstance(model, os.PathLike) or (isinstance(model, str) and "<" not in model)
     try:
-        if isinstance(model, os.PathLike) or (isinstance(model, str) and "<" not in model):
+        if is_path:
             m = mujoco.MjModel.from_xml_path(os.fspath(model))
         else:
             m = mujoco.MjModel.from_xml_string(model)
     except Exception as e:  # mujoco raises ValueError with the compiler's message
-        raise ConfigError(
-            f"model: MuJoCo could not compile the MJCF ({e}); give the file's path so that "
-            "its includes and meshes resolve"
-        ) from e
+        hint = "" if is_path else "; give the file's path so that its includes and meshes resolve"
+        raise ConfigError(f"model: MuJoCo could not compile the MJCF ({e}){hint}") from e
     hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
     body_names = [m.body(i).name or f"body{i}" for i in range(m.nbody)]
     used = set(body_names)
