@@ -188,7 +188,9 @@ def _describe(module: nn.Module, path: str, seen: dict[int, str], tensors: dict)
     seen[id(module)] = path
     cls = type(module)
     where = f"{cls.__name__} at {path or '<root>'!r}"
-    state = module.__getstate__() if "__getstate__" in vars(cls) else vars(module)
+    state = module.__getstate__()  # what pickling would keep (SerialRobot drops its chain)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"save: {where}: expected __getstate__ to return a dict")
     attrs = {}
     for k, v in state.items():
         if k in _MODULE_INTERNALS or (k.startswith("_") and v is None):
@@ -454,6 +456,8 @@ def _build(node: dict, tensors, allowed, made: dict[str, nn.Module], path: str) 
     nn.Module.__init__(module)
     made[path] = module
     for k, v in node.get("attributes", {}).items():
+        if not k.isidentifier() or k.startswith("__") or k in _MODULE_INTERNALS:
+            raise CheckpointError(f"load: {node['class']}: refused attribute name {k!r}")
         object.__setattr__(module, k, _decode(v))
     prefix = f"{path}." if path else ""
     for name, spec in node.get("tensors", {}).items():
@@ -476,7 +480,7 @@ def _build(node: dict, tensors, allowed, made: dict[str, nn.Module], path: str) 
         )
     if "extra_state" in node:
         module.set_extra_state(_decode(node["extra_state"]))
-    if "__setstate__" in vars(cls):  # e.g. SerialRobot: reset its caches
+    if cls.__setstate__ is not nn.Module.__setstate__:  # e.g. SerialRobot: reset its caches
         module.__setstate__(dict(module.__dict__))
     return module
 

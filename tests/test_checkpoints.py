@@ -281,6 +281,11 @@ def test_a_config_naming_another_class_is_refused(tmp_path):
     save_file(tensors, str(tmp_path / "evil.lsd"), metadata={"lsdtorch_config": json.dumps(cfg)})
     with pytest.raises(CheckpointError, match=r"class subprocess\.Popen"):
         lsdtorch.load(tmp_path / "evil.lsd")
+    cfg = read_config(tmp_path / "p.lsd")
+    cfg["module"]["attributes"]["__class__"] = "x"
+    save_file(tensors, str(tmp_path / "evil.lsd"), metadata={"lsdtorch_config": json.dumps(cfg)})
+    with pytest.raises(CheckpointError, match="refused attribute name '__class__'"):
+        lsdtorch.load(tmp_path / "evil.lsd")
 
 
 # -- plain torch.load (weights_only=True) --------------------------------------------------------
@@ -433,3 +438,12 @@ def test_docstring_examples():
     for module in (checkpoint, formats):
         result = doctest.testmod(module)
         assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_a_policy_on_any_device_saves_and_loads_there(device, tmp_path):
+    p = barrier_policy().to(device)
+    x = _states("barrier").to(device)
+    lsdtorch.save(p, tmp_path / "p.lsd")  # tensors go to the CPU in the file
+    q = lsdtorch.load(tmp_path / "p.lsd", map_location=device)
+    assert q.goal.device.type == device.type and q.barrier._max_step.device.type == device.type
+    _same(q, p, x)
