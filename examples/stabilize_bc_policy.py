@@ -93,7 +93,7 @@ def main() -> None:
         if step % 500 == 0:
             print(f"  step {step:4d}  loss {loss.item():.4f}")
     print(f"BC through the wrapper: {time.perf_counter() - t0:.1f} s, final loss {loss.item():.4f}")
-    torch.save(policy, OUT / "wrapped_policy.pt")  # the whole wrapped policy, MLP included
+    lsdtorch.save(policy, OUT / "wrapped_policy.lsd")  # the whole wrapped policy, MLP included
 
     # 500 random starts in the workspace; the bare network vs the wrapped one
     g = torch.Generator().manual_seed(1)
