@@ -363,6 +363,7 @@ def test_an_old_pickle_with_foreign_classes_needs_trusted(tmp_path):
     _same(back, p, _states("plain"))
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol 4")  # torch, on the bare pickle
 def test_a_pickle_that_runs_code_is_refused_everywhere(tmp_path, capsys):
     marker = tmp_path / MARKER
     evil = tmp_path / "evil.pt"
