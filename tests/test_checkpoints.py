@@ -448,3 +448,17 @@ def test_a_policy_on_any_device_saves_and_loads_there(device, tmp_path):
     q = lsdtorch.load(tmp_path / "p.lsd", map_location=device)
     assert q.goal.device.type == device.type and q.barrier._max_step.device.type == device.type
     _same(q, p, x)
+
+
+def test_a_barrier_pickled_with_plain_attributes_still_loads(tmp_path):
+    """Pickles from before max_step / rate / clearance became buffers."""
+    p = barrier_policy()
+    old = barrier_policy()
+    b = old.barrier
+    for name, value in (("max_step", 0.05), ("rate", 3.0), ("clearance", 0.01)):
+        del b._buffers[f"_{name}"]
+        b.__dict__[name] = value
+    torch.save(old, tmp_path / "old.pt")
+    back = torch.load(tmp_path / "old.pt")
+    assert (back.barrier.max_step, back.barrier.rate, back.barrier.clearance) == (0.05, 3.0, 0.01)
+    _same(back, p, _states("barrier"))
