@@ -188,8 +188,9 @@ def test_fitted_policy_round_trip_and_attributes(tmp_path):
     x = lo + (hi - lo) * torch.rand(300, 2, generator=g, dtype=torch.float64)
     _same(q, p, x)
     assert q.grid_eps == p.grid_eps and q.search == p.search
-    assert q.law.step_table.numel() > 0
-    torch.testing.assert_close(q.law.step_table, p.law.step_table, rtol=0, atol=0)
+    for name, buf in p.law.named_buffers():  # the law's hyperparameters, dt included
+        torch.testing.assert_close(getattr(q.law, name), buf, rtol=0, atol=0)
+    assert q.dt == p.dt is not None
     # shared submodule: the controller's energy is the policy's energy
     assert q.base.energy is q.energy_model
     # the goal stays settable and moves the policy as the original's does
