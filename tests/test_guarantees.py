@@ -80,9 +80,13 @@ def test_metres_millimetres_rotation_and_translation_give_the_same_policy(unit_f
     gen = torch.Generator().manual_seed(0)
     lo, hi = ref.policy.workspace
     x = lo + (hi - lo) * torch.rand(200, 2, generator=gen, dtype=F64)
-    torch.testing.assert_close(met.policy(1e-3 * x), 1e-3 * ref.policy(x), rtol=1e-6, atol=1e-12)
+    # The canonical problems agree to round-off; PIQP stops at eps_abs 1e-9 (learn/qp.py), so
+    # two solves agree in the weights to about 1e-7 and in the field to about 1e-5 (relative)
+    v_mm = ref.policy(x)
+    atol = 1e-5 * float(v_mm.norm(dim=-1).median())
+    torch.testing.assert_close(met.policy(1e-3 * x), 1e-3 * v_mm, rtol=1e-4, atol=1e-3 * atol)
     torch.testing.assert_close(
-        met.policy.energy(1e-3 * x), ref.policy.energy(x), rtol=1e-6, atol=1e-9
+        met.policy.energy(1e-3 * x), ref.policy.energy(x), rtol=1e-4, atol=1e-6
     )
 
 
