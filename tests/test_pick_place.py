@@ -169,3 +169,15 @@ def test_task_demonstrations_are_goal_relative(demos):
     assert x.shape == g.shape and y.shape == (len(x), 3)
     assert len(x) == 9 * sum(len(d.times) for d in demos if d.phase == "pick")
     assert isinstance(DependentModel(2, 1, 3, inputs="offset"), DependentModel)
+
+
+def test_lift_configuration_raises_the_tcp(home):
+    """The place phase's start: the TCP ``height`` m straight up, the yaw held."""
+    from lsdtorch.robot import load_panda, yaw_of
+
+    robot = load_panda()
+    p0, R0 = robot.forward_kinematics(home)
+    q = pp.lift_configuration(robot, home, height=0.1)
+    p1, R1 = robot.forward_kinematics(q)
+    torch.testing.assert_close(p1 - p0, torch.tensor([0.0, 0.0, 0.1], dtype=p0.dtype), atol=1e-4, rtol=0)
+    torch.testing.assert_close(yaw_of(R1), yaw_of(R0), atol=1e-3, rtol=0)

@@ -38,6 +38,7 @@ from ..robot import (
     fit_dependent,
     load_panda,
     solve_ik,
+    yaw_of,
 )
 
 __all__ = [
@@ -438,8 +439,6 @@ def lift_configuration(robot: SerialRobot, q, height: float = 0.2, yaw: float | 
     -------
     q_lift : torch.Tensor, shape (n_dof,)
     """
-    from .robot import yaw_of
-
     p, R = robot.forward_kinematics(q)
     y = float(yaw_of(R)) if yaw is None else float(yaw)
     target = (p + torch.tensor([0.0, 0.0, height], dtype=p.dtype))[None]
