@@ -179,5 +179,7 @@ def test_lift_configuration_raises_the_tcp(home):
     p0, R0 = robot.forward_kinematics(home)
     q = pp.lift_configuration(robot, home, height=0.1)
     p1, R1 = robot.forward_kinematics(q)
-    torch.testing.assert_close(p1 - p0, torch.tensor([0.0, 0.0, 0.1], dtype=p0.dtype), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        p1 - p0, torch.tensor([0.0, 0.0, 0.1], dtype=p0.dtype), atol=1e-4, rtol=0
+    )
     torch.testing.assert_close(yaw_of(R1), yaw_of(R0), atol=1e-3, rtol=0)
