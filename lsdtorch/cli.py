@@ -66,6 +66,10 @@ def _train(args) -> int:
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise SystemExit(f"lsdtorch: --out: {out} exists; pass --overwrite to replace it")
+    if args.plot:  # before the fit, not after it
+        from ._optional import require
+
+        require("matplotlib", "lsdtorch train --plot")
     demos, name = _load_demos(args.demos, args.shift_to_goal)
     obstacles = None
     if getattr(args, "obstacles", None):

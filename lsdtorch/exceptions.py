@@ -11,6 +11,7 @@ __all__ = [
     "DataError",
     "DataWarning",
     "LSDError",
+    "MissingDependencyError",
     "NotVerifiedWarning",
     "QPSolveError",
     "ShapeError",
@@ -39,6 +40,18 @@ class QPSolveError(LSDError, RuntimeError):
     def __init__(self, message: str, status: str | None = None):
         super().__init__(message)
         self.status = status
+
+
+class MissingDependencyError(LSDError, ImportError):
+    """An optional dependency is not installed; the message names the extra to install.
+
+    ``extra`` is the name in ``pip install "lsdtorch[<extra>]"`` (``lasa``, ``plots``,
+    ``robot``, ``sim``).
+    """
+
+    def __init__(self, message: str, extra: str | None = None):
+        super().__init__(message)
+        self.extra = extra
 
 
 class NotVerifiedWarning(UserWarning):

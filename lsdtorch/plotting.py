@@ -11,19 +11,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from ._optional import require
 from .datasets import Demonstrations
 
 __all__ = ["plot_policy", "save_figure"]
 
 
 def _plt():
-    import matplotlib
-
+    matplotlib = require("matplotlib", "lsdtorch.plotting")
     if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg") and not _has_display():
         matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return require("matplotlib.pyplot", "lsdtorch.plotting")
 
 
 def _has_display() -> bool:

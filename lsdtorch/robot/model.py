@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from .._optional import require
 from .._validation import as_tensor, check_finite
 from ..exceptions import ConfigError, ShapeError
 
@@ -80,6 +81,11 @@ def _rpy_matrix(rpy, dtype: torch.dtype) -> torch.Tensor:
     )
 
 
+def _require_pk():
+    """Import pytorch-kinematics, or raise an error that names the ``robot`` extra."""
+    return require("pytorch_kinematics", "lsdtorch.robot (serial arms from URDF)")
+
+
 def _build_chain(urdf_text: str, end_link: str, dtype: torch.dtype, device):
     """Build a pytorch_kinematics serial chain whose fixed transforms are exact in ``dtype``.
 
@@ -88,7 +94,7 @@ def _build_chain(urdf_text: str, end_link: str, dtype: torch.dtype, device):
     ``chain.to(torch.float64)``. The chain is therefore built as usual and its joint and link
     offsets are replaced by transforms computed from the URDF numbers in float64.
     """
-    import pytorch_kinematics as pk
+    pk = _require_pk()
     from pytorch_kinematics.transforms import Transform3d
     from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
