@@ -7,8 +7,8 @@ shape ``shape``, ``sea_mm2`` (mean over the 7 demonstrations), ``dtwd``, ``vrmse
 extras (constraints, the QP / violation-search / feature split of each stage, the
 verification's time, latency on 100,000 states), the means and the total time.
 
-Methods
--------
+The methods (``method=``):
+
 ``lsd-iqp``
     :func:`lsdtorch.fit` with the default :class:`~lsdtorch.FitConfig` (one
     configuration for every motion).  ``train_seconds`` is both stages, without the
