@@ -27,6 +27,12 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check lsdtorch tests examples benchmarks
 	$(PY) -m pytest -q
 
+# ruff, and mypy over the package ([tool.mypy] in pyproject.toml; ~40 s CPU from a cold
+# cache, a few seconds warm).
+lint: $(STAMP)
+	$(VENV)/bin/ruff check lsdtorch tests examples benchmarks tools
+	$(VENV)/bin/mypy
+
 bench: $(STAMP)
 	$(VENV)/bin/lsdtorch bench lasa --method lsd-iqp --jobs 1 --json outputs/bench/lsd-iqp.json --save-dir outputs/policies
 

@@ -40,6 +40,7 @@ import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, cast
 
 import torch
 
@@ -264,7 +265,7 @@ def _check_shapes(shapes) -> list[str]:
 
 def _latency_ms(policy: torch.nn.Module, count: int = 100_000, repeats: int = 3) -> float:
     """Median wall time (ms) of one forward on ``count`` states spread over the workspace."""
-    box = policy.workspace.detach().to(torch.float64)
+    box = cast(torch.Tensor, policy.workspace).detach().to(torch.float64)
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
     gen = torch.Generator().manual_seed(0)
     x = (
@@ -507,7 +508,7 @@ def bench(
     jobs = min(jobs, len(names))
     if threads is None:
         threads = torch.get_num_threads() if jobs == 1 else max(1, (os.cpu_count() or 1) // jobs)
-    kwargs = {
+    kwargs: dict[str, Any] = {
         "seed": seed,
         "overrides": overrides,
         "save_dir": save_dir,

@@ -164,6 +164,7 @@ def _bench(args) -> int:
     out = Path(args.json) if args.json else None
 
     def write(result) -> None:
+        assert out is not None  # only called with --json
         data = result.to_dict()
         data["command"] = _bench_command(args)
         out.parent.mkdir(parents=True, exist_ok=True)

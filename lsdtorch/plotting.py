@@ -6,6 +6,7 @@ matplotlib is imported lazily (headless ``Agg`` backend when no display is set).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -74,7 +75,7 @@ def plot_policy(
     if box is None:
         box = getattr(policy, "region", None)
         if box is None:
-            box = policy.workspace
+            box = cast(torch.Tensor, policy.workspace)
     box = torch.as_tensor(box, dtype=torch.float64)
     i, j = dims
     goal = torch.as_tensor(getattr(policy, "goal", torch.zeros(box.shape[1])), dtype=torch.float64)
@@ -86,9 +87,8 @@ def plot_policy(
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
     with torch.no_grad():
         vel = policy(pts.to(dtype)).to(torch.float64)
-        energy = (
-            policy.energy(pts.to(dtype)).to(torch.float64) if hasattr(policy, "energy") else None
-        )
+        energy_of = cast(nn.Module | None, getattr(policy, "energy", None))
+        energy = energy_of(pts.to(dtype)).to(torch.float64) if energy_of is not None else None
     U = vel[:, i].reshape(X.shape).numpy()
     W = vel[:, j].reshape(X.shape).numpy()
     if energy is not None:
@@ -115,15 +115,20 @@ def plot_policy(
             p = np.asarray(poly.vertices if hasattr(poly, "vertices") else poly)
             ax.fill(p[:, 0], p[:, 1], color="0.55", zorder=3)
     if demos is not None:
-        for k, p in enumerate(demos.positions):
-            p = (p + demos.goal).numpy()
+        for k, demo in enumerate(demos.positions):
+            xy = (demo + demos.goal).numpy()
             ax.plot(
-                p[:, i], p[:, j], "k-", lw=1.2, label="demonstrations" if k == 0 else None, zorder=4
+                xy[:, i],
+                xy[:, j],
+                "k-",
+                lw=1.2,
+                label="demonstrations" if k == 0 else None,
+                zorder=4,
             )
-            ax.plot(p[0, i], p[0, j], "ko", ms=3, zorder=4)
+            ax.plot(xy[0, i], xy[0, j], "ko", ms=3, zorder=4)
     if reproductions is not None:
-        for k, r in enumerate(reproductions):
-            r = r.numpy()
+        for k, reproduction in enumerate(reproductions):
+            r = reproduction.numpy()
             ax.plot(
                 r[:, i], r[:, j], "r--", lw=1.0, label="reproductions" if k == 0 else None, zorder=5
             )

@@ -111,6 +111,13 @@ class SEDS(nn.Module):
     True
     """
 
+    goal: torch.Tensor
+    workspace: torch.Tensor
+    pos_scale: torch.Tensor
+    vel_scale: torch.Tensor
+    margin: torch.Tensor
+    fit_info: SEDSFitInfo  # attached by fit_seds
+
     def __init__(
         self,
         n: int,
@@ -143,7 +150,9 @@ class SEDS(nn.Module):
     def _tensors(self, ref: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Parameters and buffers, cast to ``ref``'s dtype and device when given (a no-op when
         they match, so gradients flow during training)."""
-        names = ("prior_logits", "means", "cov_raw", "sym_factor", "skew_factor", "margin")
+        names: tuple[str, ...] = (
+            "prior_logits", "means", "cov_raw", "sym_factor", "skew_factor", "margin"
+        )  # fmt: skip
         names += ("goal", "pos_scale", "vel_scale")
         out = {name: getattr(self, name) for name in names}
         if ref is not None:

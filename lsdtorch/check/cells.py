@@ -16,6 +16,7 @@ out (``docs/method.md``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 
@@ -123,7 +124,7 @@ def critical_cells(
         g = torch.cat([energy.grad(c) for c in centers.split(16384)])
         L = torch.cat([local_lipschitz(energy, c, half) for c in centers.split(4096)])
         reach = half * n**0.5
-        extra = 0.0 if floor <= 0 else floor * (centers.norm(dim=-1) - reach > floor_radius)
+        extra: Any = 0.0 if floor <= 0 else floor * (centers.norm(dim=-1) - reach > floor_radius)
         gn = g.norm(dim=-1)
         open_ = gn <= L * reach + extra  # the first-order test cannot clear these
         if open_.any():  # the second-order test, where the Hessian at the centre is known

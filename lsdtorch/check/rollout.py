@@ -6,6 +6,8 @@ uses) and classic fourth-order Runge-Kutta.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -72,7 +74,7 @@ def rollout(
     else:
         check_positive(float(dt), "dt")
         check_positive(n_steps, "n_steps", integer=True)
-        steps = torch.full((n_steps,), float(dt), dtype=x.dtype, device=x.device)
+        steps = torch.full((cast(int, n_steps),), float(dt), dtype=x.dtype, device=x.device)
     if (steps <= 0).any():
         raise ValueError("dt: expected positive time steps")
     out = [x]

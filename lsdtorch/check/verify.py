@@ -56,6 +56,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -337,7 +338,7 @@ def verify_policy(
     side = float((policy._box[1] - policy._box[0]).max())
     energy = policy.energy_model
 
-    barrier = getattr(policy, "barrier", None)
+    barrier: Any = getattr(policy, "barrier", None)
     obstacles = None if barrier is None else barrier.obstacles
     if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
         obstacles = None
@@ -408,7 +409,7 @@ def verify_policy(
             ]
         )
         rep.discrete_descent_violations = int(((drop >= 0) & moving).sum())
-    watch = policy
+    watch: nn.Module = policy
     if obstacles is not None:
         _check_obstacles(
             rep, policy, barrier, z[moving], g[moving], v[moving], eps_c / (2 * refine), ws
@@ -454,13 +455,13 @@ def verify_policy(
             rep.worst_arrival = float(arrival[ok].max())
         if obstacles is not None:
             watch(final)  # the last states too
-            rep.rollouts_entered = int(watch.entered.sum())
+            rep.rollouts_entered = int(cast(torch.Tensor, watch.entered).sum())
         at = 0
         for kind, zk in starts.items():
             part = slice(at, at + len(zk))
             at += len(zk)
             if kind == "region":
-                rep.arrival_times = arrival[part]
+                rep.arrival_times = arrival[part]  # type: ignore[attr-defined]  # not a field; read nowhere
                 rep.rollouts = len(zk)
                 rep.non_finite = int((~finite[part]).sum())
                 rep.converged = int(ok[part].sum())
@@ -510,7 +511,10 @@ def _feasible_starts(
 class _NoEntryWatch(nn.Module):
     """Wraps a policy; records, per batch row, whether any evaluated state lay inside an obstacle."""
 
-    def __init__(self, policy: nn.Module, obstacles: Obstacles):
+    policy: StablePolicy
+    obstacles: Obstacles
+
+    def __init__(self, policy: StablePolicy, obstacles: Obstacles):
         super().__init__()
         self.policy, self.obstacles = policy, obstacles
         self.entered: torch.Tensor | None = None

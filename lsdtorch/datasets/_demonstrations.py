@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 
@@ -105,7 +106,7 @@ class Demonstrations:
                 raise DataError(
                     f"positions[{k}]: expected a demonstration that moves, got {p.shape[0]} identical points"
                 )
-        self.n = int(n)
+        self.n = int(cast(int, n))  # checked above: every demonstration has n columns
 
         times_l = self._times(pos, dt, times)
         vel = _as_list(velocities, "velocities")

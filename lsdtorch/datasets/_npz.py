@@ -14,6 +14,7 @@ Other keys are ignored (they may carry extra data such as dependent dimensions).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,7 +65,7 @@ def load_npz(path: str | Path, **kwargs) -> Demonstrations:
 
 def save_npz(path: str | Path, demos: Demonstrations) -> None:
     """Write ``demos`` in the format :func:`load_npz` reads (data coordinates, ``times``)."""
-    arrays = {"goal": demos.goal.numpy()}
+    arrays: dict[str, Any] = {"goal": demos.goal.numpy()}
     for k, (p, v, t) in enumerate(zip(demos.positions, demos.velocities, demos.times, strict=True)):
         arrays[f"positions_{k}"] = (p + demos.goal).numpy()
         arrays[f"velocities_{k}"] = v.numpy()

@@ -177,6 +177,7 @@ def descent_points(problem: Problem, level: int) -> torch.Tensor:
     """
     c, region, goal = problem.config, problem.region, problem.demos.goal
     if problem.search == "grid":
+        assert problem.grid is not None  # built for search="grid"
         pts = (
             problem.grid.points if level == 0 else region.grid(goal, problem.eps / c.refine).points
         )

@@ -11,6 +11,8 @@ still satisfy (``FitConfig.partners``, ``docs/method.md``).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -95,7 +97,8 @@ class GridValues:
     ):
         self.energy, self.grid, self.feasible, self.rank = energy, grid, feasible, rank
         self.dense = len(grid) * energy.n_vars * 8 <= DENSE_BYTES
-        self._phi = energy.value_features(grid.points) if self.dense else None
+        # (N, n_vars) value features of every node, when they fit in DENSE_BYTES
+        self._phi: Any = energy.value_features(grid.points) if self.dense else None
 
     @classmethod
     def finer(cls, energy: Energy, problem: Problem, spacing: float):
@@ -164,6 +167,7 @@ def step_down(
     partner[rows, j] -= torch.sign(points[rows, j]) * step
     if problem.feasible is not None:
         # the dominant axis may point into an obstacle, where eq. (6) wants V higher
+        assert problem.grid is not None and problem.rank is not None  # set with feasible
         nodes = problem.feasible.nonzero()[:, 0]
         near = nodes[torch.cdist(points, problem.grid.points[nodes]).argmin(-1)]
         to = descent_partners(
@@ -199,6 +203,7 @@ class BoundaryRows:
     def rows(self, level: int) -> torch.Tensor:
         if level not in self._levels:
             s = self.problem
+            assert s.obstacles is not None  # boundary rows exist only with obstacles
             pts, nrm = sample_boundary(
                 s.obstacles, s.eps / (2 if level == 0 else 4 * s.config.refine)
             )

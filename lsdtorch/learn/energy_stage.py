@@ -129,6 +129,7 @@ class EnergySearch:
         self.H0 = energy.hessian_features(torch.zeros(1, problem.demos.n, dtype=torch.float64))[0]
         self.grid_search = problem.search == "grid"
         if self.grid_search:
+            assert problem.grid is not None  # built for search="grid"
             self.coarse = GridValues(energy, problem.grid, problem.feasible, problem.rank)
             self.fine = GridValues.finer(energy, problem, problem.eps / c.refine)
             self.cell_size, self.depth = problem.eps, 4

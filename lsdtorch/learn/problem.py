@@ -139,6 +139,7 @@ class Problem:
     def potential(self, points: torch.Tensor) -> torch.Tensor:
         """The demonstration potential ``U`` (``FitConfig.partners``): ``(P, n) -> (P,)``."""
         idx = self.nearest(points)
+        assert self.to_go is not None  # set by Problem.build
         return self.to_go[idx] + _OFF_DEMO_SLOPE * (points - self.xi[idx]).norm(dim=-1)
 
     def rank_of(self, grid: Grid, feasible: torch.Tensor | None) -> torch.Tensor | None:
@@ -165,7 +166,7 @@ def budget_spacing(box: Workspace, eps: float, budget: int) -> float:
 
 
 def _obstacle_setup(
-    obstacles, demos: Demonstrations, region: Workspace, grid: Grid, eps: float
+    obstacles, demos: Demonstrations, region: Workspace, grid: Grid | None, eps: float
 ) -> tuple[Obstacles | None, torch.Tensor | None]:
     """Validate ``obstacles`` (data coordinates) against the fit; goal-relative copy and grid mask.
 
@@ -202,6 +203,7 @@ def _obstacle_setup(
             "no flow can bring those states to the goal, so lsdtorch.fit refuses these obstacles"
         ) from e
     obs_rel = obstacles.relative_to(goal)
+    assert grid is not None  # built whenever there are obstacles
     return obs_rel, obs_rel.feasible_mask(grid.points)
 
 

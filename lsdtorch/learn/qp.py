@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import qpsolvers
@@ -28,7 +29,7 @@ __all__ = ["Cuts", "StageReport", "constraint_generation", "least_squares", "sol
 
 # PIQP settings tried in turn: its defaults first, then stronger regularisation and
 # more iterations (RBFs far from the data leave near-zero curvature, see DESIGN.md).
-_PIQP_ATTEMPTS = (
+_PIQP_ATTEMPTS: tuple[dict[str, Any], ...] = (
     {"eps_abs": 1e-9, "eps_rel": 1e-10},
     {
         "eps_abs": 1e-8,
@@ -54,8 +55,8 @@ def least_squares(
         Tikhonov weight on ``theta``, relative to the median diagonal of ``P`` (robust
         to a few columns of another scale, such as the bowl's; scale-free).
     """
-    P = 0.0
-    q = 0.0
+    P: Any = 0.0
+    q: Any = 0.0
     for R, t, w in rows:
         if len(R) == 0 or w == 0:
             continue
@@ -246,7 +247,7 @@ def constraint_generation(
         The last solution.
     """
     batches: list[Cuts] = []
-    theta = None
+    theta: np.ndarray | None = None
     bar = tqdm(
         total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP"
     )
@@ -280,6 +281,7 @@ def constraint_generation(
     report.constraints = sum(map(len, batches))
     for c in batches:
         report.cuts_by_kind[c.kind] = report.cuts_by_kind.get(c.kind, 0) + len(c)
+    assert theta is not None  # max_iter >= 1 solves
     return theta
 
 
@@ -303,5 +305,7 @@ def _solve_with_fallbacks(
                 raise
             swap = pending[-1:] if pending[-1] == len(batches) - 1 else pending
             for i in swap:
-                batches[i] = batches[i].fallback
+                fallback = batches[i].fallback
+                assert fallback is not None  # pending lists the batches that have one
+                batches[i] = fallback
             report.fallbacks += 1

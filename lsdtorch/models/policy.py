@@ -21,6 +21,7 @@ With ``V``'s only minimum at the goal (what :func:`~lsdtorch.fit` certifies, on 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -156,6 +157,15 @@ class StablePolicy(nn.Module):
     min_descent_speed = _LawValue(0.0)
     min_descent_radius = _LawValue()
     rate = _LawValue()
+
+    energy_model: Energy
+    frame: Frame
+    law: DescentLaw
+    _box: torch.Tensor
+    _region: torch.Tensor
+    barrier: Any  # an ObstacleBarrier (lsdtorch.obstacles, a layer above) or None
+    grid_eps: float  # set by lsdtorch.fit
+    search: str  # set by lsdtorch.fit
 
     def __init__(
         self,

@@ -114,6 +114,7 @@ class Obstacles(nn.Module):
     vertices: torch.Tensor
     polygon_index: torch.Tensor
     next_index: torch.Tensor
+    offsets: torch.Tensor
     edge_normals: torch.Tensor
     vertex_normals: torch.Tensor
 

@@ -79,6 +79,11 @@ class DependentModel(nn.Module):
     torch.Size([3, 1])
     """
 
+    centers: torch.Tensor
+    mean: torch.Tensor
+    std: torch.Tensor
+    width: torch.Tensor
+
     def __init__(
         self,
         n: int,

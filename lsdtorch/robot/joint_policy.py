@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
 from torch import nn
@@ -120,6 +120,13 @@ class JointSpacePolicy(Resolver):
     True
     """
 
+    task_policy: nn.Module
+    yaw_model: nn.Module | None
+    position_model: nn.Module | None
+    yaw: torch.Tensor
+    hold_position: torch.Tensor
+    workspace: torch.Tensor | None
+
     def __init__(
         self,
         task_policy: nn.Module,
@@ -188,7 +195,7 @@ class JointSpacePolicy(Resolver):
     def goal(self) -> torch.Tensor:
         """The task policy's goal, shape ``(n,)``; setting it checks the shape and warns
         (``UserWarning``) when the new goal lies outside ``workspace``."""
-        return self.task_policy.goal
+        return cast(torch.Tensor, self.task_policy.goal)
 
     @goal.setter
     def goal(self, value) -> None:

@@ -165,6 +165,10 @@ class SerialRobot(nn.Module):
     [0.307, 0.0, 0.487]
     """
 
+    lower: torch.Tensor
+    upper: torch.Tensor
+    velocity_limit: torch.Tensor
+
     def __init__(
         self, urdf: str | os.PathLike, end_link: str, *, dtype: torch.dtype = torch.float64
     ):

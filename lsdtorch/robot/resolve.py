@@ -55,6 +55,11 @@ class Resolver(nn.Module):
     """Shared resolved-rate law: task velocity -> joint velocity with limits (see module doc)."""
 
     robot: SerialRobot
+    damping: float
+    singular_threshold: float
+    null_gain: float
+    velocity_scale: float
+    limit_margin: float
 
     def _joint_velocity(self, q, twist, J) -> torch.Tensor:
         """``q (B, n_dof)``, ``twist (B, 6)``, ``J (B, 6, n_dof)`` -> ``q_dot (B, n_dof)``."""

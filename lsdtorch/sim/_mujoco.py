@@ -710,7 +710,8 @@ def run_episode(
                     b2 = mujoco.mj_id2name(
                         model, mujoco.mjtObj.mjOBJ_BODY, model.geom_bodyid[con.geom2]
                     )
-                    pairs.add(tuple(sorted((b1 or "world", b2 or "world"))))
+                    first, second = sorted((b1 or "world", b2 or "world"))
+                    pairs.add((first, second))
             sample(k + 1)
     finally:
         policy.task_policy.goal = saved
@@ -802,7 +803,7 @@ def render_frames(
             "(try MUJOCO_GL=egl, or MUJOCO_GL=osmesa with libosmesa6 installed)"
         ) from e
     cam = mujoco.MjvCamera()
-    settings = {
+    settings: dict[str, Any] = {
         "lookat": (0.4, -0.2, 0.15),
         "distance": 1.5,
         "azimuth": 145.0,
