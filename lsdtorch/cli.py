@@ -69,6 +69,10 @@ def _train(args) -> int:
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise SystemExit(f"lsdtorch: --out: {out} exists; pass --overwrite to replace it")
+    if args.plot:  # before the fit, not after it
+        from ._optional import require
+
+        require("matplotlib", "lsdtorch train --plot")
     demos, name = _load_demos(args.demos, args.shift_to_goal)
     obstacles = None
     if getattr(args, "obstacles", None):
@@ -163,6 +167,7 @@ def _bench(args) -> int:
     out = Path(args.json) if args.json else None
 
     def write(result) -> None:
+        assert out is not None  # only called with --json
         data = result.to_dict()
         data["command"] = _bench_command(args)
         out.parent.mkdir(parents=True, exist_ok=True)

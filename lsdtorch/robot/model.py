@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from .._optional import require
 from .._validation import as_tensor, check_finite
 from ..exceptions import ConfigError, ShapeError
 
@@ -98,6 +99,11 @@ def _rpy_matrix(rpy, dtype: torch.dtype) -> torch.Tensor:
     )
 
 
+def _require_pk():
+    """Import pytorch-kinematics, or raise an error that names the ``robot`` extra."""
+    return require("pytorch_kinematics", "lsdtorch.robot (serial arms from URDF)")
+
+
 def _build_chain(urdf_text: str, end_link: str, dtype: torch.dtype, device):
     """Build a pytorch_kinematics serial chain whose fixed transforms are exact in ``dtype``.
 
@@ -106,7 +112,7 @@ def _build_chain(urdf_text: str, end_link: str, dtype: torch.dtype, device):
     ``chain.to(torch.float64)``. The chain is therefore built as usual and its joint and link
     offsets are replaced by transforms computed from the URDF numbers in float64.
     """
-    import pytorch_kinematics as pk
+    pk = _require_pk()
     from pytorch_kinematics.transforms import Transform3d
     from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
@@ -179,6 +185,10 @@ class SerialRobot(nn.Module):
     >>> [round(float(c), 3) + 0.0 for c in position]
     [0.307, 0.0, 0.487]
     """
+
+    lower: torch.Tensor
+    upper: torch.Tensor
+    velocity_limit: torch.Tensor
 
     def __init__(
         self, urdf: str | os.PathLike, end_link: str, *, dtype: torch.dtype = torch.float64
