@@ -51,6 +51,7 @@ import os
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -385,7 +386,8 @@ def _pickle_globals(data: bytes) -> list[str]:
     """``module.name`` of every GLOBAL / STACK_GLOBAL of a bare pickle (read, not run)."""
     import pickletools
 
-    out, strings = [], []
+    out: list[str] = []
+    strings: list[str] = []
     for op, arg, _ in pickletools.genops(data):
         if op.name == "GLOBAL":
             out.append(str(arg).replace(" ", "."))
@@ -451,7 +453,7 @@ def _build(node: dict, tensors, allowed, made: dict[str, nn.Module], path: str) 
         if node["ref"] not in made:
             raise CheckpointError(f"load: dangling module reference {node['ref']!r}")
         return made[node["ref"]]
-    cls = _lookup(node["class"], allowed)
+    cls: Any = _lookup(node["class"], allowed)  # an nn.Module subclass
     module = cls.__new__(cls)
     nn.Module.__init__(module)
     made[path] = module

@@ -56,6 +56,10 @@ class ObstacleBarrier(nn.Module):
     True
     """
 
+    _max_step: torch.Tensor
+    _rate: torch.Tensor
+    _clearance: torch.Tensor
+
     def __init__(
         self,
         obstacles: Obstacles,
