@@ -46,6 +46,7 @@ from .exceptions import (
     DataWarning,
     LSDError,
     NotVerifiedWarning,
+    OutputError,
     QPSolveError,
     ShapeError,
 )
@@ -66,6 +67,7 @@ __all__ = [
     "GaussianRBF",
     "LSDError",
     "NotVerifiedWarning",
+    "OutputError",
     "QPSolveError",
     "Scores",
     "ShapeError",

@@ -339,9 +339,9 @@ def bench_shape(
     if latency:
         row.latency_ms_100k = _latency_ms(policy)
     if save_dir is not None:
-        path = Path(save_dir)
-        path.mkdir(parents=True, exist_ok=True)
-        torch.save(policy, path / f"{shape}.pt")
+        from ._files import save_torch
+
+        save_torch(policy, Path(save_dir) / f"{shape}.pt")
     return row
 
 

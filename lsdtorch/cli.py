@@ -13,6 +13,13 @@
 ``lsdtorch bench lasa [--shapes A,B,...] [--json results.json] [--save-dir DIR] [--jobs N] [--method lsd-iqp|unconstrained|seds]``
     Train, time and score a method on every LASA motion (see :mod:`lsdtorch.bench`),
     print the table and write the JSON.
+
+Exit status (every command): ``0`` done (verified), ``2`` usage or input error (a bad
+argument, file or configuration: one line on stderr, no traceback), ``3`` trained or
+checked but not verified, ``1`` an internal error (a bug: the traceback is printed).
+Outputs (``--out``, ``--json``, ``--plot``, ``--save-dir`` files) are checked before any
+work: an existing file is refused unless ``--overwrite``, an output that is an input or
+another output is refused, and every file is written atomically (``docs/robustness.md``).
 """
 
 from __future__ import annotations
@@ -24,7 +31,11 @@ from pathlib import Path
 
 __all__ = ["main"]
 
-EXIT_NOT_VERIFIED = 3
+EXIT_OK, EXIT_INTERNAL, EXIT_USAGE, EXIT_NOT_VERIFIED = 0, 1, 2, 3
+
+
+class UsageError(Exception):
+    """A bad command line (exit status 2)."""
 
 
 def _load_demos(source: str, shift_to_goal: bool):
@@ -34,48 +45,112 @@ def _load_demos(source: str, shift_to_goal: bool):
         return load_lasa(source[len("lasa:") :]), source[len("lasa:") :]
     path = Path(source)
     if path.suffix != ".npz":
-        raise SystemExit(f"lsdtorch: demos: expected 'lasa:<Shape>' or a .npz file, got {source!r}")
+        raise UsageError(f"demos: expected 'lasa:<Shape>' or a .npz file, got {source!r}")
     return load_npz(path, shift_to_goal=shift_to_goal), path.stem
 
 
-def _config_overrides(args) -> dict:
+_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
+
+
+def parse_value(name: str, text: str, annotation: str):
+    """``--set NAME=TEXT`` -> a value of the FitConfig field type ``annotation``.
+
+    ``bool``: ``true/false`` (also ``yes/no``, ``on/off``, ``1/0``, any case), nothing else;
+    ``int``: an integer literal; ``float``: a number; ``str``: the text; ``... | None``:
+    also ``none``/``null``.  Anything else raises :class:`ConfigError` naming the field.
+    """
+    from .exceptions import ConfigError
+
+    kinds = [k.strip() for k in annotation.split("|")]
+    low = text.strip().lower()
+    if "None" in kinds and low in ("none", "null"):
+        return None
+    kind = next(k for k in kinds if k != "None")
+    if kind == "bool":
+        if low in _TRUE:
+            return True
+        if low in _FALSE:
+            return False
+        raise ConfigError(f"--set {name}: expected a boolean (true or false), got {text!r}")
+    if kind == "int":
+        try:
+            return int(text)
+        except ValueError:
+            raise ConfigError(f"--set {name}: expected an integer, got {text!r}") from None
+    if kind == "float":
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"--set {name}: expected a number, got {text!r}") from None
+    return text.strip().strip("'\"")
+
+
+def _config_overrides(args, fields: dict | None = None) -> dict:
+    """``--set`` items typed by ``fields`` (name -> annotation; default FitConfig's)."""
+    from .exceptions import ConfigError
+
+    if fields is None:
+        from .learn import FitConfig
+
+        fields = {k: str(f.type) for k, f in FitConfig.__dataclass_fields__.items()}
     out = {}
     for item in args.set or []:
         if "=" not in item:
-            raise SystemExit(f"lsdtorch: --set: expected NAME=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
+            raise UsageError(f"--set: expected NAME=VALUE, got {item!r}")
+        k, v = (part.strip() for part in item.split("=", 1))
+        if k not in fields:
+            raise ConfigError(f"--set: unknown field {k!r}; valid: {', '.join(sorted(fields))}")
+        out[k] = parse_value(k, v, fields[k]) if fields[k] else _loose(v)
     if args.eps is not None:
         out["eps"] = args.eps
     out["verbose"] = not args.quiet
     return out
 
 
+def _loose(text: str):
+    """An untyped option (SEDS): JSON if it parses, else the text."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _train_outputs(args) -> dict:
+    from ._files import check_outputs
+
+    inputs = {"demos": None if args.demos.startswith("lasa:") else args.demos}
+    inputs["--obstacles"] = getattr(args, "obstacles", None)
+    if args.plot:
+        from .plotting import figure_format
+
+        figure_format(args.plot, "--plot")
+    return check_outputs(
+        {"--out": args.out, "--json": args.json, "--plot": args.plot},
+        inputs,
+        overwrite=args.overwrite,
+    )
+
+
 def _train(args) -> int:
     import warnings
 
-    import torch
-
+    from ._files import save_torch, write_text
     from .check.metrics import reproduce, score
     from .learn import fit
     from .obstacles import ObstacleWarning
 
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise SystemExit(f"lsdtorch: --out: {out} exists; pass --overwrite to replace it")
+    overrides = _config_overrides(args)
+    paths = _train_outputs(args)  # before any work: nothing the user gave is lost
+    out = paths["--out"]
     demos, name = _load_demos(args.demos, args.shift_to_goal)
     obstacles = None
     if getattr(args, "obstacles", None):
         from .obstacles import load_obstacles
 
         obstacles = load_obstacles(args.obstacles)  # data coordinates, like the demonstrations
-    result = fit(demos, obstacles=obstacles, **_config_overrides(args))
+    result = fit(demos, obstacles=obstacles, **overrides)
     scores = score(result.policy, demos, dtw=not args.no_dtw)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(result.policy, out)
+    save_torch(result.policy, out)
     lines = [
         f"motion: {name} ({demos.n_demos} demonstrations, n={demos.n})",
         f"SEA: {scores.sea:.2f} (data units^2){'' if args.no_dtw else f'   DTWD: {scores.dtwd:.1f}'}   velocity RMSE: {scores.vrmse:.3f}",
@@ -99,10 +174,10 @@ def _train(args) -> int:
                 obstacles=shown,
                 title=f"{name}: SEA {scores.sea:.1f}",
             )
-        lines.append(f"figure saved to {save_figure(ax, args.plot)}")
-    print("\n".join(lines))
+        lines.append(f"figure saved to {save_figure(ax, paths['--plot'])}")
     if args.json:
-        Path(args.json).write_text(
+        write_text(
+            paths["--json"],
             json.dumps(
                 {
                     "shape": name,
@@ -116,9 +191,11 @@ def _train(args) -> int:
                     "failures": result.verification.failures(),
                 },
                 indent=2,
-            )
+            ),
         )
-    return 0 if result.verified else EXIT_NOT_VERIFIED
+        lines.append(f"report saved to {paths['--json']}")
+    print("\n".join(lines))
+    return EXIT_OK if result.verified else EXIT_NOT_VERIFIED
 
 
 def _bench_command(args) -> str:
@@ -151,19 +228,30 @@ def _bench_command(args) -> str:
 
 
 def _bench(args) -> int:
-    from .bench import bench
+    from ._files import check_outputs, check_writable, write_text
+    from .bench import _check_overrides, _check_shapes, bench
 
     if args.dataset != "lasa":
-        raise SystemExit(f"lsdtorch: bench: expected the dataset 'lasa', got {args.dataset!r}")
-    overrides = _config_overrides(args)
+        raise UsageError(f"bench: expected the dataset 'lasa', got {args.dataset!r}")
+    fields = None if args.method != "seds" else {k: "" for k in _seds_fields()}
+    overrides = _config_overrides(args, fields)
     overrides.pop("verbose", None)
-    out = Path(args.json) if args.json else None
+    _check_overrides(args.method, overrides)
+    shapes = _check_shapes(args.shapes)
+    out = check_outputs({"--json": args.json}, {}, overwrite=args.overwrite).get("--json")
+    if args.save_dir:
+        d = Path(args.save_dir)
+        if d.exists() and not d.is_dir():
+            raise UsageError(f"--save-dir: expected a directory, {str(d)!r} is a file")
+        for shape in shapes:
+            p = check_writable(d / f"{shape}.pt", "--save-dir", overwrite=args.overwrite)
+            if out is not None and p.resolve() == out.resolve():
+                raise UsageError(f"--save-dir: {str(p)!r} is also the --json output")
 
     def write(result) -> None:
         data = result.to_dict()
         data["command"] = _bench_command(args)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(data, indent=2))
+        write_text(out, json.dumps(data, indent=2))
 
     result = bench(
         args.shapes,
@@ -183,24 +271,37 @@ def _bench(args) -> int:
         print(f"results written to {out}")
     if args.save_dir:
         print(f"policies saved to {args.save_dir}/<Shape>.pt")
-    return 0
+    return EXIT_OK
+
+
+def _seds_fields() -> set[str]:
+    from .bench import SEDS_OPTIONS
+
+    return {*SEDS_OPTIONS, "em_max_iter", "margin"}
 
 
 def _verify(args) -> int:
     import torch
 
     from .check import verify_policy
+    from .exceptions import DataError
     from .models import StablePolicy
 
     path = Path(args.policy)
     if not path.is_file():
-        raise SystemExit(
-            f"lsdtorch: policy: expected an existing file saved with torch.save, got {str(path)!r}"
+        raise DataError(
+            f"policy: expected an existing file saved with torch.save, got {str(path)!r}"
         )
-    policy = torch.load(path, weights_only=False)
+    try:
+        policy = torch.load(path, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same input error
+        raise DataError(
+            f"policy: expected a file saved with torch.save, {str(path)!r} does not load "
+            f"({type(e).__name__}: {e})"
+        ) from e
     if not isinstance(policy, StablePolicy):
-        raise SystemExit(
-            f"lsdtorch: policy: expected a saved lsdtorch StablePolicy, got {type(policy).__name__}"
+        raise DataError(
+            f"policy: expected a saved lsdtorch StablePolicy, got {type(policy).__name__}"
         )
     eps = getattr(policy, "grid_eps", None)
     if eps is None:
@@ -218,7 +319,7 @@ def _verify(args) -> int:
     print(f"policy: {path} (n={policy.n}, goal={[round(v, 6) for v in policy.goal.tolist()]})")
     print(report.summary())
     print(f"verified: {'yes' if report.verified else 'NO'}")
-    return 0 if report.verified else EXIT_NOT_VERIFIED
+    return EXIT_OK if report.verified else EXIT_NOT_VERIFIED
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -253,7 +354,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="translate demonstrations that miss the goal onto it",
     )
     train.add_argument("--no-dtw", action="store_true", help="skip the (slower) DTW distance")
-    train.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    train.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace existing --out/--json/--plot files (never an input)",
+    )
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.add_argument(
         "--obstacles",
@@ -291,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-latency", action="store_true", help="skip timing a 100,000-state forward"
     )
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.add_argument(
+        "--overwrite", action="store_true", help="replace existing --json/--save-dir files"
+    )
     bench.set_defaults(func=_bench)
 
     verify = sub.add_parser("verify", help="check a saved policy's stability certificate")
@@ -324,15 +432,34 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``lsdtorch`` command."""
+    """Entry point of the ``lsdtorch`` command: returns the exit status (module docstring)."""
     from .exceptions import LSDError
 
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # argparse: --help/--version (0) or a usage error (2)
+        return int(e.code or 0) if isinstance(e.code, int) else EXIT_USAGE
     try:
         return args.func(args)
-    except LSDError as e:
+    except (LSDError, UsageError) as e:
         print(f"lsdtorch: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except OSError as e:  # an input that cannot be read (permissions, a device, ...)
+        where = f" {e.filename!r}" if getattr(e, "filename", None) else ""
+        print(f"lsdtorch: error: cannot read{where}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("lsdtorch: interrupted", file=sys.stderr)
+        return 130
+    except Exception:  # a bug: say so, with the traceback to report
+        import traceback
+
+        traceback.print_exc()
+        print(
+            "lsdtorch: internal error (a bug in lsdtorch; please report it with the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

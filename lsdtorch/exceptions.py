@@ -12,6 +12,7 @@ __all__ = [
     "DataWarning",
     "LSDError",
     "NotVerifiedWarning",
+    "OutputError",
     "QPSolveError",
     "ShapeError",
 ]
@@ -31,6 +32,10 @@ class DataError(LSDError, ValueError):
 
 class ConfigError(LSDError, ValueError):
     """A configuration value is out of range or unknown."""
+
+
+class OutputError(LSDError, OSError):
+    """An output file cannot be written (exists, is an input, not writable, write failed)."""
 
 
 class QPSolveError(LSDError, RuntimeError):

@@ -141,12 +141,36 @@ def plot_policy(
 
 
 def save_figure(ax, path: str | Path, dpi: int = 130) -> Path:
-    """Save the figure of ``ax`` as ``path`` (parents created) and close it."""
+    """Save the figure of ``ax`` as ``path`` (parents created, written atomically) and close it.
+
+    The format is the suffix's (``.png``, ``.pdf``, ``.svg``, ...); an unknown one raises
+    :class:`~lsdtorch.exceptions.ConfigError`.
+    """
+    from ._files import atomic_write
+
     plt = _plt()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = figure_format(path)
     fig = ax.figure
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    try:
+        fig.tight_layout()
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
+    finally:
+        plt.close(fig)
     return path
+
+
+def figure_format(path: str | Path, name: str = "path") -> str:
+    """The matplotlib format of a figure path's suffix; :class:`ConfigError` if it has none."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    from .exceptions import ConfigError
+
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    fmt = Path(path).suffix[1:].lower()
+    if fmt not in kinds:
+        raise ConfigError(
+            f"{name}: expected a figure file ending in one of {', '.join('.' + k for k in sorted(kinds))}, "
+            f"got {str(path)!r}"
+        )
+    return fmt
