@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
+import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -83,3 +86,96 @@ def check_choice(value, name: str, choices: Sequence[str]) -> None:
     """Raise :class:`ConfigError` unless ``value`` is one of ``choices`` (listing them)."""
     if value not in choices:
         raise ConfigError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+def check_state(x, name: str, n: int) -> None:
+    """Raise unless ``x`` is a floating ``torch.Tensor`` of shape ``(..., n)`` (a policy's input).
+
+    Non-tensors and integer/bool tensors raise :class:`DataError` (a policy computes in
+    its own floating dtype; ``x.double()`` or ``torch.as_tensor(x, dtype=...)`` converts).
+    """
+    if not isinstance(x, torch.Tensor):
+        raise DataError(
+            f"{name}: expected a torch.Tensor of shape (..., {n}), got {type(x).__name__} "
+            f"(convert with torch.as_tensor(x, dtype=torch.float64))"
+        )
+    if not x.is_floating_point():
+        raise DataError(
+            f"{name}: expected a floating-point tensor, got dtype {x.dtype} "
+            f"(convert with x.double() or x.float())"
+        )
+    check_last_dim(x, name, n)
+
+
+def check_integer(value, name: str, *, minimum: int = 0) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is an ``int`` (not a bool) ``>= minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ConfigError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+
+
+def check_bool(value, name: str) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is ``True`` or ``False`` (no truthy strings)."""
+    if not isinstance(value, bool | np.bool_):
+        raise ConfigError(f"{name}: expected True or False, got {value!r}")
+
+
+# --- resource guards ------------------------------------------------------------------
+#: Default memory budget: this fraction of the machine's physical memory.
+MEMORY_FRACTION = 0.5
+_BUDGET: contextvars.ContextVar[float | None] = contextvars.ContextVar("budget", default=None)
+
+
+def _physical_memory() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # not POSIX: assume 8 GB
+        return 8 << 30
+
+
+def memory_budget() -> float:
+    """Bytes one allocation of a fit or a verification may take.
+
+    In order: the ``FitConfig.memory_budget`` of the running :func:`~lsdtorch.fit` (GB),
+    the environment variable ``LSDTORCH_MEMORY_BUDGET`` (GB), else
+    :data:`MEMORY_FRACTION` of the machine's physical memory.
+    """
+    gb = _BUDGET.get()
+    if gb is None:
+        env = os.environ.get("LSDTORCH_MEMORY_BUDGET")
+        if env:
+            try:
+                gb = float(env)
+            except ValueError:
+                raise ConfigError(
+                    f"LSDTORCH_MEMORY_BUDGET: expected a number of GB, got {env!r}"
+                ) from None
+            if not math.isfinite(gb) or gb <= 0:
+                raise ConfigError(
+                    f"LSDTORCH_MEMORY_BUDGET: expected a positive number, got {env!r}"
+                )
+    return gb * 1e9 if gb is not None else MEMORY_FRACTION * _physical_memory()
+
+
+@contextlib.contextmanager
+def budget(gb: float | None):
+    """Within the block, :func:`memory_budget` is ``gb`` GB (``None``: unchanged)."""
+    token = _BUDGET.set(gb) if gb is not None else None
+    try:
+        yield
+    finally:
+        if token is not None:
+            _BUDGET.reset(token)
+
+
+def check_memory(nbytes: float, what: str, fits: str) -> None:
+    """Raise :class:`ConfigError` *before* allocating when ``nbytes`` exceed the budget.
+
+    ``what`` says what would be allocated, ``fits`` what would fit (a coarser eps, ...).
+    """
+    limit = memory_budget()
+    if nbytes > limit:
+        raise ConfigError(
+            f"{what} would take about {nbytes / 1e9:.3g} GB, over the memory budget of "
+            f"{limit / 1e9:.3g} GB (FitConfig.memory_budget or LSDTORCH_MEMORY_BUDGET, in GB; "
+            f"default {MEMORY_FRACTION:.0%} of this machine's memory); {fits}"
+        )

@@ -139,6 +139,7 @@ def critical_cells(
             open_[open_.nonzero()[:, 0]] = still
         centers = centers[open_]
         if level < depth:
+            _check_split(len(centers), n, half, level)
             centers = (centers[:, None, :] + 0.5 * half * corners).reshape(-1, n)
             half *= 0.5
     return centers, half
@@ -320,3 +321,18 @@ def first_of_each(keys: torch.Tensor) -> torch.Tensor:
     _, inverse = torch.unique(keys, dim=0, return_inverse=True)
     first = torch.full((int(inverse.max()) + 1,), len(keys), dtype=torch.long)
     return first.scatter_reduce(0, inverse, torch.arange(len(keys)), reduce="amin")
+
+
+def _check_split(cells: int, n: int, half: float, level: int) -> None:
+    """Refuse a cell split whose ``cells * 2**n`` children would not fit the memory budget."""
+    from .._validation import check_memory
+
+    children = cells * 2**n
+    # centres, gradients, Lipschitz bounds and Hessians of the open ones: 8 (3n + n^2 + 2)
+    check_memory(
+        children * 8 * (3 * n + n * n + 2),
+        f"the cell certificate's split at level {level} ({cells} open cells of half side "
+        f"{half:.3g} into {children} children, n={n})",
+        "expected a coarser eps (fewer, larger cells), a larger energy_ridge (a smoother V), "
+        "or fewer refinement levels",
+    )

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
+from ..exceptions import ConfigError, ShapeError
 
 __all__ = ["converge", "rollout"]
 
@@ -107,7 +108,10 @@ def converge(
     ----------
     policy : nn.Module
     x0 : torch.Tensor, shape (B, n)
+        Finite start states (a single state: ``x0[None]``).
     goal : torch.Tensor, shape (n,)
+    dt, max_time, tol : float
+        Positive, finite; at most ``MAX_STEPS`` steps (``max_time / dt``).
 
     Returns
     -------
@@ -118,9 +122,7 @@ def converge(
     finite : torch.Tensor, shape (B,), bool
         The trajectory stayed finite.
     """
-    check_choice(method, "method", METHODS)
-    x = x0.clone()
-    goal = goal.to(x)
+    x, goal = _check_converge(x0, goal, dt, max_time, tol, check_every, method)
     arrival = torch.full((x.shape[0],), float("inf"), dtype=x.dtype)
     finite = torch.ones(x.shape[0], dtype=torch.bool)
     n_steps = int(max_time / dt + 0.5)
@@ -145,3 +147,29 @@ def converge(
     if len(active):
         x[active] = xa
     return x, arrival, finite
+
+
+MAX_STEPS = 10**7
+
+
+def _check_converge(x0, goal, dt, max_time, tol, check_every, method):
+    """:func:`converge`'s arguments, validated: ``(x0 clone, goal)`` as tensors."""
+    check_choice(method, "method", METHODS)
+    x = as_tensor(x0, "x0")
+    check_last_dim(x, "x0", x.shape[-1] if x.ndim else 0, ndim=2)
+    check_finite(x, "x0")
+    g = as_tensor(goal, "goal", dtype=x.dtype).reshape(-1)
+    if g.shape != (x.shape[1],):
+        raise ShapeError(
+            f"goal: expected shape ({x.shape[1]},) like the states x0, got {tuple(g.shape)}"
+        )
+    check_finite(g, "goal")
+    for name, value in (("dt", dt), ("max_time", max_time), ("tol", tol)):
+        check_positive(value, name)
+    check_positive(check_every, "check_every", integer=True)
+    if max_time / dt > MAX_STEPS:
+        raise ConfigError(
+            f"dt: max_time / dt = {max_time / dt:.3g} steps exceeds {MAX_STEPS:.0e}; "
+            f"expected a larger dt (>= {max_time / MAX_STEPS:.3g}) or a shorter max_time"
+        )
+    return x.clone(), g.to(x)

@@ -295,8 +295,11 @@ def verify_policy(
     policy : StablePolicy
     eps : float, optional
         The training grid spacing (data units); the check grid is ``eps / refine``.
-        Default: the policy's (``policy.grid_eps``).
+        Default: the policy's (``policy.grid_eps``).  A check grid with fewer than
+        :data:`MIN_NODES_PER_AXIS` nodes along the region's longest side is refused
+        (:class:`~lsdtorch.exceptions.ConfigError`): it could not mean anything.
     refine : int
+        Positive.
     n_starts : int
         Random rollout starts in ``region``; a quarter as many again in the training box
         grown by half its size on every side, and a quarter at up to ten times its size.
@@ -315,12 +318,16 @@ def verify_policy(
     coarse : int
         Adaptive: the certificate's first cells are ``2**coarse * eps`` wide.
     samples : int
-        Adaptive: random states (seeded by ``seed``) where descent is checked.
+        Adaptive: random states (seeded by ``seed``) where descent is checked; at least
+        :data:`MIN_SAMPLES`.
 
     Returns
     -------
     VerificationReport
     """
+    _check_verify_args(
+        policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse, samples
+    )
     t0 = time.perf_counter()
     rep = VerificationReport()
     frame = policy.frame
@@ -519,3 +526,47 @@ class _NoEntryWatch(nn.Module):
         hit = self.obstacles.contains(self.policy.frame.to_canonical(x).to(self.obstacles.vertices))
         self.entered = hit if self.entered is None else self.entered | hit
         return self.policy(x)
+
+
+MIN_NODES_PER_AXIS = 8  # a check grid (eps / refine) coarser than this cannot mean anything
+MIN_SAMPLES = 1000  # adaptive search: random states where descent is checked
+
+
+def _check_verify_args(
+    policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse, samples
+):
+    """:func:`verify_policy`'s arguments, validated (types, ranges, meaningful resolution)."""
+    from .._validation import check_integer, check_positive
+    from ..exceptions import ConfigError, ShapeError
+
+    if not isinstance(policy, StablePolicy):
+        raise ConfigError(
+            f"policy: expected an lsdtorch StablePolicy (e.g. fit(...).policy), "
+            f"got {type(policy).__name__}"
+        )
+    check_integer(refine, "refine", minimum=1)
+    check_integer(n_starts, "n_starts", minimum=0)
+    check_integer(seed, "seed", minimum=0)
+    check_integer(coarse, "coarse", minimum=0)
+    check_integer(samples, "samples", minimum=1)
+    for name, value in (("eps", eps), ("horizon", horizon), ("tol", tol)):
+        if value is not None:
+            check_positive(value, name)
+    if region is not None:
+        if not isinstance(region, torch.Tensor) or region.shape != (2, policy.n):
+            got = tuple(region.shape) if isinstance(region, torch.Tensor) else type(region)
+            raise ShapeError(f"region: expected a tensor of shape (2, {policy.n}), got {got}")
+        Workspace(region[0], region[1])  # finite, lower < upper
+    side = float((policy.workspace[1] - policy.workspace[0]).max())
+    if eps is not None and eps / refine > side / MIN_NODES_PER_AXIS:
+        raise ConfigError(
+            f"eps: the check grid eps / refine = {eps / refine:.4g} gives fewer than "
+            f"{MIN_NODES_PER_AXIS} nodes along the workspace's longest side {side:.4g}; "
+            f"expected eps <= {side * refine / MIN_NODES_PER_AXIS:.4g} (or a larger refine)"
+        )
+    has_obstacles = getattr(policy, "barrier", None) is not None
+    if samples < MIN_SAMPLES and resolve_search(search, policy.n, has_obstacles) != "grid":
+        raise ConfigError(
+            f"samples: expected at least {MIN_SAMPLES} random states for the adaptive "
+            f"search to mean anything, got {samples}"
+        )

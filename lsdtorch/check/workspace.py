@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .._validation import as_tensor, check_finite, check_positive
+from .._validation import as_tensor, check_finite, check_memory, check_positive, memory_budget
 from ..exceptions import ShapeError
 
 __all__ = ["Grid", "Workspace"]
@@ -118,8 +118,19 @@ class Workspace:
             raise ShapeError(
                 f"goal: expected a point inside the workspace {self.as_tensor().tolist()}, got {goal.tolist()}"
             )
-        lo = torch.ceil((self.lower - goal) / eps - 1e-9).long()
-        hi = torch.floor((self.upper - goal) / eps + 1e-9).long()
+        lo_f = torch.ceil((self.lower - goal) / eps - 1e-9)
+        hi_f = torch.floor((self.upper - goal) / eps + 1e-9)
+        nodes = float(torch.prod(hi_f - lo_f + 1))
+        n = self.n
+        # points, values, gradients, masks and neighbour indices: about 8 (4n + 4) bytes a node
+        need = nodes * 8 * (4 * n + 4)
+        fit_eps = eps * (need / (0.5 * memory_budget())) ** (1.0 / n)
+        check_memory(
+            need,
+            f"the eps-grid of {nodes:.3g} nodes (eps={eps:.4g}, n={n}) over {self!r}",
+            f"expected eps >= {fit_eps:.4g}, or search='adaptive' (no full grid)",
+        )
+        lo, hi = lo_f.long(), hi_f.long()
         axes = [
             torch.arange(int(a), int(b) + 1, dtype=torch.float64) * eps
             for a, b in zip(lo, hi, strict=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from .._validation import check_choice, check_fraction, check_positive
+from .._validation import check_bool, check_choice, check_fraction, check_positive
 from ..check.grid import SEARCHES
 from ..exceptions import ConfigError
 from ..models.controller import STRUCTURES
@@ -158,6 +158,11 @@ class FitConfig:
     speed_bound : float
         The policy's speed bound, in units of the fastest demonstrated speed (the rate
         never asks more along ``-grad V``).
+    memory_budget : float or None
+        GB one allocation of the fit (grids, cells, features) may take; a configuration
+        that needs more is refused up front with a :class:`~lsdtorch.exceptions.ConfigError`
+        saying what would fit.  ``None``: ``LSDTORCH_MEMORY_BUDGET`` (GB) if set, else
+        half the machine's memory (``docs/robustness.md``).
     barrier_step : float or None
         With obstacles: the largest RK4 step (Euler: twice it) for which the policy's
         runtime barrier guarantees that no rollout enters an obstacle
@@ -202,6 +207,7 @@ class FitConfig:
     rate: float = 0.5
     speed_bound: float = 2.0
     barrier_step: float | None = None
+    memory_budget: float | None = None
 
     def __post_init__(self) -> None:
         if self.eps is not None:
@@ -230,6 +236,8 @@ class FitConfig:
             check_positive(getattr(self, name), name)
         if self.barrier_step is not None:
             check_positive(self.barrier_step, "barrier_step")
+        if self.memory_budget is not None:
+            check_positive(self.memory_budget, "memory_budget")
         for name in ("energy_centers", "controller_centers"):
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, integer=True)
@@ -244,6 +252,8 @@ class FitConfig:
         check_fraction(self.alpha_c, "alpha_c")
         check_choice(self.controller_structure, "controller_structure", STRUCTURES)
         check_choice(self.axes, "axes", AXES)
+        for name in ("verbose", "stability"):
+            check_bool(getattr(self, name), name)
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
 

@@ -8,16 +8,18 @@ Everything trains in float64.  The stages are :mod:`lsdtorch.learn.energy_stage`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import warnings
 from dataclasses import dataclass, field
 
 import torch
 
+from .._validation import budget
 from ..check.verify import VerificationReport, verify_policy
 from ..check.workspace import Workspace
 from ..datasets import Demonstrations
-from ..exceptions import ConfigError, NotVerifiedWarning
+from ..exceptions import ConfigError, DataError, NotVerifiedWarning
 from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
@@ -141,6 +143,19 @@ def fit_controller(
         return fit_controller_stage(problem, energy)
 
 
+def _budgeted(fn):
+    """Run ``fn(demos, config, ..., **overrides)`` under its config's ``memory_budget``."""
+
+    @functools.wraps(fn)
+    def wrapper(demos, config=None, *args, **overrides):
+        gb = overrides.get("memory_budget", getattr(config, "memory_budget", None))
+        with budget(gb if isinstance(gb, int | float) and not isinstance(gb, bool) else None):
+            return fn(demos, config, *args, **overrides)
+
+    return wrapper
+
+
+@_budgeted
 def fit(
     demos: Demonstrations,
     config: FitConfig | None = None,
@@ -162,9 +177,10 @@ def fit(
     config : FitConfig, optional
         Defaults serve LASA; keyword ``overrides`` replace single fields
         (``fit(demos, eps=2.0)``).
-    workspace : Workspace, optional
+    workspace : Workspace or tensor (2, n) or (lower, upper), optional
         Data coordinates; default: the demonstrations' bounding box (canonical axes)
-        padded by ``config.padding``.
+        padded by ``config.padding``.  It must contain every demonstration point and
+        the goal (else :class:`~lsdtorch.exceptions.DataError`).
     obstacles : Obstacles, optional
         Polygons in data coordinates (2-D only).  The feasible set excludes their
         interiors; eq. (6) ``grad V . N < 0`` and eq. (7) ``f . N > 0`` are enforced on
@@ -189,7 +205,7 @@ def fit(
     >>> result.verified  # doctest: +SKIP
     True
     """
-    config = config or FitConfig()
+    config, workspace = _check_fit_args(demos, config, workspace, obstacles)
     if overrides:
         unknown = set(overrides) - set(FitConfig.__dataclass_fields__)
         if unknown:
@@ -317,3 +333,52 @@ def stable_policy(
     policy.grid_eps = problem.eps * float(frame.length)  # `lsdtorch verify` re-checks at it
     policy.search = problem.search  # ... with the same kind of search
     return policy
+
+
+def _check_fit_args(demos, config, workspace, obstacles) -> tuple[FitConfig, Workspace | None]:
+    """:func:`fit`'s arguments, validated: ``(config, workspace)`` with the defaults filled in."""
+    if not isinstance(demos, Demonstrations):
+        raise ConfigError(
+            f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
+        )
+    if config is None:
+        config = FitConfig()
+    elif not isinstance(config, FitConfig):
+        raise ConfigError(
+            f"config: expected a FitConfig (FitConfig(**fields)) or None, got {type(config).__name__}"
+            + (
+                " (pass its fields as keywords: fit(demos, **config))"
+                if isinstance(config, dict)
+                else ""
+            )
+        )
+    if obstacles is not None and not isinstance(obstacles, Obstacles):
+        raise ConfigError(
+            f"obstacles: expected lsdtorch Obstacles (e.g. load_obstacles(path)) or None, "
+            f"got {type(obstacles).__name__}"
+        )
+    if workspace is None:
+        return config, None
+    if not isinstance(workspace, Workspace):
+        if isinstance(workspace, torch.Tensor | tuple | list) and len(workspace) == 2:
+            workspace = Workspace(workspace[0], workspace[1])
+        else:
+            raise ConfigError(
+                f"workspace: expected lsdtorch.Workspace, a (2, n) tensor or (lower, upper), "
+                f"got {type(workspace).__name__}"
+            )
+    if workspace.n != demos.n:
+        raise ConfigError(
+            f"workspace: expected dimension {demos.n} like the demonstrations, got {workspace.n}"
+        )
+    points = torch.cat([torch.cat(demos.positions), torch.zeros(1, demos.n)]) + demos.goal
+    slack = 1e-9 * float(workspace.size.max())
+    inside = ((points >= workspace.lower - slack) & (points <= workspace.upper + slack)).all(-1)
+    if not inside.all():
+        lo, hi = points.min(0).values.tolist(), points.max(0).values.tolist()
+        raise DataError(
+            f"workspace: expected a box that contains every demonstration point and the goal "
+            f"(their bounding box: lower={[round(v, 6) for v in lo]}, upper={[round(v, 6) for v in hi]}), "
+            f"got {workspace!r}, which excludes {int((~inside).sum())} of {len(points)} points"
+        )
+    return config, workspace

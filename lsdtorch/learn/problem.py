@@ -100,6 +100,7 @@ class Problem:
             obj = workspace.grid(goal, spacing).points
             if obs_rel is not None:
                 obj = obj[obs_rel.feasible_mask(obj)]
+        _check_features(demos.n, len(obj), config)
         tree = cKDTree(xi.numpy())
         idx = _nearest(obj, tree)
         if (
@@ -181,7 +182,8 @@ def _obstacle_setup(
         )
     if demos.n != 2:
         raise ShapeError(f"obstacles: polygonal obstacles need 2-D demonstrations, got n={demos.n}")
-    if obstacles.n_polygons == 0:
+    obstacles = _within(obstacles, region)
+    if obstacles is None:
         return None, None
     goal = demos.goal.to(torch.float64)
     reach = goal_reachable(
@@ -284,3 +286,54 @@ def obstacle_infeasibility(problem: Problem, stage: str, equation: str):
             f"obstacle_margin, or a smaller eps; solver: {e}",
             status=e.status,
         ) from e
+
+
+def _within(obstacles: Obstacles, region: Workspace) -> Obstacles | None:
+    """The polygons that reach into ``region``; the others are dropped with an ObstacleWarning.
+
+    An obstacle wholly outside the constraint region constrains nothing the fit or the
+    certificate sees (``None`` when none is left)."""
+    polys = obstacles.polygons
+    lo, hi = region.lower, region.upper
+    keep = [
+        i
+        for i, p in enumerate(polys)
+        if bool((p.vertices.min(0).values < hi).all() and (p.vertices.max(0).values > lo).all())
+    ]
+    if len(keep) < len(polys):
+        import warnings
+
+        from ..obstacles import ObstacleWarning
+
+        dropped = sorted(set(range(len(polys))) - set(keep))
+        warnings.warn(
+            f"obstacles: polygons {dropped} (of {len(polys)}) lie wholly outside the constraint "
+            f"region (the workspace padded by guard) and are ignored; pass a workspace that "
+            f"contains them to have them avoided",
+            ObstacleWarning,
+            stacklevel=4,
+        )
+    if not keep:
+        return None
+    if len(keep) == len(polys):
+        return obstacles
+    return Obstacles(
+        [polys[i].vertices for i in keep], units=obstacles.units, description=obstacles.description
+    )
+
+
+def _check_features(n: int, points: int, config: FitConfig) -> None:
+    """Refuse feature matrices (objective points x basis gradients) over the memory budget."""
+    from .._validation import check_memory
+
+    m_e = centers_per_axis(n, config.energy_centers, "energy") ** n
+    m_c = centers_per_axis(n, config.controller_centers, "controller") ** n
+    vars_c = m_c * n * (n if config.controller_structure == "full" else 1)
+    for stage, m in (("energy", m_e), ("controller", vars_c)):
+        # features (points, n, vars) twice (the matrix and its products) and P (vars, vars)
+        check_memory(
+            8.0 * (2 * points * n * m + m * m),
+            f"the {stage} stage's features ({points} points x {n} x {m} variables)",
+            "expected fewer RBF centres (energy_centers/controller_centers), a smaller "
+            "point_budget or a coarser eps",
+        )

@@ -25,7 +25,14 @@ import math
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
+from .._validation import (
+    as_tensor,
+    check_choice,
+    check_finite,
+    check_last_dim,
+    check_positive,
+    check_state,
+)
 from ..exceptions import ConfigError, ShapeError
 from .controller import Controller
 from .descent import DescentLaw, _tracing
@@ -337,8 +344,14 @@ class StablePolicy(nn.Module):
         return self.law(self.energy_model, z, u, value, grad if g is None else g)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``xdot``: ``(..., n)`` data-coordinate states -> ``(..., n)`` velocities."""
-        check_last_dim(x, "x", self.n)
+        """``xdot``: ``(..., n)`` data-coordinate states -> ``(..., n)`` velocities.
+
+        ``x`` must be a floating tensor (else :class:`~lsdtorch.exceptions.DataError`).
+        NaN policy: rows are independent, a row holding NaN/inf gives a non-finite
+        velocity and leaves the other rows' velocities unchanged (no error, so a batch
+        of rollouts keeps going; :func:`~lsdtorch.check.converge` flags such rows).
+        """
+        check_state(x, "x", self.n)
         c = self.chunk_size
         if c is not None and not _tracing() and x.numel() > c * self.n:
             flat = x.reshape(-1, self.n)
