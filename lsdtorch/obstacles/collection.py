@@ -500,8 +500,14 @@ def load_obstacles(path: str | os.PathLike) -> Obstacles:
     -------
     Obstacles
     """
-    with open(path, encoding="utf-8") as fh:
-        text = fh.read()
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except (OSError, UnicodeDecodeError) as e:
+        why = e.strerror if isinstance(e, OSError) and e.strerror else f"{type(e).__name__}: {e}"
+        raise DataError(
+            f"path: expected a readable UTF-8 JSON file, {os.fspath(path)!r} cannot be read: {why}"
+        ) from e
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
