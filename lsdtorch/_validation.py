@@ -179,3 +179,31 @@ def check_memory(nbytes: float, what: str, fits: str) -> None:
             f"{limit / 1e9:.3g} GB (FitConfig.memory_budget or LSDTORCH_MEMORY_BUDGET, in GB; "
             f"default {MEMORY_FRACTION:.0%} of this machine's memory); {fits}"
         )
+
+
+#: Default work budget: grid nodes or certificate cells one search may evaluate at once.
+MAX_NODES = 10_000_000
+
+
+def max_nodes() -> int:
+    """The work budget: ``LSDTORCH_MAX_NODES`` if set, else :data:`MAX_NODES`."""
+    env = os.environ.get("LSDTORCH_MAX_NODES")
+    if not env:
+        return MAX_NODES
+    try:
+        value = int(float(env))
+    except ValueError:
+        raise ConfigError(f"LSDTORCH_MAX_NODES: expected a number of nodes, got {env!r}") from None
+    if value < 1:
+        raise ConfigError(f"LSDTORCH_MAX_NODES: expected a positive number, got {env!r}")
+    return value
+
+
+def check_work(count: float, what: str, fits: str) -> None:
+    """Raise :class:`ConfigError` *before* a search over more than :func:`max_nodes` points."""
+    limit = max_nodes()
+    if count > limit:
+        raise ConfigError(
+            f"{what}: {count:.3g} points exceed the work budget of {limit:.3g} "
+            f"(LSDTORCH_MAX_NODES; they would run for a long time); {fits}"
+        )

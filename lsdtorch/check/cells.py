@@ -324,10 +324,19 @@ def first_of_each(keys: torch.Tensor) -> torch.Tensor:
 
 
 def _check_split(cells: int, n: int, half: float, level: int) -> None:
-    """Refuse a cell split whose ``cells * 2**n`` children would not fit the memory budget."""
-    from .._validation import check_memory
+    """Refuse a cell split whose ``cells * 2**n`` children would not fit the memory budget,
+    or the work budget (:func:`~lsdtorch._validation.max_nodes` grid nodes; a cell's
+    Hessian test costs about ``n^2 / 4`` nodes)."""
+    from .._validation import check_memory, check_work
 
     children = cells * 2**n
+    check_work(
+        children * n * n / 4,
+        f"the cell certificate's split at level {level} ({cells} open cells of half side "
+        f"{half:.3g} into {children} children, n={n}; node equivalents)",
+        "expected a coarser eps (fewer, larger cells), a larger energy_ridge (a smoother V), "
+        "or fewer refinement levels",
+    )
     # centres, gradients, Lipschitz bounds and Hessians of the open ones: 8 (3n + n^2 + 2)
     check_memory(
         children * 8 * (3 * n + n * n + 2),

@@ -351,7 +351,7 @@ def verify_policy(
     rep.search = resolve_search(search, policy.n, obstacles is not None)
     depth = 4 + max(refine - 1, 0).bit_length()
     if rep.search == "grid":
-        grid = ws.grid(zero, eps_c / refine)
+        grid = ws.grid(zero, eps_c / refine, unit=L)
         z = grid.points
         feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
         values = torch.cat([energy(c) for c in z.split(16384)])

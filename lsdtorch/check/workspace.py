@@ -10,7 +10,15 @@ from dataclasses import dataclass
 
 import torch
 
-from .._validation import as_tensor, check_finite, check_memory, check_positive, memory_budget
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_memory,
+    check_positive,
+    check_work,
+    max_nodes,
+    memory_budget,
+)
 from ..exceptions import ShapeError
 
 __all__ = ["Grid", "Workspace"]
@@ -102,7 +110,7 @@ class Workspace:
         """``(..., n)`` data-coordinate points -> ``(...)`` bool."""
         return ((x >= self.lower.to(x)) & (x <= self.upper.to(x))).all(-1)
 
-    def grid(self, goal: torch.Tensor, eps: float) -> Grid:
+    def grid(self, goal: torch.Tensor, eps: float, *, unit: float = 1.0) -> Grid:
         """The goal-aligned ``eps``-grid of nodes inside the box.
 
         Parameters
@@ -111,6 +119,13 @@ class Workspace:
             Must lie inside the box.
         eps : float
             Spacing (data units), positive.
+        unit : float
+            Data length of one unit of this box, for messages in the user's units (a
+            canonical-frame box passes its frame's length).
+
+        A grid over the work or memory budget (:func:`~lsdtorch._validation.max_nodes`,
+        :func:`~lsdtorch._validation.memory_budget`) raises :class:`ConfigError` before
+        anything is allocated, saying which ``eps`` would fit.
         """
         check_positive(eps, "eps")
         goal = goal.to(torch.float64)
@@ -122,14 +137,13 @@ class Workspace:
         hi_f = torch.floor((self.upper - goal) / eps + 1e-9)
         nodes = float(torch.prod(hi_f - lo_f + 1))
         n = self.n
-        # points, values, gradients, masks and neighbour indices: about 8 (4n + 4) bytes a node
-        need = nodes * 8 * (4 * n + 4)
-        fit_eps = eps * (need / (0.5 * memory_budget())) ** (1.0 / n)
-        check_memory(
-            need,
-            f"the eps-grid of {nodes:.3g} nodes (eps={eps:.4g}, n={n}) over {self!r}",
-            f"expected eps >= {fit_eps:.4g}, or search='adaptive' (no full grid)",
-        )
+        # points, values, gradients, ranks, masks, neighbour pairs: about 8 (6n + 4) bytes a node
+        need = nodes * 8 * (6 * n + 4)
+        what = f"the eps-grid of {nodes:.3g} nodes (eps={eps * unit:.4g}, n={n})"
+        fit_eps = eps * unit * max(need / memory_budget(), nodes / max_nodes()) ** (1.0 / n)
+        fits = f"expected eps >= {fit_eps:.4g} (data units), or search='adaptive' (no full grid)"
+        check_work(nodes, what, fits)
+        check_memory(need, what, fits)
         lo, hi = lo_f.long(), hi_f.long()
         axes = [
             torch.arange(int(a), int(b) + 1, dtype=torch.float64) * eps

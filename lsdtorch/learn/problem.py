@@ -88,7 +88,9 @@ class Problem:
         to_go = torch.cat([_arc_length_to_go(p)[k] for p, _, k in pairs])
         region = workspace.padded(config.guard)
         search = resolve_search(config.search, demos.n, obstacles is not None)
-        grid = region.grid(goal, eps) if search == "grid" or obstacles is not None else None
+        grid = (
+            region.grid(goal, eps, unit=unit) if search == "grid" or obstacles is not None else None
+        )
         obs_rel, feasible = _obstacle_setup(obstacles, demos, region, grid, eps)
         spacing = budget_spacing(workspace, eps, config.point_budget)
         if grid is not None and spacing == eps:
