@@ -392,7 +392,7 @@ def test_grid_over_budget_is_refused_up_front():
     with budget(1e-4), pytest.raises(ConfigError, match=r"eps >= .*adaptive"):
         ws.grid(torch.zeros(2), 1e-3)  # 4e6 nodes
     with pytest.raises(ConfigError, match="memory budget"):
-        fit(tiny_demos(), eps=1e-4, memory_budget=0.01, **LIGHT)
+        fit(tiny_demos(), eps=2e-3, memory_budget=0.01, **LIGHT)
 
 
 def test_budget_sources(monkeypatch):
@@ -423,3 +423,13 @@ def test_feature_matrices_over_budget_are_refused():
 def test_every_error_is_an_lsd_error():
     for cls in (ConfigError, DataError, ShapeError, OutputError):
         assert issubclass(cls, LSDError)
+
+
+def test_work_budget_refuses_huge_grids_in_data_units(monkeypatch):
+    monkeypatch.setenv("LSDTORCH_MAX_NODES", "1000")
+    ws = Workspace([-1.0, -1.0], [1.0, 1.0])
+    with pytest.raises(ConfigError, match=r"work budget .*eps >= 0\.06"):
+        ws.grid(torch.zeros(2), 1e-2, unit=1.0)  # 4e4 nodes; 1000 fit at eps ~ 0.063
+    with pytest.raises(ConfigError, match=r"eps=0\.1,"):
+        ws.grid(torch.zeros(2), 1e-2, unit=10.0)  # messages in the caller's units
+    ws.grid(torch.zeros(2), 0.1)  # 441 nodes: fine
