@@ -66,6 +66,10 @@ class Silent(Exception):
     """The input was accepted where it must not be, or data were lost."""
 
 
+class Refused(Exception):
+    """The command line refused the input cleanly (exit 2, no traceback, nothing lost)."""
+
+
 def tiny_positions(n_steps: int = 40) -> np.ndarray:
     t = np.linspace(0.0, 1.0, n_steps)
     return np.stack([np.cos(1.5 * t) * (1 - t), np.sin(1.5 * t) * (1 - t)], -1)[None]
@@ -123,7 +127,7 @@ def refused(ctx: Ctx, *argv, keep: Path | None = None) -> str:
         raise Silent(f"exit {rc}: a file was changed")
     if rc != 2:
         raise Silent(f"exit {rc}: accepted")
-    return err.strip().splitlines()[-1] if err.strip() else ""
+    raise Refused(f"exit 2: {err.strip().splitlines()[-1] if err.strip() else ''}")
 
 
 # ---- outputs: nothing a user gives is lost ---------------------------------------------------
@@ -432,7 +436,8 @@ def _(c):
 
 @case("npz", "positions_k / times_k lists (documented)", "ok")
 def _(c):
-    return _npz_ok(c, positions_0=P2[0], positions_1=P2[1][:30], times_0=T2, times_1=T2[:30])
+    p1, t1 = tiny_positions(30)[0], np.linspace(0.0, 0.8, 30)
+    return _npz_ok(c, positions_0=P2[0], positions_1=p1, times_0=T2, times_1=t1)
 
 
 def _bad_file(c, data: bytes):
@@ -745,6 +750,8 @@ def _child(index: int, conn) -> None:
             msg = msg or "accepted"
         except Silent as e:
             status, msg = "silent", str(e)
+        except Refused as e:
+            status, msg = ("clear" if expect == "error" else "crash"), str(e)
         except LSDError as e:
             status = "clear" if expect == "error" else "crash"
             msg = f"{type(e).__name__}: {e}"

@@ -120,15 +120,16 @@ def _train_outputs(args) -> dict:
 
     inputs = {"demos": None if args.demos.startswith("lasa:") else args.demos}
     inputs["--obstacles"] = getattr(args, "obstacles", None)
-    if args.plot:
-        from .plotting import figure_format
-
-        figure_format(args.plot, "--plot")
-    return check_outputs(
+    paths = check_outputs(
         {"--out": args.out, "--json": args.json, "--plot": args.plot},
         inputs,
         overwrite=args.overwrite,
     )
+    if args.plot:
+        from .plotting import figure_format
+
+        figure_format(args.plot, "--plot")
+    return paths
 
 
 def _train(args) -> int:
