@@ -6,6 +6,7 @@ uses) and classic fourth-order Runge-Kutta.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -122,7 +123,7 @@ def converge(
     finite : torch.Tensor, shape (B,), bool
         The trajectory stayed finite.
     """
-    x, goal = _check_converge(x0, goal, dt, max_time, tol, check_every, method)
+    x, goal, dt, max_time, tol = _check_converge(x0, goal, dt, max_time, tol, check_every, method)
     arrival = torch.full((x.shape[0],), float("inf"), dtype=x.dtype)
     finite = torch.ones(x.shape[0], dtype=torch.bool)
     n_steps = int(max_time / dt + 0.5)
@@ -164,6 +165,10 @@ def _check_converge(x0, goal, dt, max_time, tol, check_every, method):
             f"goal: expected shape ({x.shape[1]},) like the states x0, got {tuple(g.shape)}"
         )
     check_finite(g, "goal")
+    dt, max_time, tol = (
+        float(v) if isinstance(v, np.floating | np.integer) or _scalar_tensor(v) else v
+        for v in (dt, max_time, tol)
+    )
     for name, value in (("dt", dt), ("max_time", max_time), ("tol", tol)):
         check_positive(value, name)
     check_positive(check_every, "check_every", integer=True)
@@ -172,4 +177,8 @@ def _check_converge(x0, goal, dt, max_time, tol, check_every, method):
             f"dt: max_time / dt = {max_time / dt:.3g} steps exceeds {MAX_STEPS:.0e}; "
             f"expected a larger dt (>= {max_time / MAX_STEPS:.3g}) or a shorter max_time"
         )
-    return x.clone(), g.to(x)
+    return x.clone(), g.to(x), dt, max_time, tol
+
+
+def _scalar_tensor(v) -> bool:
+    return isinstance(v, torch.Tensor) and v.numel() == 1 and v.is_floating_point()
