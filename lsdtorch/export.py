@@ -103,7 +103,9 @@ def export_policy(
             raise LSDError(
                 f"export_policy: the exported program differs from the policy by up to {float((got - want).abs().max()):.3g}"
             )
-    torch.export.save(program, os.fspath(path))
+    from ._files import atomic_write
+
+    atomic_write(path, lambda tmp: torch.export.save(program, os.fspath(tmp)))
     return program
 
 

@@ -143,10 +143,18 @@ def load_npz(path: str | Path, **kwargs) -> Demonstrations:
 
 
 def save_npz(path: str | Path, demos: Demonstrations) -> None:
-    """Write ``demos`` in the format :func:`load_npz` reads (data coordinates, ``times``)."""
+    """Write ``demos`` in the format :func:`load_npz` reads (data coordinates, ``times``).
+
+    Written atomically (a failed write keeps any previous file); ``.npz`` is appended to
+    a path without it, as :func:`numpy.savez` does."""
     arrays = {"goal": demos.goal.numpy()}
     for k, (p, v, t) in enumerate(zip(demos.positions, demos.velocities, demos.times, strict=True)):
         arrays[f"positions_{k}"] = (p + demos.goal).numpy()
         arrays[f"velocities_{k}"] = v.numpy()
         arrays[f"times_{k}"] = t.numpy()
-    np.savez(path, **arrays)
+    from .._files import atomic_write
+
+    path = Path(path)
+    if path.suffix != ".npz":  # as numpy.savez names it
+        path = path.with_name(path.name + ".npz")
+    atomic_write(path, lambda tmp: np.savez(tmp, **arrays))

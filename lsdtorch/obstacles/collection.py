@@ -455,8 +455,9 @@ class Obstacles(nn.Module):
         if indent is not None:  # one vertex per line: [x, y]
             text = re.sub(r"\[\s*([^\[\],\s]+),\s*([^\[\],\s]+)\s*\]", r"[\1, \2]", text)
         if path is not None:
-            with open(path, "w", encoding="utf-8") as fh:
-                fh.write(text + "\n")
+            from .._files import write_text
+
+            write_text(path, text + "\n")  # atomic: a failed write keeps the old file
         return text
 
     @classmethod
