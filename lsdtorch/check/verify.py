@@ -546,7 +546,7 @@ def _check_verify_args(
         )
     check_integer(refine, "refine", minimum=1)
     check_integer(n_starts, "n_starts", minimum=0)
-    check_integer(seed, "seed", minimum=0)
+    check_integer(seed, "seed", minimum=-(2**63))
     check_integer(coarse, "coarse", minimum=0)
     check_integer(samples, "samples", minimum=1)
     for name, value in (("eps", eps), ("horizon", horizon), ("tol", tol)):
