@@ -41,10 +41,8 @@ def test_train_lasa_writes_policy_figure_and_report(tmp_path, capsys):
 def test_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "p.pt"
     out.write_text("keep me")
-    try:
-        main(["train", "lasa:Line", "--out", str(out), "--quiet", "--no-dtw"])
-    except SystemExit as e:
-        assert "--overwrite" in str(e)
+    assert main(["train", "lasa:Line", "--out", str(out), "--quiet", "--no-dtw"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
     assert out.read_text() == "keep me"
 
 

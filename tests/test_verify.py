@@ -53,13 +53,9 @@ def test_verify_fails_on_a_planted_minimum(tmp_path, capsys):
     assert "FAILED" in out and "verified: NO" in out
 
 
-def test_verify_rejects_a_missing_file(tmp_path):
-    try:
-        main(["verify", str(tmp_path / "none.pt")])
-    except SystemExit as e:
-        assert "expected an existing file" in str(e)
-    else:  # pragma: no cover
-        raise AssertionError("no error")
+def test_verify_rejects_a_missing_file(tmp_path, capsys):
+    assert main(["verify", str(tmp_path / "none.pt")]) == 2  # an input error (docs/robustness.md)
+    assert "expected an existing file" in capsys.readouterr().err
 
 
 def _trough_policy() -> StablePolicy:
