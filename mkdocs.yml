@@ -32,6 +32,7 @@ nav:
       - Obstacles: obstacles.md
       - Robots: robot.md
       - Checkpoints: checkpoints.md
+      - Bad input and budgets: robustness.md
       - Benchmarks: benchmarks.md
       - Architecture: architecture.md
   - API reference:

@@ -49,6 +49,7 @@ from .exceptions import (
     LSDError,
     MissingDependencyError,
     NotVerifiedWarning,
+    OutputError,
     QPSolveError,
     ShapeError,
 )
@@ -73,6 +74,7 @@ __all__ = [
     "LSDError",
     "MissingDependencyError",
     "NotVerifiedWarning",
+    "OutputError",
     "QPSolveError",
     "Scores",
     "ShapeError",

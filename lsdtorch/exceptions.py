@@ -14,6 +14,7 @@ __all__ = [
     "LSDError",
     "MissingDependencyError",
     "NotVerifiedWarning",
+    "OutputError",
     "QPSolveError",
     "ShapeError",
 ]
@@ -37,6 +38,10 @@ class ConfigError(LSDError, ValueError):
 
 class CheckpointError(LSDError, ValueError):
     """A checkpoint cannot be saved or loaded safely (bad file, refused pickle, unknown class)."""
+
+
+class OutputError(LSDError, OSError):
+    """An output file cannot be written (exists, is an input, not writable, write failed)."""
 
 
 class QPSolveError(LSDError, RuntimeError):

@@ -456,8 +456,9 @@ class Obstacles(nn.Module):
         if indent is not None:  # one vertex per line: [x, y]
             text = re.sub(r"\[\s*([^\[\],\s]+),\s*([^\[\],\s]+)\s*\]", r"[\1, \2]", text)
         if path is not None:
-            with open(path, "w", encoding="utf-8") as fh:
-                fh.write(text + "\n")
+            from .._files import write_text
+
+            write_text(path, text + "\n")  # atomic: a failed write keeps the old file
         return text
 
     @classmethod
@@ -501,8 +502,14 @@ def load_obstacles(path: str | os.PathLike) -> Obstacles:
     -------
     Obstacles
     """
-    with open(path, encoding="utf-8") as fh:
-        text = fh.read()
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except (OSError, UnicodeDecodeError) as e:
+        why = e.strerror if isinstance(e, OSError) and e.strerror else f"{type(e).__name__}: {e}"
+        raise DataError(
+            f"path: expected a readable UTF-8 JSON file, {os.fspath(path)!r} cannot be read: {why}"
+        ) from e
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
