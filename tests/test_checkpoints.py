@@ -15,7 +15,7 @@ from torch import nn
 import lsdtorch
 from lsdtorch import CheckpointError, Controller, Energy, StablePolicy, stabilize
 from lsdtorch.checkpoint import build, read_config
-from lsdtorch.cli import main
+from lsdtorch.cli import EXIT_USAGE, main
 from lsdtorch.obstacles import ObstacleBarrier, Obstacles
 from lsdtorch.robot import PANDA_HOME, DependentModel, JointSpacePolicy, load_panda
 
@@ -376,8 +376,8 @@ def test_a_pickle_that_runs_code_is_refused_everywhere(tmp_path, capsys):
             lsdtorch.load(path)
         with pytest.raises(pickle.UnpicklingError):
             torch.load(path)
-        with pytest.raises(SystemExit, match="refused to unpickle"):
-            main(["verify", str(path)])
+        assert main(["verify", str(path)]) == EXIT_USAGE  # an input error, no traceback
+        assert "refused to unpickle" in capsys.readouterr().err
         assert not marker.exists()
     # the escape hatch does what it says (and proves the file was live)
     with pytest.warns(UserWarning, match="runs whatever code"):
