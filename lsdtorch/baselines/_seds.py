@@ -26,19 +26,16 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_positive
+from .._validation import check_positive
 from ..exceptions import ConfigError, DataError, ShapeError
+from ._gmm import _check_demos, _em
 
 __all__ = ["SEDS", "SEDSFitInfo", "fit_seds"]
-
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -299,138 +296,6 @@ def _field(z: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
     h = _responsibilities(z, p)  # (B, K)
     a_mix = torch.einsum("bk,kij->bij", h, _matrices(p))  # (B, n, n)
     return torch.einsum("bij,bj->bi", a_mix, z)  # (B, n)
-
-
-# ---------------------------------------------------------------------------------------
-# Input handling
-# ---------------------------------------------------------------------------------------
-
-
-def _as_demo_list(value, name: str) -> list[torch.Tensor]:
-    """Turn ``(n_demos, n_steps, n)`` arrays or a list of ``(n_steps, n)`` into float64 tensors."""
-    if isinstance(value, torch.Tensor | np.ndarray):
-        t = as_tensor(value, name, dtype=torch.float64, device="cpu")
-        if t.ndim != 3:
-            raise ShapeError(
-                f"{name}: expected a 3-D array of shape (n_demos, n_steps, n) or a list of "
-                f"(n_steps, n) arrays, got shape {tuple(t.shape)}"
-            )
-        demos = list(t.unbind(0))
-    elif isinstance(value, Sequence) and not isinstance(value, str):
-        demos = []
-        for i, d in enumerate(value):
-            t = as_tensor(d, f"{name}[{i}]", dtype=torch.float64, device="cpu")
-            if t.ndim != 2:
-                raise ShapeError(
-                    f"{name}[{i}]: expected a 2-D array of shape (n_steps, n), "
-                    f"got shape {tuple(t.shape)}"
-                )
-            demos.append(t)
-    else:
-        raise DataError(
-            f"{name}: expected a list of (n_steps, n) arrays or an (n_demos, n_steps, n) "
-            f"array, got {type(value).__name__}"
-        )
-    if not demos:
-        raise DataError(f"{name}: expected at least one demonstration, got none")
-    return demos
-
-
-def _check_demos(positions, velocities) -> tuple[torch.Tensor, torch.Tensor]:
-    pos = _as_demo_list(positions, "positions")
-    vel = _as_demo_list(velocities, "velocities")
-    if len(pos) != len(vel):
-        raise ShapeError(
-            f"velocities: expected {len(pos)} demonstrations (as many as positions), got {len(vel)}"
-        )
-    n = pos[0].shape[1]
-    if n < 1:
-        raise ShapeError(
-            f"positions[0]: expected shape (n_steps, n) with n >= 1, got {tuple(pos[0].shape)}"
-        )
-    for i, (p, v) in enumerate(zip(pos, vel, strict=True)):
-        if p.shape[1] != n:
-            raise ShapeError(f"positions[{i}]: expected shape (n_steps, {n}), got {tuple(p.shape)}")
-        if p.shape[0] < 1:
-            raise ShapeError(
-                f"positions[{i}]: expected at least one step, got shape {tuple(p.shape)}"
-            )
-        if v.shape != p.shape:
-            raise ShapeError(
-                f"velocities[{i}]: expected shape {tuple(p.shape)} (as positions[{i}]), "
-                f"got {tuple(v.shape)}"
-            )
-        check_finite(p, f"positions[{i}]")
-        check_finite(v, f"velocities[{i}]")
-    return torch.cat(pos, 0), torch.cat(vel, 0)  # (N, n), (N, n)
-
-
-# ---------------------------------------------------------------------------------------
-# EM on (x, ẋ)
-# ---------------------------------------------------------------------------------------
-
-
-def _kmeans_pp(data: torch.Tensor, k: int, gen: torch.Generator) -> torch.Tensor:
-    """k-means++ seeding followed by a few Lloyd steps; ``(N, d) -> (k, d)`` centers."""
-    n_pts = data.shape[0]
-    idx = int(torch.randint(n_pts, (1,), generator=gen))
-    centers = [data[idx]]
-    d2 = ((data - centers[0]) ** 2).sum(-1)  # (N,)
-    for _ in range(1, k):
-        total = d2.sum()
-        probs = d2 / total if total > 0 else torch.full_like(d2, 1.0 / n_pts)
-        idx = int(torch.multinomial(probs, 1, generator=gen))
-        centers.append(data[idx])
-        d2 = torch.minimum(d2, ((data - data[idx]) ** 2).sum(-1))
-    c = torch.stack(centers)  # (k, d)
-    for _ in range(10):
-        labels = torch.cdist(data, c).argmin(1)  # (N,)
-        one_hot = torch.nn.functional.one_hot(labels, k).to(data.dtype)  # (N, k)
-        counts = one_hot.sum(0)  # (k,)
-        new = (one_hot.T @ data) / counts.clamp_min(1.0)[:, None]  # (k, d)
-        c = torch.where(counts[:, None] > 0, new, c)
-    return c
-
-
-def _em(
-    data: torch.Tensor, k: int, gen: torch.Generator, max_iter: int, reg: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
-    """Full-covariance GMM by EM, batched over points and components.
-
-    Returns weights ``(k,)``, means ``(k, d)``, covariances ``(k, d, d)`` and iterations.
-    """
-    n_pts, d = data.shape
-    eye = torch.eye(d, dtype=data.dtype)
-    mu = _kmeans_pp(data, k, gen)  # (k, d)
-    resp = torch.nn.functional.one_hot(torch.cdist(data, mu).argmin(1), k).to(data.dtype)  # (N, k)
-    prev = -math.inf
-    n_iter = 0
-    while n_iter < max_iter:
-        n_iter += 1
-        # M step
-        nk = resp.sum(0).clamp_min(1e-10)  # (k,)
-        w = nk / n_pts  # (k,)
-        mu = (resp.T @ data) / nk[:, None]  # (k, d)
-        diff = data[None] - mu[:, None]  # (k, N, d)
-        cov = torch.einsum("nk,kni,knj->kij", resp, diff, diff) / nk[:, None, None] + reg * eye
-        # E step
-        chol = torch.linalg.cholesky(cov)  # (k, d, d)
-        white = torch.linalg.solve_triangular(chol, diff.mT, upper=False)  # (k, d, N)
-        log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (k,)
-        log_p = -0.5 * ((white**2).sum(1) + log_det[:, None] + d * _LOG_2PI)  # (k, N)
-        log_p = log_p.T + torch.log(w.clamp_min(1e-300))  # (N, k)
-        ll = torch.logsumexp(log_p, dim=1)  # (N,)
-        resp = torch.exp(log_p - ll[:, None])  # (N, k)
-        mean_ll = float(ll.mean())
-        if abs(mean_ll - prev) < 1e-7 * max(1.0, abs(mean_ll)):
-            break
-        prev = mean_ll
-    nk = resp.sum(0).clamp_min(1e-10)
-    w = nk / n_pts
-    mu = (resp.T @ data) / nk[:, None]
-    diff = data[None] - mu[:, None]
-    cov = torch.einsum("nk,kni,knj->kij", resp, diff, diff) / nk[:, None, None] + reg * eye
-    return w, mu, cov, n_iter
 
 
 # ---------------------------------------------------------------------------------------
