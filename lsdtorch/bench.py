@@ -23,6 +23,12 @@ Methods
     no IQP, so ``energy_iterations`` and ``controller_iterations`` are 0 (its L-BFGS
     iterations are in ``seds_lbfgs_iterations``); ``verified`` is its Lyapunov
     condition, ``max_k lambda_max(A_k + A_k^T) < 0``.
+``clf-dm``
+    :func:`lsdtorch.baselines.fit_clfdm` (CLF-DM: WSAQF energy, GMR field, runtime
+    correction).  No IQP either (its L-BFGS iterations are in ``clfdm_energy_iterations``);
+    ``verified`` is its certificate: every ``P_l`` of the energy positive definite (so
+    ``V`` is positive definite with its only stationary point at the goal), checked with
+    ``grad V . v < 0`` on 10,000 seeded states of the workspace padded by 50%.
 
 All methods are scored by the same :func:`lsdtorch.check.metrics.score` (Euler reproduction from
 each demonstration's first point with its own time steps).  Results are deterministic for
@@ -56,12 +62,22 @@ __all__ = [
     "per_shape_fields",
 ]
 
-METHODS = ("lsd-iqp", "unconstrained", "seds")
+METHODS = ("lsd-iqp", "unconstrained", "seds", "clf-dm")
 
 #: SEDS settings of the benchmark.  ``fit_seds`` on all 7000 points of a motion took
 #: 30-95 s per motion on this machine; the benchmark trains it on every 10th point (700
 #: points, as SEDS implementations subsample their demonstrations) and scores it on all.
 SEDS_OPTIONS = {"n_components": 6, "max_iter": 500, "subsample": 10}
+
+#: CLF-DM settings of the benchmark (one configuration for every motion): the GMR on all
+#: points, the energy on every 5th point of each demonstration.
+CLFDM_OPTIONS = {
+    "n_components": 6,
+    "n_asymmetric": 3,
+    "restarts": 3,
+    "max_iter": 300,
+    "energy_subsample": 5,
+}
 
 _PER_SHAPE_FIELDS = (
     "shape",
@@ -297,11 +313,12 @@ def bench_shape(
     ----------
     shape : str
         A name in :data:`lsdtorch.LASA_NAMES`.
-    method : {"lsd-iqp", "unconstrained", "seds"}
+    method : {"lsd-iqp", "unconstrained", "seds", "clf-dm"}
     seed : int
         Seeds the fit (verification starts for the IQP methods, k-means++ for SEDS).
     overrides : dict, optional
-        :class:`~lsdtorch.FitConfig` fields (IQP methods) or :func:`fit_seds` keywords.
+        :class:`~lsdtorch.FitConfig` fields (IQP methods), :func:`fit_seds` or
+        :func:`~lsdtorch.baselines.fit_clfdm` keywords.
     save_dir : path, optional
         Save the policy as ``save_dir/<shape>.pt`` (``torch.save``).
     latency : bool
@@ -320,6 +337,8 @@ def bench_shape(
     try:
         if method == "seds":
             policy = _run_seds(demos, row, seed, overrides)
+        elif method == "clf-dm":
+            policy = _run_clfdm(demos, row, seed, overrides)
         else:
             policy = _run_iqp(demos, row, seed, overrides, stability=(method == "lsd-iqp"))
     except LSDError as e:
@@ -410,6 +429,51 @@ def _run_seds(demos, row: ShapeResult, seed: int, overrides: dict):
     return model
 
 
+def _run_clfdm(demos, row: ShapeResult, seed: int, overrides: dict):
+    from .baselines import fit_clfdm
+
+    opts = {**CLFDM_OPTIONS, **overrides}
+    t0 = time.perf_counter()
+    model = fit_clfdm(list(demos.positions), list(demos.velocities), seed=seed, **opts)
+    row.train_seconds = time.perf_counter() - t0
+    model.goal = demos.goal.to(model.goal)
+    t0 = time.perf_counter()
+    lam = model.lyapunov.min_eigenvalue()
+    box = model.workspace + demos.goal
+    pad = 0.5 * (box[1] - box[0])
+    gen = torch.Generator().manual_seed(seed)
+    x = (
+        box[0]
+        - pad
+        + (box[1] - box[0] + 2 * pad)
+        * torch.rand(10_000, box.shape[1], generator=gen, dtype=box.dtype)
+    )
+    with torch.no_grad():
+        x = x[(x - model.goal).norm(dim=-1) > 1e-9 * float(model.lyapunov.pos_scale)]
+        vdot = (model.energy_gradient(x) * model(x)).sum(-1)
+    n_bad = int((vdot >= 0).sum())
+    row.verification_seconds = time.perf_counter() - t0
+    row.verified = bool(lam > 0 and n_bad == 0)
+    if lam <= 0:
+        row.failures.append(f"min eigenvalue of the WSAQF matrices is {lam:.3g} <= 0")
+    if n_bad:
+        row.failures.append(f"grad V . v >= 0 at {n_bad} of {len(x)} sampled states")
+    info = model.fit_info
+    row.extra = {
+        "wsaqf_min_eigenvalue": lam,
+        "clfdm_energy_iterations": info.energy_iterations,
+        "clfdm_energy_loss": [info.energy_loss_init, info.energy_loss_final],
+        "clfdm_descent_fraction": info.descent_fraction,
+        "clfdm_energy_seconds": info.energy_seconds,
+        "clfdm_regression_seconds": info.regression_seconds,
+        "clfdm_em_iterations": info.em_iterations,
+        "clfdm_options": opts,
+        "note": "CLF-DM has no IQP: energy/controller iterations are 0; verified = WSAQF "
+        "matrices positive definite and grad V . v < 0 on sampled states",
+    }
+    return model
+
+
 def _check_overrides(method: str, overrides: dict | None) -> dict:
     """Validate the configuration overrides of ``method`` up front (a long run fails fast)."""
     if method not in METHODS:
@@ -425,6 +489,14 @@ def _check_overrides(method: str, overrides: dict | None) -> dict:
         step = overrides.get("subsample", 1)
         if isinstance(step, bool) or not isinstance(step, int) or step < 1:
             raise ConfigError(f"subsample: expected a positive integer, got {step!r}")
+        return overrides
+    if method == "clf-dm":
+        valid = {*CLFDM_OPTIONS, "w_bar", "margin", "speed", "speed_width", "em_max_iter"}
+        unknown = set(overrides) - valid
+        if unknown:
+            raise ConfigError(
+                f"overrides: unknown CLF-DM options {sorted(unknown)}; valid: {sorted(valid)}"
+            )
         return overrides
     from .learn import FitConfig
 
@@ -471,7 +543,7 @@ def bench(
     ----------
     shapes : list of str or str, optional
         Motion names (or one comma-separated string); default all 30.
-    method : {"lsd-iqp", "unconstrained", "seds"}
+    method : {"lsd-iqp", "unconstrained", "seds", "clf-dm"}
     jobs : int
         Motions trained in parallel processes (``spawn``).  Each process gets
         ``threads`` torch threads, by default ``max(1, cpu_count // jobs)``, so ``jobs``
@@ -586,6 +658,8 @@ def _method_config(method: str, seed: int, overrides: dict | None) -> dict:
     overrides = dict(overrides or {})
     if method == "seds":
         return {**SEDS_OPTIONS, **overrides, "seed": seed}
+    if method == "clf-dm":
+        return {**CLFDM_OPTIONS, **overrides, "seed": seed}
     from .learn import FitConfig
 
     try:

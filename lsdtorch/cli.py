@@ -10,7 +10,7 @@
     Exit status 0 when verified, 3 when the policy failed verification (it is still
     saved, and the report says what failed).  ``--obstacles FILE.json`` adds polygonal
     obstacles (``docs/obstacles.md``).
-``lsdtorch bench lasa [--shapes A,B,...] [--json results.json] [--save-dir DIR] [--jobs N] [--method lsd-iqp|unconstrained|seds]``
+``lsdtorch bench lasa [--shapes A,B,...] [--json results.json] [--save-dir DIR] [--jobs N] [--method lsd-iqp|unconstrained|seds|clf-dm]``
     Train, time and score a method on every LASA motion (see :mod:`lsdtorch.bench`),
     print the table and write the JSON.
 """
@@ -268,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--method",
         default="lsd-iqp",
-        choices=["lsd-iqp", "unconstrained", "seds"],
+        choices=["lsd-iqp", "unconstrained", "seds", "clf-dm"],
         help="what to train (default lsd-iqp)",
     )
     bench.add_argument("--json", help="write the per-shape results, means and totals as JSON")
@@ -284,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--set",
         action="append",
         metavar="NAME=VALUE",
-        help="override a FitConfig field / fit_seds option (repeatable)",
+        help="override a FitConfig field / fit_seds / fit_clfdm option (repeatable)",
     )
     bench.add_argument("--no-dtw", action="store_true", help="skip the (slower) DTW distance")
     bench.add_argument(

@@ -22,6 +22,7 @@ SHAPES = ["Line", "Multi_Models_1"]
 LIGHT = ["--set", "verify_starts=16", "--set", "verify_refine=2"]
 LIGHT_OVERRIDES = {"verify_starts": 16, "verify_refine": 2}
 SEDS_LIGHT = {"max_iter": 20, "subsample": 20}
+CLFDM_LIGHT = {"max_iter": 30, "restarts": 1, "energy_subsample": 20, "n_asymmetric": 1}
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +98,11 @@ def test_deterministic_for_fixed_seed(cli_run):
 
 @pytest.mark.parametrize(
     ("method", "overrides"),
-    [("unconstrained", {"verify_starts": 0, "verify_refine": 2}), ("seds", SEDS_LIGHT)],
+    [
+        ("unconstrained", {"verify_starts": 0, "verify_refine": 2}),
+        ("seds", SEDS_LIGHT),
+        ("clf-dm", CLFDM_LIGHT),
+    ],
 )
 def test_baselines_run_through_the_same_scoring(method, overrides):
     result = bench(["Line"], method, overrides=overrides, latency=False, dtw=False, verbose=False)
@@ -110,6 +115,11 @@ def test_baselines_run_through_the_same_scoring(method, overrides):
         # no IQP; verified is its quadratic Lyapunov condition (tested in tests/test_seds.py)
         assert row.energy_iterations == 0 and row.controller_iterations == 0
         assert row.verified is True and row.extra["max_symmetric_eigenvalue"] < 0
+    elif method == "clf-dm":
+        # no IQP; verified is its certificate (tested in tests/test_clfdm.py)
+        assert row.energy_iterations == 0 and row.controller_iterations == 0
+        assert row.verified is True and row.extra["wsaqf_min_eigenvalue"] > 0
+        assert row.extra["clfdm_energy_iterations"] > 0
     else:
         assert row.energy_iterations == 1 and row.energy_constraints == 0
         assert row.controller_constraints == 0
@@ -135,14 +145,18 @@ def test_unknown_shape_lists_the_valid_names(capsys):
 
 
 def test_bad_method_and_options():
-    with pytest.raises(ConfigError, match="method: expected one of lsd-iqp, unconstrained, seds"):
-        bench(["Line"], "clf-dm", verbose=False)
-    assert METHODS == ("lsd-iqp", "unconstrained", "seds")
+    with pytest.raises(
+        ConfigError, match="method: expected one of lsd-iqp, unconstrained, seds, clf-dm"
+    ):
+        bench(["Line"], "fsm-ds", verbose=False)
+    assert METHODS == ("lsd-iqp", "unconstrained", "seds", "clf-dm")
     with pytest.raises(ConfigError, match="jobs: expected a positive integer"):
         bench(["Line"], jobs=0, verbose=False)
     with pytest.raises(ConfigError, match="unknown FitConfig fields"):
         bench_shape("Line", overrides={"nope": 1})
     with pytest.raises(ConfigError, match="unknown SEDS options"):
         bench_shape("Line", "seds", overrides={"eps": 1.0})
+    with pytest.raises(ConfigError, match="unknown CLF-DM options"):
+        bench_shape("Line", "clf-dm", overrides={"subsample": 2})
     with pytest.raises(ConfigError, match="stability"):
         bench_shape("Line", "unconstrained", overrides={"stability": True})

@@ -25,11 +25,20 @@ comparison. Three parts, with the goal ``x*`` at the origin of ``e = x - x*``:
 
    i.e. ``ψ²`` where V increases along a demonstrated velocity and ``-w̄ψ²`` where it
    decreases (V should decrease along the demonstrations as much as possible), subject to
-   ``P_l ≻ 0``. The constraint is built into the parameterization ``P_l = F_l F_lᵀ + δI``, so
+   ``P_l ≻ 0``. ``J`` is invariant to the scale of ``V``, and on LASA it lets the asymmetric
+   matrices grow into steep, narrow valleys of ``V`` (eigenvalues ~10³ next to ~10⁻¹)
+   that a discrete-time rollout crosses in a zig-zag, far from the goal; a small penalty
+   ``γ Σ_l (tr P_l / tr P_0)²`` (``γ = 10⁻³``; 0 gives the paper's program) keeps their
+   size relative to ``P_0`` bounded, and ``(tr P_0 - 1)²`` fixes the scale (so the floor
+   ``δ`` bounds every condition number). The constraint is built into the parameterization ``P_l = F_l F_lᵀ + δI``, so
    the objective is minimized without constraints by L-BFGS (SciPy) on exact gradients
    (analytic, vectorised over points and terms), from a few seeded starts.
-2. **Nominal field** — Gaussian mixture regression ``f̂(e)`` of the velocities on the
-   positions (:class:`~lsdtorch.baselines.GMR`); it carries no stability guarantee.
+2. **Nominal field** — Gaussian mixture regression ``r(e)`` of the velocities on the
+   positions (:class:`~lsdtorch.baselines.GMR`), with its value at the goal faded out,
+   ``f̂(e) = r(e) - r(0) exp(-|e|/ℓ)`` (``ℓ`` as in the correction below), so that
+   ``f̂(0) = 0``: a regression leaves ``r(0) ≠ 0`` (several mm/s on LASA), which the
+   correction would not remove (only the uphill part of ``f̂`` is), and the velocity would
+   not vanish at the goal. It carries no stability guarantee.
 3. **Runtime correction** — with ``ρ(e) = |∇V(e)| ν(e)``, ``ν(e) = ν_max (1 - exp(-|e|/ℓ))``,
 
    .. math::
@@ -197,12 +206,16 @@ def _unpack(theta: torch.Tensor, n: int, n_asym: int, margin: float):
     return mats, theta[k:].reshape(n_asym, n)
 
 
-def _wsaqf_objective(theta, z, d, n_asym: int, margin: float, w_bar: float) -> torch.Tensor:
+def _wsaqf_objective(
+    theta, z, d, n_asym: int, margin: float, w_bar: float, penalty: float = 0.0
+) -> torch.Tensor:
     """The CLF-DM objective ``J`` (module docstring) at parameter vector ``theta``."""
     mats, centers = _unpack(theta, z.shape[1], n_asym, margin)
     _, grad = _wsaqf(z, mats, centers)  # (N, n)
     psi = (grad * d).sum(-1) / (grad.pow(2).sum(-1) + 1e-300).sqrt()  # (N,)
-    return torch.where(psi > 0, psi**2, -w_bar * psi**2).mean()
+    tr = torch.diagonal(mats, dim1=-2, dim2=-1).sum(-1)  # (L + 1,)
+    reg = penalty * ((tr[1:] / tr[0]) ** 2).sum() + (tr[0] - 1.0) ** 2
+    return torch.where(psi > 0, psi**2, -w_bar * psi**2).mean() + reg
 
 
 def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -221,7 +234,9 @@ def _sum_terms(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _objective_and_gradient(theta, z, d, n_asym: int, margin: float, w_bar: float):
+def _objective_and_gradient(
+    theta, z, d, n_asym: int, margin: float, w_bar: float, penalty: float = 0.0
+):
     """``J`` and its exact gradient ``∂J/∂θ``, written out (no autograd) in NumPy, vectorised
     over the ``N`` points and ``L`` terms (arrays laid out ``(L, N, n)``).
 
@@ -282,15 +297,27 @@ def _objective_and_gradient(theta, z, d, n_asym: int, margin: float, w_bar: floa
         pc = (c @ pl_wide).reshape(n_pts, n_asym, n)  # P_l c
         g_mu = -(np.einsum("bl,bli->li", 2.0 * a, pc) + np.einsum("bl,bli->li", b, plz))  # (L, n)
         parts.append(g_mu.reshape(-1))
+    # (tr P_0 - 1)² fixes the scale J is blind to (so the floor δ on the eigenvalues means
+    # the same at every iterate): ∂/∂P_0 = 2(tr P_0 - 1) I.
+    tr = np.trace(mats, axis1=1, axis2=2)  # (L + 1,)
+    loss += float((tr[0] - 1.0) ** 2)
+    g_mats[0] += 2.0 * (tr[0] - 1.0) * np.eye(n)
+    if n_asym and penalty > 0:
+        # γ Σ_l (tr P_l / tr P_0)²: ∂/∂P_l = 2γ tr P_l / tr P_0² I, ∂/∂P_0 = -2γ Σ tr P_l² / tr P_0³ I
+        ratio = tr[1:] / tr[0]
+        loss += float(penalty * (ratio**2).sum())
+        eye = np.eye(n)
+        g_mats[1:] += (2.0 * penalty * ratio / tr[0])[:, None, None] * eye
+        g_mats[0] += -2.0 * penalty * float((ratio**2).sum()) / tr[0] * eye
     g_f = (g_mats + g_mats.transpose(0, 2, 1)) @ f
     return loss, np.concatenate([g_f.reshape(-1), *parts])
 
 
-def _minimize_wsaqf(theta0, z, d, n_asym, margin, w_bar, max_iter):
+def _minimize_wsaqf(theta0, z, d, n_asym, margin, w_bar, penalty, max_iter):
     from scipy.optimize import minimize
 
     def fun(vec: np.ndarray):
-        return _objective_and_gradient(vec, z_np, d_np, n_asym, margin, w_bar)
+        return _objective_and_gradient(vec, z_np, d_np, n_asym, margin, w_bar, penalty)
 
     z_np, d_np = z.numpy(), d.numpy()
 
@@ -315,7 +342,7 @@ def _directions(x: torch.Tensor, xd: torch.Tensor, s: float):
     return x[keep] / s, xd[keep] / speed[keep, None]
 
 
-def _fit_wsaqf_points(x, xd, n_asym, seed, max_iter, restarts, w_bar, margin):
+def _fit_wsaqf_points(x, xd, n_asym, seed, max_iter, restarts, w_bar, penalty, margin):
     """The energy fit on stacked ``(N, n)`` goal-relative points; returns the model and
     ``(loss_init, loss_final, iterations)``."""
     n = x.shape[1]
@@ -337,10 +364,11 @@ def _fit_wsaqf_points(x, xd, n_asym, seed, max_iter, restarts, w_bar, margin):
             f_l = f.reshape(-1)
         else:
             mu, f_l = torch.zeros(0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64)
-        theta0 = torch.cat([eye.reshape(-1), f_l, mu.reshape(-1)])
+        theta0 = torch.cat([eye.reshape(-1) / math.sqrt(n), f_l, mu.reshape(-1)])
         with torch.no_grad():
-            loss_init = min(loss_init, float(_wsaqf_objective(theta0, z, d, n_asym, margin, w_bar)))
-        theta, loss, nit = _minimize_wsaqf(theta0, z, d, n_asym, margin, w_bar, max_iter)
+            j0 = _wsaqf_objective(theta0, z, d, n_asym, margin, w_bar, penalty)
+            loss_init = min(loss_init, float(j0))
+        theta, loss, nit = _minimize_wsaqf(theta0, z, d, n_asym, margin, w_bar, penalty, max_iter)
         total_iter += nit
         if math.isfinite(loss) and (best is None or loss < best[1]):
             best = (theta, loss)
@@ -359,12 +387,13 @@ def _fit_wsaqf_points(x, xd, n_asym, seed, max_iter, restarts, w_bar, margin):
     return model, (loss_init, best[1], total_iter)
 
 
-def _check_energy_options(n_asymmetric, seed, max_iter, restarts, w_bar, margin):
+def _check_energy_options(n_asymmetric, seed, max_iter, restarts, w_bar, penalty, margin):
     check_positive(n_asymmetric, "n_asymmetric", integer=True, allow_zero=True)
     _check_seed(seed)
     check_positive(max_iter, "max_iter", integer=True, allow_zero=True)
     check_positive(restarts, "restarts", integer=True)
     check_positive(w_bar, "w_bar")
+    check_positive(penalty, "penalty", allow_zero=True)
     check_positive(margin, "margin")
 
 
@@ -377,7 +406,8 @@ def fit_wsaqf(
     max_iter: int = 300,
     restarts: int = 3,
     w_bar: float = 1e-4,
-    margin: float = 1e-3,
+    penalty: float = 1e-3,
+    margin: float = 0.05,
 ) -> WSAQF:
     """Fit the CLF-DM energy to demonstrations (the paper's program, module docstring).
 
@@ -397,8 +427,13 @@ def fit_wsaqf(
         Starts (the first at identity factors, the others perturbed); the best is kept.
     w_bar : float, optional
         ``w̄``, the reward weight of a decrease along the demonstrations.
+    penalty : float, optional
+        ``γ`` of the term ``γ Σ_l (tr P_l / tr P_0)²`` added to ``J`` (module docstring);
+        0 gives the paper's objective.
     margin : float, optional
-        ``δ`` in ``P_l = F_lF_lᵀ + δI``: the floor on every eigenvalue during the fit.
+        ``δ`` in ``P_l = F_lF_lᵀ + δI``: the floor on every eigenvalue during the fit (with
+        ``tr P_0`` held near 1, so it bounds the condition numbers and keeps ``V`` from
+        being flat in any direction).
 
     Returns
     -------
@@ -417,10 +452,18 @@ def fit_wsaqf(
     >>> energy.min_eigenvalue() > 0
     True
     """
-    _check_energy_options(n_asymmetric, seed, max_iter, restarts, w_bar, margin)
+    _check_energy_options(n_asymmetric, seed, max_iter, restarts, w_bar, penalty, margin)
     pos, vel = _check_demo_lists(positions, velocities)
     model, (l0, l1, nit) = _fit_wsaqf_points(
-        torch.cat(pos), torch.cat(vel), n_asymmetric, seed, max_iter, restarts, w_bar, margin
+        torch.cat(pos),
+        torch.cat(vel),
+        n_asymmetric,
+        seed,
+        max_iter,
+        restarts,
+        w_bar,
+        penalty,
+        margin,
     )
     model.fit_loss = (l0, l1)
     model.fit_iterations = nit
@@ -526,6 +569,9 @@ class CLFDM(nn.Module):
         self.register_buffer("workspace", torch.stack([-torch.ones(n), torch.ones(n)]).to(dtype))
         self.register_buffer("speed_min", torch.tensor(float(speed_min), dtype=dtype))
         self.register_buffer("speed_length", torch.tensor(float(speed_length), dtype=dtype))
+        with torch.no_grad():
+            goal_velocity = regressor(torch.zeros(1, n, dtype=dtype))[0]
+        self.register_buffer("goal_velocity", goal_velocity)  # r(0), faded out by nominal
 
     @property
     def dt(self) -> None:
@@ -545,8 +591,12 @@ class CLFDM(nn.Module):
         return self.lyapunov.gradient(self._relative(x))
 
     def nominal(self, x: torch.Tensor) -> torch.Tensor:
-        """The uncorrected GMR field ``f̂(x - x*)``, shape ``(..., n) -> (..., n)``."""
-        return self.regressor(self._relative(x))
+        """The uncorrected field ``f̂(e) = r(e) - r(0) exp(-|e|/ℓ)``, ``(..., n) -> (..., n)``."""
+        return self._nominal(self._relative(x))
+
+    def _nominal(self, e: torch.Tensor) -> torch.Tensor:
+        fade = torch.exp(-e.norm(dim=-1, keepdim=True) / self.speed_length.to(e))
+        return self.regressor(e) - fade * self.goal_velocity.to(e)
 
     def rho(self, x: torch.Tensor) -> torch.Tensor:
         """The required decrease ``ρ(e) = |∇V(e)| ν_max(1 - exp(-|e|/ℓ))``, ``(..., n) -> (...)``;
@@ -572,7 +622,7 @@ class CLFDM(nn.Module):
             Velocities in data units; exactly 0 at the goal.
         """
         e = self._relative(x)
-        f = self.regressor(e)
+        f = self._nominal(e)
         _, g = self.lyapunov.value_and_gradient(e)
         g2 = g.pow(2).sum(-1, keepdim=True)  # (..., 1)
         rho = g2.sqrt() * self._speed(e)[..., None]  # (..., 1)
@@ -585,7 +635,7 @@ class CLFDM(nn.Module):
         """Where the correction changes the nominal field (``∇V·f̂ > -ρ``), ``(..., n) -> (...)``
         booleans."""
         e = self._relative(x)
-        f = self.regressor(e)
+        f = self._nominal(e)
         g = self.lyapunov.gradient(e)
         return (g * f).sum(-1) + g.norm(dim=-1) * self._speed(e) > 0
 
@@ -603,7 +653,8 @@ def fit_clfdm(
     max_iter: int = 300,
     restarts: int = 3,
     w_bar: float = 1e-4,
-    margin: float = 1e-3,
+    penalty: float = 1e-3,
+    margin: float = 0.05,
     speed: float = 0.1,
     speed_width: float = 0.1,
     em_max_iter: int = 200,
@@ -621,7 +672,7 @@ def fit_clfdm(
         Velocities at those positions (data units per time unit).
     n_components : int, optional
         Gaussians ``K`` of the GMR (at most the number of points).
-    n_asymmetric, seed, max_iter, restarts, w_bar, margin
+    n_asymmetric, seed, max_iter, restarts, w_bar, penalty, margin
         The energy fit (see :func:`fit_wsaqf`); ``seed`` also seeds the GMR's k-means++.
     speed : float, optional
         ``ν_max``, the floor on the downhill speed far from the goal, as a fraction of the
@@ -659,7 +710,7 @@ def fit_clfdm(
     """
     t0 = time.perf_counter()
     check_positive(n_components, "n_components", integer=True)
-    _check_energy_options(n_asymmetric, seed, max_iter, restarts, w_bar, margin)
+    _check_energy_options(n_asymmetric, seed, max_iter, restarts, w_bar, penalty, margin)
     check_positive(speed, "speed")
     check_positive(speed_width, "speed_width")
     check_positive(em_max_iter, "em_max_iter", integer=True)
@@ -676,7 +727,7 @@ def fit_clfdm(
     xe = torch.cat([p[::energy_subsample] for p in pos])
     xde = torch.cat([v[::energy_subsample] for v in vel])
     energy, (l0, l1, nit) = _fit_wsaqf_points(
-        xe, xde, n_asymmetric, seed, max_iter, restarts, w_bar, margin
+        xe, xde, n_asymmetric, seed, max_iter, restarts, w_bar, penalty, margin
     )
     t1 = time.perf_counter()
     gmr = fit_gmr(x, xd, n_components=n_components, seed=seed, em_max_iter=em_max_iter)
