@@ -1,27 +1,34 @@
 """`lsdtorch verify`: passes on a trained policy, fails loudly on a planted spurious minimum."""
 
+import copy
+
 import torch
 from conftest import fitted
 
-from lsdtorch import Energy, GaussianRBF, StablePolicy, verify_policy
+from lsdtorch import Energy, GaussianRBF, StablePolicy, converge, verify_policy
 from lsdtorch.cli import EXIT_NOT_VERIFIED, main
 
 
 def _planted(policy: StablePolicy, where: torch.Tensor) -> StablePolicy:
-    """The same policy with a narrow pit dug into its energy at ``where`` (data coordinates)."""
-    V = policy.energy_model
-    centers = torch.cat([V.rbf.centers, (where - policy.goal)[None]])
-    widths = torch.cat([V.rbf.widths, torch.tensor([1.0], dtype=torch.float64)])
+    """The same policy with a narrow pit dug into its energy at ``where`` (data coordinates).
+
+    The energy lives in the policy's canonical frame: the pit is 1 data unit wide there and
+    deep enough (40, where V is of order 1 on the data) to hold a minimum.
+    """
+    V, frame = policy.energy_model, policy.frame
+    centers = torch.cat([V.rbf.centers, frame.to_canonical(where)[None]])
+    width = 1.0 / float(frame.length)
+    widths = torch.cat([V.rbf.widths, torch.tensor([width], dtype=torch.float64)])
     weights = torch.cat([V.weights.detach(), torch.tensor([-40.0], dtype=torch.float64)])
     broken = Energy(GaussianRBF(centers, widths), weights)
     out = StablePolicy(
         broken,
         policy.base,
-        policy.goal,
-        policy.workspace,
+        workspace=policy._box,  # canonical boxes, with the policy's own frame
+        region=policy._region,
+        frame=copy.deepcopy(frame),
         sigma=policy.sigma,
         dt=policy.dt,
-        region=policy.region,
     )
     out.grid_eps = policy.grid_eps
     return out
@@ -45,7 +52,10 @@ def test_verify_fails_on_a_planted_minimum(tmp_path, capsys):
     assert report.spurious_minima, report.summary()
     found = torch.tensor(report.spurious_minima)
     assert float((found - where).norm(dim=-1).min()) < 1.0  # it points at the pit
-    assert report.converged < report.rollouts  # some starts are trapped
+    # a start next to the pit is trapped (random starts rarely land in a 1 mm basin)
+    near = where + torch.tensor([[0.2, -0.1]], dtype=torch.float64)
+    _, arrival, _ = converge(broken, near, broken.goal, dt=0.01, max_time=20.0, tol=1.0)
+    assert not bool(torch.isfinite(arrival).any())
     torch.save(broken, tmp_path / "broken.pt")
     rc = main(["verify", str(tmp_path / "broken.pt"), "--starts", "64"])
     out = capsys.readouterr().out
