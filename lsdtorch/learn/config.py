@@ -86,8 +86,8 @@ class FitConfig:
         of its ``P`` (so it is scale-free): the energy's keeps the RBFs with little data
         support near zero (a smooth ``V`` whose certificate is cheap), the controller's
         only regularises PIQP.
-    refine : int
-        After the grid is clean, the loop also checks a grid ``refine`` times finer and
+    grid_refine : int
+        After the grid is clean, the loop also checks a grid ``grid_refine`` times finer and
         the local minima of ``V`` found by Newton descent between the nodes.
     max_iter : int
         Cap on the QP solves per stage.
@@ -106,7 +106,7 @@ class FitConfig:
     search : {"auto", "grid", "adaptive"}
         How violations are searched (``docs/method.md``, "Searching without the full
         grid").  ``"grid"``: the paper's full ``eps``-grid (Algorithms 2 and 3), then
-        the ``refine``-times finer grid, then the cell certificate between the nodes.
+        the ``grid_refine``-times finer grid, then the cell certificate between the nodes.
         ``"adaptive"``: no full grid -- the energy's critical points are bracketed by
         the Lipschitz cell certificate started on cells ``2**coarse`` times coarser
         than ``eps`` and refined only where ``grad V`` is small, and the controller's
@@ -184,7 +184,7 @@ class FitConfig:
     approach_time: float = 0.1
     energy_ridge: float = 0.05
     controller_ridge: float = 3e-5
-    refine: int = 2
+    grid_refine: int = 2
     max_iter: int = 50
     partners: str = "auto"
     search: str = "auto"
@@ -233,7 +233,7 @@ class FitConfig:
         for name in ("energy_centers", "controller_centers"):
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, integer=True)
-        for name in ("refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
+        for name in ("grid_refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
             check_positive(getattr(self, name), name, integer=True)
         check_positive(self.coarse, "coarse", integer=True, allow_zero=True)
         check_choice(self.search, "search", SEARCHES)

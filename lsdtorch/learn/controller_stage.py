@@ -171,14 +171,14 @@ class ControllerSearch:
 def descent_points(problem: Problem, level: int) -> torch.Tensor:
     """Where eq. (5) is checked (goal-relative, feasible only), ``level`` 0 first, then 1.
 
-    Grid search: the ``eps``-grid, then the ``refine``-times finer grid.  Adaptive:
+    Grid search: the ``eps``-grid, then the ``grid_refine``-times finer grid.  Adaptive:
     a grid over the region at :func:`~lsdtorch.learn.problem.budget_spacing`, then
     ``point_budget / 2`` uniform random states (seeded by ``config.seed``).
     """
     c, region, goal = problem.config, problem.region, problem.demos.goal
     if problem.search == "grid":
         pts = (
-            problem.grid.points if level == 0 else region.grid(goal, problem.eps / c.refine).points
+            problem.grid.points if level == 0 else region.grid(goal, problem.eps / c.grid_refine).points
         )
     elif level == 0:
         pts = region.grid(goal, budget_spacing(region, problem.eps, c.point_budget)).points

@@ -188,7 +188,7 @@ class BoundaryRows:
     ``row(points, normals) -> (M, n_vars)`` gives ``R`` with ``R theta = grad V . N``
     (energy, ``sign=+1``: cut ``R theta <= -delta``) or ``f . N`` (controller,
     ``sign=-1``: cut ``-R theta <= -delta``).  Level 0 samples the boundary every
-    ``eps / 2``, level 1 every ``eps / (4 refine)`` (rows are cheap; the verification
+    ``eps / 2``, level 1 every ``eps / (4 grid_refine)`` (rows are cheap; the verification
     checks every ``eps / (2 verify_refine)``); only samples in the constraint region count.
     """
 
@@ -200,7 +200,7 @@ class BoundaryRows:
         if level not in self._levels:
             s = self.problem
             pts, nrm = sample_boundary(
-                s.obstacles, s.eps / (2 if level == 0 else 4 * s.config.refine)
+                s.obstacles, s.eps / (2 if level == 0 else 4 * s.config.grid_refine)
             )
             keep = s.region.contains(pts + s.demos.goal.to(pts))  # the constraint region only
             pts, nrm = pts[keep], nrm[keep]
