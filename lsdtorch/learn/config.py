@@ -163,6 +163,18 @@ class FitConfig:
         runtime barrier guarantees that no rollout enters an obstacle
         (:class:`~lsdtorch.obstacles.ObstacleBarrier`).  ``None``: twice
         the median demonstration time step.
+    refine : int
+        Trajectory-level refinement (:mod:`lsdtorch.learn.refine`): SQP iterations on the
+        controller weights against a smooth surrogate of the swept error area through
+        differentiable rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off
+        (the plain fit).
+    refine_energy : int
+        Energy steps of the refinement (before the controller's): QPs on the
+        trajectory loss under the stage-1 cut set, with the stage-1 search re-run after
+        each, then stage 2 re-solved.  ``0``: off.
+    refine_stride : int
+        The refinement's rollouts use every ``refine_stride``-th demonstration point
+        (the time grid coarsened by that factor).
     """
 
     eps: float | None = None
@@ -202,6 +214,9 @@ class FitConfig:
     rate: float = 0.5
     speed_bound: float = 2.0
     barrier_step: float | None = None
+    refine: int = 0
+    refine_energy: int = 0
+    refine_stride: int = 4
 
     def __post_init__(self) -> None:
         if self.eps is not None:
@@ -235,7 +250,9 @@ class FitConfig:
                 check_positive(getattr(self, name), name, integer=True)
         for name in ("grid_refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
             check_positive(getattr(self, name), name, integer=True)
-        check_positive(self.coarse, "coarse", integer=True, allow_zero=True)
+        for name in ("coarse", "refine", "refine_energy"):
+            check_positive(getattr(self, name), name, integer=True, allow_zero=True)
+        check_positive(self.refine_stride, "refine_stride", integer=True)
         check_choice(self.search, "search", SEARCHES)
         check_choice(self.partners, "partners", PARTNERS)
         check_choice(self.verify_search, "verify_search", SEARCHES)

@@ -35,6 +35,7 @@ from .frame import (
 )
 from .problem import Problem
 from .qp import StageReport
+from .refine import RefineReport, refine_policy
 
 __all__ = ["FitResult", "fit", "fit_controller", "fit_energy"]
 
@@ -52,7 +53,10 @@ class FitResult:
     verification : VerificationReport
     config : FitConfig
     seconds : float
-        Wall time of both stages (without the verification).
+        Wall time of both stages and the refinement (without the verification).
+    refinement : RefineReport or None
+        What the trajectory-level refinement did (``FitConfig.refine`` /
+        ``refine_energy``), or ``None`` when it was off.
     """
 
     policy: StablePolicy
@@ -61,6 +65,7 @@ class FitResult:
     verification: VerificationReport
     config: FitConfig
     seconds: float = 0.0
+    refinement: RefineReport | None = None
     stages_converged: bool = field(init=False)
 
     def __post_init__(self) -> None:
@@ -76,6 +81,7 @@ class FitResult:
         lines = [
             self.energy.summary(),
             self.controller.summary(),
+            *([self.refinement.summary()] if self.refinement is not None else []),
             f"training: {self.seconds:.2f} s",
             self.verification.summary(),
             f"VERIFIED: {'yes' if self.verified else 'NO'}",
@@ -202,6 +208,11 @@ def fit(
         problem, frame, energy, e_report = _best_energy(demos, config, workspace, obstacles)
         ctrl, sigma, cap, c_report = fit_controller_stage(problem, energy)
         policy = stable_policy(problem, frame, energy, ctrl, sigma, cap)
+        refinement = None
+        if (config.refine or config.refine_energy) and isinstance(policy.base, Controller):
+            policy, e_report, c_report, refinement = refine_policy(
+                problem, frame, policy, e_report, c_report, stable_policy
+            )
     seconds = time.perf_counter() - t0
     verification = verify_policy(
         policy,
@@ -213,7 +224,7 @@ def fit(
         search=problem.search if config.verify_search == "auto" else config.verify_search,
         coarse=config.coarse,
     )
-    result = FitResult(policy, e_report, c_report, verification, config, seconds)
+    result = FitResult(policy, e_report, c_report, verification, config, seconds, refinement)
     if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()
         warnings.warn(msg, NotVerifiedWarning, stacklevel=2)

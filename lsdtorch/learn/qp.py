@@ -14,7 +14,7 @@ until the search finds none.  This is the only module that imports qpsolvers.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -183,6 +183,9 @@ class StageReport:
         ``1/2 theta^T P theta + q^T theta`` at the last solution.
     free_objective : float
         The same at the first solution (equalities and bounds only, no cut).
+    rows : Cuts or None
+        Every inequality row of the final QP, ``G theta <= h`` (what the stage's solution
+        satisfies and a later refinement must keep, :mod:`lsdtorch.learn.refine`).
     """
 
     name: str
@@ -199,6 +202,7 @@ class StageReport:
     message: str = ""
     objective: float = float("nan")
     free_objective: float = float("nan")
+    rows: Cuts | None = field(default=None, repr=False)
 
     def summary(self) -> str:
         """One line for logs."""
@@ -224,6 +228,7 @@ def constraint_generation(
     ub: np.ndarray | None = None,
     max_iter: int = 50,
     verbose: bool = True,
+    cuts: Sequence[Cuts] = (),
 ) -> np.ndarray:
     """Algorithm 1: solve, search for violations, add them all, repeat.
 
@@ -239,13 +244,16 @@ def constraint_generation(
         Equalities and bounds that hold from the first solve on.
     max_iter : int
         Cap on QP solves; reaching it leaves ``report.converged`` False.
+    cuts : sequence of Cuts
+        Rows that hold from the first solve on (a warm start: the cut set of an earlier
+        run of the same search).
 
     Returns
     -------
     np.ndarray, shape (n_vars,)
         The last solution.
     """
-    batches: list[Cuts] = []
+    batches: list[Cuts] = [c for c in cuts if len(c)]
     theta = None
     bar = tqdm(
         total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP"
@@ -278,6 +286,13 @@ def constraint_generation(
     if theta is not None:
         report.objective = float(0.5 * theta @ P @ theta + q @ theta)
     report.constraints = sum(map(len, batches))
+    n_vars = len(q)
+    report.rows = Cuts(
+        np.vstack([c.G for c in batches]) if batches else np.zeros((0, n_vars)),
+        np.concatenate([c.h for c in batches]) if batches else np.zeros(0),
+        "stage rows",
+        report.constraints,
+    )
     for c in batches:
         report.cuts_by_kind[c.kind] = report.cuts_by_kind.get(c.kind, 0) + len(c)
     return theta

@@ -1,0 +1,490 @@
+"""Trajectory-level refinement: the swept error area through differentiable rollouts, the certificate kept.
+
+The two stages fit *velocities* (eqs. 14 and 19); what the benchmark scores is the
+*trajectory* (the SEA, :mod:`lsdtorch.check.metrics`).  This stage optimises a smooth
+surrogate of the SEA directly, through batched forward-Euler rollouts of the stabilised
+policy -- the real :class:`~lsdtorch.models.Energy`, :class:`~lsdtorch.models.Controller`
+and :class:`~lsdtorch.models.DescentLaw` modules under autograd, the runtime projection
+applied at every step -- and keeps every guarantee of the fit:
+
+* **controller** (``FitConfig.refine`` SQP iterations): the weights move only in the
+  null space of ``d f(0) / d theta`` (so ``f(0) = 0`` exactly), each step is a QP
+  (a damped BFGS model of the trajectory loss, started from the stage-2 objective's
+  Hessian) under every stage-2 row, with the stage's violation search re-run by
+  constraint generation (:func:`~lsdtorch.learn.qp.constraint_generation`, PIQP), and a
+  batched line search between the last iterate and the QP's solution (a segment between
+  two points that meet every linear row);
+* **energy** (``FitConfig.refine_energy`` steps, before the controller): ``V`` is linear
+  in its weights, so the stage-1 cuts are linear rows; each step is a QP on the
+  trajectory loss's gradient (with the controller weights held) under the stage-1 cut
+  set, the origin equalities and the bowl bound, with the stage-1 violation search
+  re-run by constraint generation after the step -- so no spurious minimum appears --
+  and then the controller re-solved by stage 2 on the new energy;
+* the best iterate is kept (never worse than the plain fit on the loss), and
+  :func:`~lsdtorch.fit` verifies the result like any fit.
+
+The loss (:class:`TrajectoryLoss`): the demonstrations in the fit's canonical frame,
+every ``refine_stride``-th point (the time grid coarsened), all of them in one batch;
+the reproduction ``z_{t+1} = z_t + dt_t v(z_t)`` from each start; and the sum over
+steps of the areas of the two triangles ``(zhat_t, zhat_{t+1}, xi_{t+1})`` and
+``(zhat_t, xi_{t+1}, xi_t)`` that split each quadrilateral of the SEA (equal to its
+area when it is convex), each ``1/2 sqrt(|u|^2 |v|^2 - (u.v)^2 + delta^2)`` with a tiny
+``delta`` so the gradient exists everywhere; mean over the demonstrations.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .._validation import check_positive
+from ..datasets import Demonstrations
+from ..exceptions import ConfigError, QPSolveError
+from ..models.energy import Energy
+from ..models.frame import Frame
+from ..models.policy import StablePolicy
+from .controller_stage import ControllerSearch, controller_objective, fit_controller_stage
+from .energy_stage import EnergySearch, energy_objective, origin_constraints
+from .problem import Problem
+from .qp import Cuts, StageReport, constraint_generation
+
+__all__ = ["RefineReport", "TrajectoryLoss", "refine_policy"]
+
+#: ``delta`` of the smoothed triangle areas, in canonical area units (lengths over L).
+AREA_SMOOTHING = 1e-6
+
+#: Line-search steps tried together (one batched rollout) along the QP's step.
+LINE_STEPS = (1.0, 0.5, 0.25)
+
+#: Growth of the model's curvature when no step lowers the loss.
+DAMPING_GROWTH = 4.0
+
+
+@dataclass
+class RefineReport:
+    """What :func:`refine_policy` did.
+
+    Attributes
+    ----------
+    loss_before, loss_after : float
+        The trajectory loss (data units squared, mean over demonstrations) of the
+        plain fit and of the kept iterate.
+    iterations : int
+        Controller SQP iterations.
+    accepted : int
+        Controller steps that lowered the loss.
+    energy_steps, energy_accepted : int
+        Energy QP steps tried and kept.
+    rollouts : int
+        Batched rollouts (one per loss, gradient or line-search evaluation).
+    rollout_seconds, qp_seconds, search_seconds, stage_seconds, total_seconds : float
+        Time in rollouts (forward and backward), in PIQP, in the violation searches, in
+        stage-2 re-solves (after an energy step) and in all.
+    history : list of float
+        The loss after each iteration (data units squared).
+    message : str
+    """
+
+    loss_before: float = math.nan
+    loss_after: float = math.nan
+    iterations: int = 0
+    accepted: int = 0
+    energy_steps: int = 0
+    energy_accepted: int = 0
+    rollouts: int = 0
+    rollout_seconds: float = 0.0
+    qp_seconds: float = 0.0
+    search_seconds: float = 0.0
+    stage_seconds: float = 0.0
+    total_seconds: float = 0.0
+    history: list[float] = field(default_factory=list)
+    message: str = ""
+
+    def summary(self) -> str:
+        """One line for logs."""
+        return (
+            f"refine: loss {self.loss_before:.4g} -> {self.loss_after:.4g}, "
+            f"{self.iterations} controller iterations ({self.accepted} kept), "
+            f"{self.energy_steps} energy steps ({self.energy_accepted} kept), {self.rollouts} rollouts; "
+            f"rollouts {self.rollout_seconds:.2f} s, QP {self.qp_seconds:.2f} s, "
+            f"search {self.search_seconds:.2f} s, stage 2 {self.stage_seconds:.2f} s, "
+            f"total {self.total_seconds:.2f} s"
+        )
+
+    def _add(self, rep: StageReport) -> None:
+        self.qp_seconds += rep.qp_seconds
+        self.search_seconds += rep.search_seconds
+
+
+class TrajectoryLoss:
+    """The full-horizon SEA surrogate of the module docstring, on canonical demonstrations.
+
+    Parameters
+    ----------
+    demos : Demonstrations
+        In the policy's canonical frame (``Problem.demos``; goal at the origin).
+    stride : int
+        Keep every ``stride``-th point of each demonstration (and its last).
+    smoothing : float
+        ``delta`` of the triangle areas (canonical area units).
+
+    Attributes
+    ----------
+    xi : torch.Tensor, shape (n_demos, n_steps, n)
+        The kept points, padded by repeating the last (demonstrations of unequal length).
+    dt : torch.Tensor, shape (n_demos, n_steps - 1)
+        Their time steps, 0 on the padding (the state stays put there).
+    mask : torch.Tensor, shape (n_demos, n_steps - 1)
+        1 on real steps, 0 on the padding.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from lsdtorch.datasets import Demonstrations
+    >>> t = torch.linspace(0, 1, 41, dtype=torch.float64)
+    >>> demos = Demonstrations([torch.stack([1 - t, (1 - t) ** 2], -1)], dt=0.025)
+    >>> loss = TrajectoryLoss(demos, stride=4)
+    >>> tuple(loss.xi.shape), float(loss.areas(loss.xi).sum()) < 1e-5
+    ((1, 11, 2), True)
+    """
+
+    def __init__(self, demos: Demonstrations, stride: int = 4, smoothing: float = AREA_SMOOTHING):
+        if not isinstance(demos, Demonstrations):
+            raise ConfigError(
+                f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
+            )
+        check_positive(stride, "stride", integer=True)
+        check_positive(smoothing, "smoothing")
+        pts, steps = [], []
+        for p, t in zip(demos.positions, demos.times, strict=True):
+            idx = torch.arange(0, len(p), stride)
+            if int(idx[-1]) != len(p) - 1:
+                idx = torch.cat([idx, torch.tensor([len(p) - 1])])
+            pts.append(p[idx])
+            steps.append(t[idx].diff())
+        T = max(len(p) for p in pts)
+        self.xi = torch.stack([torch.cat([p, p[-1:].expand(T - len(p), -1)]) for p in pts])
+        self.dt = torch.stack([torch.cat([s, s.new_zeros(T - 1 - len(s))]) for s in steps])
+        self.mask = (self.dt > 0).to(self.xi.dtype)
+        self.smoothing = float(smoothing)
+
+    def areas(self, zhat: torch.Tensor) -> torch.Tensor:
+        """Smoothed SEA of reproductions ``zhat`` ``(..., n_demos, n_steps, n)`` -> ``(..., n_demos)``."""
+        xi = self.xi.to(zhat)
+        a, b, c, d = zhat[..., :-1, :], zhat[..., 1:, :], xi[..., 1:, :], xi[..., :-1, :]
+        area = self._triangle(a, b, c) + self._triangle(a, c, d)  # (..., n_demos, n_steps - 1)
+        return (area * self.mask.to(zhat)).sum(-1)
+
+    def _triangle(self, p: torch.Tensor, q: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        u, v = q - p, r - p
+        gram = (u * u).sum(-1) * (v * v).sum(-1) - (u * v).sum(-1) ** 2
+        d2 = self.smoothing**2
+        return 0.5 * ((gram.clamp_min(0) + d2).sqrt() - d2**0.5)
+
+    def rollout(
+        self,
+        policy: StablePolicy,
+        theta: torch.Tensor | None = None,
+        energy_weights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Canonical Euler reproductions from every demonstration's start.
+
+        Parameters
+        ----------
+        policy : StablePolicy
+            With a :class:`~lsdtorch.models.Controller` base.
+        theta : torch.Tensor, shape (n_vars,) or (C, n_vars), optional
+            Controller weights (default: the policy's); ``C`` candidates run in one batch.
+        energy_weights : torch.Tensor, shape (K + 1,) or (C, K + 1), optional
+            Energy weights (default: the policy's).
+
+        Returns
+        -------
+        torch.Tensor, shape (C, n_demos, n_steps, n) (no ``C`` when neither weight has it)
+        """
+        theta = policy.base.weights if theta is None else theta
+        batched = theta.ndim == 2 or (energy_weights is not None and energy_weights.ndim == 2)
+        theta = theta if theta.ndim == 2 else theta[None]
+        w = None
+        if energy_weights is not None:
+            w = energy_weights if energy_weights.ndim == 2 else energy_weights[None]
+        count = max(len(theta), 1 if w is None else len(w))
+        z = self.xi[:, 0].to(theta).expand(count, -1, -1)  # (C, n_demos, n)
+        dt = self.dt.to(theta)
+        out = [z]
+        for k in range(dt.shape[1]):
+            z = z + dt[:, k, None] * velocity(policy, z, theta, w)
+            out.append(z)
+        traj = torch.stack(out, dim=-2)  # (C, n_demos, n_steps, n)
+        return traj if batched else traj[0]
+
+    def __call__(
+        self,
+        policy: StablePolicy,
+        theta: torch.Tensor | None = None,
+        energy_weights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The loss (canonical area units): ``()`` or ``(C,)`` as :meth:`rollout`."""
+        return self.areas(self.rollout(policy, theta, energy_weights)).mean(-1)
+
+
+def velocity(
+    policy: StablePolicy, z: torch.Tensor, theta: torch.Tensor, w: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The policy's canonical velocity at ``z`` ``(C, B, n)`` for controller weights ``theta`` ``(C, n_vars)``.
+
+    The same map as :meth:`StablePolicy.forward` (base, law, barrier), with the weights
+    as inputs: ``f = F(z) theta`` (:meth:`Controller.features`) and, with energy weights
+    ``w`` ``(C, K + 1)``, ``V`` and ``grad V`` from :meth:`Energy.value_features` and
+    :meth:`Energy.grad_features` (``V`` is linear in ``w``).
+    """
+    energy = policy.energy_model
+    if w is None:
+        value, g = energy.value_and_grad(z)
+    else:
+        wb = w[:, None, :]  # (C, 1, K + 1)
+        value = (energy.value_features(z) * wb).sum(-1)  # (C, B)
+        g = (energy.grad_features(z) * wb[..., None, :]).sum(-1)  # (C, B, n)
+    F = policy.base.features(z, g)  # (C, B, n, n_vars)
+    u = (F * theta[:, None, None, :]).sum(-1)  # (C, B, n)
+    v = policy.law(energy, z, u, value, g) if policy.project else u
+    if policy.barrier is not None:
+        v = policy.barrier.filter(z, v)
+    return v
+
+
+def refine_policy(
+    problem: Problem,
+    frame: Frame,
+    policy: StablePolicy,
+    energy_report: StageReport,
+    controller_report: StageReport,
+    build,
+) -> tuple[StablePolicy, StageReport, StageReport, RefineReport]:
+    """Refine a fitted policy (module docstring); returns it with the stages' reports and the refinement's.
+
+    Parameters
+    ----------
+    problem : Problem
+        The fit's set-up (canonical).
+    frame : Frame
+    policy : StablePolicy
+        The plain fit (its controller a :class:`~lsdtorch.models.Controller`).
+    energy_report, controller_report : StageReport
+        Of the stages that produced it (their :attr:`StageReport.rows` are the rows kept).
+    build : callable
+        ``(problem, frame, energy, controller, sigma, cap) -> StablePolicy``
+        (:func:`lsdtorch.learn.fit.stable_policy`), to rebuild the policy on a new energy.
+    """
+    c = problem.config
+    t0 = time.perf_counter()
+    report = RefineReport()
+    loss = TrajectoryLoss(problem.demos, c.refine_stride)
+    area = float(frame.length) ** 2
+    with torch.no_grad():
+        f = float(_timed(report, lambda: loss(policy)))
+    report.loss_before = f * area
+    for _ in range(c.refine_energy):
+        out = _energy_step(problem, frame, policy, loss, energy_report, f, report, build)
+        report.energy_steps += 1
+        if out is not None:
+            policy, energy_report, controller_report, f = out
+            report.energy_accepted += 1
+        report.history.append(f * area)
+    if c.refine > 0:
+        policy, f = _refine_controller(problem, policy, loss, controller_report, f, report)
+    report.loss_after = f * area
+    report.total_seconds = time.perf_counter() - t0
+    report.message = "done"
+    return policy, energy_report, controller_report, report
+
+
+def _timed(report: RefineReport, fn):
+    t = time.perf_counter()
+    try:
+        return fn()
+    finally:
+        report.rollout_seconds += time.perf_counter() - t
+        report.rollouts += 1
+
+
+def _value_and_grad(report, loss, policy, theta=None, energy_weights=None):
+    def run():
+        with torch.enable_grad():
+            x = (theta if energy_weights is None else energy_weights).detach().clone()
+            x.requires_grad_(True)
+            value = loss(policy, x, None) if energy_weights is None else loss(policy, theta, x)
+            (grad,) = torch.autograd.grad(value, x)
+        return float(value), grad.numpy()
+
+    return _timed(report, run)
+
+
+def _model_scale(P: np.ndarray, g: np.ndarray, f: float) -> float:
+    """``tau`` such that the step of the model ``tau P`` predicts half the loss as the decrease."""
+    step = np.linalg.lstsq(P, g, rcond=None)[0]
+    pred = float(g @ step)
+    return max(pred / max(f, 1e-300), 1e-12)
+
+
+class _NullSpaceSearch:
+    """A stage search seen in null-space coordinates ``theta = base + N y``."""
+
+    def __init__(self, search, base: np.ndarray, N: np.ndarray):
+        self.search, self.base, self.N = search, base, N
+
+    def theta(self, y: np.ndarray) -> np.ndarray:
+        return self.base + self.N @ y
+
+    def rows(self, cuts: Cuts) -> Cuts:
+        return Cuts(cuts.G @ self.N, cuts.h - cuts.G @ self.base, cuts.kind, cuts.n_violations)
+
+    def __call__(self, y: np.ndarray) -> Cuts:
+        return self.rows(self.search(self.theta(y)))
+
+
+def _refine_controller(problem, policy, loss, controller_report, f, report):
+    """SQP on the controller weights (module docstring); returns the best policy and loss."""
+    c = problem.config
+    ctrl = policy.base
+    sigma, cap = float(policy.law.sigma), float(policy.law.descent_cap)
+    theta0 = ctrl.weights.detach().numpy().copy()
+    A = ctrl.features(torch.zeros(1, problem.demos.n, dtype=torch.float64))[0].numpy()
+    # f(0) = A theta: move only in the null space of A, from the nearest point of it
+    _, s, Vt = np.linalg.svd(A)
+    rank = int((s > s.max() * 1e-12).sum()) if len(s) else 0
+    N = Vt[rank:].T  # (n_vars, n_vars - rank)
+    base = theta0 - np.linalg.pinv(A) @ (A @ theta0)
+    search = _NullSpaceSearch(ControllerSearch(problem, ctrl, sigma, cap), base, N)
+    rows = controller_report.rows
+    cuts = [] if rows is None or not len(rows) else [search.rows(rows)]
+    P, _ = controller_objective(problem, ctrl)
+    Py = N.T @ P @ N
+    y = np.zeros(N.shape[1])
+    theta_t = torch.from_numpy(search.theta(y))
+    f, g = _value_and_grad(report, loss, policy, theta_t)
+    gy = N.T @ g
+    B = _model_scale(Py, gy, f) * Py
+    best = (f, y)
+    for _ in range(c.refine):
+        report.iterations += 1
+        rep = StageReport("controller refinement")
+        try:
+            y_new = constraint_generation(
+                B, gy - B @ y, search, rep, max_iter=c.max_iter, verbose=False, cuts=cuts
+            )
+        except QPSolveError:
+            report._add(rep)
+            report.message = "a refinement QP failed; kept the best iterate"
+            break
+        report._add(rep)
+        if not rep.converged:
+            break
+        cuts = [rep.rows]
+        d = y_new - y
+        cand = np.stack([y + a * d for a in LINE_STEPS])
+        thetas = torch.from_numpy(base[None] + cand @ N.T)
+        with torch.no_grad():
+            values = _timed(report, lambda thetas=thetas: loss(policy, thetas)).numpy()
+        k = int(np.argmin(values))
+        if values[k] >= f:
+            B = B * DAMPING_GROWTH
+            report.history.append(best[0] * float(policy.frame.length) ** 2)
+            continue
+        report.accepted += 1
+        y_next = cand[k]
+        f_next, g_next = _value_and_grad(
+            report, loss, policy, torch.from_numpy(search.theta(y_next))
+        )
+        gy_next = N.T @ g_next
+        B = _bfgs(B, y_next - y, gy_next - gy)
+        y, f, gy = y_next, f_next, gy_next
+        if f < best[0]:
+            best = (f, y)
+        report.history.append(best[0] * float(policy.frame.length) ** 2)
+    f, y = best
+    theta = search.theta(y)
+    if len(search.search(theta)):  # a line-search point between certified ones: re-check
+        theta, f = theta0, report.loss_before / float(policy.frame.length) ** 2
+    ctrl.weights.copy_(torch.from_numpy(theta))
+    return policy, f
+
+
+def _bfgs(B: np.ndarray, s: np.ndarray, yv: np.ndarray) -> np.ndarray:
+    """Powell-damped BFGS update of ``B`` with step ``s`` and gradient change ``yv``."""
+    Bs = B @ s
+    sBs = float(s @ Bs)
+    if sBs <= 0:
+        return B
+    sy = float(s @ yv)
+    theta = 1.0 if sy >= 0.2 * sBs else 0.8 * sBs / (sBs - sy)
+    r = theta * yv + (1 - theta) * Bs
+    return B - np.outer(Bs, Bs) / sBs + np.outer(r, r) / float(s @ r)
+
+
+def _energy_step(problem, frame, policy, loss, energy_report, f, report, build):
+    """One energy QP step; the new policy, reports and loss, or ``None`` if it does not lower the loss."""
+    c = problem.config
+    energy = policy.energy_model
+    w0 = energy.weights.detach().numpy().copy()
+    theta = policy.base.weights.detach().clone()
+    f_now, g = _value_and_grad(report, loss, policy, theta, energy.weights)
+    P, _ = energy_objective(problem, energy)
+    B = _model_scale(P, g, f_now) * P
+    A, b, lb = origin_constraints(problem, energy)
+    trial = Energy(energy.rbf, energy.weights.detach().clone())
+    search = EnergySearch(problem, trial)
+    rows = energy_report.rows
+    rep = StageReport("energy refinement")
+    try:
+        w = constraint_generation(
+            B,
+            g - B @ w0,
+            search,
+            rep,
+            A=A,
+            b=b,
+            lb=lb,
+            max_iter=c.max_iter,
+            verbose=False,
+            cuts=[] if rows is None else [rows],
+        )
+    except QPSolveError:
+        report._add(rep)
+        return None
+    report._add(rep)
+    if not rep.converged:
+        return None
+    trial.weights.copy_(torch.from_numpy(w.copy()))
+    t = time.perf_counter()
+    ctrl, sigma, cap, c_rep = fit_controller_stage(problem, trial)
+    new = build(problem, frame, trial, ctrl, sigma, cap)
+    report.stage_seconds += time.perf_counter() - t
+    if not c_rep.converged:
+        return None
+    with torch.no_grad():
+        f_new = float(_timed(report, lambda: loss(new)))
+    if f_new >= f:
+        return None
+    merged = StageReport(
+        "energy",
+        iterations=energy_report.iterations + rep.iterations,
+        constraints=rep.constraints,
+        converged=True,
+        qp_seconds=energy_report.qp_seconds,
+        search_seconds=energy_report.search_seconds,
+        feature_seconds=energy_report.feature_seconds,
+        total_seconds=energy_report.total_seconds,
+        evaluations=energy_report.evaluations,
+        fallbacks=energy_report.fallbacks + rep.fallbacks,
+        cuts_by_kind=dict(energy_report.cuts_by_kind),
+        message=energy_report.message,
+        objective=energy_report.objective,
+        free_objective=energy_report.free_objective,
+        rows=rep.rows,
+    )
+    return new, merged, c_rep, f_new
