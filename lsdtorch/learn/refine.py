@@ -52,7 +52,7 @@ from .energy_stage import EnergySearch, energy_objective, origin_constraints
 from .problem import Problem
 from .qp import Cuts, StageReport, constraint_generation
 
-__all__ = ["RefineReport", "TrajectoryLoss", "refine_policy"]
+__all__ = ["RefineReport", "TrajectoryLoss", "energy_qp_step", "refine_policy", "velocity"]
 
 #: ``delta`` of the smoothed triangle areas, in canonical area units (lengths over L).
 AREA_SMOOTHING = 1e-6
@@ -426,40 +426,75 @@ def _bfgs(B: np.ndarray, s: np.ndarray, yv: np.ndarray) -> np.ndarray:
     return B - np.outer(Bs, Bs) / sBs + np.outer(r, r) / float(s @ r)
 
 
-def _energy_step(problem, frame, policy, loss, energy_report, f, report, build):
-    """One energy QP step; the new policy, reports and loss, or ``None`` if it does not lower the loss."""
+def energy_qp_step(
+    problem: Problem, energy: Energy, grad: np.ndarray, loss: float, rows: Cuts | None = None
+) -> tuple[Energy, StageReport]:
+    """One certified energy step: the QP of a trajectory loss's linear model, under the cut set.
+
+    ``minimize 1/2 d^T (tau P) d + grad^T d`` over the step ``d`` of the weights ``w``
+    (``P``: the stage-1 objective's Hessian, ``tau`` so that the model's own step
+    predicts half of ``loss`` as the decrease), subject to the origin equalities and the
+    bowl bound, the rows ``rows`` (the stage-1 cut set) and every row the stage-1 search
+    (:class:`~lsdtorch.learn.energy_stage.EnergySearch`) finds at the new weights --
+    constraint generation to the end, so the new ``V`` has no spurious minimum.
+
+    Parameters
+    ----------
+    problem : Problem
+    energy : Energy
+        The current energy (unchanged).
+    grad : np.ndarray, shape (K + 1,)
+        The gradient of the loss with respect to ``energy.weights``.
+    loss : float
+        The loss there (canonical units).
+    rows : Cuts, optional
+        The cut set to keep (``StageReport.rows`` of stage 1).
+
+    Returns
+    -------
+    energy : Energy
+        A new module on the same bases (its weights: the step taken).
+    report : StageReport
+        Of the constraint generation (``rows``: the cut set now; ``converged``).
+    """
     c = problem.config
-    energy = policy.energy_model
     w0 = energy.weights.detach().numpy().copy()
-    theta = policy.base.weights.detach().clone()
-    f_now, g = _value_and_grad(report, loss, policy, theta, energy.weights)
     P, _ = energy_objective(problem, energy)
-    B = _model_scale(P, g, f_now) * P
+    B = _model_scale(P, grad, loss) * P
     A, b, lb = origin_constraints(problem, energy)
     trial = Energy(energy.rbf, energy.weights.detach().clone())
     search = EnergySearch(problem, trial)
-    rows = energy_report.rows
+    rep = StageReport("energy refinement")
+    w = constraint_generation(
+        B,
+        grad - B @ w0,
+        search,
+        rep,
+        A=A,
+        b=b,
+        lb=lb,
+        max_iter=c.max_iter,
+        verbose=False,
+        cuts=[] if rows is None else [rows],
+    )
+    trial.weights.copy_(torch.from_numpy(w.copy()))
+    return trial, rep
+
+
+def _energy_step(problem, frame, policy, loss, energy_report, f, report, build):
+    """One energy QP step; the new policy, reports and loss, or ``None`` if it does not lower the loss."""
+    energy = policy.energy_model
+    theta = policy.base.weights.detach().clone()
+    f_now, g = _value_and_grad(report, loss, policy, theta, energy.weights)
     rep = StageReport("energy refinement")
     try:
-        w = constraint_generation(
-            B,
-            g - B @ w0,
-            search,
-            rep,
-            A=A,
-            b=b,
-            lb=lb,
-            max_iter=c.max_iter,
-            verbose=False,
-            cuts=[] if rows is None else [rows],
-        )
+        trial, rep = energy_qp_step(problem, energy, g, f_now, energy_report.rows)
     except QPSolveError:
-        report._add(rep)
         return None
-    report._add(rep)
+    finally:
+        report._add(rep)
     if not rep.converged:
         return None
-    trial.weights.copy_(torch.from_numpy(w.copy()))
     t = time.perf_counter()
     ctrl, sigma, cap, c_rep = fit_controller_stage(problem, trial)
     new = build(problem, frame, trial, ctrl, sigma, cap)

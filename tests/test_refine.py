@@ -1,0 +1,223 @@
+"""Trajectory-level refinement (lsdtorch.learn.refine): the loss falls, the certificate stays."""
+
+from __future__ import annotations
+
+import doctest
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import lsdtorch.learn.refine as refine_module
+from lsdtorch import FitConfig, fit, load_lasa
+from lsdtorch.datasets import Demonstrations
+from lsdtorch.exceptions import ConfigError
+from lsdtorch.learn.controller_stage import ControllerSearch
+from lsdtorch.learn.fit import _canonical_problem
+from lsdtorch.learn.refine import TrajectoryLoss, energy_qp_step
+
+F64 = torch.float64
+#: Two demonstrations of Angle, every 10th point (100 points each), a small fit.
+SMALL = dict(
+    energy_centers=8,
+    controller_centers=8,
+    verify_refine=1,
+    verify_starts=16,
+    verbose=False,
+    refine_stride=5,
+)
+
+
+def _short() -> Demonstrations:
+    d = load_lasa("Angle")
+    return Demonstrations(
+        [p[::10] + d.goal for p in d.positions[:2]],
+        dt=10 * float(d.dts()[0][0]),
+        shift_to_goal=True,
+    )
+
+
+@pytest.fixture(scope="module")
+def fits():
+    demos = _short()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = fit(demos, **SMALL)
+        refined = fit(demos, refine=4, refine_energy=1, **SMALL)
+    return demos, plain, refined
+
+
+def _problem(demos, result):
+    problem, _ = _canonical_problem(demos, result.config, None, None, result.policy.frame)
+    return problem
+
+
+def test_refinement_lowers_the_loss_and_reports_it(fits):
+    demos, plain, refined = fits
+    rep = refined.refinement
+    assert plain.refinement is None
+    assert rep.loss_after < 0.97 * rep.loss_before, rep.summary()
+    # the reported losses are the loss of the policies (data units squared)
+    loss = TrajectoryLoss(_problem(demos, refined).demos, stride=5)
+    area = float(refined.policy.frame.length) ** 2
+    with torch.no_grad():
+        before = float(loss(plain.policy)) * area
+        after = float(loss(refined.policy)) * area
+    torch.testing.assert_close(before, rep.loss_before, rtol=1e-9, atol=0.0)
+    torch.testing.assert_close(after, rep.loss_after, rtol=1e-9, atol=0.0)
+    assert rep.iterations == 4 and rep.energy_steps == 1 and rep.rollouts > 0
+    assert "refine: loss" in refined.summary()
+
+
+def test_refinement_keeps_f0_the_stage_rows_and_the_verification(fits):
+    demos, plain, refined = fits
+    policy = refined.policy
+    zero = torch.zeros(1, 2, dtype=F64)
+    torch.testing.assert_close(policy.base(zero), torch.zeros(1, 2, dtype=F64), atol=1e-12, rtol=0)
+    # at the goal (data units, through the frame: round-off of the transform only)
+    torch.testing.assert_close(policy(policy.goal[None]), zero, atol=1e-9, rtol=0)
+    theta = policy.base.weights.detach().numpy()
+    rows = refined.controller.rows
+    assert rows is not None and len(rows) > 0
+    assert (rows.G @ theta <= rows.h + 1e-9 * np.abs(rows.h).max()).all()
+    # every stage-2 check (not only the rows kept) is clean at the refined weights
+    problem = _problem(demos, refined)
+    search = ControllerSearch(
+        problem, policy.base, float(policy.law.sigma), float(policy.law.descent_cap)
+    )
+    assert len(search(theta)) == 0
+    assert plain.verified and refined.verified, refined.summary()
+    assert not np.allclose(theta, plain.policy.base.weights.numpy())  # it did move
+
+
+def _kept(rows, w) -> bool:
+    return bool((rows.G @ w <= rows.h + 1e-8 * max(np.abs(rows.h).max(initial=0.0), 1.0)).all())
+
+
+def test_energy_refinement_keeps_the_cut_set(fits):
+    demos, plain, refined = fits
+    w = refined.policy.energy_model.weights.detach().numpy()
+    assert refined.refinement.energy_steps == 1
+    assert _kept(plain.energy.rows, w) and _kept(refined.energy.rows, w)
+    assert _spurious_minima(refined.policy.energy_model, _problem(demos, refined)) == 0
+
+
+def _spurious_minima(energy, problem) -> int:
+    """Strict local minima of V on a grid 4 times finer than eps (goal excluded): an
+    independent check of the energy search."""
+    eps = problem.eps / 4
+    grid = problem.region.grid(problem.demos.goal, eps)
+    V = energy(grid.points).reshape(*grid.shape)
+    pad = torch.nn.functional.pad(V[None, None], (1, 1, 1, 1), value=float("inf"))[0, 0]
+    neighbours = torch.stack(
+        [
+            pad[1 + i : pad.shape[0] - 1 + i, 1 + j : pad.shape[1] - 1 + j]
+            for i in (-1, 0, 1)
+            for j in (-1, 0, 1)
+            if (i, j) != (0, 0)
+        ]
+    )
+    minima = V < neighbours.amin(0)
+    minima[[0, -1], :] = False  # a boundary node is no minimum of V on R^n
+    minima[:, [0, -1]] = False
+    minima = minima.reshape(-1)
+    far = grid.points.norm(dim=-1) > 2 * eps
+    return int((minima & far).sum())
+
+
+def test_energy_step_finds_no_new_minimum_planted(fits):
+    """A planted loss that wants a pit of V at a point off the demonstrations: the step
+    keeps the certificate (the search's cuts), while the same QP without it makes a minimum."""
+    demos, plain, _ = fits
+    problem = _problem(demos, plain)
+    energy = plain.policy.energy_model
+    assert _spurious_minima(energy, problem) == 0
+    pit = torch.tensor([[0.3, -0.35]], dtype=F64)  # canonical, inside the region
+    grad = energy.value_features(pit)[0].numpy()  # lowering V(pit) lowers the loss ...
+    drop = 30.0 * float(energy(pit))  # ... by drop / 2 when the model's step is taken
+    new, rep = energy_qp_step(problem, energy, grad, drop, plain.energy.rows)
+    assert rep.converged
+    assert float(new(pit)) < float(energy(pit))  # the step moved where the loss asked
+    assert _spurious_minima(new, problem) == 0
+    assert len(rep.rows) > len(plain.energy.rows)  # the search cut the planted pit
+    assert _kept(plain.energy.rows, new.weights.detach().numpy())
+    # a second step from there keeps the first one's cut set
+    pit2 = torch.tensor([[0.2, 0.2]], dtype=F64)
+    grad2 = new.value_features(pit2)[0].numpy()
+    newer, rep2 = energy_qp_step(problem, new, grad2, 30.0 * float(new(pit2)), rep.rows)
+    assert rep2.converged and _kept(rep.rows, newer.weights.detach().numpy())
+    assert _spurious_minima(newer, problem) == 0
+
+    # the planted case is a real one: without the re-run search the same QP makes a minimum
+    class NoSearch:
+        def __init__(self, *args):
+            pass
+
+        def __call__(self, theta):
+            return refine_module.Cuts.none(len(theta))
+
+    orig = refine_module.EnergySearch
+    refine_module.EnergySearch = NoSearch
+    try:
+        bare, _ = energy_qp_step(problem, energy, grad, drop, plain.energy.rows)
+    finally:
+        refine_module.EnergySearch = orig
+    assert _spurious_minima(bare, problem) > 0
+
+
+def test_rollout_gradients_match_finite_differences(fits):
+    demos, plain, _ = fits
+    problem = _problem(demos, plain)
+    tiny = Demonstrations(
+        [p[:30] for p in problem.demos.positions[:1]],
+        times=[problem.demos.times[0][:30]],
+        goal=[0.0, 0.0],
+        goal_tol=10.0,
+        shift_to_goal=True,
+    )
+    loss = TrajectoryLoss(tiny, stride=6)
+    policy = plain.policy
+    theta = policy.base.weights.detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda th: loss(policy, th), (theta,), eps=1e-7, atol=1e-7, rtol=1e-4
+    )
+    w = policy.energy_model.weights.detach().clone().requires_grad_(True)
+    th = theta.detach()
+    assert torch.autograd.gradcheck(
+        lambda w: loss(policy, th, w), (w,), eps=1e-7, atol=1e-7, rtol=1e-4
+    )
+
+
+def test_batched_candidates_equal_one_at_a_time(fits):
+    demos, plain, _ = fits
+    loss = TrajectoryLoss(_problem(demos, plain).demos, stride=10)
+    policy = plain.policy
+    theta = policy.base.weights.detach()
+    cands = torch.stack([theta, 1.05 * theta, 0.95 * theta])
+    with torch.no_grad():
+        batched = loss(policy, cands)
+        single = torch.stack([loss(policy, t) for t in cands])
+        default = loss(policy)
+    torch.testing.assert_close(batched, single, rtol=1e-12, atol=0)
+    torch.testing.assert_close(default, single[0], rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("refine", -1, "refine: expected"),
+        ("refine_energy", 1.5, "refine_energy: expected"),
+        ("refine_stride", 0, "refine_stride: expected"),
+    ],
+)
+def test_config_errors(field, value, match):
+    with pytest.raises(ConfigError, match=match):
+        FitConfig(**{field: value})
+
+
+def test_trajectory_loss_errors_and_doctest():
+    with pytest.raises(ConfigError, match="demos: expected"):
+        TrajectoryLoss([1, 2])
+    result = doctest.testmod(refine_module, raise_on_error=False, verbose=False)
+    assert result.attempted > 0 and result.failed == 0
