@@ -12,7 +12,7 @@ import torch
 import lsdtorch.learn.refine as refine_module
 from lsdtorch import FitConfig, fit, load_lasa
 from lsdtorch.datasets import Demonstrations
-from lsdtorch.exceptions import ConfigError
+from lsdtorch.exceptions import ConfigError, DataError
 from lsdtorch.learn.controller_stage import ControllerSearch
 from lsdtorch.learn.fit import _canonical_problem
 from lsdtorch.learn.refine import TrajectoryLoss, energy_qp_step
@@ -221,3 +221,22 @@ def test_trajectory_loss_errors_and_doctest():
         TrajectoryLoss([1, 2])
     result = doctest.testmod(refine_module, raise_on_error=False, verbose=False)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_savitzky_golay_intake_smooths_noise_and_validates():
+    t = torch.linspace(0, 1, 200, dtype=F64)
+    clean = torch.stack([torch.cos(3 * t), torch.sin(2 * t)], -1)
+    clean = clean - clean[-1]
+    noise = 0.01 * torch.randn(clean.shape, generator=torch.Generator().manual_seed(0), dtype=F64)
+    noise[0] = noise[-1] = 0.0
+    raw = Demonstrations([clean + noise], dt=0.005, goal=[0.0, 0.0])
+    smooth = Demonstrations([clean + noise], dt=0.005, goal=[0.0, 0.0], smooth=21)
+    err_raw = (raw.positions[0] - clean).norm(dim=-1).mean()
+    err_smooth = (smooth.positions[0] - clean).norm(dim=-1).mean()
+    assert err_smooth < 0.5 * err_raw
+    torch.testing.assert_close(smooth.positions[0][[0, -1]], clean[[0, -1]], rtol=0, atol=1e-12)
+    for bad in (4, 20, True):
+        with pytest.raises(DataError, match="smooth: expected an odd window"):
+            Demonstrations([clean], dt=0.005, smooth=bad)
+    with pytest.raises(DataError, match="smooth: expected demonstrations of at least 301"):
+        Demonstrations([clean], dt=0.005, smooth=301)

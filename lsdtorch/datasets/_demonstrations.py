@@ -39,6 +39,24 @@ def _as_list(value, name: str) -> list[torch.Tensor]:
     )
 
 
+def _savgol(pos: list[torch.Tensor], window) -> list[torch.Tensor]:
+    """Savitzky-Golay (cubic, ``window`` samples) along each demonstration, end points kept."""
+    if isinstance(window, bool) or not isinstance(window, int) or window < 5 or window % 2 == 0:
+        raise DataError(f"smooth: expected an odd window length >= 5 (samples), got {window!r}")
+    from scipy.signal import savgol_filter
+
+    out = []
+    for k, p in enumerate(pos):
+        if p.ndim != 2 or p.shape[0] < window:
+            raise DataError(
+                f"smooth: expected demonstrations of at least {window} points, positions[{k}] has shape {tuple(p.shape)}"
+            )
+        q = torch.from_numpy(savgol_filter(p.numpy(), window, 3, axis=0, mode="interp"))
+        q[0], q[-1] = p[0], p[-1]
+        out.append(q.to(p.dtype))
+    return out
+
+
 class Demonstrations:
     """Demonstrations of one motion that ends at a common goal.
 
@@ -67,6 +85,12 @@ class Demonstrations:
         which and by how much; one that ends farther away raises :class:`DataError`.
     shift_to_goal : bool
         Translate every demonstration onto the goal, however far it ends (no warning).
+    smooth : int, optional
+        Savitzky-Golay smoothing of noisy recorded positions before anything else
+        (``scipy.signal.savgol_filter``, cubic, this odd window length in samples; each
+        demonstration's first and last points are kept): for finite-difference
+        velocities of noisy data (``benchmarks/generalisation.py`` measures it).
+        Default: none.
 
     Examples
     --------
@@ -88,8 +112,11 @@ class Demonstrations:
         goal=None,
         goal_tol: float | None = None,
         shift_to_goal: bool = False,
+        smooth: int | None = None,
     ):
         pos = _as_list(positions, "positions")
+        if smooth is not None:
+            pos = _savgol(pos, smooth)
         if not pos:
             raise DataError("positions: expected at least one demonstration, got none")
         n = pos[0].shape[-1] if pos[0].ndim == 2 else None

@@ -1,0 +1,110 @@
+"""Generalisation of a fit on LASA: held-out demonstrations and noisy positions.
+
+* **Leave one demonstration out**: fit on all demonstrations but one, SEA of the held-out
+  one against the in-sample SEA (mean over the demonstrations fitted), per fold.
+* **Noise**: Gaussian noise of ``--noise`` mm (standard deviation, per coordinate) on the
+  positions (first and last point kept, velocities by finite differences), SEA of the
+  fit against the *clean* demonstrations; optionally with Savitzky-Golay smoothing of
+  the noisy positions on intake (``Demonstrations(..., smooth=window)``).
+
+    PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/generalisation.py \\
+        --shapes Angle,Leaf_1,Sshape,GShape,BendedLine,Worm --folds 3 --noise 0.5,2 \\
+        --smooth 31 [--set refine=10] --json generalisation.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+
+import torch
+
+from lsdtorch import fit, load_lasa
+from lsdtorch.check.metrics import score
+from lsdtorch.datasets import Demonstrations
+
+SUBSET = "Angle,Leaf_1,Sshape,GShape,BendedLine,Worm"
+
+
+def _subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
+    return Demonstrations(
+        [demos.positions[k] + demos.goal for k in keep],
+        times=[demos.times[k] for k in keep],
+        goal=demos.goal,
+    )
+
+
+def _fit(demos, kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit(demos, verbose=False, **kw)
+
+
+def leave_one_out(demos: Demonstrations, folds: int, kw: dict) -> list[dict]:
+    out = []
+    for k in range(min(folds, demos.n_demos)):
+        train = [j for j in range(demos.n_demos) if j != k]
+        r = _fit(_subset(demos, train), kw)
+        held = score(r.policy, _subset(demos, [k]), dtw=False).sea
+        inside = score(r.policy, _subset(demos, train), dtw=False).sea
+        out.append(dict(held_out=k, sea_held_out=held, sea_in_sample=inside, verified=r.verified))
+    return out
+
+
+def noisy(demos: Demonstrations, sigma: float, seed: int, smooth: int | None) -> Demonstrations:
+    gen = torch.Generator().manual_seed(seed)
+    pos = []
+    for p in demos.positions:
+        e = sigma * torch.randn(p.shape, generator=gen, dtype=p.dtype)
+        e[0] = e[-1] = 0.0
+        pos.append(p + e + demos.goal)
+    return Demonstrations(pos, times=demos.times, goal=demos.goal, smooth=smooth)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--shapes", default=SUBSET)
+    ap.add_argument("--folds", type=int, default=7, help="held-out demonstrations per motion")
+    ap.add_argument("--noise", default="0.5,2", help="noise levels, mm")
+    ap.add_argument("--smooth", type=int, default=None, help="also fit smoothed noisy data")
+    ap.add_argument("--set", action="append", default=[], help="FitConfig field=int")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    kw = {k: int(v) for k, v in (s.split("=") for s in args.set)}
+    levels = [float(s) for s in args.noise.split(",") if s]
+    rows = []
+    for name in args.shapes.split(","):
+        demos = load_lasa(name)
+        clean = _fit(demos, kw)
+        row = dict(shape=name, sea_clean=score(clean.policy, demos, dtw=False).sea)
+        loo = leave_one_out(demos, args.folds, kw) if args.folds > 0 else []
+        if loo:
+            row["loo"] = loo
+            row["sea_held_out"] = sum(f["sea_held_out"] for f in loo) / len(loo)
+            row["sea_in_sample"] = sum(f["sea_in_sample"] for f in loo) / len(loo)
+        for sigma in levels:
+            for smooth in [None] + ([args.smooth] if args.smooth else []):
+                r = _fit(noisy(demos, sigma, 0, smooth), kw)
+                key = f"sea_noise_{sigma:g}" + (f"_sg{smooth}" if smooth else "")
+                row[key] = score(r.policy, demos, dtw=False).sea  # against the clean demos
+                row[key.replace("sea_", "verified_")] = r.verified
+        rows.append(row)
+        print(
+            json.dumps(
+                {
+                    k: (round(v, 1) if isinstance(v, float) else v)
+                    for k, v in row.items()
+                    if k != "loo"
+                }
+            ),
+            flush=True,
+        )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"config": kw, "rows": rows}, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
