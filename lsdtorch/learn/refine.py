@@ -63,6 +63,10 @@ LINE_STEPS = (1.0, 0.5, 0.25)
 #: Growth of the model's curvature when no step lowers the loss.
 DAMPING_GROWTH = 4.0
 
+#: The model's curvature is halved after a full step that was the best of the line
+#: search (longer steps next time), doubled after the shortest (a trust-region rule).
+STEP_ADAPT = 2.0
+
 
 @dataclass
 class RefineReport:
@@ -313,12 +317,18 @@ def _timed(report: RefineReport, fn):
 
 
 def _value_and_grad(report, loss, policy, theta=None, energy_weights=None):
+    """The loss and its gradient in ``theta`` (or in ``energy_weights``, given); with
+    ``theta`` ``(C, n_vars)``, all ``C`` candidates from one batched rollout and one
+    backward pass (the candidates are independent: the gradient of their sum is theirs)."""
+
     def run():
         with torch.enable_grad():
             x = (theta if energy_weights is None else energy_weights).detach().clone()
             x.requires_grad_(True)
             value = loss(policy, x, None) if energy_weights is None else loss(policy, theta, x)
-            (grad,) = torch.autograd.grad(value, x)
+            (grad,) = torch.autograd.grad(value.sum(), x)
+        if value.ndim:
+            return value.detach().numpy(), grad.numpy()
         return float(value), grad.numpy()
 
     return _timed(report, run)
@@ -388,20 +398,20 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
         d = y_new - y
         cand = np.stack([y + a * d for a in LINE_STEPS])
         thetas = torch.from_numpy(base[None] + cand @ N.T)
-        with torch.no_grad():
-            values = _timed(report, lambda thetas=thetas: loss(policy, thetas)).numpy()
+        values, grads = _value_and_grad(report, loss, policy, thetas)
         k = int(np.argmin(values))
         if values[k] >= f:
             B = B * DAMPING_GROWTH
             report.history.append(best[0] * float(policy.frame.length) ** 2)
             continue
         report.accepted += 1
-        y_next = cand[k]
-        f_next, g_next = _value_and_grad(
-            report, loss, policy, torch.from_numpy(search.theta(y_next))
-        )
-        gy_next = N.T @ g_next
+        y_next, f_next = cand[k], float(values[k])
+        gy_next = N.T @ grads[k]
         B = _bfgs(B, y_next - y, gy_next - gy)
+        if k == 0:
+            B = B / STEP_ADAPT
+        elif k == len(LINE_STEPS) - 1:
+            B = B * STEP_ADAPT
         y, f, gy = y_next, f_next, gy_next
         if f < best[0]:
             best = (f, y)
