@@ -376,6 +376,19 @@ def _run_iqp(demos, row: ShapeResult, seed: int, overrides: dict, *, stability: 
         "base_descent_violations": result.verification.base_descent_violations,
         "rollouts_converged": f"{result.verification.converged}/{result.verification.rollouts}",
     }
+    ref = result.refinement
+    if ref is not None:  # FitConfig(refine=...): the refinement's share of train_seconds
+        row.extra["refine"] = {
+            "loss_before_mm2": ref.loss_before,
+            "loss_after_mm2": ref.loss_after,
+            "iterations": ref.iterations,
+            "energy_accepted": ref.energy_accepted,
+            "seconds": ref.total_seconds,
+            "rollout_seconds": ref.rollout_seconds,
+            "qp_seconds": ref.qp_seconds,
+            "search_seconds": ref.search_seconds,
+            "stage_seconds": ref.stage_seconds,
+        }
     return result.policy
 
 
