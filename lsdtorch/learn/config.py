@@ -86,8 +86,8 @@ class FitConfig:
         of its ``P`` (so it is scale-free): the energy's keeps the RBFs with little data
         support near zero (a smooth ``V`` whose certificate is cheap), the controller's
         only regularises PIQP.
-    refine : int
-        After the grid is clean, the loop also checks a grid ``refine`` times finer and
+    grid_refine : int
+        After the grid is clean, the loop also checks a grid ``grid_refine`` times finer and
         the local minima of ``V`` found by Newton descent between the nodes.
     max_iter : int
         Cap on the QP solves per stage.
@@ -106,7 +106,7 @@ class FitConfig:
     search : {"auto", "grid", "adaptive"}
         How violations are searched (``docs/method.md``, "Searching without the full
         grid").  ``"grid"``: the paper's full ``eps``-grid (Algorithms 2 and 3), then
-        the ``refine``-times finer grid, then the cell certificate between the nodes.
+        the ``grid_refine``-times finer grid, then the cell certificate between the nodes.
         ``"adaptive"``: no full grid -- the energy's critical points are bracketed by
         the Lipschitz cell certificate started on cells ``2**coarse`` times coarser
         than ``eps`` and refined only where ``grad V`` is small, and the controller's
@@ -168,6 +168,18 @@ class FitConfig:
         runtime barrier guarantees that no rollout enters an obstacle
         (:class:`~lsdtorch.obstacles.ObstacleBarrier`).  ``None``: twice
         the median demonstration time step.
+    refine : int
+        Trajectory-level refinement (:mod:`lsdtorch.learn.refine`): SQP iterations on the
+        controller weights against a smooth surrogate of the swept error area through
+        differentiable rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off
+        (the plain fit).
+    refine_energy : int
+        Energy steps of the refinement (before the controller's): QPs on the
+        trajectory loss under the stage-1 cut set, with the stage-1 search re-run after
+        each, then stage 2 re-solved.  ``0``: off.
+    refine_stride : int
+        The refinement's rollouts use every ``refine_stride``-th demonstration point
+        (the time grid coarsened by that factor).
     """
 
     eps: float | None = None
@@ -189,7 +201,7 @@ class FitConfig:
     approach_time: float = 0.1
     energy_ridge: float = 0.05
     controller_ridge: float = 3e-5
-    refine: int = 2
+    grid_refine: int = 2
     max_iter: int = 50
     partners: str = "auto"
     search: str = "auto"
@@ -208,6 +220,9 @@ class FitConfig:
     speed_bound: float = 2.0
     barrier_step: float | None = None
     memory_budget: float | None = None
+    refine: int = 0
+    refine_energy: int = 0
+    refine_stride: int = 4
 
     def __post_init__(self) -> None:
         if self.eps is not None:
@@ -241,9 +256,11 @@ class FitConfig:
         for name in ("energy_centers", "controller_centers"):
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, integer=True)
-        for name in ("refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
+        for name in ("grid_refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
             check_positive(getattr(self, name), name, integer=True)
-        check_positive(self.coarse, "coarse", integer=True, allow_zero=True)
+        for name in ("coarse", "refine", "refine_energy"):
+            check_positive(getattr(self, name), name, integer=True, allow_zero=True)
+        check_positive(self.refine_stride, "refine_stride", integer=True)
         check_choice(self.search, "search", SEARCHES)
         check_choice(self.partners, "partners", PARTNERS)
         check_choice(self.verify_search, "verify_search", SEARCHES)
