@@ -125,7 +125,7 @@ def check_outputs(
     return given
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
+def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
     """Write ``path`` atomically: ``write(tmp)`` fills a temporary file, then it is renamed.
 
     The temporary file lives in ``path``'s directory (created if missing) and keeps its
@@ -136,11 +136,13 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+        fd, tmp_name = tempfile.mkstemp(
+            prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent
+        )
         os.close(fd)
     except OSError as e:
         raise OutputError(f"{path}: cannot write: {e.strerror or e}") from e
-    tmp = Path(tmp)
+    tmp = Path(tmp_name)
     try:
         write(tmp)
         with open(tmp, "rb+") as fh:

@@ -150,6 +150,10 @@ class WSAQF(nn.Module):
             [0., 0.]], dtype=torch.float64)
     """
 
+    matrices: torch.Tensor
+    centers: torch.Tensor
+    pos_scale: torch.Tensor
+
     def __init__(self, n: int, n_asymmetric: int = 3, *, dtype: torch.dtype = torch.float64):
         super().__init__()
         check_positive(n, "n", integer=True)
@@ -546,6 +550,13 @@ class CLFDM(nn.Module):
     >>> bool(((policy.energy_gradient(xs) * policy(xs)).sum(-1) < 0).all())
     True
     """
+
+    goal: torch.Tensor
+    workspace: torch.Tensor
+    speed_min: torch.Tensor
+    speed_length: torch.Tensor
+    goal_velocity: torch.Tensor
+    fit_info: CLFDMFitInfo  # set by fit_clfdm
 
     def __init__(self, energy: WSAQF, regressor: GMR, speed_min: float, speed_length: float):
         super().__init__()

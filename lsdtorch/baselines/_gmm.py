@@ -227,6 +227,13 @@ class GMR(nn.Module):
     tensor([[0.5000]], dtype=torch.float64)
     """
 
+    log_priors: torch.Tensor
+    means_in: torch.Tensor
+    chol_in: torch.Tensor
+    means_out: torch.Tensor
+    gains: torch.Tensor
+    em_iterations: int  # set by fit_gmr
+
     def __init__(
         self, n_in: int, n_out: int, n_components: int = 6, *, dtype: torch.dtype = torch.float64
     ):

@@ -120,9 +120,10 @@ def load_npz(path: str | Path, **kwargs) -> Demonstrations:
         )
     velocities = _collect(arrays, "velocities")
     times = _as_rows(_collect(arrays, "times"))
-    dt = arrays.get("dt")
-    if dt is not None:
-        dt = float(dt) if np.ndim(dt) == 0 else [float(v) for v in np.ravel(dt)]
+    dt_array = arrays.get("dt")
+    dt: float | list[float] | None = None
+    if dt_array is not None:
+        dt = float(dt_array) if np.ndim(dt_array) == 0 else [float(v) for v in np.ravel(dt_array)]
     goal = arrays["goal"] if "goal" in arrays else kwargs.pop("goal", None)
     if velocities is None and times is None and dt is None:
         raise DataError(

@@ -266,20 +266,20 @@ def constraint_generation(
             if not batches:  # the objective with the equalities alone: the cuts' cost is above it
                 report.free_objective = float(0.5 * theta @ P @ theta + q @ theta)
             t1 = time.perf_counter()
-            cuts = find_violations(theta)
+            found = find_violations(theta)
             t2 = time.perf_counter()
             report.iterations += 1
             report.qp_seconds += t1 - t0
             report.search_seconds += t2 - t1
             bar.update(1)
             bar.set_postfix(
-                constraints=sum(map(len, batches)), new=len(cuts), kind=cuts.kind or "-"
+                constraints=sum(map(len, batches)), new=len(found), kind=found.kind or "-"
             )
-            if len(cuts) == 0:
+            if len(found) == 0:
                 report.converged = True
                 report.message = "no violation left"
                 break
-            batches.append(cuts)
+            batches.append(found)
         else:
             report.message = f"reached max_iter={max_iter} QP solves with violations left"
     finally:

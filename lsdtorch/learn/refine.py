@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
@@ -44,6 +45,7 @@ import torch
 from .._validation import check_positive
 from ..datasets import Demonstrations
 from ..exceptions import ConfigError, QPSolveError
+from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
 from ..models.policy import StablePolicy
@@ -210,7 +212,7 @@ class TrajectoryLoss:
         -------
         torch.Tensor, shape (C, n_demos, n_steps, n) (no ``C`` when neither weight has it)
         """
-        theta = policy.base.weights if theta is None else theta
+        theta = cast(Controller, policy.base).weights if theta is None else theta
         batched = theta.ndim == 2 or (energy_weights is not None and energy_weights.ndim == 2)
         theta = theta if theta.ndim == 2 else theta[None]
         w = None
@@ -253,7 +255,7 @@ def velocity(
         wb = w[:, None, :]  # (C, 1, K + 1)
         value = (energy.value_features(z) * wb).sum(-1)  # (C, B)
         g = (energy.grad_features(z) * wb[..., None, :]).sum(-1)  # (C, B, n)
-    F = policy.base.features(z, g)  # (C, B, n, n_vars)
+    F = cast(Controller, policy.base).features(z, g)  # (C, B, n, n_vars)
     u = (F * theta[:, None, None, :]).sum(-1)  # (C, B, n)
     v = policy.law(energy, z, u, value, g) if policy.project else u
     if policy.barrier is not None:
