@@ -205,6 +205,13 @@ class StageReport:
     free_objective: float = float("nan")
     rows: Cuts | None = field(default=None, repr=False)
 
+    def as_dict(self) -> dict:
+        """The report as JSON-ready values (``rows`` as its number of rows)."""
+        out = {k: v for k, v in vars(self).items() if k != "rows"}
+        out["cuts_by_kind"] = dict(self.cuts_by_kind)
+        out["rows"] = 0 if self.rows is None else len(self.rows)
+        return out
+
     def summary(self) -> str:
         """One line for logs."""
         kinds = ", ".join(f"{k}: {v}" for k, v in self.cuts_by_kind.items()) or "none"
