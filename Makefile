@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml Makefile
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/lsdtorch train lasa:Angle --out outputs/Angle.pt --plot outputs/Angle.png
+	$(VENV)/bin/lsdtorch train lasa:Angle --out outputs/Angle.pt --plot outputs/Angle.png --overwrite
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check lsdtorch tests examples benchmarks
