@@ -306,8 +306,7 @@ def stable_policy(
     In the canonical frame: the escape at the median demonstration speed, the descent
     floor, the rate ``gamma = config.rate`` (per median duration), the speed bound
     ``config.speed_bound`` times the fastest demonstration speed, and descent in discrete
-    time at the median demonstration step (with a step table over the region padded by
-    half its size).
+    time at the median demonstration step (the law's local step bound).
     """
     config = problem.config
     speeds = problem.xi_dot.norm(dim=-1)

@@ -62,7 +62,7 @@ def stabilize(
     energy : Energy or StablePolicy
         The energy ``V``.  From a fitted policy (``lsdtorch.fit(...).policy``) its frame
         (units, axes), goal, boxes, descent law (margin, cap, floor, **rate**, speed bound,
-        ``dt`` and its step table) and obstacle barrier are the defaults: any base wrapped
+        ``dt``) and obstacle barrier are the defaults: any base wrapped
         round a fitted policy inherits its arrival rate.  The energy is copied, so
         converting the result with ``.to()`` never touches the original.
     sigma : float, optional
