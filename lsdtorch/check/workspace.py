@@ -123,9 +123,12 @@ class Workspace:
             Data length of one unit of this box, for messages in the user's units (a
             canonical-frame box passes its frame's length).
 
-        A grid over the work or memory budget (:func:`~lsdtorch._validation.max_nodes`,
-        :func:`~lsdtorch._validation.memory_budget`) raises :class:`ConfigError` before
-        anything is allocated, saying which ``eps`` would fit.
+        Raises
+        ------
+        ConfigError
+            A grid over the work or memory budget (:func:`~lsdtorch._validation.max_nodes`,
+            :func:`~lsdtorch._validation.memory_budget`), before anything is allocated,
+            saying which ``eps`` would fit.
         """
         check_positive(eps, "eps")
         goal = goal.to(torch.float64)
