@@ -8,6 +8,7 @@ checked against the obstacles.
 
 from __future__ import annotations
 
+import copy
 import io
 import warnings
 from pathlib import Path
@@ -114,15 +115,26 @@ def test_descent_floor_is_on_and_only_tightens_descent(layout):
     assert policy.min_descent_speed is not None and policy.min_descent_speed > 0
     x = feasible_starts(policy, 4096, seed=2)
     z = policy.frame.to_canonical(x)  # the law works in the canonical frame
+    # the continuous-time law (the step bound at policy.dt may shorten the descent where a
+    # step of dt could climb: checked below)
+    continuous = copy.deepcopy(policy.law)
+    continuous.dt.fill_(0.0)
+    E = policy.energy_model
     with torch.no_grad():
-        g = policy.energy_model.grad(z)
-        v = policy.stabilize(z, policy.base(z, energy_grad=g), g)  # before the barrier
+        value, g = E.value_and_grad(z)
+        u = policy.base(z, energy_grad=g)
+        v = continuous(E, z, u, value, g)  # before the barrier
+        v_dt = policy.law(E, z, u, value, g)
     gn = g.norm(dim=-1)
     floor = policy.min_descent_speed * (z.norm(dim=-1) / policy.min_descent_radius).clamp_max(1.0)
     rate = -(g * v).sum(-1)
     margin = policy.sigma * gn * gn.clamp_max(policy.descent_cap)  # FitConfig.descent_margin
     assert bool((rate >= margin * (1 - 1e-9)).all())  # the descent condition still holds
     assert bool((rate >= floor * gn * (1 - 1e-9)).all())  # and the floor on the speed along -grad V
+    # at the control period: still strict descent, and one step of dt lowers V
+    assert bool(((g * v_dt).sum(-1) < 0).all())
+    step = float(policy.law.dt)
+    assert bool((E(z + step * v_dt) < value).all())
 
 
 def test_no_spurious_minimum_on_the_feasible_grid(layout):

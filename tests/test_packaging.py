@@ -37,7 +37,7 @@ OPTIONAL = {_name(dist) for dist, _ in EXTRAS.values()}
 # -- pyproject ---------------------------------------------------------------------------------
 def test_core_dependencies_are_lean():
     core = {_name(r) for r in PYPROJECT["project"]["dependencies"]}
-    assert core == {"torch", "numpy", "scipy", "qpsolvers", "piqp", "tqdm"}
+    assert core == {"torch", "numpy", "scipy", "qpsolvers", "piqp", "tqdm", "safetensors"}
     assert not core & OPTIONAL
 
 
