@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import warnings
+from pathlib import Path
 
 import torch
 
 from lsdtorch import fit, load_lasa
 from lsdtorch.check.metrics import score
-from lsdtorch.datasets import Demonstrations
+from lsdtorch.datasets import LASA_NAMES, Demonstrations
 
 SUBSET = "Angle,Leaf_1,Sshape,GShape,BendedLine,Worm"
 
@@ -64,7 +65,7 @@ def noisy(demos: Demonstrations, sigma: float, seed: int, smooth: int | None) ->
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--shapes", default=SUBSET)
+    ap.add_argument("--shapes", default=SUBSET, help="comma-separated LASA names, or 'all'")
     ap.add_argument("--folds", type=int, default=7, help="held-out demonstrations per motion")
     ap.add_argument("--noise", default="0.5,2", help="noise levels, mm")
     ap.add_argument("--smooth", type=int, default=None, help="also fit smoothed noisy data")
@@ -74,8 +75,9 @@ def main() -> None:
     torch.set_num_threads(1)
     kw = {k: int(v) for k, v in (s.split("=") for s in args.set)}
     levels = [float(s) for s in args.noise.split(",") if s]
+    names = list(LASA_NAMES) if args.shapes == "all" else args.shapes.split(",")
     rows = []
-    for name in args.shapes.split(","):
+    for name in names:
         demos = load_lasa(name)
         clean = _fit(demos, kw)
         row = dict(shape=name, sea_clean=score(clean.policy, demos, dtw=False).sea)
@@ -91,6 +93,8 @@ def main() -> None:
                 row[key] = score(r.policy, demos, dtw=False).sea  # against the clean demos
                 row[key.replace("sea_", "verified_")] = r.verified
         rows.append(row)
+        if args.json:  # after every motion, so a long run can be read while it goes
+            Path(args.json).write_text(json.dumps({"config": kw, "rows": rows}, indent=1))
         print(
             json.dumps(
                 {
@@ -101,9 +105,6 @@ def main() -> None:
             ),
             flush=True,
         )
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"config": kw, "rows": rows}, fh, indent=1)
 
 
 if __name__ == "__main__":
