@@ -211,6 +211,32 @@ def test_one_step_of_dt_lowers_the_energy_everywhere(gen):
     assert verify_policy(slow, n_starts=0).discrete_descent_violations == 0
 
 
+@pytest.mark.parametrize("period", [1.0, 30.0, 300.0])
+def test_the_step_bound_skips_no_binding_row(gen, monkeypatch, period):
+    """The law takes the local third-derivative bound only where the global one could change
+    the velocity: value and gradient equal those of the local bound at every row (the
+    branch-free path of torch.export), at periods where it binds on few or most rows."""
+    import lsdtorch.models.descent as descent
+
+    policy = fitted("Worm").policy
+    slow = stabilize(policy.base, policy, dt=period * policy.dt)
+    lo, hi = slow.workspace
+    centre, size = (lo + hi) / 2, hi - lo
+    x = centre + (torch.rand(4000, 2, generator=gen, dtype=F64) - 0.5) * 3 * size
+
+    def velocity_and_grad():
+        z = x.clone().requires_grad_(True)
+        v = slow(z)
+        (g,) = torch.autograd.grad((v * torch.sin(z)).sum(), z)
+        return v.detach(), g
+
+    v, g = velocity_and_grad()
+    monkeypatch.setattr(descent, "_tracing", lambda: True)
+    v_ref, g_ref = velocity_and_grad()
+    torch.testing.assert_close(v, v_ref, rtol=0, atol=0)
+    torch.testing.assert_close(g, g_ref, rtol=1e-12, atol=1e-12)
+
+
 def test_recorded_demonstrations_with_scattered_ends_train_without_flags(gen):
     d = load_lasa("Worm")
     scatter = 1.5 * torch.randn(d.n_demos, 2, generator=gen, dtype=F64)  # mm, at the ends

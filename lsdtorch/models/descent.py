@@ -270,15 +270,58 @@ class DescentLaw(nn.Module):
         # q: the largest speed along -g at which a step of dt still descends ("huge" without dt)
         q = torch.full_like(gn, huge)
         if _tracing() or float(self.dt) > 0:
-            K = self.step_curvature(energy, z, step * torch.minimum(a.hypot(wn), S))
-            bound = 2 * (1 - STEP_SLACK) * gn / (K.clamp_min(tiny) * step.clamp_min(tiny))
-            q = torch.where(step > 0, bound.clamp_max(huge), q)
+            q = torch.where(step > 0, self._step_speed(energy, z, a, wn, gn, S), q)
         a_new = torch.minimum(a, torch.minimum(S.expand_as(a), q))
         room = torch.minimum(S * S - a_new * a_new, a_new * (q - a_new))
         positive = room > 0
         w_max = torch.where(positive, torch.sqrt(torch.where(positive, room, 1.0)), 0.0)
         shrink = torch.where(wn > w_max, w_max / wn.clamp_min(tiny), torch.ones_like(wn))
         return w * shrink - a_new * ghat
+
+    def _step_speed(
+        self,
+        energy: Energy,
+        z: torch.Tensor,
+        a: torch.Tensor,
+        wn: torch.Tensor,
+        gn: torch.Tensor,
+        S: torch.Tensor,
+    ) -> torch.Tensor:
+        """``q = 2 (1 - delta) |g| / (K dt)``: the most speed along ``-g`` for which a step of
+        ``dt`` still descends, with ``K`` of :meth:`step_curvature` (all ``(..., 1)``).
+
+        ``q`` enters the law only through ``min(a, S, q)`` and ``a' (q - a')`` (``a' =
+        min(a, S)``) against ``|w|^2`` (:meth:`_bounded`), so where a lower bound ``q_lo``
+        already gives ``q_lo >= a'`` and ``a' (q_lo - a') >= |w|^2``, every ``q >= q_lo``
+        gives the same velocity.  ``q_lo`` comes from the global third-derivative bound
+        (:meth:`~lsdtorch.models.Energy.third_derivative_sup`, no pass over the centres);
+        only the other rows pay for the local bound over their ball.  Same result, value and
+        gradient, as the local bound everywhere (which ``torch.compile`` / ``torch.export``
+        take, branch-free).
+        """
+        dtype = z.dtype
+        tiny = torch.finfo(dtype).tiny ** 0.5
+        huge = torch.finfo(dtype).max ** 0.25
+        step = self.dt.to(dtype)
+        reach = step * torch.minimum(a.hypot(wn), S)
+        scale = 2 * (1 - STEP_SLACK) * gn / step.clamp_min(tiny)
+        if _tracing():
+            K = self.step_curvature(energy, z, reach)
+            return (scale / K.clamp_min(tiny)).clamp_max(huge)
+        n = z.shape[-1]
+        H = torch.linalg.matrix_norm(energy.hessian(z)).unsqueeze(-1)  # Frobenius >= spectral
+        K = H + energy.third_derivative_sup().to(dtype) * reach.detach() / 3
+        q = (scale / K.clamp_min(tiny)).clamp_max(huge)
+        a0 = torch.minimum(a, S)
+        settled = (q >= a0) & (a0 * (q - a0) >= wn * wn)
+        rows = ~settled.reshape(-1)
+        if bool(rows.any()):  # the local bound where the global one may change the velocity
+            flat_z, flat_r = z.reshape(-1, n)[rows], reach.reshape(-1)[rows].detach()
+            M3 = energy.third_derivative_bound(flat_z.detach(), flat_r)
+            K_local = H.reshape(-1)[rows] + M3 * flat_r / 3
+            q_local = (scale.reshape(-1)[rows] / K_local.clamp_min(tiny)).clamp_max(huge)
+            q = q.reshape(-1).index_put((rows.nonzero().squeeze(-1),), q_local).reshape(q.shape)
+        return q
 
     def _escape(
         self, energy: Energy, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor

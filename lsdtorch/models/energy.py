@@ -197,6 +197,13 @@ class Energy(nn.Module):
         rho = (d - r).clamp_min(0) / s
         return (_third_envelope(rho) * (w[1:].abs() / s**3)).sum(-1)
 
+    def third_derivative_sup(self) -> torch.Tensor:
+        """A bound of the third derivative's norm on all of R^n: :meth:`third_derivative_bound`
+        over every ball (each Gaussian at its peak ``G_3(0) / s_i^3``); a ``()`` tensor."""
+        w = self.weights.detach()
+        s = self.rbf.widths.to(w.dtype)
+        return _third_envelope(w.new_zeros(())) * (w[1:].abs() / s**3).sum()
+
     def bowl_radius(self) -> float:
         """A radius ``R`` beyond which the bowl dominates: ``x . grad V(x) > 0`` for ``|x| >= R``.
 
