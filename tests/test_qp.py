@@ -52,6 +52,29 @@ def test_iteration_cap_leaves_report_unconverged():
     assert not report.converged and "max_iter=3" in report.message
 
 
+def test_stop_above_gives_up_once_the_objective_passes_the_bar():
+    """The cube of the test above, one face per iteration: the objective climbs
+    -27 -> -23 -> -19 -> -15 (f = ||x - 3||^2 - 27 at x = (3, 3, 3), (1, 3, 3), ...); a bar of
+    -20 stops after the third solve without searching it, a bar below the optimum never."""
+    P, q = 2 * np.eye(3), -6 * np.ones(3)
+    searched = []
+
+    def oracle(x):
+        searched.append(x.copy())
+        bad = np.nonzero(x > 1 + 1e-9)[0][:1]
+        return Cuts(np.eye(3)[bad], np.ones(len(bad)), "face", len(bad))
+
+    report = StageReport("toy")
+    constraint_generation(P, q, oracle, report, verbose=False, stop_above=-20.0)
+    assert not report.converged and "exceeds -20" in report.message
+    assert report.iterations == 3 and len(searched) == 2
+    np.testing.assert_allclose(report.objective, -19.0, atol=1e-6)
+    report = StageReport("toy")
+    x = constraint_generation(P, q, oracle, report, verbose=False, stop_above=-14.0)
+    assert report.converged
+    np.testing.assert_allclose(x, [1, 1, 1], atol=1e-7)
+
+
 def test_infeasible_cuts_are_swapped_for_their_fallback():
     """min |x - (2, 2)|^2 with x_0 + x_1 = 1, x >= 0: a cut x_0 >= 3 breaks feasibility;
     its fallback x_0 >= 0.25 is taken instead, and the report says so."""

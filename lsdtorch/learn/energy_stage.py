@@ -32,8 +32,14 @@ from .qp import Cuts, StageReport, constraint_generation, least_squares
 __all__ = ["EnergySearch", "energy_bases", "energy_objective", "fit_energy_stage"]
 
 
-def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
-    """Learn ``V`` on a :class:`~lsdtorch.learn.problem.Problem` (see the module docstring)."""
+def fit_energy_stage(
+    problem: Problem, stop_above: float | None = None
+) -> tuple[Energy, StageReport]:
+    """Learn ``V`` on a :class:`~lsdtorch.learn.problem.Problem` (see the module docstring).
+
+    ``stop_above``: give up (unconverged) once the QP objective exceeds it
+    (:func:`~lsdtorch.learn.qp.constraint_generation`).
+    """
     c = problem.config
     t_start = time.perf_counter()
     report = StageReport("energy")
@@ -44,7 +50,16 @@ def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
     report.feature_seconds = time.perf_counter() - t_start
     with obstacle_infeasibility(problem, "energy", "eq. (6)"):
         theta = constraint_generation(
-            P, q, search, report, A=A, b=b, lb=lb, max_iter=c.max_iter, verbose=c.verbose
+            P,
+            q,
+            search,
+            report,
+            A=A,
+            b=b,
+            lb=lb,
+            max_iter=c.max_iter,
+            verbose=c.verbose,
+            stop_above=stop_above,
         )
     energy.weights.copy_(torch.from_numpy(theta.copy()))
     report.evaluations = sum(search.stats.values())

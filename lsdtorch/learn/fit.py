@@ -249,12 +249,18 @@ def fit(
 def _best_energy(demos, config, workspace, obstacles):
     """Stage 1 in each of the :func:`~lsdtorch.learn.frame.candidate_frames`; the one whose
     certified energy has the lowest objective (eq. 14) wins.  Returns its problem, frame,
-    energy and report (the report's seconds count every candidate)."""
+    energy and report (the report's seconds count every candidate).
+
+    The turned frame goes first (it wins on 22 of the 30 LASA motions); a later candidate
+    stops as soon as its QP objective exceeds the certified one's, since further cuts
+    could only raise it (most losers stop within a few cheap grid iterations, before the
+    certificate's cell search)."""
     best = None
     spent = 0.0
-    for frame in candidate_frames(demos, config.axes):
+    for frame in reversed(candidate_frames(demos, config.axes)):
         problem, _ = _canonical_problem(demos, config, workspace, obstacles, frame)
-        energy, report = fit_energy_stage(problem)
+        bar = best[0][1] if best is not None and not best[0][0] else None
+        energy, report = fit_energy_stage(problem, stop_above=bar)
         spent += report.total_seconds
         key = (not report.converged, report.objective)
         if best is None or key < best[0]:

@@ -237,6 +237,7 @@ def constraint_generation(
     max_iter: int = 50,
     verbose: bool = True,
     cuts: Sequence[Cuts] = (),
+    stop_above: float | None = None,
 ) -> np.ndarray:
     """Algorithm 1: solve, search for violations, add them all, repeat.
 
@@ -255,6 +256,11 @@ def constraint_generation(
     cuts : sequence of Cuts
         Rows that hold from the first solve on (a warm start: the cut set of an earlier
         run of the same search).
+    stop_above : float, optional
+        Give up (``report.converged`` False, no search of that solution) as soon as a
+        solve's objective exceeds it: every cut only shrinks the feasible set, so the
+        objective never comes back down (barring a fallback's swapped rows).  Used to drop
+        a candidate that can no longer beat one already certified.
 
     Returns
     -------
@@ -273,6 +279,14 @@ def constraint_generation(
             if not batches:  # the objective with the equalities alone: the cuts' cost is above it
                 report.free_objective = float(0.5 * theta @ P @ theta + q @ theta)
             t1 = time.perf_counter()
+            objective = float(0.5 * theta @ P @ theta + q @ theta)
+            if stop_above is not None and objective > stop_above:
+                report.iterations += 1
+                report.qp_seconds += t1 - t0
+                report.message = (
+                    f"stopped: the QP objective {objective:.6g} exceeds {stop_above:.6g}"
+                )
+                break
             found = find_violations(theta)
             t2 = time.perf_counter()
             report.iterations += 1
