@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from profile_fit import markdown as profile_markdown  # noqa: E402
 from profile_fit import split  # noqa: E402
 
-ORDER = ("lsd-iqp", "unconstrained", "seds")
+ORDER = ("lsd-iqp", "unconstrained", "clf-dm", "seds")
 PAPER = [  # Table I of the paper: mean SEA (mm^2) and total learning time (s) over LASA
     ("SEDS (paper)", 351.3, 376.7),
     ("CLF-DM (paper)", 181.3, 412.2),
@@ -45,8 +45,21 @@ def load(folder: Path) -> dict[str, dict]:
     for path in sorted(folder.glob("*.json")):
         data = json.loads(path.read_text())
         if isinstance(data, dict) and data.get("benchmark") == "lasa" and "method" in data:
-            out[data["method"]] = data
-    return dict(sorted(out.items(), key=lambda kv: ORDER.index(kv[0]) if kv[0] in ORDER else 99))
+            out[label(data)] = data
+
+    def rank(item):
+        base = item[1]["method"]
+        return (ORDER.index(base) if base in ORDER else 99, item[0])
+
+    return dict(sorted(out.items(), key=rank))
+
+
+def label(data: dict) -> str:
+    """The method's name, with the ``--set`` overrides of its run (``lsd-iqp (refine=10)``)."""
+    overrides = data.get("settings", {}).get("overrides") or {}
+    if not overrides:
+        return data["method"]
+    return f"{data['method']} ({', '.join(f'{k}={v}' for k, v in overrides.items())})"
 
 
 def _coverage(data: dict) -> str:
