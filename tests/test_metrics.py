@@ -59,3 +59,39 @@ def test_exact_policy_scores_zero():
     s = score(Decay(), d)
     assert s.sea < 1e-20 and s.dtwd < 1e-12
     assert s.vrmse < 0.02  # finite differences of the demonstration vs the exact field
+
+
+def test_demonstrations_with_their_own_steps_roll_out_as_one_batch(gen):
+    """reproduce() integrates equal-length demonstrations in one batch, each with its own
+    time steps: the same trajectories as one rollout per demonstration."""
+    import pytest
+
+    from lsdtorch.check.metrics import reproduce
+    from lsdtorch.check.rollout import rollout
+    from lsdtorch.exceptions import ShapeError
+
+    A = torch.tensor([[-1.0, 2.0], [-2.0, -1.0]], dtype=torch.float64)
+
+    class Spiral(torch.nn.Module):
+        def forward(self, x):
+            return x @ A.T + 0.1 * torch.sin(x)
+
+    demos = []
+    for k in range(3):  # same length, different steps (one of them uneven)
+        times = torch.cumsum(0.01 * (k + 1) * (1 + 0.5 * torch.rand(40, generator=gen)), 0)
+        times = torch.cat([torch.zeros(1), times]).double()
+        demos.append((torch.randn(41, 2, generator=gen, dtype=torch.float64), times))
+    demos.append(
+        (torch.randn(25, 2, generator=gen, dtype=torch.float64), 0.02 * torch.arange(25.0).double())
+    )
+    for p, _ in demos:
+        p[-1] = 0.0
+    d = Demonstrations([p for p, _ in demos], times=[t for _, t in demos], goal=[0.0, 0.0])
+    got = reproduce(Spiral(), d)
+    for k, dt in enumerate(d.dts()):
+        one = rollout(Spiral(), d.positions[k][0], dt, method="euler")
+        torch.testing.assert_close(got[k], one, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ShapeError, match="one row per start"):
+        rollout(
+            Spiral(), torch.zeros(2, 2, dtype=torch.float64), torch.ones(3, 5, dtype=torch.float64)
+        )

@@ -84,16 +84,19 @@ def quad_areas(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, d: torch.Tenso
 def reproduce(policy: nn.Module, demos: Demonstrations) -> list[torch.Tensor]:
     """The Euler reproductions of every demonstration (data coordinates, each ``(T, n)``).
 
-    Demonstrations that share the same time steps are integrated as one batch.
+    Demonstrations of the same length are integrated as one batch, each with its own
+    time steps.
     """
     out: list[torch.Tensor | None] = [None] * demos.n_demos
-    groups: dict[tuple, list[int]] = {}
-    for k, dt in enumerate(demos.dts()):
-        groups.setdefault(tuple(dt.tolist()), []).append(k)
+    dts = demos.dts()
+    groups: dict[int, list[int]] = {}
+    for k, dt in enumerate(dts):
+        groups.setdefault(len(dt), []).append(k)
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
-    for steps, ks in groups.items():
+    for ks in groups.values():
         x0 = torch.stack([demos.positions[k][0] + demos.goal for k in ks]).to(dtype)
-        traj = rollout(policy, x0, torch.tensor(steps, dtype=dtype), method="euler")
+        steps = torch.stack([dts[k] for k in ks]).to(dtype)  # (B, T - 1)
+        traj = rollout(policy, x0, steps, method="euler")
         for i, k in enumerate(ks):
             out[k] = traj[i].to(torch.float64)
     return out  # type: ignore[return-value]

@@ -42,8 +42,9 @@ def rollout(
         ``(B, n) -> (B, n)`` velocities, e.g. a :class:`~lsdtorch.models.policy.StablePolicy`.
     x0 : torch.Tensor, shape (B, n) or (n,)
         Start states (data coordinates).
-    dt : float or torch.Tensor, shape (n_steps,)
-        A constant step, or one step per integration step (e.g. a demonstration's own).
+    dt : float or torch.Tensor, shape (n_steps,) or (B, n_steps)
+        A constant step, one step per integration step (e.g. a demonstration's own), or
+        one such sequence per start.
     n_steps : int, optional
         Number of steps; required with a scalar ``dt``.
     method : {"euler", "rk4"}
@@ -69,8 +70,15 @@ def rollout(
         x = x[None]
     check_last_dim(x, "x0", x.shape[-1], ndim=2)
     check_finite(x, "x0")
-    if isinstance(dt, torch.Tensor) and dt.ndim == 1:
+    if isinstance(dt, torch.Tensor) and dt.ndim in (1, 2):
         steps = dt.to(x)
+        if steps.ndim == 2:
+            if steps.shape[0] != x.shape[0]:
+                raise ShapeError(
+                    f"dt: expected shape ({x.shape[0]}, n_steps), one row per start, "
+                    f"got shape {tuple(steps.shape)}"
+                )
+            steps = steps.T[..., None]  # (n_steps, B, 1): a column of steps per step
         if n_steps is not None and n_steps != len(steps):
             raise ValueError(f"n_steps: expected {len(steps)} (the length of dt), got {n_steps}")
     else:

@@ -42,11 +42,13 @@ def hessian_envelope(rho: torch.Tensor) -> torch.Tensor:
 _G3_KNEE = 3.0**0.25  # where (r^3 + 3 r) exp(-r^2 / 2) peaks
 
 
+_G3_PEAK = (_G3_KNEE**3 + 3 * _G3_KNEE) * math.exp(-0.5 * _G3_KNEE**2)  # G_3(0)
+
+
 def _third_envelope(rho: torch.Tensor) -> torch.Tensor:
     """``G_3(rho) = sup_{r >= rho} (r^3 + 3 r) exp(-r^2 / 2)``, elementwise."""
-    peak = (_G3_KNEE**3 + 3 * _G3_KNEE) * math.exp(-0.5 * _G3_KNEE**2)
     far = (rho**3 + 3 * rho) * torch.exp(-0.5 * rho * rho)
-    return torch.where(rho <= _G3_KNEE, torch.full_like(rho, peak), far)
+    return torch.where(rho <= _G3_KNEE, torch.full_like(rho, _G3_PEAK), far)
 
 
 #: The tabulated envelope's resolution (entries per unit of rho) and range (beyond: 0).
@@ -201,8 +203,7 @@ class Energy(nn.Module):
         """A bound of the third derivative's norm on all of R^n: :meth:`third_derivative_bound`
         over every ball (each Gaussian at its peak ``G_3(0) / s_i^3``); a ``()`` tensor."""
         w = self.weights.detach()
-        s = self.rbf.widths.to(w.dtype)
-        return _third_envelope(w.new_zeros(())) * (w[1:].abs() / s**3).sum()
+        return _G3_PEAK * (w[1:].abs() @ self.rbf.inv_var.to(w.dtype) ** 1.5)
 
     def bowl_radius(self) -> float:
         """A radius ``R`` beyond which the bowl dominates: ``x . grad V(x) > 0`` for ``|x| >= R``.
