@@ -11,6 +11,7 @@ import torch
 
 import lsdtorch.learn.refine as refine_module
 from lsdtorch import FitConfig, fit, load_lasa
+from lsdtorch.check.metrics import score
 from lsdtorch.datasets import Demonstrations
 from lsdtorch.exceptions import ConfigError, DataError
 from lsdtorch.learn.controller_stage import ControllerSearch
@@ -68,6 +69,37 @@ def test_refinement_lowers_the_loss_and_reports_it(fits):
     torch.testing.assert_close(after, rep.loss_after, rtol=1e-9, atol=0.0)
     assert rep.iterations == 4 and rep.energy_steps == 1 and rep.rollouts > 0
     assert "refine: loss" in refined.summary()
+    # the SEA it compares is the benchmark's (score), and the refined one is lower
+    assert rep.kept and rep.sea_refined < rep.sea_before, rep.summary()
+    sea_plain = score(plain.policy, demos, dtw=False).sea
+    torch.testing.assert_close(sea_plain, rep.sea_before, rtol=1e-9, atol=0.0)
+    sea_refined = score(refined.policy, demos, dtw=False).sea
+    torch.testing.assert_close(sea_refined, rep.sea_refined, rtol=1e-9, atol=0.0)
+
+
+def test_a_refinement_that_raises_the_sea_keeps_the_plain_fit(fits, monkeypatch):
+    """The loss is a surrogate on a coarser time grid; when the refined policy's SEA is not
+    lower (here: a metric that says so), the result is the plain fit, outputs and reports."""
+    demos, plain, _ = fits
+    seen = []
+    real = refine_module.swept_area
+
+    def worse(policy, problem, frame):
+        seen.append(real(policy, problem, frame))
+        return float(len(seen))  # the second (refined) call is always higher
+
+    monkeypatch.setattr(refine_module, "swept_area", worse)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        kept = fit(demos, refine=2, **SMALL)
+    rep = kept.refinement
+    assert len(seen) == 2 and not rep.kept and "kept the plain fit" in rep.message
+    assert rep.loss_after == rep.loss_before
+    x = plain.policy.goal + 20 * torch.randn(
+        64, 2, generator=torch.Generator().manual_seed(0), dtype=F64
+    )
+    torch.testing.assert_close(kept.policy(x), plain.policy(x), rtol=0, atol=0)
+    assert kept.controller.iterations == plain.controller.iterations and kept.verified
 
 
 def test_refinement_keeps_f0_the_stage_rows_and_the_verification(fits):

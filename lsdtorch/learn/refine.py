@@ -20,8 +20,11 @@ applied at every step -- and keeps every guarantee of the fit:
   set, the origin equalities and the bowl bound, with the stage-1 violation search
   re-run by constraint generation after the step -- so no spurious minimum appears --
   and then the controller re-solved by stage 2 on the new energy;
-* the best iterate is kept (never worse than the plain fit on the loss), and
-  :func:`~lsdtorch.fit` verifies the result like any fit.
+* the best iterate is kept (never worse than the plain fit on the loss), and then
+  compared with the plain fit on the benchmark's own metric, the swept error area of
+  full-resolution Euler reproductions (:func:`~lsdtorch.check.metrics.score`): the loss
+  is a surrogate on a coarser time grid, and where it misleads (LASA ``heee``: 168 ->
+  205 mm²) the plain fit is kept; :func:`~lsdtorch.fit` verifies the result like any fit.
 
 The loss (:class:`TrajectoryLoss`): the demonstrations in the fit's canonical frame,
 every ``refine_stride``-th point (the time grid coarsened), all of them in one batch;
@@ -34,6 +37,7 @@ area when it is convex), each ``1/2 sqrt(|u|^2 |v|^2 - (u.v)^2 + delta^2)`` with
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -43,6 +47,7 @@ import numpy as np
 import torch
 
 from .._validation import check_positive
+from ..check.metrics import reproduce, swept_error_area
 from ..datasets import Demonstrations
 from ..exceptions import ConfigError, QPSolveError
 from ..models.controller import Controller
@@ -54,7 +59,14 @@ from .energy_stage import EnergySearch, energy_objective, origin_constraints
 from .problem import Problem
 from .qp import Cuts, StageReport, constraint_generation
 
-__all__ = ["RefineReport", "TrajectoryLoss", "energy_qp_step", "refine_policy", "velocity"]
+__all__ = [
+    "RefineReport",
+    "TrajectoryLoss",
+    "energy_qp_step",
+    "refine_policy",
+    "swept_area",
+    "velocity",
+]
 
 #: ``delta`` of the smoothed triangle areas, in canonical area units (lengths over L).
 AREA_SMOOTHING = 1e-6
@@ -79,6 +91,12 @@ class RefineReport:
     loss_before, loss_after : float
         The trajectory loss (data units squared, mean over demonstrations) of the
         plain fit and of the kept iterate.
+    sea_before, sea_refined : float
+        The swept error area (data units squared, mean over demonstrations, the
+        benchmark's metric) of the plain fit and of the refined iterate.
+    kept : bool
+        Whether the refined iterate was kept (its SEA below the plain fit's); else the
+        plain fit is the result.
     iterations : int
         Controller SQP iterations.
     accepted : int
@@ -97,6 +115,9 @@ class RefineReport:
 
     loss_before: float = math.nan
     loss_after: float = math.nan
+    sea_before: float = math.nan
+    sea_refined: float = math.nan
+    kept: bool = False
     iterations: int = 0
     accepted: int = 0
     energy_steps: int = 0
@@ -114,6 +135,8 @@ class RefineReport:
         """One line for logs."""
         return (
             f"refine: loss {self.loss_before:.4g} -> {self.loss_after:.4g}, "
+            f"SEA {self.sea_before:.4g} -> {self.sea_refined:.4g} "
+            f"({'refined kept' if self.kept else 'plain fit kept'}), "
             f"{self.iterations} controller iterations ({self.accepted} kept), "
             f"{self.energy_steps} energy steps ({self.energy_accepted} kept), {self.rollouts} rollouts; "
             f"rollouts {self.rollout_seconds:.2f} s, QP {self.qp_seconds:.2f} s, "
@@ -291,8 +314,10 @@ def refine_policy(
     report = RefineReport()
     loss = TrajectoryLoss(problem.demos, c.refine_stride)
     area = float(frame.length) ** 2
+    plain = (copy.deepcopy(policy), energy_report, controller_report)
     with torch.no_grad():
         f = float(_timed(report, lambda: loss(policy)))
+        report.sea_before = float(_timed(report, lambda: swept_area(policy, problem, frame)))
     report.loss_before = f * area
     for _ in range(c.refine_energy):
         out = _energy_step(problem, frame, policy, loss, energy_report, f, report, build)
@@ -304,9 +329,33 @@ def refine_policy(
     if c.refine > 0:
         policy, f = _refine_controller(problem, policy, loss, controller_report, f, report)
     report.loss_after = f * area
+    with torch.no_grad():
+        report.sea_refined = float(_timed(report, lambda: swept_area(policy, problem, frame)))
+    report.kept = report.sea_refined < report.sea_before
+    if report.kept:
+        report.message = "done"
+    else:
+        policy, energy_report, controller_report = plain
+        report.loss_after = report.loss_before
+        report.message = (
+            f"the refined SEA {report.sea_refined:.4g} is not below the plain fit's "
+            f"{report.sea_before:.4g}: kept the plain fit"
+        )
     report.total_seconds = time.perf_counter() - t0
-    report.message = "done"
     return policy, energy_report, controller_report, report
+
+
+def swept_area(policy: StablePolicy, problem: Problem, frame: Frame) -> float:
+    """The SEA of ``policy`` on the fit's demonstrations (data units squared, mean over them):
+    :func:`~lsdtorch.check.metrics.score`'s, on every demonstration point."""
+    canonical = problem.demos
+    T = float(frame.time)
+    demos = Demonstrations(
+        [frame.to_data(p) for p in canonical.positions],
+        times=[t * T for t in canonical.times],
+        goal=frame.origin.to(torch.float64),
+    )
+    return float(swept_error_area(reproduce(policy, demos), demos).mean())
 
 
 def _timed(report: RefineReport, fn):
