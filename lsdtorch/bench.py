@@ -401,6 +401,9 @@ def _run_iqp(demos, row: ShapeResult, seed: int, overrides: dict, *, stability: 
         row.extra["refine"] = {
             "loss_before_mm2": ref.loss_before,
             "loss_after_mm2": ref.loss_after,
+            "sea_plain_mm2": ref.sea_before,
+            "sea_refined_mm2": ref.sea_refined,
+            "kept": ref.kept,
             "iterations": ref.iterations,
             "energy_accepted": ref.energy_accepted,
             "seconds": ref.total_seconds,
