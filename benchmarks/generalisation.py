@@ -63,6 +63,42 @@ def noisy(demos: Demonstrations, sigma: float, seed: int, smooth: int | None) ->
     return Demonstrations(pos, times=demos.times, goal=demos.goal, smooth=smooth)
 
 
+def markdown(data: dict) -> str:
+    """The table of a ``--json`` file: per motion, clean / held out / noisy SEA (mm²), then the means."""
+    rows = data["rows"]
+    noise = sorted(
+        {k[len("sea_noise_") :] for r in rows for k in r if k.startswith("sea_noise_")},
+        key=lambda k: (float(k.split("_")[0]), k),
+    )
+    head = ["motion", "SEA clean fit", "held out / in sample (ratio)"]
+    head += [f"σ {k.replace('_sg', ' mm, SG')}" + ("" if "_sg" in k else " mm") for k in noise]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+
+    def held(r):
+        if "sea_held_out" not in r:
+            return "–"
+        ratio = r["sea_held_out"] / r["sea_in_sample"]
+        return f"{r['sea_held_out']:.1f} / {r['sea_in_sample']:.1f} ({ratio:.2f}×)"
+
+    for r in rows:
+        cells = [r["shape"], f"{r['sea_clean']:.1f}", held(r)]
+        cells += [f"{r[f'sea_noise_{k}']:.1f}" for k in noise]
+        lines.append("| " + " | ".join(cells) + " |")
+
+    def mean(key):
+        vals = [r[key] for r in rows if key in r]
+        return sum(vals) / len(vals) if vals else float("nan")
+
+    cells = [f"**mean ({len(rows)})**", f"{mean('sea_clean'):.1f}"]
+    cells.append(f"{mean('sea_held_out'):.1f} / {mean('sea_in_sample'):.1f}")
+    cells += [f"{mean(f'sea_noise_{k}'):.1f}" for k in noise]
+    lines.append("| " + " | ".join(cells) + " |")
+    flags = [v for r in rows for k, v in r.items() if k.startswith("verified_")]
+    flags += [f["verified"] for r in rows for f in r.get("loo", [])]
+    lines += ["", f"Fits verified: {sum(flags)}/{len(flags)} (noisy and leave-one-out)."]
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--shapes", default=SUBSET, help="comma-separated LASA names, or 'all'")
@@ -71,7 +107,11 @@ def main() -> None:
     ap.add_argument("--smooth", type=int, default=None, help="also fit smoothed noisy data")
     ap.add_argument("--set", action="append", default=[], help="FitConfig field=int")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None, help="print the table of this --json file and exit")
     args = ap.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(Path(args.markdown).read_text())))
+        return
     torch.set_num_threads(1)
     kw = {k: int(v) for k, v in (s.split("=") for s in args.set)}
     levels = [float(s) for s in args.noise.split(",") if s]
