@@ -22,6 +22,7 @@ from profile_fit import markdown as profile_markdown  # noqa: E402
 from profile_fit import split  # noqa: E402
 
 ORDER = ("lsd-iqp", "unconstrained", "clf-dm", "seds")
+BLOCKS = ("summary", "targets", "per-shape", "profile", "refine", "machine")
 PAPER = [  # Table I of the paper: mean SEA (mm^2) and total learning time (s) over LASA
     ("SEDS (paper)", 351.3, 376.7),
     ("CLF-DM (paper)", 181.3, 412.2),
@@ -187,6 +188,52 @@ def per_shape(results: dict[str, dict]) -> str:
     return "\n".join(lines).rstrip()
 
 
+def refine(results: dict[str, dict]) -> str:
+    """Plain vs refined fit per motion: every run with ``refine`` in its overrides against the
+    plain ``lsd-iqp`` run (SEA, kept, learning time and the refinement's split)."""
+    plain = results.get("lsd-iqp")
+    runs = {k: d for k, d in results.items() if d["settings"].get("overrides", {}).get("refine")}
+    if plain is None or not runs:
+        return "No plain and refined lsd-iqp runs in the results folder."
+    base = {r["shape"]: r for r in plain["shapes"]}
+    lines = []
+    for name, d in runs.items():
+        lines += [
+            f"`{name}` against the plain fit:",
+            "",
+            "| motion | SEA plain (mm²) | SEA refined (mm²) | refined kept | verified (plain / refined) | learning plain (s) | learning refined (s) | refinement: rollouts / QP / search / stage 2 (s) |",
+            "|---|---:|---:|---|---|---:|---:|---|",
+        ]
+        seas, times = [], []
+        for r in d["shapes"]:
+            p = base.get(r["shape"])
+            x = r["extra"].get("refine", {})
+            kept = {True: "yes", False: "no"}.get(x.get("kept"), "–")
+            split = " / ".join(
+                f"{x.get(k, float('nan')):.1f}"
+                for k in ("rollout_seconds", "qp_seconds", "search_seconds", "stage_seconds")
+            )
+            pv = "–" if p is None else ("yes" if p["verified"] else "**no**")
+            lines.append(
+                f"| {r['shape']} | {_f(p and p['sea_mm2'], '.1f')} | {_f(r['sea_mm2'], '.1f')} | {kept} | "
+                f"{pv} / {'yes' if r['verified'] else '**no**'} | {_f(p and p['train_seconds'], '.2f')} | "
+                f"{r['train_seconds']:.2f} | {split} |"
+            )
+            if p is not None:
+                seas.append((p["sea_mm2"], r["sea_mm2"]))
+                times.append((p["train_seconds"], r["train_seconds"]))
+        n = len(seas)
+        nv = sum(r["verified"] for r in d["shapes"])
+        lines.append(
+            f"| **mean / total ({n})** | **{sum(a for a, _ in seas) / n:.1f}** | **{sum(b for _, b in seas) / n:.1f}** | "
+            f"{sum(1 for r in d['shapes'] if r['extra'].get('refine', {}).get('kept'))} kept | "
+            f"{sum(base[r['shape']]['verified'] for r in d['shapes'] if r['shape'] in base)}/{n} / {nv}/{len(d['shapes'])} | "
+            f"{sum(a for a, _ in times):.1f} | {sum(b for _, b in times):.1f} | |"
+        )
+        lines += ["", f"Command: `{d.get('command', '')}`", ""]
+    return "\n".join(lines).rstrip()
+
+
 def machine(results: dict[str, dict]) -> str:
     any_data = next(iter(results.values()))
     mi = any_data["machine"]
@@ -231,18 +278,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--shared", action="store_true", help="label the timings as measured on a shared machine"
     )
+    parser.add_argument(
+        "--only", default=None, help=f"comma-separated blocks to rewrite (of {', '.join(BLOCKS)})"
+    )
     args = parser.parse_args(argv)
     results = load(Path(args.results))
     if not results:
         raise SystemExit(f"make_tables: no bench JSON files in {args.results}")
+    only = BLOCKS if args.only is None else tuple(args.only.split(","))
+    unknown = set(only) - set(BLOCKS)
+    if unknown:
+        raise SystemExit(f"make_tables: --only: unknown blocks {sorted(unknown)}; valid: {BLOCKS}")
+    blocks = {
+        "summary": lambda: summary(results, args.shared),
+        "targets": lambda: targets(results),
+        "per-shape": lambda: per_shape(results),
+        "profile": lambda: profile_markdown(split(results["lsd-iqp"])),
+        "refine": lambda: refine(results),
+        "machine": lambda: machine(results),
+    }
     docs = Path(args.docs)
     text = docs.read_text()
-    text = replace_block(text, "summary", summary(results, args.shared))
-    text = replace_block(text, "targets", targets(results))
-    text = replace_block(text, "per-shape", per_shape(results))
-    if "lsd-iqp" in results:
-        text = replace_block(text, "profile", profile_markdown(split(results["lsd-iqp"])))
-    text = replace_block(text, "machine", machine(results))
+    for name in only:
+        if name == "profile" and "lsd-iqp" not in results:
+            continue
+        text = replace_block(text, name, blocks[name]())
     docs.write_text(text)
     print(f"{docs} updated from {', '.join(results)}")
     return 0
