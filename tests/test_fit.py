@@ -143,3 +143,26 @@ def test_unknown_override_lists_fields():
 def test_eps_too_large_for_the_workspace():
     with pytest.raises(ConfigError, match="eps: expected at most a quarter"):
         fit(linear_system_demos(), eps=100.0, verbose=False)
+
+
+@pytest.mark.parametrize("name", ["Angle", "Sshape", "JShape"])
+def test_the_candidate_that_stops_early_could_not_have_won(name):
+    """Stage 1 keeps the candidate frame with the lowest certified objective; the second
+    one stops once its objective passes the first's.  Both run to the end give the same
+    choice (Angle, Sshape: the turned frame, tried first, wins; JShape: the principal one)."""
+    from lsdtorch import load_lasa
+    from lsdtorch.learn.energy_stage import fit_energy_stage
+    from lsdtorch.learn.fit import _best_energy, _canonical_problem
+    from lsdtorch.learn.frame import candidate_frames
+
+    demos, config = load_lasa(name), FitConfig(verbose=False)
+    full = []
+    for frame in candidate_frames(demos, config.axes):
+        problem, _ = _canonical_problem(demos, config, None, None, frame)
+        _, report = fit_energy_stage(problem)
+        full.append((not report.converged, report.objective, frame, report.iterations))
+    _, frame, _, report = _best_energy(demos, config, None, None)
+    winner = min(full, key=lambda c: c[:2])
+    torch.testing.assert_close(frame.rotation, winner[2].rotation, rtol=0, atol=0)
+    assert report.converged and report.iterations == winner[3]
+    torch.testing.assert_close(report.objective, winner[1], rtol=1e-12, atol=0)
