@@ -61,11 +61,13 @@ from typing import Any, cast
 import torch
 from torch import nn
 
+from .._validation import check_choice
 from ..models.policy import StablePolicy
 from ..obstacles import ObstacleBarrier, Obstacles
 from ..obstacles.boundary import sample_boundary
 from .cells import covering_cells, first_of_each, local_minima, spurious_minima
 from .grid import grid_local_minima, resolve_search
+from .near import near_defects
 from .rollout import converge
 from .workspace import Workspace
 
@@ -133,6 +135,10 @@ class VerificationReport:
         The duration the rollout budget is measured in (the longest demonstration).
     worst_arrival : float
         The latest arrival within ``tol`` over all converged rollouts (data time).
+    certificate : str
+        ``"cells"`` or ``"near"``: how check 2 bracketed the critical points.
+    bowl_cleared : int
+        ``"near"``: boxes the bowl bound cleared (far from the centres).
     """
 
     search: str = "grid"
@@ -166,6 +172,8 @@ class VerificationReport:
     far_converged: int = 0
     horizon: float = 0.0
     worst_arrival: float = 0.0
+    certificate: str = "cells"
+    bowl_cleared: int = 0
 
     @property
     def verified(self) -> bool:
@@ -285,6 +293,7 @@ def verify_policy(
     search: str = "auto",
     coarse: int = 2,
     samples: int = 100_000,
+    certificate: str = "auto",
 ) -> VerificationReport:
     """Check a policy's certificate (see the module docstring).
 
@@ -321,6 +330,13 @@ def verify_policy(
     samples : int
         Adaptive: random states (seeded by ``seed``) where descent is checked; at least
         :data:`MIN_SAMPLES`.
+    certificate : {"auto", "cells", "near"}
+        How check 2 brackets the critical points of ``V``: ``"cells"``, cubes covering
+        the region and the ball of :meth:`~lsdtorch.models.Energy.bowl_radius`;
+        ``"near"``, the bisection of :func:`~lsdtorch.check.near.near_defects`, whose
+        boxes far from the centres the bowl bound clears (to the same finest side).
+        ``"auto"``: the policy's (``policy.certificate``, set by :func:`~lsdtorch.fit`),
+        else ``"cells"``.  With obstacles always ``"cells"``.
 
     Returns
     -------
@@ -329,6 +345,9 @@ def verify_policy(
     _check_verify_args(
         policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse, samples
     )
+    check_choice(certificate, "certificate", ("auto", "cells", "near"))
+    if certificate == "auto":
+        certificate = getattr(policy, "certificate", "cells")
     t0 = time.perf_counter()
     rep = VerificationReport()
     frame = policy.frame
@@ -350,6 +369,7 @@ def verify_policy(
     if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
         obstacles = None
     rep.search = resolve_search(search, policy.n, obstacles is not None)
+    rep.certificate = certificate if obstacles is None else "cells"
     depth = 4 + max(refine - 1, 0).bit_length()
     if rep.search == "grid":
         grid = ws.grid(zero, eps_c / refine, unit=L)
@@ -367,13 +387,19 @@ def verify_policy(
         size, depth = eps_c * 2**coarse, depth + coarse
     radius = energy.bowl_radius()
     rep.certified_radius = radius * L
-    cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)
-    if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
-        cells = cells[obstacles.signed_distance(cells) > -0.75 * size]
     stats: dict[str, int] = {}
-    spurious = spurious_minima(
-        energy, cells, size, depth=depth + extra, goal_radius=eps_c / 4, stats=stats
-    )
+    if certificate == "near" and obstacles is None:  # bisection near the centres
+        lo = torch.minimum(ws.lower, torch.full_like(ws.lower, -radius))
+        hi = torch.maximum(ws.upper, torch.full_like(ws.upper, radius))
+        spurious = near_defects(energy, lo, hi, size / 2**depth, goal_radius=eps_c / 4, stats=stats)[0]
+        rep.bowl_cleared = stats.get("bowl_cleared", 0)
+    else:
+        cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)
+        if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
+            cells = cells[obstacles.signed_distance(cells) > -0.75 * size]
+        spurious = spurious_minima(
+            energy, cells, size, depth=depth + extra, goal_radius=eps_c / 4, stats=stats
+        )
     rep.cells_tested = stats.get("cells", 0)
     if rep.grid_minima:
         pts, lam = local_minima(energy, z[nodes], step=grid.eps / 2, grad_tol=1e-9)

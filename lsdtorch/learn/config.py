@@ -10,8 +10,10 @@ from ..exceptions import ConfigError
 from ..models.controller import STRUCTURES
 
 AXES = ("principal", "data")
+CENTERS = ("auto", "grid", "data")
+CERTIFICATES = ("auto", "cells", "near")
 
-__all__ = ["PARTNERS", "FitConfig", "centers_per_axis"]
+__all__ = ["CENTERS", "CERTIFICATES", "PARTNERS", "FitConfig", "centers_per_axis", "resolve_centers"]
 
 PARTNERS = ("auto", "demos", "goal")
 
@@ -23,6 +25,15 @@ def centers_per_axis(n: int, requested: int | None = None, stage: str = "control
     if stage == "energy" and n <= 2:
         return 12
     return {1: 10, 2: 10, 3: 6, 4: 4}.get(n, 3)
+
+
+def resolve_centers(centers: str, n: int) -> str:
+    """``"grid"`` or ``"data"`` for a ``centers`` setting; ``"auto"`` is ``"grid"`` for
+    ``n <= 2`` and ``"data"`` beyond (see :class:`FitConfig`)."""
+    check_choice(centers, "centers", CENTERS)
+    if centers != "auto":
+        return centers
+    return "grid" if n <= 2 else "data"
 
 
 @dataclass
@@ -42,8 +53,34 @@ class FitConfig:
     guard : float
         The constraints hold on the workspace grown by a further ``guard`` fraction
         per side, so the guarantee reaches past where the objective looks.
+    centers : {"auto", "grid", "data"}
+        Where the RBF centres of both stages sit.  ``"grid"``: a regular grid over the
+        workspace (``energy_centers`` / ``controller_centers`` per axis, ``K^n`` in
+        all).  ``"data"``: along and around the demonstrations
+        (:mod:`lsdtorch.models.centers`: farthest-point samples of the demonstration
+        points at ``center_spacing``, a margin shell of ``center_shell`` layers off
+        them, widths from the local spacing), so their number grows with the data,
+        not with ``K^n``; the objective points (eqs. 11 and 16) are then sampled along
+        and around the demonstrations too.  ``"auto"``: ``"grid"`` for ``n <= 2``,
+        ``"data"`` beyond.
+    center_spacing : float or None
+        ``centers="data"``: the distance between neighbouring centres as a fraction of
+        the workspace's longest side (the controller's centres at the same spacing).
+        ``None``: by the dimension, ``0.16`` for ``n = 3`` and ``0.2`` beyond.
+    center_shell : int
+        ``centers="data"``: layers of the margin shell (``0``: none).
+    certificate : {"auto", "cells", "near"}
+        How the adaptive search and the verification bracket the critical points of
+        ``V`` (``docs/method.md``).  ``"cells"``: cubes covering the region and the ball
+        of :meth:`~lsdtorch.models.Energy.bowl_radius`, split ``2^n`` ways.
+        ``"near"``: one box bisected along its longest side, each box first tested by
+        the bowl bound (:func:`~lsdtorch.check.near.bowl_slope`: far from the centres
+        ``z . grad V > 0`` is proven from bounds on every RBF's gradient), so the work
+        goes only to the boxes near the centres and the goal, streamed in chunks within
+        the memory budget (:mod:`lsdtorch.check.near`).  ``"auto"``: ``"near"`` with
+        ``centers="data"``, else ``"cells"``.
     energy_centers, controller_centers : int or None
-        RBF centres per axis (a regular grid over the workspace).  ``None``: by the
+        ``centers="grid"``: RBF centres per axis (a regular grid over the workspace).  ``None``: by the
         dimension ``n``, 10 for ``n <= 2`` (12 for the energy), 6 for ``n = 3``, 4 for
         ``n = 4``, 3 beyond (about 100-250 centres in all).
     energy_band : float
@@ -223,6 +260,10 @@ class FitConfig:
     refine: int = 0
     refine_energy: int = 0
     refine_stride: int = 4
+    centers: str = "auto"
+    center_spacing: float | None = None
+    center_shell: int = 1
+    certificate: str = "auto"
 
     def __post_init__(self) -> None:
         if self.eps is not None:
@@ -262,6 +303,11 @@ class FitConfig:
             check_positive(getattr(self, name), name, integer=True, allow_zero=True)
         check_positive(self.refine_stride, "refine_stride", integer=True)
         check_choice(self.search, "search", SEARCHES)
+        check_choice(self.centers, "centers", CENTERS)
+        check_choice(self.certificate, "certificate", CERTIFICATES)
+        if self.center_spacing is not None:
+            check_fraction(self.center_spacing, "center_spacing", open_low=True)
+        check_positive(self.center_shell, "center_shell", integer=True, allow_zero=True)
         check_choice(self.partners, "partners", PARTNERS)
         check_choice(self.verify_search, "verify_search", SEARCHES)
         check_positive(self.verify_starts, "verify_starts", integer=True, allow_zero=True)
@@ -273,6 +319,22 @@ class FitConfig:
             check_bool(getattr(self, name), name)
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
+
+    def resolved_centers(self, n: int) -> str:
+        """``"grid"`` or ``"data"``: :attr:`centers` for states of dimension ``n``."""
+        return resolve_centers(self.centers, n)
+
+    def resolved_certificate(self, n: int) -> str:
+        """``"cells"`` or ``"near"``: :attr:`certificate` for states of dimension ``n``."""
+        if self.certificate != "auto":
+            return self.certificate
+        return "near" if self.resolved_centers(n) == "data" else "cells"
+
+    def spacing(self, n: int) -> float:
+        """``centers="data"``: the centre spacing as a fraction of the workspace's longest side."""
+        if self.center_spacing is not None:
+            return self.center_spacing
+        return 0.16 if n <= 3 else 0.2
 
     def to_dict(self) -> dict:
         """Plain dict (for reports and saved files)."""

@@ -24,6 +24,7 @@ from ..models.basis import GaussianRBF, grid_centers
 from ..models.controller import Controller
 from ..models.energy import Energy
 from .cuts import DENSE_BYTES, BoundaryRows
+from .data_bases import data_bases
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
 from .qp import Cuts, StageReport, constraint_generation, least_squares
 
@@ -62,6 +63,8 @@ def fit_controller_stage(
 def controller_bases(problem: Problem) -> GaussianRBF:
     """A grid of ``controller_centers`` per axis over the workspace, widths in units of the spacing."""
     c = problem.config
+    if problem.data_centers:
+        return data_bases(problem, c.controller_width)
     lo = problem.workspace.lower - problem.demos.goal
     hi = problem.workspace.upper - problem.demos.goal
     count = problem.centers(c.controller_centers, "controller")

@@ -25,6 +25,7 @@ import torch
 from ..check.cells import covering_cells, energy_defects
 from ..models.basis import GaussianRBF, grid_centers
 from ..models.energy import Energy
+from .data_bases import data_bases, near_search
 from .cuts import BoundaryRows, GridValues, grid_cuts, step_down
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
 from .qp import Cuts, StageReport, constraint_generation, least_squares
@@ -59,6 +60,8 @@ def energy_bases(problem: Problem) -> GaussianRBF:
     motion starts close to the goal and loops away before it comes back.
     """
     c = problem.config
+    if problem.data_centers:
+        return data_bases(problem, c.energy_width)
     lo = problem.workspace.lower - problem.demos.goal
     hi = problem.workspace.upper - problem.demos.goal
     count = problem.centers(c.energy_centers, "energy")
@@ -192,25 +195,28 @@ class EnergySearch:
         floor = 0.0 if self.grid_search else c.energy_margin
         # the region and the ball beyond which the bowl dominates: no minimum anywhere else
         region = problem.region
-        cells, size, extra = covering_cells(
-            region.lower - problem.demos.goal,
-            region.upper - problem.demos.goal,
-            energy.bowl_radius(),
-            self.cell_size,
-        )
-        if problem.obstacles is not None:  # cells wholly inside an obstacle: V has its ridge there
-            cells = cells[problem.obstacles.signed_distance(cells) > -0.75 * size]
-        bad, flat = energy_defects(
-            energy,
-            cells,
-            size,
-            depth=self.depth + extra,
-            goal_radius=problem.eps / 4,
-            floor=floor,
-            floor_radius=problem.eps,
-            dedupe=c.coarse,
-            stats=self.stats,
-        )
+        if problem.certificate == "near":  # bisection near the centres (lsdtorch.check.near)
+            bad, flat = near_search(problem, energy, self.cell_size / 2**self.depth, floor, self.stats)
+        else:
+            cells, size, extra = covering_cells(
+                region.lower - problem.demos.goal,
+                region.upper - problem.demos.goal,
+                energy.bowl_radius(),
+                self.cell_size,
+            )
+            if problem.obstacles is not None:  # cells wholly inside an obstacle: V has its ridge there
+                cells = cells[problem.obstacles.signed_distance(cells) > -0.75 * size]
+            bad, flat = energy_defects(
+                energy,
+                cells,
+                size,
+                depth=self.depth + extra,
+                goal_radius=problem.eps / 4,
+                floor=floor,
+                floor_radius=problem.eps,
+                dedupe=c.coarse,
+                stats=self.stats,
+            )
         if problem.obstacles is not None and len(flat):
             flat = flat[problem.obstacles.feasible_mask(flat)]
         slope = Cuts.none(energy.n_vars)

@@ -338,6 +338,7 @@ def stable_policy(
     )
     policy.grid_eps = problem.eps * float(frame.length)  # `lsdtorch verify` re-checks at it
     policy.search = problem.search  # ... with the same kind of search
+    policy.certificate = problem.certificate  # ... and certificate
     return policy
 
 

@@ -93,7 +93,18 @@ class Problem:
         )
         obs_rel, feasible = _obstacle_setup(obstacles, demos, region, grid, eps)
         spacing = budget_spacing(workspace, eps, config.point_budget)
-        if grid is not None and spacing == eps:
+        data = config.resolved_centers(demos.n) == "data" and obstacles is None
+        if data:  # along and around the demonstrations (lsdtorch.learn.data_bases)
+            from .data_bases import data_objective_points
+
+            obj = data_objective_points(
+                xi,
+                config.spacing(demos.n) * length,
+                workspace.lower - goal,
+                workspace.upper - goal,
+                config.point_budget,
+            )
+        elif grid is not None and spacing == eps:
             inside = workspace.contains(grid.points + goal)
             if feasible is not None:
                 inside &= feasible  # objectives only over feasible points
@@ -102,7 +113,8 @@ class Problem:
             obj = workspace.grid(goal, spacing).points
             if obs_rel is not None:
                 obj = obj[obs_rel.feasible_mask(obj)]
-        _check_features(demos.n, len(obj), config)
+        if not data:
+            _check_features(demos.n, len(obj), config)
         tree = cKDTree(xi.numpy())
         idx = _nearest(obj, tree)
         if (
@@ -154,6 +166,18 @@ class Problem:
         if feasible is not None:
             return feasible_hops(grid, feasible)
         return self.potential(grid.points) if self.demo_partners else None
+
+    @property
+    def data_centers(self) -> bool:
+        """The RBF centres follow the demonstrations (``FitConfig.centers``, :mod:`lsdtorch.learn.data_bases`)."""
+        return self.config.resolved_centers(self.demos.n) == "data" and self.obstacles is None
+
+    @property
+    def certificate(self) -> str:
+        """``"cells"`` or ``"near"`` (``FitConfig.certificate``; obstacles: always ``"cells"``)."""
+        if self.obstacles is not None:
+            return "cells"
+        return self.config.resolved_certificate(self.demos.n)
 
     @property
     def demo_partners(self) -> bool:
