@@ -10,7 +10,10 @@ box ``B`` satisfies
 with ``a = min_{z in B} |z|`` and ``rho_i = dist(B, c_i) / s_i``, every RBF's contribution
 bounded (none sampled, none dropped).  Where ``beta(B) > 0``, ``z . grad V > 0`` all over
 ``B``: no critical point, and ``|grad V| >= beta(B)`` there.  Far from every centre the
-RBF terms vanish and the bowl wins, so such boxes clear at once, however large.
+RBF terms vanish and the bowl wins, so such boxes clear at once, however large.  Nearer,
+:func:`directional_slope` bounds ``u . grad V`` along the gradient's direction at the
+box's centre by an interval bound per RBF, which stays sharp for boxes as wide as the
+RBFs, where Taylor bounds with global derivative bounds do not.
 
 :func:`near_critical_boxes` starts from one box (the region and the ball of
 :meth:`~lsdtorch.models.Energy.bowl_radius`, so the verdict holds on all of ``R^n``)
@@ -41,7 +44,7 @@ from ..exceptions import ConfigError
 from ..models.energy import Energy, _grad_envelope
 from .cells import first_of_each, local_minima
 
-__all__ = ["bowl_slope", "near_critical_boxes", "near_defects"]
+__all__ = ["bowl_slope", "directional_slope", "goal_ball", "near_critical_boxes", "near_defects"]
 
 
 def _box_distance(centers: torch.Tensor, half: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -70,6 +73,71 @@ def bowl_slope(energy: Energy, centers: torch.Tensor, half: torch.Tensor) -> tor
     return torch.where(a > 0, beta, torch.full_like(beta, -math.inf))
 
 
+def directional_slope(
+    energy: Energy, centers: torch.Tensor, half: torch.Tensor, u: torch.Tensor
+) -> torch.Tensor:
+    """A lower bound of ``u . grad V(z)`` over each box ``centers +- half``: ``(P, n) x3 -> (P,)``.
+
+    ``u`` (unit rows) is a direction per box.  The bowl's term ``2 w_0 u . z`` is bounded
+    exactly (``u . centre - sum_j h_j |u_j|``); each RBF's
+    ``w_i u . grad phi_i(z) = -w_i t phi_i / s_i^2`` with ``t = u . (z - c_i)`` in the box's
+    interval ``[t_c - sum_j h_j |u_j|, t_c + sum_j h_j |u_j|]`` and ``phi_i`` between its
+    values at the box's largest and smallest distance from ``c_i``: the product is
+    bilinear in ``(t, phi_i)``, so its lowest value over that rectangle sits at one of its
+    four corners.  Every RBF is bounded on its own (an interval bound, sound however
+    large the box); where the bound is positive, ``grad V`` does not vanish in the box
+    and ``|grad V| >=`` it there.
+    """
+    w = energy.weights.detach().to(centers.dtype)
+    w0, wi = w[0], w[1:]
+    iv = energy.rbf.inv_var.to(centers.dtype)
+    c = energy.rbf.centers.to(centers.dtype)
+    spread = (half * u.abs()).sum(-1)  # (P,)
+    uc = (u * centers).sum(-1)  # (P,)
+    bowl = 2 * w0 * (uc - spread)
+    t_c = uc[:, None] - u @ c.T  # (P, K): u . (centre - c_i)
+    t_lo, t_hi = t_c - spread[:, None], t_c + spread[:, None]
+    diff = (centers[:, None, :] - c[None, :, :]).abs()  # (P, K, n)
+    d_min2 = ((diff - half[:, None, :]).clamp_min(0) ** 2).sum(-1)
+    d_max2 = ((diff + half[:, None, :]) ** 2).sum(-1)
+    p_hi = torch.exp(-0.5 * d_min2 * iv)  # (P, K)
+    p_lo = torch.exp(-0.5 * d_max2 * iv)
+    a = -(wi * iv)  # (K,): the term is a * t * phi
+    corners = torch.stack([t_lo * p_lo, t_lo * p_hi, t_hi * p_lo, t_hi * p_hi], -1) * a[:, None]
+    return bowl + corners.min(-1).values.sum(-1)
+
+
+def goal_ball(energy: Energy) -> tuple[float, float, float]:
+    """A ball round the goal where ``V`` is strictly convex: ``(rho, mu, g0)``.
+
+    With ``M_3(rho)`` the third-derivative bound over ``|z| <= rho``
+    (:meth:`~lsdtorch.models.Energy.third_derivative_bound`), every Hessian in the ball
+    has ``lambda_min >= lambda_min(Hess V(0)) - M_3(rho) rho =: mu``; ``rho`` is the
+    largest radius (by bisection) where that is at least half of ``lambda_min(Hess V(0))``.
+    Then ``grad V(z) = grad V(0) + int_0^1 Hess V(t z) z dt`` gives
+    ``z . grad V(z) >= mu |z|^2 - g0 |z|`` with ``g0 = |grad V(0)|`` (0 up to the QP's
+    rounding): ``V`` has exactly one critical point in the ball, its minimum, within
+    ``g0 / mu`` of the goal, and ``|grad V(z)| >= mu |z| - g0``.  ``(0, 0, g0)`` when the
+    goal is not a strict minimum.
+    """
+    zero = torch.zeros(1, energy.n, dtype=torch.float64)
+    lam0 = float(torch.linalg.eigvalsh(energy.hessian(zero[0]))[0])
+    g0 = float(energy.grad(zero[0]).norm())
+    if lam0 <= 0:
+        return 0.0, 0.0, g0
+
+    def mu(rho: float) -> float:
+        return lam0 - float(energy.third_derivative_bound(zero, rho)[0]) * rho
+
+    lo, hi = 0.0, 1.0
+    while mu(hi) >= lam0 / 2 and hi < 1e6:
+        lo, hi = hi, 2 * hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mu(mid) >= lam0 / 2 else (lo, mid)
+    return lo, mu(lo), g0
+
+
 def _chunk(n: int, k: int) -> int:
     """Boxes per chunk: the ``(P, K, n)`` distance temporaries and ``(P, n, n)`` Hessians in
     an eighth of the memory budget, between 64 and 8192."""
@@ -84,13 +152,19 @@ def _tests(
     floor: float,
     floor_radius: float,
     stats: dict | None,
+    ball: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    goal_radius: float = 0.0,
 ) -> torch.Tensor:
     """Which boxes ``c +- h`` stay open (may hold a critical point, or a state flatter than ``floor``)."""
     r = h.norm(dim=-1)  # (P,): half diagonals
     a = (c.abs() - h).clamp_min(0).norm(dim=-1)
+    b = (c.abs() + h).norm(dim=-1)  # farthest |z| in the box
     need = torch.where(a > floor_radius, torch.full_like(r, floor), torch.zeros_like(r))
     beta = bowl_slope(energy, c, h)
-    open_ = ~(beta > need)
+    rho, mu, g0 = ball
+    inside = b <= rho  # V strictly convex there (goal_ball): only the goal's minimum
+    in_ok = (a * mu - g0 > need) | ((need == 0) & (g0 <= mu * goal_radius))
+    open_ = ~((beta > need) | (inside & in_ok))
     if stats is not None:
         stats["bowl_cleared"] = stats.get("bowl_cleared", 0) + int((~open_).sum())
     if not open_.any():
@@ -99,8 +173,9 @@ def _tests(
     co, ro, no = c[idx], r[idx], need[idx]
     g = energy.grad(co)
     gn = g.norm(dim=-1)
+    u = g / gn.clamp_min(1e-300)[:, None]
     L = energy.hessian_bound(co, ro)
-    still = gn <= L * ro + no
+    still = (gn <= L * ro + no) & ~(directional_slope(energy, co, h[idx], u) > no)
     if still.any():  # second order where the first cannot clear
         j = still.nonzero()[:, 0]
         Hn = torch.linalg.matrix_norm(energy.hessian(co[j]), ord=2)
@@ -122,14 +197,17 @@ def near_critical_boxes(
     *,
     floor: float = 0.0,
     floor_radius: float = 0.0,
+    goal_radius: float = 0.0,
     max_boxes: int | None = None,
     stats: dict | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Boxes of side ``<= finest`` that may hold a critical point of ``V`` in ``[lower, upper]``.
 
     Everything else of the box ``[lower, upper]`` (goal-relative) is proven free of
-    critical points (module docstring); with ``floor > 0`` also of states where
-    ``|grad V| <= floor`` outside the ball ``|z| <= floor_radius``.
+    critical points other than the goal's minimum (module docstring; boxes inside the
+    :func:`goal_ball` are cleared when its one minimum lies within ``goal_radius`` of
+    the goal); with ``floor > 0`` also of states where ``|grad V| <= floor`` outside the
+    ball ``|z| <= floor_radius``.
 
     Parameters
     ----------
@@ -173,6 +251,7 @@ def near_critical_boxes(
     stack = [((upper + lower)[None] / 2, (upper - lower)[None] / 2)]
     tested = 0
     found_c, found_h, kept = [], [], 0
+    ball = goal_ball(energy)
     while stack:
         c, h = stack.pop()
         if len(c) > chunk:  # the rest waits on the stack
@@ -186,7 +265,7 @@ def near_critical_boxes(
                 f"box (eps or coarse), a larger energy_ridge (a smoother V) or fewer centres"
             )
         tested += len(c)
-        open_ = _tests(energy, c, h, floor, floor_radius, stats)
+        open_ = _tests(energy, c, h, floor, floor_radius, stats, ball, goal_radius)
         c, h = c[open_], h[open_]
         if not len(c):
             continue
@@ -266,6 +345,7 @@ def near_defects(
         finest,
         floor=floor,
         floor_radius=f_radius,
+        goal_radius=goal_radius,
         max_boxes=max_boxes,
         stats=stats,
     )

@@ -62,6 +62,7 @@ import torch
 from torch import nn
 
 from .._validation import check_choice
+from ..exceptions import ConfigError
 from ..models.policy import StablePolicy
 from ..obstacles import ObstacleBarrier, Obstacles
 from ..obstacles.boundary import sample_boundary
@@ -139,6 +140,9 @@ class VerificationReport:
         ``"cells"`` or ``"near"``: how check 2 bracketed the critical points.
     bowl_cleared : int
         ``"near"``: boxes the bowl bound cleared (far from the centres).
+    certificate_error : str
+        ``"near"``: why the certificate could not finish within the work or memory
+        budget (empty when it did); a policy with one is not verified.
     """
 
     search: str = "grid"
@@ -174,6 +178,7 @@ class VerificationReport:
     worst_arrival: float = 0.0
     certificate: str = "cells"
     bowl_cleared: int = 0
+    certificate_error: str = ""
 
     @property
     def verified(self) -> bool:
@@ -192,6 +197,7 @@ class VerificationReport:
             and self.non_finite == 0
             and self.discrete_descent_violations == 0
             and math.isfinite(self.certified_radius)
+            and not self.certificate_error
         )
 
     def failures(self) -> list[str]:
@@ -231,6 +237,8 @@ class VerificationReport:
             out.append(
                 f"{self.discrete_descent_violations} states where a step of dt={self.dt:.3g} does not lower V"
             )
+        if self.certificate_error:
+            out.append(f"the certificate did not finish: {self.certificate_error}")
         if not math.isfinite(self.certified_radius):
             out.append("no radius bounds the critical points of V (bowl weight <= 0)")
         if self.energy_boundary_violations:
@@ -391,7 +399,13 @@ def verify_policy(
     if certificate == "near" and obstacles is None:  # bisection near the centres
         lo = torch.minimum(ws.lower, torch.full_like(ws.lower, -radius))
         hi = torch.maximum(ws.upper, torch.full_like(ws.upper, radius))
-        spurious = near_defects(energy, lo, hi, size / 2**depth, goal_radius=eps_c / 4, stats=stats)[0]
+        try:
+            spurious = near_defects(
+                energy, lo, hi, size / 2**depth, goal_radius=eps_c / 4, stats=stats
+            )[0]
+        except ConfigError as e:  # over the work or memory budget: reported, not verified
+            rep.certificate_error = str(e)
+            spurious = torch.zeros(0, policy.n, dtype=torch.float64)
         rep.bowl_cleared = stats.get("bowl_cleared", 0)
     else:
         cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 from .._validation import check_bool, check_choice, check_fraction, check_positive
@@ -69,6 +70,12 @@ class FitConfig:
         ``None``: by the dimension, ``0.16`` for ``n = 3`` and ``0.2`` beyond.
     center_shell : int
         ``centers="data"``: layers of the margin shell (``0``: none).
+    energy_cap : float or None
+        ``centers="data"``: every energy RBF weight is kept within
+        ``|w_i| <= energy_cap * s_i * w_0`` (``s_i``: its width), linear rows of the
+        stage-1 QP from the first solve on, so the bowl dominates ``V`` wherever few RBFs
+        reach and the near-centre certificate stays cheap in high ``n``.  ``None``: by
+        the dimension, off for ``n <= 3``, ``0.3`` beyond; ``inf``: off.
     certificate : {"auto", "cells", "near"}
         How the adaptive search and the verification bracket the critical points of
         ``V`` (``docs/method.md``).  ``"cells"``: cubes covering the region and the ball
@@ -264,6 +271,7 @@ class FitConfig:
     center_spacing: float | None = None
     center_shell: int = 1
     certificate: str = "auto"
+    energy_cap: float | None = None
 
     def __post_init__(self) -> None:
         if self.eps is not None:
@@ -308,6 +316,8 @@ class FitConfig:
         if self.center_spacing is not None:
             check_fraction(self.center_spacing, "center_spacing", open_low=True)
         check_positive(self.center_shell, "center_shell", integer=True, allow_zero=True)
+        if self.energy_cap is not None and self.energy_cap != math.inf:
+            check_positive(self.energy_cap, "energy_cap")
         check_choice(self.partners, "partners", PARTNERS)
         check_choice(self.verify_search, "verify_search", SEARCHES)
         check_positive(self.verify_starts, "verify_starts", integer=True, allow_zero=True)
@@ -329,6 +339,13 @@ class FitConfig:
         if self.certificate != "auto":
             return self.certificate
         return "near" if self.resolved_centers(n) == "data" else "cells"
+
+    def resolved_energy_cap(self, n: int) -> float | None:
+        """:attr:`energy_cap` for states of dimension ``n`` (``None``: off)."""
+        cap = self.energy_cap
+        if cap is None:
+            cap = math.inf if n <= 3 else 0.3
+        return None if math.isinf(cap) else cap
 
     def spacing(self, n: int) -> float:
         """``centers="data"``: the centre spacing as a fraction of the workspace's longest side."""

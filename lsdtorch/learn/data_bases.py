@@ -9,14 +9,22 @@ a fit's size follows the length of the demonstrations, not ``K^n``.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .._validation import check_memory
 from ..check.near import near_defects
 from ..models.basis import GaussianRBF
 from ..models.centers import data_centers, tube_points
+from .qp import Cuts
 
-__all__ = ["check_data_features", "data_bases", "data_objective_points", "near_search"]
+__all__ = [
+    "check_data_features",
+    "data_bases",
+    "data_objective_points",
+    "near_search",
+    "weight_cap_cuts",
+]
 
 
 def data_spacing(problem) -> float:
@@ -100,3 +108,25 @@ def near_search(problem, energy, finest: float, floor: float, stats: dict):
         dedupe_size=problem.eps / 2**problem.config.coarse,
         stats=stats,
     )
+
+
+def weight_cap_cuts(problem, energy) -> list[Cuts]:
+    """``|w_i| <= energy_cap * s_i * w_0`` as rows ``G theta <= 0`` (``FitConfig.energy_cap``).
+
+    Then ``|sum_i w_i grad phi_i(z)| <= energy_cap * w_0 * sum_i H(rho_i)``: the bowl's
+    ``2 w_0 |z|`` dominates wherever few RBFs reach, so the near-centre certificate
+    (:func:`~lsdtorch.check.near.bowl_slope`) clears all but a thin neighbourhood of the
+    demonstrations and the goal.  Empty without data centres, without stability or with
+    the cap off.
+    """
+    c = problem.config
+    cap = c.resolved_energy_cap(problem.demos.n)
+    if not (problem.data_centers and c.stability and cap is not None):
+        return []
+    K = len(energy.rbf)
+    s = energy.rbf.widths.numpy()
+    G = np.zeros((2 * K, K + 1))
+    G[:K, 1:] = np.eye(K)
+    G[K:, 1:] = -np.eye(K)
+    G[:, 0] = -cap * np.concatenate([s, s])
+    return [Cuts(G, np.zeros(2 * K), "RBF weight cap", 2 * K)]

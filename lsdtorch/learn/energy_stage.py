@@ -25,7 +25,7 @@ import torch
 from ..check.cells import covering_cells, energy_defects
 from ..models.basis import GaussianRBF, grid_centers
 from ..models.energy import Energy
-from .data_bases import data_bases, near_search
+from .data_bases import data_bases, near_search, weight_cap_cuts
 from .cuts import BoundaryRows, GridValues, grid_cuts, step_down
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
 from .qp import Cuts, StageReport, constraint_generation, least_squares
@@ -45,7 +45,16 @@ def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
     report.feature_seconds = time.perf_counter() - t_start
     with obstacle_infeasibility(problem, "energy", "eq. (6)"):
         theta = constraint_generation(
-            P, q, search, report, A=A, b=b, lb=lb, max_iter=c.max_iter, verbose=c.verbose
+            P,
+            q,
+            search,
+            report,
+            A=A,
+            b=b,
+            lb=lb,
+            max_iter=c.max_iter,
+            verbose=c.verbose,
+            cuts=weight_cap_cuts(problem, energy),
         )
     energy.weights.copy_(torch.from_numpy(theta.copy()))
     report.evaluations = sum(search.stats.values())
