@@ -67,7 +67,7 @@ class FitConfig:
     center_spacing : float or None
         ``centers="data"``: the distance between neighbouring centres as a fraction of
         the workspace's longest side (the controller's centres at the same spacing).
-        ``None``: by the dimension, ``0.16`` for ``n = 3`` and ``0.2`` beyond.
+        ``None``: by the dimension, ``0.1`` for ``n = 3`` and ``0.2`` beyond.
     center_shell : int
         ``centers="data"``: layers of the margin shell (``0``: none).
     energy_cap : float or None
@@ -75,7 +75,7 @@ class FitConfig:
         ``|w_i| <= energy_cap * s_i * w_0`` (``s_i``: its width), linear rows of the
         stage-1 QP from the first solve on, so the bowl dominates ``V`` wherever few RBFs
         reach and the near-centre certificate stays cheap in high ``n``.  ``None``: by
-        the dimension, off for ``n <= 3``, ``0.3`` beyond; ``inf``: off.
+        the dimension, off for ``n <= 3``, ``0.05`` beyond; ``inf``: off.
     certificate : {"auto", "cells", "near"}
         How the adaptive search and the verification bracket the critical points of
         ``V`` (``docs/method.md``).  ``"cells"``: cubes covering the region and the ball
@@ -344,14 +344,14 @@ class FitConfig:
         """:attr:`energy_cap` for states of dimension ``n`` (``None``: off)."""
         cap = self.energy_cap
         if cap is None:
-            cap = math.inf if n <= 3 else 0.3
+            cap = math.inf if n <= 3 else 0.05
         return None if math.isinf(cap) else cap
 
     def spacing(self, n: int) -> float:
         """``centers="data"``: the centre spacing as a fraction of the workspace's longest side."""
         if self.center_spacing is not None:
             return self.center_spacing
-        return 0.16 if n <= 3 else 0.2
+        return 0.1 if n <= 3 else 0.2
 
     def to_dict(self) -> dict:
         """Plain dict (for reports and saved files)."""
