@@ -193,7 +193,8 @@ def test_data_centres_grow_with_the_data_not_with_k_to_the_n():
         assert bool(((widths >= 0.05 - 1e-12) & (widths <= 0.2 + 1e-12)).all())
         assert float(torch.cdist(line, centers).min(-1).values.max()) < 0.1
     torch.testing.assert_close(
-        local_widths(torch.tensor([[0.0, 0.0], [0.1, 0.0]], dtype=D), 0.1), torch.full((2,), 0.1, dtype=D)
+        local_widths(torch.tensor([[0.0, 0.0], [0.1, 0.0]], dtype=D), 0.1),
+        torch.full((2,), 0.1, dtype=D),
     )
     tube = tube_points(line, 0.05)
     assert len(tube) > len(line[::10])

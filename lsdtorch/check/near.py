@@ -164,9 +164,12 @@ def _tests(
     rho, mu, g0 = ball
     inside = b <= rho  # V strictly convex there (goal_ball): only the goal's minimum
     in_ok = (a * mu - g0 > need) | ((need == 0) & (g0 <= mu * goal_radius))
-    open_ = ~((beta > need) | (inside & in_ok))
+    by_bowl = beta > need
+    open_ = ~(by_bowl | (inside & in_ok))
     if stats is not None:
-        stats["bowl_cleared"] = stats.get("bowl_cleared", 0) + int((~open_).sum())
+        stats["bowl_cleared"] = stats.get("bowl_cleared", 0) + int(by_bowl.sum())
+        vol = (2 * h[by_bowl]).prod(-1).sum()
+        stats["bowl_volume"] = stats.get("bowl_volume", 0.0) + float(vol)
     if not open_.any():
         return open_
     idx = open_.nonzero()[:, 0]
@@ -222,7 +225,8 @@ def near_critical_boxes(
         The most boxes tested in all; default the work budget
         (:func:`~lsdtorch._validation.max_nodes` over ``n^2 / 4``, a box's Hessian test).
     stats : dict, optional
-        ``"cells"``: boxes tested; ``"bowl_cleared"``: boxes the bowl bound cleared.
+        ``"cells"``: boxes tested; ``"bowl_cleared"``: boxes the bowl bound cleared,
+        ``"bowl_volume"``: their volume.
 
     Returns
     -------

@@ -140,6 +140,11 @@ class VerificationReport:
         ``"cells"`` or ``"near"``: how check 2 bracketed the critical points.
     bowl_cleared : int
         ``"near"``: boxes the bowl bound cleared (far from the centres).
+    certified_volume : float
+        ``"near"``: the volume of the box the certificate covered (the region and the
+        cube of ``certified_radius``), in canonical units (the data's scale is 1).
+    bowl_volume_fraction : float or None
+        ``"near"``: the share of that volume the bowl bound cleared in one go.
     certificate_error : str
         ``"near"``: why the certificate could not finish within the work or memory
         budget (empty when it did); a policy with one is not verified.
@@ -179,6 +184,8 @@ class VerificationReport:
     certificate: str = "cells"
     bowl_cleared: int = 0
     certificate_error: str = ""
+    certified_volume: float = 0.0
+    bowl_volume_fraction: float | None = None
 
     @property
     def verified(self) -> bool:
@@ -407,6 +414,8 @@ def verify_policy(
             rep.certificate_error = str(e)
             spurious = torch.zeros(0, policy.n, dtype=torch.float64)
         rep.bowl_cleared = stats.get("bowl_cleared", 0)
+        rep.certified_volume = float((hi - lo).prod())
+        rep.bowl_volume_fraction = stats.get("bowl_volume", 0.0) / rep.certified_volume
     else:
         cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)
         if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum

@@ -82,14 +82,14 @@ def _joint_paths(phase: str, n_steps: int, goal: tuple[float, ...], iters: int):
             f"(IK error {float(end.position_error.max()):.3g} m)"
         )
     q = end.q.expand(len(demos), -1).clone()
-    out = [None] * n_steps
-    out[-1] = q.clone()
+    out = [q.clone()]  # from the goal backwards
     worst = 0.0
     for t in range(n_steps - 2, -1, -1):
         r = solve_ik(robot, P[:, t], Y[:, t], q, n_iters=iters)
         q = r.q
         worst = max(worst, float(r.position_error.max()))
-        out[t] = q.clone()
+        out.append(q.clone())
+    out.reverse()
     Q = torch.stack(out, 1)  # (D, T, 7)
     if worst > 1e-3:
         raise DataError(
@@ -165,4 +165,3 @@ def panda_pose_demos(
         out.append(torch.cat([p - p_goal, rotation_vector(rel)], -1))
     dts = [float(t[1] - t[0]) for t in joints.times]
     return Demonstrations(out, dt=dts, goal=[0.0] * 6, shift_to_goal=True)
-

@@ -14,7 +14,14 @@ AXES = ("principal", "data")
 CENTERS = ("auto", "grid", "data")
 CERTIFICATES = ("auto", "cells", "near")
 
-__all__ = ["CENTERS", "CERTIFICATES", "PARTNERS", "FitConfig", "centers_per_axis", "resolve_centers"]
+__all__ = [
+    "CENTERS",
+    "CERTIFICATES",
+    "PARTNERS",
+    "FitConfig",
+    "centers_per_axis",
+    "resolve_centers",
+]
 
 PARTNERS = ("auto", "demos", "goal")
 

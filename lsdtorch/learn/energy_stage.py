@@ -25,8 +25,8 @@ import torch
 from ..check.cells import covering_cells, energy_defects
 from ..models.basis import GaussianRBF, grid_centers
 from ..models.energy import Energy
-from .data_bases import data_bases, near_search, weight_cap_cuts
 from .cuts import BoundaryRows, GridValues, grid_cuts, step_down
+from .data_bases import data_bases, near_search, weight_cap_cuts
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
 from .qp import Cuts, StageReport, constraint_generation, least_squares
 
@@ -205,7 +205,9 @@ class EnergySearch:
         # the region and the ball beyond which the bowl dominates: no minimum anywhere else
         region = problem.region
         if problem.certificate == "near":  # bisection near the centres (lsdtorch.check.near)
-            bad, flat = near_search(problem, energy, self.cell_size / 2**self.depth, floor, self.stats)
+            bad, flat = near_search(
+                problem, energy, self.cell_size / 2**self.depth, floor, self.stats
+            )
         else:
             cells, size, extra = covering_cells(
                 region.lower - problem.demos.goal,
@@ -213,7 +215,9 @@ class EnergySearch:
                 energy.bowl_radius(),
                 self.cell_size,
             )
-            if problem.obstacles is not None:  # cells wholly inside an obstacle: V has its ridge there
+            if (
+                problem.obstacles is not None
+            ):  # cells wholly inside an obstacle: V has its ridge there
                 cells = cells[problem.obstacles.signed_distance(cells) > -0.75 * size]
             bad, flat = energy_defects(
                 energy,

@@ -173,6 +173,7 @@ class StablePolicy(nn.Module):
     barrier: Any  # an ObstacleBarrier (lsdtorch.obstacles, a layer above) or None
     grid_eps: float  # set by lsdtorch.fit
     search: str  # set by lsdtorch.fit
+    certificate: str  # set by lsdtorch.fit
 
     def __init__(
         self,
