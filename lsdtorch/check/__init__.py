@@ -4,6 +4,8 @@
 - :mod:`~lsdtorch.check.grid` -- Algorithm 2 on a grid, vectorised, and grid graphs;
 - :mod:`~lsdtorch.check.cells` -- the Lipschitz cell certificate and Newton minima between
   the nodes;
+- :mod:`~lsdtorch.check.near` -- the near-centre certificate: bisection where the bowl
+  bound cannot clear, so its cost follows the RBF centres;
 - :mod:`~lsdtorch.check.rollout` -- batched integration;
 - :mod:`~lsdtorch.check.metrics` -- SEA, DTWD, velocity RMSE;
 - :mod:`~lsdtorch.check.verify` -- :func:`verify_policy`.

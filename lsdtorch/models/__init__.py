@@ -3,6 +3,7 @@ and the stable policy that descends ``V`` at every state.
 
 - :mod:`~lsdtorch.models.basis` -- the quadratic bowl and Gaussian RBFs ``phi`` (values,
   gradients, Hessians; analytic);
+- :mod:`~lsdtorch.models.centers` -- RBF centres along and around the demonstrations;
 - :mod:`~lsdtorch.models.energy` -- :class:`Energy`, ``V(x)`` (paper eq. 10);
 - :mod:`~lsdtorch.models.controller` -- :class:`Controller`, ``f(x)`` (eq. 15);
 - :mod:`~lsdtorch.models.frame` -- :class:`Frame`, data coordinates to the canonical frame;
