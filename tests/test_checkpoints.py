@@ -188,6 +188,7 @@ def test_fitted_policy_round_trip_and_attributes(tmp_path):
     x = lo + (hi - lo) * torch.rand(300, 2, generator=g, dtype=torch.float64)
     _same(q, p, x)
     assert q.grid_eps == p.grid_eps and q.search == p.search
+    assert q.certificate == p.certificate == "cells"  # 2-D: the cell certificate
     for name, buf in p.law.named_buffers():  # the law's hyperparameters, dt included
         torch.testing.assert_close(getattr(q.law, name), buf, rtol=0, atol=0)
     assert q.dt == p.dt is not None
