@@ -236,3 +236,30 @@ def test_fit_with_data_centres_in_3d_is_verified_and_close_to_its_unconstrained_
     assert r.verification.bowl_cleared > 0
     assert r.policy.energy_model.n_vars - 1 < 6**3  # fewer centres than the 3-D grid
     assert score(r.policy, demos, dtw=False).sea <= 2 * score(free.policy, demos, dtw=False).sea
+
+
+def test_data_feature_matrices_over_the_memory_budget_are_refused_up_front():
+    from lsdtorch.learn.data_bases import check_data_features
+
+    with budget(1e-6), pytest.raises(ConfigError, match=r"500 data centres.*center_spacing"):
+        check_data_features(7, 1000, 500, "diagonal")
+    check_data_features(7, 1000, 500, "diagonal")  # fits the default budget
+
+
+def test_fit_in_5d_keeps_the_weight_cap_and_verifies_on_all_of_rn():
+    from lsdtorch import fit
+    from lsdtorch.datasets import synthetic_demos
+
+    demos = synthetic_demos(5, 3, 60)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(demos, verbose=False, verify_starts=16)
+    assert r.verified, r.summary()
+    v = r.verification
+    assert v.certificate == "near" and 0 < v.bowl_volume_fraction <= 1
+    assert math.isfinite(v.certified_radius) and v.certified_volume > 0
+    V = r.policy.energy_model
+    w = V.weights.detach()
+    cap = FitConfig().resolved_energy_cap(5)
+    # |w_i| <= cap s_i w_0, up to the QP solver's feasibility tolerance
+    assert bool((w[1:].abs() <= cap * V.rbf.widths * w[0] + 1e-7).all())
