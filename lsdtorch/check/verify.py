@@ -344,7 +344,8 @@ def verify_policy(
         Adaptive: the certificate's first cells are ``2**coarse * eps`` wide.
     samples : int
         Adaptive: random states (seeded by ``seed``) where descent is checked; at least
-        :data:`MIN_SAMPLES`.
+        :data:`MIN_SAMPLES`.  With the near-centre certificate half of them are uniform
+        in ``region`` and half round the RBF centres (``c_i + s_i N(0, I)``).
     certificate : {"auto", "cells", "near"}
         How check 2 brackets the critical points of ``V``: ``"cells"``, cubes covering
         the region and the ball of :meth:`~lsdtorch.models.Energy.bowl_radius`;
@@ -396,7 +397,10 @@ def verify_policy(
         rep.grid_minima = int(nodes.sum())
         size = eps_c
     else:  # the certificate covers the discrete check; descent at random states
-        z = ws.sample(samples, torch.Generator().manual_seed(seed + 1))
+        gen = torch.Generator().manual_seed(seed + 1)
+        z = ws.sample(samples, gen)
+        if certificate == "near" and obstacles is None:  # half of them round the centres
+            z = torch.cat([z[: samples - samples // 2], _near_samples(energy, samples // 2, gen)])
         feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
         rep.grid_nodes = len(z)
         size, depth = eps_c * 2**coarse, depth + coarse
@@ -529,6 +533,15 @@ def verify_policy(
                 setattr(rep, f"{kind}_converged", int(ok[part].sum()))
     rep.seconds = time.perf_counter() - t0
     return rep
+
+
+def _near_samples(energy, count: int, gen: torch.Generator) -> torch.Tensor:
+    """``count`` canonical states round the energy's RBF centres: ``c_i + s_i N(0, I)``
+    for centres drawn uniformly, ``(count, n)`` (where the bases shape ``V`` and ``f``)."""
+    c, s = energy.rbf.centers.double(), energy.rbf.widths.double()
+    pick = torch.randint(len(c), (count,), generator=gen)
+    noise = torch.randn(count, c.shape[1], generator=gen, dtype=torch.float64)
+    return c[pick] + s[pick, None] * noise
 
 
 def _check_obstacles(rep, policy, barrier, z, g, v, spacing, ws) -> None:

@@ -24,7 +24,7 @@ from ..models.basis import GaussianRBF, grid_centers
 from ..models.controller import Controller
 from ..models.energy import Energy
 from .cuts import DENSE_BYTES, BoundaryRows
-from .data_bases import data_bases
+from .data_bases import data_bases, near_data_samples
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
 from .qp import Cuts, StageReport, constraint_generation, least_squares
 
@@ -176,7 +176,8 @@ def descent_points(problem: Problem, level: int) -> torch.Tensor:
 
     Grid search: the ``eps``-grid, then the ``grid_refine``-times finer grid.  Adaptive:
     a grid over the region at :func:`~lsdtorch.learn.problem.budget_spacing`, then
-    ``point_budget / 2`` uniform random states (seeded by ``config.seed``).
+    ``point_budget / 2`` uniform random states (seeded by ``config.seed``; with data
+    centres half of them round the demonstrations, :func:`~lsdtorch.learn.data_bases.near_data_samples`).
     """
     c, region, goal = problem.config, problem.region, problem.demos.goal
     if problem.search == "grid":
@@ -189,7 +190,11 @@ def descent_points(problem: Problem, level: int) -> torch.Tensor:
     elif level == 0:
         pts = region.grid(goal, budget_spacing(region, problem.eps, c.point_budget)).points
     else:
-        pts = region.sample(c.point_budget // 2, torch.Generator().manual_seed(c.seed)) - goal
+        gen = torch.Generator().manual_seed(c.seed)
+        pts = region.sample(c.point_budget // 2, gen) - goal
+        if problem.data_centers:  # half of them round the demonstrations
+            half = len(pts) // 2
+            pts = torch.cat([pts[:half], near_data_samples(problem, len(pts) - half, gen)])
     if problem.obstacles is not None:
         pts = pts[problem.obstacles.feasible_mask(pts)]
     return pts

@@ -22,6 +22,7 @@ __all__ = [
     "check_data_features",
     "data_bases",
     "data_objective_points",
+    "near_data_samples",
     "near_search",
     "weight_cap_cuts",
 ]
@@ -130,3 +131,12 @@ def weight_cap_cuts(problem, energy) -> list[Cuts]:
     G[K:, 1:] = -np.eye(K)
     G[:, 0] = -cap * np.concatenate([s, s])
     return [Cuts(G, np.zeros(2 * K), "RBF weight cap", 2 * K)]
+
+
+def near_data_samples(problem, count: int, gen: torch.Generator) -> torch.Tensor:
+    """``count`` goal-relative states round the demonstrations: a demonstration point drawn
+    uniformly plus ``spacing * N(0, I)`` (the centre spacing), ``(count, n)``; where the
+    bases shape the controller, so where eq. (5) is worth checking densely."""
+    pick = torch.randint(len(problem.xi), (count,), generator=gen)
+    noise = torch.randn(count, problem.demos.n, generator=gen, dtype=torch.float64)
+    return problem.xi[pick] + data_spacing(problem) * noise
