@@ -61,11 +61,14 @@ from typing import Any, cast
 import torch
 from torch import nn
 
+from .._validation import check_choice
+from ..exceptions import ConfigError
 from ..models.policy import StablePolicy
 from ..obstacles import ObstacleBarrier, Obstacles
 from ..obstacles.boundary import sample_boundary
 from .cells import covering_cells, first_of_each, local_minima, spurious_minima
 from .grid import grid_local_minima, resolve_search
+from .near import near_defects
 from .rollout import converge
 from .workspace import Workspace
 
@@ -133,6 +136,18 @@ class VerificationReport:
         The duration the rollout budget is measured in (the longest demonstration).
     worst_arrival : float
         The latest arrival within ``tol`` over all converged rollouts (data time).
+    certificate : str
+        ``"cells"`` or ``"near"``: how check 2 bracketed the critical points.
+    bowl_cleared : int
+        ``"near"``: boxes the bowl bound cleared (far from the centres).
+    certified_volume : float
+        ``"near"``: the volume of the box the certificate covered (the region and the
+        cube of ``certified_radius``), in canonical units (the data's scale is 1).
+    bowl_volume_fraction : float or None
+        ``"near"``: the share of that volume the bowl bound cleared in one go.
+    certificate_error : str
+        ``"near"``: why the certificate could not finish within the work or memory
+        budget (empty when it did); a policy with one is not verified.
     """
 
     search: str = "grid"
@@ -166,6 +181,11 @@ class VerificationReport:
     far_converged: int = 0
     horizon: float = 0.0
     worst_arrival: float = 0.0
+    certificate: str = "cells"
+    bowl_cleared: int = 0
+    certificate_error: str = ""
+    certified_volume: float = 0.0
+    bowl_volume_fraction: float | None = None
 
     @property
     def verified(self) -> bool:
@@ -184,6 +204,7 @@ class VerificationReport:
             and self.non_finite == 0
             and self.discrete_descent_violations == 0
             and math.isfinite(self.certified_radius)
+            and not self.certificate_error
         )
 
     def failures(self) -> list[str]:
@@ -223,6 +244,8 @@ class VerificationReport:
             out.append(
                 f"{self.discrete_descent_violations} states where a step of dt={self.dt:.3g} does not lower V"
             )
+        if self.certificate_error:
+            out.append(f"the certificate did not finish: {self.certificate_error}")
         if not math.isfinite(self.certified_radius):
             out.append("no radius bounds the critical points of V (bowl weight <= 0)")
         if self.energy_boundary_violations:
@@ -285,6 +308,7 @@ def verify_policy(
     search: str = "auto",
     coarse: int = 2,
     samples: int = 100_000,
+    certificate: str = "auto",
 ) -> VerificationReport:
     """Check a policy's certificate (see the module docstring).
 
@@ -320,7 +344,15 @@ def verify_policy(
         Adaptive: the certificate's first cells are ``2**coarse * eps`` wide.
     samples : int
         Adaptive: random states (seeded by ``seed``) where descent is checked; at least
-        :data:`MIN_SAMPLES`.
+        :data:`MIN_SAMPLES`.  With the near-centre certificate half of them are uniform
+        in ``region`` and half round the RBF centres (``c_i + s_i N(0, I)``).
+    certificate : {"auto", "cells", "near"}
+        How check 2 brackets the critical points of ``V``: ``"cells"``, cubes covering
+        the region and the ball of :meth:`~lsdtorch.models.Energy.bowl_radius`;
+        ``"near"``, the bisection of :func:`~lsdtorch.check.near.near_defects`, whose
+        boxes far from the centres the bowl bound clears (to the same finest side).
+        ``"auto"``: the policy's (``policy.certificate``, set by :func:`~lsdtorch.fit`),
+        else ``"cells"``.  With obstacles always ``"cells"``.
 
     Returns
     -------
@@ -329,6 +361,9 @@ def verify_policy(
     _check_verify_args(
         policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse, samples
     )
+    check_choice(certificate, "certificate", ("auto", "cells", "near"))
+    if certificate == "auto":
+        certificate = getattr(policy, "certificate", "cells")
     t0 = time.perf_counter()
     rep = VerificationReport()
     frame = policy.frame
@@ -350,6 +385,7 @@ def verify_policy(
     if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
         obstacles = None
     rep.search = resolve_search(search, policy.n, obstacles is not None)
+    rep.certificate = certificate if obstacles is None else "cells"
     depth = 4 + max(refine - 1, 0).bit_length()
     if rep.search == "grid":
         grid = ws.grid(zero, eps_c / refine, unit=L)
@@ -361,19 +397,36 @@ def verify_policy(
         rep.grid_minima = int(nodes.sum())
         size = eps_c
     else:  # the certificate covers the discrete check; descent at random states
-        z = ws.sample(samples, torch.Generator().manual_seed(seed + 1))
+        gen = torch.Generator().manual_seed(seed + 1)
+        z = ws.sample(samples, gen)
+        if certificate == "near" and obstacles is None:  # half of them round the centres
+            z = torch.cat([z[: samples - samples // 2], _near_samples(energy, samples // 2, gen)])
         feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
         rep.grid_nodes = len(z)
         size, depth = eps_c * 2**coarse, depth + coarse
     radius = energy.bowl_radius()
     rep.certified_radius = radius * L
-    cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)
-    if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
-        cells = cells[obstacles.signed_distance(cells) > -0.75 * size]
     stats: dict[str, int] = {}
-    spurious = spurious_minima(
-        energy, cells, size, depth=depth + extra, goal_radius=eps_c / 4, stats=stats
-    )
+    if certificate == "near" and obstacles is None:  # bisection near the centres
+        lo = torch.minimum(ws.lower, torch.full_like(ws.lower, -radius))
+        hi = torch.maximum(ws.upper, torch.full_like(ws.upper, radius))
+        try:
+            spurious = near_defects(
+                energy, lo, hi, size / 2**depth, goal_radius=eps_c / 4, stats=stats
+            )[0]
+        except ConfigError as e:  # over the work or memory budget: reported, not verified
+            rep.certificate_error = str(e)
+            spurious = torch.zeros(0, policy.n, dtype=torch.float64)
+        rep.bowl_cleared = stats.get("bowl_cleared", 0)
+        rep.certified_volume = float((hi - lo).prod())
+        rep.bowl_volume_fraction = stats.get("bowl_volume", 0.0) / rep.certified_volume
+    else:
+        cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)
+        if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
+            cells = cells[obstacles.signed_distance(cells) > -0.75 * size]
+        spurious = spurious_minima(
+            energy, cells, size, depth=depth + extra, goal_radius=eps_c / 4, stats=stats
+        )
     rep.cells_tested = stats.get("cells", 0)
     if rep.grid_minima:
         pts, lam = local_minima(energy, z[nodes], step=grid.eps / 2, grad_tol=1e-9)
@@ -480,6 +533,15 @@ def verify_policy(
                 setattr(rep, f"{kind}_converged", int(ok[part].sum()))
     rep.seconds = time.perf_counter() - t0
     return rep
+
+
+def _near_samples(energy, count: int, gen: torch.Generator) -> torch.Tensor:
+    """``count`` canonical states round the energy's RBF centres: ``c_i + s_i N(0, I)``
+    for centres drawn uniformly, ``(count, n)`` (where the bases shape ``V`` and ``f``)."""
+    c, s = energy.rbf.centers.double(), energy.rbf.widths.double()
+    pick = torch.randint(len(c), (count,), generator=gen)
+    noise = torch.randn(count, c.shape[1], generator=gen, dtype=torch.float64)
+    return c[pick] + s[pick, None] * noise
 
 
 def _check_obstacles(rep, policy, barrier, z, g, v, spacing, ws) -> None:
