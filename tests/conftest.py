@@ -14,6 +14,15 @@ torch.set_num_threads(int(os.environ.get("LSDTORCH_TEST_THREADS", "2")))
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
+#: A small fit configuration: the same code paths as the default, a fraction of the work.
+SMALL = dict(
+    energy_centers=8,
+    controller_centers=8,
+    verify_refine=1,
+    verify_starts=16,
+    verbose=False,
+)
+
 
 @pytest.fixture(params=DEVICES)
 def device(request):

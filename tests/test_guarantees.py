@@ -8,7 +8,7 @@ import warnings
 
 import pytest
 import torch
-from conftest import fitted
+from conftest import SMALL, fitted
 from problems import random_rbf
 
 from lsdtorch import (
@@ -27,14 +27,6 @@ from lsdtorch import (
 from lsdtorch.check.metrics import score
 
 F64 = torch.float64
-#: A small configuration: the same code paths as the default, a fraction of the work.
-SMALL = dict(
-    energy_centers=8,
-    controller_centers=8,
-    verify_refine=1,
-    verify_starts=16,
-    verbose=False,
-)
 
 
 def _short(name: str, scale: float = 1.0, angle: float = 0.0, shift=(0.0, 0.0)) -> Demonstrations:

@@ -8,6 +8,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from conftest import SMALL as SMALL_FIT
 
 import lsdtorch.learn.refine as refine_module
 from lsdtorch import FitConfig, fit, load_lasa
@@ -20,14 +21,7 @@ from lsdtorch.learn.refine import TrajectoryLoss, energy_qp_step
 
 F64 = torch.float64
 #: Two demonstrations of Angle, every 10th point (100 points each), a small fit.
-SMALL = dict(
-    energy_centers=8,
-    controller_centers=8,
-    verify_refine=1,
-    verify_starts=16,
-    verbose=False,
-    refine_stride=5,
-)
+SMALL = dict(SMALL_FIT, refine_stride=5)
 
 
 def _short() -> Demonstrations:
