@@ -61,6 +61,45 @@ def test_controller_features_and_autograd(structure, gen):
     torch.testing.assert_close(f(x), ref + wv * V.grad(x), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("n", [2, 3])
+def test_derivatives_from_one_pass_and_with_given_weights(n, gen):
+    V = _energy(n=n)
+    x = torch.randn(4, 5, n, generator=gen, dtype=torch.float64)
+    value, grad, H = V.derivatives(x, hessian=True)
+    torch.testing.assert_close(value, V(x), rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(grad, V.grad(x), rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(
+        H,
+        torch.stack([hessian(V)(xi) for xi in x.reshape(-1, n)]).reshape(4, 5, n, n),
+        rtol=1e-10,
+        atol=1e-12,
+    )
+    assert V.derivatives(x)[2] is None
+    # C weight vectors, one per leading batch: equal to C modules, and differentiable
+    W = torch.randn(4, V.n_vars, generator=gen, dtype=torch.float64, requires_grad=True)
+    vb, gb, Hb = V.derivatives(x, W, hessian=True)
+    for c in range(4):
+        ref = Energy(V.rbf, W[c].detach()).derivatives(x[c], hessian=True)
+        for got, want in zip((vb[c], gb[c], Hb[c]), ref, strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-14)
+    (gw,) = torch.autograd.grad(vb.sum(), W)
+    torch.testing.assert_close(gw, V.value_features(x).sum(1), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("structure", ["diagonal", "full"])
+def test_controller_with_given_weights_equals_features(structure, gen):
+    V = _energy()
+    rbf = random_rbf(n=2, k=5, seed=3)
+    nv = 5 * (2 if structure == "diagonal" else 4) + 1
+    f = Controller(rbf, V, structure)
+    theta = torch.randn(3, nv, generator=gen, dtype=torch.float64)
+    x = torch.randn(3, 2, 4, 2, generator=gen, dtype=torch.float64)
+    got = f(x, weights=theta)
+    for c in range(3):
+        torch.testing.assert_close(got[c], f.features(x[c]) @ theta[c], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(f(x[0], weights=theta[0]), got[0], rtol=1e-12, atol=0)
+
+
 def test_default_controller_descends():
     V = _energy()
     f = Controller(random_rbf(n=2, k=3), V)

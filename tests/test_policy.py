@@ -115,8 +115,8 @@ def test_stationary_point_escape_moves_along_negative_curvature():
         def grad(self, x):
             return torch.stack([x[..., 0] - 0.5, -(x[..., 1])], -1)
 
-        def value_and_grad(self, x):  # the policy's hot path: V and grad V in one pass
-            return super().forward(x), self.grad(x)
+        def derivatives(self, x, weights=None, hessian=False):  # the policy's hot path
+            return super().forward(x), self.grad(x), self.hessian(x) if hessian else None
 
         def hessian(self, x):
             return torch.diag(torch.tensor([1.0, -1.0], dtype=x.dtype)).expand(*x.shape[:-1], 2, 2)

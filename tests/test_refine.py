@@ -215,6 +215,31 @@ def test_rollout_gradients_match_finite_differences(fits):
     )
 
 
+def test_loss_is_the_benchmark_sea_and_tracks_it(fits):
+    """The loss measures with the benchmark's quadrilaterals, and its Heun rollout on the
+    coarse grid follows the full-resolution Euler reproduction the benchmark scores."""
+    demos, plain, _ = fits
+    problem = _problem(demos, plain)
+    policy, frame = plain.policy, plain.policy.frame
+    fine = TrajectoryLoss(problem.demos, stride=1)
+    zhat = torch.stack(
+        [frame.to_canonical(r) for r in refine_module.reproduce(policy, demos)]
+    )  # the benchmark's reproductions, canonical
+    from lsdtorch.check.metrics import swept_error_area
+
+    area = float(frame.length) ** 2
+    torch.testing.assert_close(
+        fine.areas(zhat) * area,
+        swept_error_area(refine_module.reproduce(policy, demos), demos),
+        rtol=1e-9,
+        atol=1e-12,
+    )
+    full = refine_module.swept_area(policy, problem, frame)
+    with torch.no_grad():
+        coarse = float(TrajectoryLoss(problem.demos, stride=5)(policy)) * area
+    assert abs(coarse - full) < 0.05 * full, (coarse, full)
+
+
 def test_batched_candidates_equal_one_at_a_time(fits):
     demos, plain, _ = fits
     loss = TrajectoryLoss(_problem(demos, plain).demos, stride=10)

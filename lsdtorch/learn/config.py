@@ -221,16 +221,15 @@ class FitConfig:
         the median demonstration time step.
     refine : int
         Trajectory-level refinement (:mod:`lsdtorch.learn.refine`): SQP iterations on the
-        controller weights against a smooth surrogate of the swept error area through
-        differentiable rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off
-        (the plain fit).
+        controller weights against the swept error area of differentiable coarse-grid
+        rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off (the plain fit).
     refine_energy : int
         Energy steps of the refinement (before the controller's): QPs on the
         trajectory loss under the stage-1 cut set, with the stage-1 search re-run after
         each, then stage 2 re-solved.  ``0``: off.
     refine_stride : int
         The refinement's rollouts use every ``refine_stride``-th demonstration point
-        (the time grid coarsened by that factor).
+        (the time grid coarsened by that factor; Heun steps on it).
     """
 
     eps: float | None = None
@@ -273,7 +272,7 @@ class FitConfig:
     memory_budget: float | None = None
     refine: int = 0
     refine_energy: int = 0
-    refine_stride: int = 4
+    refine_stride: int = 16
     centers: str = "auto"
     center_spacing: float | None = None
     center_shell: int = 1

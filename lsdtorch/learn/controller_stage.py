@@ -102,16 +102,35 @@ def controller_objective(problem: Problem, ctrl: Controller) -> tuple[np.ndarray
     speed = problem.xi_dot.norm(dim=-1)
     floor = torch.minimum(dist / (c.approach_time * duration), speed.max())
     target_p = torch.maximum(problem.near_speed[ok], floor)[:, None] * u[ok]
-    F_o = ctrl.features(problem.objective_points[ok])  # (N_o, n, n_vars)
-    F_d = ctrl.features(problem.xi, ctrl.energy.grad(problem.xi))  # (N_d, n, n_vars)
-    P, q = least_squares(
-        [
-            (F_o.reshape(-1, ctrl.n_vars), target_p.reshape(-1), c.alpha_c),
-            (F_d.reshape(-1, ctrl.n_vars), problem.xi_dot.reshape(-1), 1 - c.alpha_c),
-        ],
-        c.controller_ridge,
-    )
+    terms = [
+        (problem.objective_points[ok], target_p, c.alpha_c),
+        (problem.xi, problem.xi_dot, 1 - c.alpha_c),
+    ]
+    rows: list[tuple] = []
+    for x, target, weight in terms:
+        if ctrl.structure == "diagonal":  # f_j reads only the columns (i, j) and w_v
+            rows += _diagonal_rows(ctrl, x, target, weight)
+        else:
+            F = ctrl.features(x)  # (N, n, n_vars)
+            rows.append((F.reshape(-1, ctrl.n_vars), target.reshape(-1), weight))
+    P, q = least_squares(rows, c.controller_ridge, ctrl.n_vars)
     return P * n, q * n  # per point, not per coordinate
+
+
+def _diagonal_rows(
+    ctrl: Controller, x: torch.Tensor, target: torch.Tensor, weight: float
+) -> list[tuple]:
+    """The rows ``f_j(x) = target_j`` of a diagonal controller, one block per coordinate ``j``
+    (:func:`~lsdtorch.learn.qp.least_squares`): columns ``(i, j)`` of every RBF and ``w_v``."""
+    n, k = ctrl.n, len(ctrl.rbf)
+    g = ctrl.rbf.gradients(x)  # (N, K, n)
+    eg = ctrl.energy.grad(x)  # (N, n)
+    out = []
+    for j in range(n):
+        cols = [i * n + j for i in range(k)] + [ctrl.n_vars - 1]
+        R = torch.cat([g[:, :, j], eg[:, j : j + 1]], dim=-1)
+        out.append((R, target[:, j], weight, cols, len(x) * n))
+    return out
 
 
 class ControllerSearch:
@@ -133,9 +152,7 @@ class ControllerSearch:
             energy = ctrl.energy
             self.boundary = BoundaryRows(
                 problem,
-                lambda pts, nrm: torch.einsum(
-                    "pj,pjk->pk", nrm, ctrl.features(pts, energy.grad(pts))
-                ),
+                lambda pts, nrm: ctrl.features_along(pts, nrm, energy.grad(pts)),
                 sign=-1.0,
             )
             speed = problem.xi_dot.norm(dim=-1)
@@ -236,7 +253,7 @@ class DescentRows:
             return self.g.new_zeros(0, self.ctrl.n_vars)
         return torch.cat(
             [
-                torch.einsum("pj,pjk->pk", self.g[k], self.ctrl.features(self.points[k], self.g[k]))
+                self.ctrl.features_along(self.points[k], self.g[k], self.g[k])
                 for k in index.split(4096)
             ]
         )

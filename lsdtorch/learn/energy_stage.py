@@ -99,11 +99,11 @@ def energy_objective(problem: Problem, energy: Energy) -> tuple[np.ndarray, np.n
     """``alpha J^lp + (1 - alpha) J^ld`` (eqs. 12-14) as the QP's ``(P, q)``."""
     c = problem.config
     u, ok = unit(problem.near_points - problem.objective_points)
-    D_o = energy.grad_features(problem.objective_points[ok])  # (N_o, n, n_vars)
-    R_lp = -torch.einsum("pj,pjk->pk", u[ok], D_o)  # -grad V . (near(x) - x) / |...|
+    R_lp = -energy.grad_features_along(
+        problem.objective_points[ok], u[ok]
+    )  # -grad V . (near(x) - x) / |...|
     vhat, okd = unit(problem.xi_dot)
-    D_d = energy.grad_features(problem.xi[okd])  # (N_d, n, n_vars)
-    R_ld = -torch.einsum("pj,pjk->pk", vhat[okd], D_d)  # -grad V . xi_dot / |xi_dot|
+    R_ld = -energy.grad_features_along(problem.xi[okd], vhat[okd])  # -grad V . xi_dot / |xi_dot|
     return least_squares(
         [
             (R_lp, torch.full((len(R_lp),), c.beta, dtype=torch.float64), c.alpha),
@@ -162,7 +162,7 @@ class EnergySearch:
         if problem.obstacles is not None:
             self.boundary = BoundaryRows(
                 problem,
-                lambda pts, nrm: torch.einsum("pj,pjk->pk", nrm, energy.grad_features(pts)),
+                lambda pts, nrm: energy.grad_features_along(pts, nrm),
             )
 
     def __call__(self, theta: np.ndarray) -> Cuts:
@@ -243,7 +243,7 @@ class EnergySearch:
         if len(flat):
             d, ok = unit(energy.grad(flat))
             d = torch.where(ok[:, None], d, unit(flat)[0])
-            rows = -torch.einsum("pj,pjk->pk", d, energy.grad_features(flat))
+            rows = -energy.grad_features_along(flat, d)
             # twice the floor: slack for the states nearby
             slope = Cuts(rows.numpy(), np.full(len(flat), -2 * floor), "slope floor", len(flat))
         if problem.obstacles is not None and len(bad):

@@ -42,30 +42,45 @@ _PIQP_ATTEMPTS: tuple[dict[str, Any], ...] = (
 
 
 def least_squares(
-    rows: list[tuple[torch.Tensor, torch.Tensor, float]], ridge: float
+    rows: list[tuple], ridge: float, n_vars: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """``sum_k w_k / N_k ||R_k theta - t_k||^2`` plus a ridge, as ``(P, q)`` of ``1/2 theta^T P theta + q^T theta``.
 
     Parameters
     ----------
-    rows : list of (R, t, w)
+    rows : list of (R, t, w) or (R, t, w, cols, count)
         ``R`` ``(N_k, n_vars)``, targets ``t`` ``(N_k,)``, weight ``w``; each term is a mean
         over its rows, so the weights are the paper's ``alpha`` mixtures (eqs. 14 and 19).
+        A block of a sparse term: ``R`` ``(N, len(cols))`` holds only the columns
+        ``cols`` (the others are zero in these rows), and the mean is over ``count`` rows
+        (all blocks of the term together).
     ridge : float
         Tikhonov weight on ``theta``, relative to the median diagonal of ``P`` (robust
         to a few columns of another scale, such as the bowl's; scale-free).
+    n_vars : int, optional
+        The number of variables (needed when every term is a block).
     """
-    P: Any = 0.0
-    q: Any = 0.0
-    for R, t, w in rows:
+    if n_vars is None:
+        n_vars = next(r[0].shape[1] for r in rows if len(r) == 3)
+    P = torch.zeros(n_vars, n_vars, dtype=torch.float64)
+    q = torch.zeros(n_vars, dtype=torch.float64)
+    for term in rows:
+        R, t, w = term[:3]
+        cols, count = (term[3], term[4]) if len(term) > 3 else (None, len(R))
         if len(R) == 0 or w == 0:
             continue
-        P = P + (2 * w / len(R)) * R.T @ R
-        q = q - (2 * w / len(R)) * R.T @ t
-    P = P.numpy()
-    P = 0.5 * (P + P.T)
-    P[np.diag_indices_from(P)] += ridge * float(np.median(np.diag(P)))
-    return P, q.numpy()
+        scale = 2 * w / count
+        if cols is None:
+            P += scale * R.T @ R
+            q -= scale * R.T @ t
+        else:
+            idx = torch.as_tensor(cols)
+            P[idx[:, None], idx[None, :]] += scale * R.T @ R
+            q[idx] -= scale * R.T @ t
+    Pn = P.numpy()
+    Pn = 0.5 * (Pn + Pn.T)
+    Pn[np.diag_indices_from(Pn)] += ridge * float(np.median(np.diag(Pn)))
+    return Pn, q.numpy()
 
 
 def solve_qp(P, q, G=None, h=None, A=None, b=None, lb=None, ub=None) -> np.ndarray:

@@ -1,8 +1,8 @@
 """Trajectory-level refinement: the swept error area through differentiable rollouts, the certificate kept.
 
 The two stages fit *velocities* (eqs. 14 and 19); what the benchmark scores is the
-*trajectory* (the SEA, :mod:`lsdtorch.check.metrics`).  This stage optimises a smooth
-surrogate of the SEA directly, through batched forward-Euler rollouts of the stabilised
+*trajectory* (the SEA, :mod:`lsdtorch.check.metrics`).  This stage optimises the SEA
+itself, on a coarser time grid, through batched differentiable rollouts of the stabilised
 policy -- the real :class:`~lsdtorch.models.Energy`, :class:`~lsdtorch.models.Controller`
 and :class:`~lsdtorch.models.DescentLaw` modules under autograd, the runtime projection
 applied at every step -- and keeps every guarantee of the fit:
@@ -23,16 +23,20 @@ applied at every step -- and keeps every guarantee of the fit:
 * the best iterate is kept (never worse than the plain fit on the loss), and then
   compared with the plain fit on the benchmark's own metric, the swept error area of
   full-resolution Euler reproductions (:func:`~lsdtorch.check.metrics.score`): the loss
-  is a surrogate on a coarser time grid, and where it misleads (LASA ``heee``: 168 ->
-  205 mm²) the plain fit is kept; :func:`~lsdtorch.fit` verifies the result like any fit.
+  lives on a coarser time grid, and where it misleads the plain fit is kept;
+  :func:`~lsdtorch.fit` verifies the result like any fit.
 
 The loss (:class:`TrajectoryLoss`): the demonstrations in the fit's canonical frame,
 every ``refine_stride``-th point (the time grid coarsened), all of them in one batch;
-the reproduction ``z_{t+1} = z_t + dt_t v(z_t)`` from each start; and the sum over
-steps of the areas of the two triangles ``(zhat_t, zhat_{t+1}, xi_{t+1})`` and
-``(zhat_t, xi_{t+1}, xi_t)`` that split each quadrilateral of the SEA (equal to its
-area when it is convex), each ``1/2 sqrt(|u|^2 |v|^2 - (u.v)^2 + delta^2)`` with a tiny
-``delta`` so the gradient exists everywhere; mean over the demonstrations.
+from each start, Heun steps (explicit trapezoid, two velocity evaluations) over the
+coarse grid, ``z' = z + h/2 (v(z) + v(z + h v(z)))``; and the SEA of those points
+against the kept demonstration points, with the benchmark's own quadrilateral areas
+(:func:`~lsdtorch.check.metrics.quad_areas`: shoelace, bow-ties as two lobes); mean over
+the demonstrations.  The benchmark integrates with Euler at every demonstration point;
+Heun on the coarse grid follows that trajectory far more closely than Euler on the same
+grid (LASA GShape, stride 16 vs Euler at stride 8: largest position error 0.9 vs 6.6 mm
+at about the same cost), so the loss tracks the score (GShape plain fit: loss 266.6,
+SEA 271.9 mm²; the earlier triangle-split surrogate read 403 there).
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ import numpy as np
 import torch
 
 from .._validation import check_positive
-from ..check.metrics import reproduce, swept_error_area
+from ..check.metrics import quad_areas, reproduce, swept_error_area
 from ..datasets import Demonstrations
 from ..exceptions import ConfigError, QPSolveError
 from ..models.controller import Controller
@@ -68,11 +72,12 @@ __all__ = [
     "velocity",
 ]
 
-#: ``delta`` of the smoothed triangle areas, in canonical area units (lengths over L).
-AREA_SMOOTHING = 1e-6
-
 #: Line-search steps tried together (one batched rollout) along the QP's step.
-LINE_STEPS = (1.0, 0.5, 0.25)
+LINE_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03)
+
+#: Factors on the energy model's curvature tried in turn (shorter steps) until a step
+#: lowers the loss.
+ENERGY_DAMPING = (1.0, 4.0, 16.0)
 
 #: Growth of the model's curvature when no step lowers the loss.
 DAMPING_GROWTH = 4.0
@@ -150,7 +155,7 @@ class RefineReport:
 
 
 class TrajectoryLoss:
-    """The full-horizon SEA surrogate of the module docstring, on canonical demonstrations.
+    """The swept error area of coarse-grid reproductions, on canonical demonstrations (module docstring).
 
     Parameters
     ----------
@@ -158,8 +163,6 @@ class TrajectoryLoss:
         In the policy's canonical frame (``Problem.demos``; goal at the origin).
     stride : int
         Keep every ``stride``-th point of each demonstration (and its last).
-    smoothing : float
-        ``delta`` of the triangle areas (canonical area units).
 
     Attributes
     ----------
@@ -177,17 +180,16 @@ class TrajectoryLoss:
     >>> t = torch.linspace(0, 1, 41, dtype=torch.float64)
     >>> demos = Demonstrations([torch.stack([1 - t, (1 - t) ** 2], -1)], dt=0.025)
     >>> loss = TrajectoryLoss(demos, stride=4)
-    >>> tuple(loss.xi.shape), float(loss.areas(loss.xi).sum()) < 1e-5
-    ((1, 11, 2), True)
+    >>> tuple(loss.xi.shape), float(loss.areas(loss.xi).sum())
+    ((1, 11, 2), 0.0)
     """
 
-    def __init__(self, demos: Demonstrations, stride: int = 4, smoothing: float = AREA_SMOOTHING):
+    def __init__(self, demos: Demonstrations, stride: int = 16):
         if not isinstance(demos, Demonstrations):
             raise ConfigError(
                 f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
             )
         check_positive(stride, "stride", integer=True)
-        check_positive(smoothing, "smoothing")
         pts, steps = [], []
         for p, t in zip(demos.positions, demos.times, strict=True):
             idx = torch.arange(0, len(p), stride)
@@ -199,20 +201,14 @@ class TrajectoryLoss:
         self.xi = torch.stack([torch.cat([p, p[-1:].expand(T - len(p), -1)]) for p in pts])
         self.dt = torch.stack([torch.cat([s, s.new_zeros(T - 1 - len(s))]) for s in steps])
         self.mask = (self.dt > 0).to(self.xi.dtype)
-        self.smoothing = float(smoothing)
 
     def areas(self, zhat: torch.Tensor) -> torch.Tensor:
-        """Smoothed SEA of reproductions ``zhat`` ``(..., n_demos, n_steps, n)`` -> ``(..., n_demos)``."""
+        """SEA of reproductions ``zhat`` ``(..., n_demos, n_steps, n)`` -> ``(..., n_demos)``:
+        :func:`~lsdtorch.check.metrics.quad_areas`, the benchmark's own quadrilaterals."""
         xi = self.xi.to(zhat)
         a, b, c, d = zhat[..., :-1, :], zhat[..., 1:, :], xi[..., 1:, :], xi[..., :-1, :]
-        area = self._triangle(a, b, c) + self._triangle(a, c, d)  # (..., n_demos, n_steps - 1)
+        area = quad_areas(a, b, c, d)  # (..., n_demos, n_steps - 1)
         return (area * self.mask.to(zhat)).sum(-1)
-
-    def _triangle(self, p: torch.Tensor, q: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-        u, v = q - p, r - p
-        gram = (u * u).sum(-1) * (v * v).sum(-1) - (u * v).sum(-1) ** 2
-        d2 = self.smoothing**2
-        return 0.5 * ((gram.clamp_min(0) + d2).sqrt() - d2**0.5)
 
     def rollout(
         self,
@@ -245,8 +241,10 @@ class TrajectoryLoss:
         z = self.xi[:, 0].to(theta).expand(count, -1, -1)  # (C, n_demos, n)
         dt = self.dt.to(theta)
         out = [z]
-        for k in range(dt.shape[1]):
-            z = z + dt[:, k, None] * velocity(policy, z, theta, w)
+        for k in range(dt.shape[1]):  # Heun: tracks the fine Euler reproduction (module docstring)
+            h = dt[:, k, None]
+            v = velocity(policy, z, theta, w)
+            z = z + 0.5 * h * (v + velocity(policy, z + h * v, theta, w))
             out.append(z)
         traj = torch.stack(out, dim=-2)  # (C, n_demos, n_steps, n)
         return traj if batched else traj[0]
@@ -267,20 +265,15 @@ def velocity(
     """The policy's canonical velocity at ``z`` ``(C, B, n)`` for controller weights ``theta`` ``(C, n_vars)``.
 
     The same map as :meth:`StablePolicy.forward` (base, law, barrier), with the weights
-    as inputs: ``f = F(z) theta`` (:meth:`Controller.features`) and, with energy weights
-    ``w`` ``(C, K + 1)``, ``V`` and ``grad V`` from :meth:`Energy.value_features` and
-    :meth:`Energy.grad_features` (``V`` is linear in ``w``).
+    as inputs: :meth:`Controller.forward` and, with energy weights ``w`` ``(C, K + 1)``,
+    :meth:`Energy.derivatives` take them in place of the modules' own (both are linear
+    in their weights), one weight vector per batch ``z[c]``.
     """
     energy = policy.energy_model
-    if w is None:
-        value, g = energy.value_and_grad(z)
-    else:
-        wb = w[:, None, :]  # (C, 1, K + 1)
-        value = (energy.value_features(z) * wb).sum(-1)  # (C, B)
-        g = (energy.grad_features(z) * wb[..., None, :]).sum(-1)  # (C, B, n)
-    F = cast(Controller, policy.base).features(z, g)  # (C, B, n, n_vars)
-    u = (F * theta[:, None, None, :]).sum(-1)  # (C, B, n)
-    v = policy.law(energy, z, u, value, g) if policy.project else u
+    hessian = policy.project and policy.law.needs_hessian
+    value, g, H = energy.derivatives(z, w, hessian=hessian)
+    u = cast(Controller, policy.base)(z, g, weights=theta)  # (C, B, n)
+    v = policy.law(energy, z, u, value, g, H) if policy.project else u
     if policy.barrier is not None:
         v = policy.barrier.filter(z, v)
     return v
@@ -488,7 +481,12 @@ def _bfgs(B: np.ndarray, s: np.ndarray, yv: np.ndarray) -> np.ndarray:
 
 
 def energy_qp_step(
-    problem: Problem, energy: Energy, grad: np.ndarray, loss: float, rows: Cuts | None = None
+    problem: Problem,
+    energy: Energy,
+    grad: np.ndarray,
+    loss: float,
+    rows: Cuts | None = None,
+    damping: float = 1.0,
 ) -> tuple[Energy, StageReport]:
     """One certified energy step: the QP of a trajectory loss's linear model, under the cut set.
 
@@ -510,6 +508,8 @@ def energy_qp_step(
         The loss there (canonical units).
     rows : Cuts, optional
         The cut set to keep (``StageReport.rows`` of stage 1).
+    damping : float
+        A factor on the model's curvature (``tau``): larger, a shorter step.
 
     Returns
     -------
@@ -521,7 +521,7 @@ def energy_qp_step(
     c = problem.config
     w0 = energy.weights.detach().numpy().copy()
     P, _ = energy_objective(problem, energy)
-    B = _model_scale(P, grad, loss) * P
+    B = damping * _model_scale(P, grad, loss) * P
     A, b, lb = origin_constraints(problem, energy)
     trial = Energy(energy.rbf, energy.weights.detach().clone())
     search = EnergySearch(problem, trial)
@@ -543,19 +543,33 @@ def energy_qp_step(
 
 
 def _energy_step(problem, frame, policy, loss, energy_report, f, report, build):
-    """One energy QP step; the new policy, reports and loss, or ``None`` if it does not lower the loss."""
+    """One energy QP step; the new policy, reports and loss, or ``None`` if it does not lower the loss.
+
+    The step is tried with the model's curvature times each of :data:`ENERGY_DAMPING` in
+    turn (shorter steps) until the loss with the controller weights held falls; only
+    then is stage 2 re-solved on the new energy (and the loss checked again)."""
     energy = policy.energy_model
     theta = policy.base.weights.detach().clone()
     f_now, g = _value_and_grad(report, loss, policy, theta, energy.weights)
-    rep = StageReport("energy refinement")
-    try:
-        trial, rep = energy_qp_step(problem, energy, g, f_now, energy_report.rows)
-    except QPSolveError:
+    trial = None
+    for damping in ENERGY_DAMPING:
+        rep = StageReport("energy refinement")
+        try:
+            trial, rep = energy_qp_step(problem, energy, g, f_now, energy_report.rows, damping)
+        except QPSolveError:
+            return None
+        finally:
+            report._add(rep)
+        if not rep.converged:
+            return None
+        with torch.no_grad():
+            w = trial.weights.detach()
+            f_held = float(_timed(report, lambda w=w: loss(policy, theta, w)))
+        if f_held < f:
+            break
+    else:
         return None
-    finally:
-        report._add(rep)
-    if not rep.converged:
-        return None
+    assert trial is not None
     t = time.perf_counter()
     ctrl, sigma, cap, c_rep = fit_controller_stage(problem, trial)
     new = build(problem, frame, trial, ctrl, sigma, cap)

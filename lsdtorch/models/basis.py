@@ -8,8 +8,8 @@ Each basis maps states ``x`` of shape ``(..., n)`` (relative to the goal) to
 
 with ``K`` the number of basis functions.  These full feature tensors build the QPs
 (paper eqs. 10 and 15 are linear in the weights).  The hot path of a trained policy
-never materialises ``(..., K, n)``: :meth:`GaussianRBF.weighted_value` and
-:meth:`GaussianRBF.weighted_grad` contract the weights first and only keep
+never materialises ``(..., K, n)``: :meth:`GaussianRBF.weighted` (value, gradient and
+Hessian from one pass) contracts the weights first and only keeps
 ``(..., K)`` temporaries.  All formulas are analytic; the tests check them against
 autograd.
 """
@@ -172,40 +172,68 @@ class GaussianRBF(nn.Module):
         outer = d.unsqueeze(-1) * d.unsqueeze(-2) - iv[:, None, None] * eye  # (..., K, n, n)
         return outer * phi[..., None, None]
 
+    def weighted(
+        self, x: torch.Tensor, w: torch.Tensor, hessian: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``sum_i w_i phi_i``, its gradient and (optionally) its Hessian, from one pass over the RBFs.
+
+        Only ``(..., K)`` temporaries: with ``a_i = w_i phi_i / s_i^2``, ``b_i = a_i / s_i^2``
+        and ``d_i = x - c_i``, the gradient is ``-sum_i a_i d_i = A c - (sum a) x`` and the
+        Hessian ``sum_i b_i d_i d_i^T - (sum a) I`` with
+        ``sum_i b_i d_i d_i^T = (sum b) x x^T - x m^T - m x^T + sum_i b_i c_i c_i^T``,
+        ``m = sum_i b_i c_i``.
+
+        Parameters
+        ----------
+        x : torch.Tensor, shape (..., n)
+        w : torch.Tensor, shape (K,) or (C, K)
+            Weights; ``C`` weight vectors need ``x`` of shape ``(C, ..., n)`` (each batch
+            ``x[c]`` with its own ``w[c]``).
+        hessian : bool
+            Also return the Hessian (else ``None``).
+
+        Returns
+        -------
+        value (...), grad (..., n), hessian (..., n, n) or None
+        """
+        n = x.shape[-1]
+        c = self.centers.to(x.dtype)
+        iv = self.inv_var.to(x.dtype)
+        if w.ndim > 1:  # (C, K) against x (C, ..., n): broadcast over the middle axes
+            w = w.reshape(w.shape[0], *([1] * (x.ndim - 2)), w.shape[-1])
+        phi = self.values(x)  # (..., K)
+        value = (phi * w).sum(-1) if w.ndim > 1 else phi @ w
+        a = phi * (iv * w)  # (..., K)
+        sa = a.sum(-1, keepdim=True)  # (..., 1)
+        grad = a @ c - sa * x
+        if not hessian:
+            return value, grad, None
+        b = a * iv
+        m = (b @ c).unsqueeze(-1)  # (..., n, 1)
+        cc = (c.unsqueeze(-1) * c.unsqueeze(-2)).reshape(-1, n * n)  # (K, n*n)
+        xo = x.unsqueeze(-1)  # (..., n, 1)
+        H = (b @ cc).reshape(*x.shape[:-1], n, n) + b.sum(-1)[..., None, None] * (
+            xo * xo.transpose(-1, -2)
+        )
+        H = H - xo * m.transpose(-1, -2) - m * xo.transpose(-1, -2)
+        eye = torch.eye(n, dtype=x.dtype, device=x.device)
+        return value, grad, H - sa.unsqueeze(-1) * eye
+
     def weighted_value(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """``sum_i w_i phi_i(x)``: ``(..., n) -> (...)``."""
         return self.values(x) @ w
 
     def weighted_grad(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """``sum_i w_i grad phi_i(x)`` without ``(..., K, n)`` temporaries: ``(..., n) -> (..., n)``."""
-        a = self.values(x) * (self.inv_var.to(x.dtype) * w)  # (..., K)
-        return a @ self.centers.to(x.dtype) - a.sum(-1, keepdim=True) * x
+        """``sum_i w_i grad phi_i(x)`` without ``(..., K, n)`` temporaries: ``(..., n) -> (..., n)``
+        (:meth:`weighted`)."""
+        return self.weighted(x, w)[1]
 
     def weighted_hessian(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """``sum_i w_i Hess phi_i(x)`` without ``(..., K, n, n)`` temporaries: ``(..., n) -> (..., n, n)``.
-
-        With ``b_i = w_i phi_i / s_i^4`` and ``d_i = x - c_i``:
-        ``sum_i b_i d_i d_i^T = (sum b) x x^T - x m^T - m x^T + sum_i b_i c_i c_i^T``,
-        ``m = sum_i b_i c_i``; the identity part is ``-(sum_i w_i phi_i / s_i^2) I``.
-        """
-        n = self.n
-        c = self.centers.to(x.dtype)
-        iv = self.inv_var.to(x.dtype)
-        wphi = self.values(x) * (iv * w)  # (..., K): w_i phi_i / s_i^2
-        b = wphi * iv  # (..., K)
-        m = b @ c  # (..., n)
-        cc = (c.unsqueeze(-1) * c.unsqueeze(-2)).reshape(-1, n * n)  # (K, n*n)
-        H = (b @ cc).reshape(*x.shape[:-1], n, n)  # (..., n, n)
-        xo = x.unsqueeze(-1)  # (..., n, 1)
-        mo = m.unsqueeze(-1)
-        H = (
-            H
-            + b.sum(-1)[..., None, None] * (xo * xo.transpose(-1, -2))
-            - xo * mo.transpose(-1, -2)
-            - mo * xo.transpose(-1, -2)
-        )
-        eye = torch.eye(n, dtype=x.dtype, device=x.device)
-        return H - wphi.sum(-1)[..., None, None] * eye
+        """``sum_i w_i Hess phi_i(x)`` without ``(..., K, n, n)`` temporaries: ``(..., n) -> (..., n, n)``
+        (:meth:`weighted`)."""
+        H = self.weighted(x, w, hessian=True)[2]
+        assert H is not None
+        return H
 
     def extra_repr(self) -> str:
         return f"K={len(self)}, n={self.n}"

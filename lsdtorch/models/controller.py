@@ -84,17 +84,34 @@ class Controller(nn.Module):
         per = self.n if self.structure == "diagonal" else self.n * self.n
         return len(self.rbf) * per + 1
 
-    def _matrices(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    def _matrices(
+        self, dtype: torch.dtype, weights: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``W`` ``(..., K, n)`` (diagonal) or ``(..., K, n, n)`` and ``w_v`` ``(...)``."""
         k, n = len(self.rbf), self.n
-        w = self.weights.to(dtype)
-        if self.structure == "diagonal":
-            return w[:-1].reshape(k, n), w[-1]
-        return w[:-1].reshape(k, n, n), w[-1]
+        w = (self.weights if weights is None else weights).to(dtype)
+        per = (n,) if self.structure == "diagonal" else (n, n)
+        return w[..., :-1].reshape(*w.shape[:-1], k, *per), w[..., -1]
 
-    def forward(self, x: torch.Tensor, energy_grad: torch.Tensor | None = None) -> torch.Tensor:
-        """``f(x)``: ``(..., n) -> (..., n)``; pass ``energy_grad = grad V(x)`` when known."""
+    def forward(
+        self,
+        x: torch.Tensor,
+        energy_grad: torch.Tensor | None = None,
+        weights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``f(x)``: ``(..., n) -> (..., n)``; pass ``energy_grad = grad V(x)`` when known.
+
+        ``weights`` ``(n_vars,)`` or ``(C, n_vars)`` replace the module's (``f`` is linear
+        in them; differentiable); ``C`` of them need ``x`` of shape ``(C, ..., n)``.
+        """
         check_last_dim(x, "x", self.n)
-        W, wv = self._matrices(x.dtype)
+        W, wv = self._matrices(x.dtype, weights)
+        shape = x.shape
+        if wv.ndim:  # C weight vectors: x as (C, P, n), one batch of states each
+            x = x.reshape(wv.shape[0], -1, self.n)
+            wv = wv[:, None, None]
+            if energy_grad is not None:
+                energy_grad = energy_grad.reshape(x.shape)
         c = self.rbf.centers.to(x.dtype)
         a = self.rbf.values(x) * self.rbf.inv_var.to(
             x.dtype
@@ -104,14 +121,12 @@ class Controller(nn.Module):
             f = a @ (W * c) - (a @ W) * x
         else:
             # f = -sum_i a_i W_i (x - c_i)
-            M = (a @ W.reshape(len(self.rbf), -1)).reshape(
-                *x.shape[:-1], self.n, self.n
-            )  # (..., n, n)
-            Wc = torch.einsum("kij,kj->ki", W, c)  # (K, n)
+            M = (a @ W.flatten(-2)).unflatten(-1, (self.n, self.n))  # (..., n, n)
+            Wc = (W * c.unsqueeze(-2)).sum(-1)  # (..., K, n): W_i c_i
             f = a @ Wc - (M @ x.unsqueeze(-1)).squeeze(-1)
         if energy_grad is None:
             energy_grad = self.energy.grad(x)
-        return f + wv * energy_grad
+        return (f + wv * energy_grad).reshape(shape)
 
     def features(self, x: torch.Tensor, energy_grad: torch.Tensor | None = None) -> torch.Tensor:
         """``d f / d theta``: ``(..., n) -> (..., n, n_vars)``.
@@ -133,6 +148,22 @@ class Controller(nn.Module):
         if energy_grad is None:
             energy_grad = self.energy.grad(x)
         return torch.cat([F, energy_grad.unsqueeze(-1)], dim=-1)
+
+    def features_along(
+        self, x: torch.Tensor, d: torch.Tensor, energy_grad: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``d . f`` as a row in the weights (``d^T`` :meth:`features`) without
+        ``(..., n, n_vars)`` temporaries: ``x, d (..., n) -> (..., n_vars)``."""
+        check_last_dim(x, "x", self.n)
+        g = self.rbf.gradients(x)  # (..., K, n)
+        if self.structure == "diagonal":  # variable (i, j): d_j d phi_i / d x_j
+            F = g * d.unsqueeze(-2)
+        else:  # variable (i, j, l): d_j d phi_i / d x_l
+            F = d.unsqueeze(-2).unsqueeze(-1) * g.unsqueeze(-2)
+        if energy_grad is None:
+            energy_grad = self.energy.grad(x)
+        row = (d * energy_grad).sum(-1, keepdim=True)
+        return torch.cat([F.reshape(*x.shape[:-1], -1), row], dim=-1)
 
     def extra_repr(self) -> str:
         return f"structure={self.structure!r}, n_vars={self.n_vars}"

@@ -189,21 +189,62 @@ class DescentLaw(nn.Module):
         return curvature + (M3 * flat / 3).reshape(reach.shape)
 
     # -- the law --------------------------------------------------------------------------
+    def _params(self, dtype: torch.dtype) -> dict[str, float | torch.Tensor]:
+        """The hyperparameters for one call: plain floats in eager mode (no tensor op per
+        use), the buffers themselves under ``torch.compile`` / ``torch.export`` (so the
+        traced graph keeps reading them)."""
+        names = (
+            "sigma",
+            "descent_cap",
+            "min_descent_speed",
+            "min_descent_radius",
+            "rate",
+            "rate_speed",
+            "max_speed",
+            "dt",
+            "stationary_tol",
+            "goal_radius",
+        )
+        if _tracing():
+            t = {k: getattr(self, k).to(dtype) for k in names}
+            rs = t["rate_speed"]
+            t["rate_speed"] = torch.where(torch.isfinite(rs), rs, t["max_speed"])
+            return dict(t)
+        q = {k: float(getattr(self, k)) for k in names}
+        if not math.isfinite(q["rate_speed"]):
+            q["rate_speed"] = q["max_speed"]
+        return dict(q)
+
+    @property
+    def needs_hessian(self) -> bool:
+        """Whether the law reads ``Hess V(z)`` at every state (the discrete-time bound, step 4)."""
+        return _tracing() or float(self.dt) > 0
+
+    def _rho(
+        self,
+        zn: torch.Tensor,
+        gn: torch.Tensor,
+        value: torch.Tensor | None,
+        p: dict[str, float | torch.Tensor],
+    ) -> torch.Tensor:
+        """``rho`` from ``|z|``, ``|g|`` and ``V`` (same shapes; module docstring)."""
+        tracing = _tracing()
+        rho = p["sigma"] * gn.clamp_max(p["descent_cap"])
+        if tracing or p["min_descent_speed"] > 0:  # 0: the floor is 0 <= rho
+            floor = p["min_descent_speed"] * (zn / p["min_descent_radius"]).clamp_max(1.0)
+            rho = torch.maximum(rho, floor)
+        if value is not None and (tracing or p["rate"] > 0):
+            tiny = torch.finfo(gn.dtype).tiny ** 0.5
+            want = p["rate"] * value.clamp_min(0) / gn.clamp_min(tiny)
+            rho = torch.maximum(rho, want.clamp_max(p["rate_speed"]))
+        return rho
+
     def speed_along(
         self, z: torch.Tensor, gn: torch.Tensor, value: torch.Tensor | None
     ) -> torch.Tensor:
         """``rho``: the speed asked along ``-g / |g|`` (module docstring): ``(..., n), (...) -> (...)``."""
-        dt = z.dtype
-        rho = self.sigma.to(dt) * gn.clamp_max(self.descent_cap.to(dt))
-        floor = self.min_descent_speed.to(dt) * (
-            torch.linalg.vector_norm(z, dim=-1) / self.min_descent_radius.to(dt)
-        ).clamp_max(1.0)
-        rho = torch.maximum(rho, floor)
-        if value is not None:
-            tiny = torch.finfo(dt).tiny ** 0.5
-            want = self.rate.to(dt) * value.clamp_min(0) / gn.clamp_min(tiny)
-            rho = torch.maximum(rho, want.clamp_max(self._rate_speed(dt)))
-        return rho
+        zn = torch.linalg.vector_norm(z, dim=-1)
+        return self._rho(zn, gn, value, self._params(z.dtype))
 
     def descent_margin(
         self, z: torch.Tensor, g: torch.Tensor, value: torch.Tensor | None = None
@@ -212,10 +253,6 @@ class DescentLaw(nn.Module):
         gn = torch.linalg.vector_norm(g, dim=-1)
         return gn * self.speed_along(z, gn, value)
 
-    def _rate_speed(self, dtype: torch.dtype) -> torch.Tensor:
-        s = self.rate_speed.to(dtype)
-        return torch.where(torch.isfinite(s), s, self.max_speed.to(dtype))
-
     def forward(
         self,
         energy: Energy,
@@ -223,59 +260,72 @@ class DescentLaw(nn.Module):
         u: torch.Tensor,
         value: torch.Tensor | None = None,
         g: torch.Tensor | None = None,
+        hessian: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Apply the law (module docstring): ``z, u (..., n)`` -> ``v (..., n)``.
 
         ``value`` (``V(z)``) and ``g`` (``grad V(z)``) may be passed when known (both or
-        neither).  A row of ``u`` with a NaN or inf entry is replaced by 0 first (so ``v``
-        is pure descent there).
+        neither), and ``hessian`` (``Hess V(z)``, ``(..., n, n)``) with them
+        (:meth:`Energy.derivatives` gives all three from one pass; read only where
+        :attr:`needs_hessian`).  A row of ``u`` with a NaN or inf entry is replaced by 0
+        first (so ``v`` is pure descent there).
         """
         if value is None or g is None:
-            value, g = energy.value_and_grad(z)
-        u = torch.where(
-            torch.isfinite(u).all(-1, keepdim=True),
-            u,
-            torch.zeros((), dtype=u.dtype, device=u.device),
-        )
+            value, g, hessian = energy.derivatives(z, hessian=self.needs_hessian)
+        p = self._params(z.dtype)
+        u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, 0.0)
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
         gn = g2.sqrt()
-        margin = (gn[..., 0] * self.speed_along(z, gn[..., 0], value)).unsqueeze(-1)
+        zn = torch.linalg.vector_norm(z, dim=-1, keepdim=True)
+        margin = gn * self._rho(zn, gn, value.unsqueeze(-1), p)
         excess = torch.relu((g * u).sum(-1, keepdim=True) + margin)
         v = u - (excess / g2.clamp_min(tiny)) * g  # 1. projection
-        v = self._bounded(energy, z, v, g, gn)  # 3.-4.
-        r = self.goal_radius.to(z.dtype)
-        stationary = (gn < self.stationary_tol.to(z.dtype)) & (
-            (z * z).sum(-1, keepdim=True) > r * r
-        )
+        v = self._bounded(energy, z, v, g, gn, hessian, p)  # 3.-4.
+        stationary = gn < p["stationary_tol"]
+        if not _tracing() and not bool(stationary.any()):
+            return v
+        stationary = stationary & (zn > p["goal_radius"])
         return self._escape(energy, z, v, stationary)  # 2. (exactly at stationary points)
 
     def _bounded(
-        self, energy: Energy, z: torch.Tensor, v: torch.Tensor, g: torch.Tensor, gn: torch.Tensor
+        self,
+        energy: Energy,
+        z: torch.Tensor,
+        v: torch.Tensor,
+        g: torch.Tensor,
+        gn: torch.Tensor,
+        hessian: torch.Tensor | None = None,
+        p: dict[str, float | torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Steps 3-4: ``|v| <= max_speed`` and ``V(z + dt v) < V(z)``, keeping the descent.
 
         "No bound" is a huge finite speed rather than ``inf``, so that no ``inf * 0`` turns
         a gradient into NaN.
         """
-        dtype = z.dtype
-        tiny = torch.finfo(dtype).tiny ** 0.5
-        huge = torch.finfo(dtype).max ** 0.25
+        p = self._params(z.dtype) if p is None else p
+        tiny = torch.finfo(z.dtype).tiny ** 0.5
+        huge = torch.finfo(z.dtype).max ** 0.25
         ghat = g / gn.clamp_min(tiny)
         a = -(ghat * v).sum(-1, keepdim=True)  # speed along -g (>= rho >= 0)
         w = v + a * ghat  # the part across g
         wn = torch.linalg.vector_norm(w, dim=-1, keepdim=True)
-        S = self.max_speed.to(dtype).clamp_max(huge)
-        step = self.dt.to(dtype)
+        S = p["max_speed"]
+        S = S.clamp_max(huge) if isinstance(S, torch.Tensor) else min(S, huge)
         # q: the largest speed along -g at which a step of dt still descends ("huge" without dt)
-        q = torch.full_like(gn, huge)
-        if _tracing() or float(self.dt) > 0:
-            q = torch.where(step > 0, self._step_speed(energy, z, a, wn, gn, S), q)
-        a_new = torch.minimum(a, torch.minimum(S.expand_as(a), q))
+        if _tracing():
+            assert isinstance(p["dt"], torch.Tensor)
+            q = self._step_speed(energy, z, a, wn, gn, S, hessian, p)
+            q = torch.where(p["dt"] > 0, q, torch.full_like(gn, huge))
+        elif p["dt"] > 0:
+            q = self._step_speed(energy, z, a, wn, gn, S, hessian, p)
+        else:
+            q = torch.full_like(gn, huge)
+        a_new = torch.minimum(a, q).clamp_max(S)
         room = torch.minimum(S * S - a_new * a_new, a_new * (q - a_new))
         positive = room > 0
         w_max = torch.where(positive, torch.sqrt(torch.where(positive, room, 1.0)), 0.0)
-        shrink = torch.where(wn > w_max, w_max / wn.clamp_min(tiny), torch.ones_like(wn))
+        shrink = torch.where(wn > w_max, w_max / wn.clamp_min(tiny), 1.0)
         return w * shrink - a_new * ghat
 
     def _step_speed(
@@ -285,7 +335,9 @@ class DescentLaw(nn.Module):
         a: torch.Tensor,
         wn: torch.Tensor,
         gn: torch.Tensor,
-        S: torch.Tensor,
+        S: float | torch.Tensor,
+        hessian: torch.Tensor | None = None,
+        p: dict[str, float | torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """``q = 2 (1 - delta) |g| / (K dt)``: the most speed along ``-g`` for which a step of
         ``dt`` still descends, with ``K`` of :meth:`step_curvature` (all ``(..., 1)``).
@@ -297,28 +349,34 @@ class DescentLaw(nn.Module):
         (:meth:`~lsdtorch.models.Energy.third_derivative_sup`, no pass over the centres);
         only the other rows pay for the local bound over their ball.  Same result, value and
         gradient, as the local bound everywhere (which ``torch.compile`` / ``torch.export``
-        take, branch-free).
+        take, branch-free).  ``hessian``: ``Hess V(z)`` when known.
         """
-        dtype = z.dtype
-        tiny = torch.finfo(dtype).tiny ** 0.5
-        huge = torch.finfo(dtype).max ** 0.25
-        step = self.dt.to(dtype)
-        reach = step * torch.minimum(a.hypot(wn), S)
-        scale = 2 * (1 - STEP_SLACK) * gn / step.clamp_min(tiny)
+        p = self._params(z.dtype) if p is None else p
+        tiny = torch.finfo(z.dtype).tiny ** 0.5
+        huge = torch.finfo(z.dtype).max ** 0.25
+        step = p["dt"]
+        speed = a.hypot(wn)
+        reach = step * (
+            torch.minimum(speed, S) if isinstance(S, torch.Tensor) else speed.clamp_max(S)
+        )
         if _tracing():
+            assert isinstance(step, torch.Tensor)
+            scale = 2 * (1 - STEP_SLACK) * gn / step.clamp_min(tiny)
             K = self.step_curvature(energy, z, reach)
             return (scale / K.clamp_min(tiny)).clamp_max(huge)
+        scale = 2 * (1 - STEP_SLACK) * gn / max(float(step), tiny)
         n = z.shape[-1]
-        H = torch.linalg.matrix_norm(energy.hessian(z)).unsqueeze(-1)  # Frobenius >= spectral
-        K = H + energy.third_derivative_sup().to(dtype) * reach.detach() / 3
+        H = energy.hessian(z) if hessian is None else hessian
+        Hn = torch.linalg.matrix_norm(H).unsqueeze(-1)  # Frobenius >= spectral
+        K = Hn + energy.third_derivative_sup().to(z.dtype) * reach.detach() / 3
         q = (scale / K.clamp_min(tiny)).clamp_max(huge)
-        a0 = torch.minimum(a, S)
+        a0 = a.clamp_max(S)
         settled = (q >= a0) & (a0 * (q - a0) >= wn * wn)
         rows = ~settled.reshape(-1)
         if bool(rows.any()):  # the local bound where the global one may change the velocity
             flat_z, flat_r = z.reshape(-1, n)[rows], reach.reshape(-1)[rows].detach()
             M3 = energy.third_derivative_bound(flat_z.detach(), flat_r)
-            K_local = H.reshape(-1)[rows] + M3 * flat_r / 3
+            K_local = Hn.reshape(-1)[rows] + M3 * flat_r / 3
             q_local = (scale.reshape(-1)[rows] / K_local.clamp_min(tiny)).clamp_max(huge)
             q = q.reshape(-1).index_put((rows.nonzero().squeeze(-1),), q_local).reshape(q.shape)
         return q

@@ -128,15 +128,46 @@ class Energy(nn.Module):
 
     def grad(self, x: torch.Tensor) -> torch.Tensor:
         """``grad V(x)``, analytic: ``(..., n) -> (..., n)``."""
-        check_last_dim(x, "x", self.n)
-        w0, w = self._w(x)
-        return 2.0 * w0 * x + self.rbf.weighted_grad(x, w)
+        return self.derivatives(x)[1]
 
     def hessian(self, x: torch.Tensor) -> torch.Tensor:
         """``Hess V(x)``, analytic: ``(..., n) -> (..., n, n)``."""
+        H = self.derivatives(x, hessian=True)[2]
+        assert H is not None
+        return H
+
+    def derivatives(
+        self, x: torch.Tensor, weights: torch.Tensor | None = None, hessian: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``V``, ``grad V`` and (optionally) ``Hess V`` from one pass over the RBFs
+        (:meth:`GaussianRBF.weighted`).
+
+        Parameters
+        ----------
+        x : torch.Tensor, shape (..., n)
+        weights : torch.Tensor, shape (K + 1,) or (C, K + 1), optional
+            Weights to use instead of the module's (``V`` is linear in them); ``C`` of
+            them need ``x`` of shape ``(C, ..., n)``.  Differentiable.
+        hessian : bool
+            Also return the Hessian (else ``None``).
+
+        Returns
+        -------
+        value (...), grad (..., n), hessian (..., n, n) or None
+        """
         check_last_dim(x, "x", self.n)
-        w0, w = self._w(x)
-        return w0 * quadratic_bowl(x)[2] + self.rbf.weighted_hessian(x, w)
+        w = self.weights.to(x.dtype) if weights is None else weights.to(x.dtype)
+        w0 = w[..., 0]
+        if w.ndim > 1:  # (C,) -> (C, 1, ..., 1) against the states' batch axes
+            w0 = w0.reshape(w.shape[0], *([1] * (x.ndim - 2)))
+        value, grad, H = self.rbf.weighted(x, w[..., 1:], hessian)
+        value = w0 * (x * x).sum(-1) + value
+        w0 = w0.unsqueeze(-1) if w.ndim > 1 else w0
+        grad = 2.0 * w0 * x + grad
+        if H is not None:
+            eye = torch.eye(self.n, dtype=x.dtype, device=x.device)
+            H = H + 2.0 * w0.unsqueeze(-1) * eye if w.ndim > 1 else H + 2.0 * w0 * eye
+        return value, grad, H
 
     # -- features: V, grad V and Hess V are linear in theta ------------------------------
     def value_features(self, x: torch.Tensor) -> torch.Tensor:
@@ -148,18 +179,25 @@ class Energy(nn.Module):
         g = torch.cat([quadratic_bowl(x)[1].unsqueeze(-2), self.rbf.gradients(x)], dim=-2)
         return g.transpose(-1, -2)
 
+    def grad_features_along(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``u . d grad V / d theta`` (``u^T`` :meth:`grad_features`) without ``(..., n, K + 1)``
+        temporaries: ``x, u (..., n) -> (..., K + 1)``.
+
+        ``u . grad phi_i = -(u . x - u . c_i) phi_i / s_i^2``; the bowl's entry is ``2 u . x``.
+        """
+        check_last_dim(x, "x", self.n)
+        c = self.rbf.centers.to(x.dtype)
+        ux = (u * x).sum(-1, keepdim=True)  # (..., 1)
+        a = self.rbf.values(x) * self.rbf.inv_var.to(x.dtype)  # (..., K)
+        return torch.cat([2.0 * ux, a * (u @ c.T - ux)], dim=-1)
+
     def hessian_features(self, x: torch.Tensor) -> torch.Tensor:
         """``d Hess V / d theta``: ``(..., n) -> (..., K + 1, n, n)``."""
         return torch.cat([quadratic_bowl(x)[2].unsqueeze(-3), self.rbf.hessians(x)], dim=-3)
 
     def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``V(x)`` and ``grad V(x)`` from one pass over the RBFs: ``(..., n) -> (...), (..., n)``."""
-        check_last_dim(x, "x", self.n)
-        w0, w = self._w(x)
-        phi = self.rbf.values(x)  # (..., K)
-        a = phi * (self.rbf.inv_var.to(x.dtype) * w)  # (..., K)
-        value = w0 * (x * x).sum(-1) + phi @ w
-        grad = 2.0 * w0 * x + a @ self.rbf.centers.to(x.dtype) - a.sum(-1, keepdim=True) * x
+        value, grad, _ = self.derivatives(x)
         return value, grad
 
     def hessian_bound(self, points: torch.Tensor, radius) -> torch.Tensor:
@@ -191,8 +229,14 @@ class Energy(nn.Module):
         s = self.rbf.widths.to(points.dtype)
         c = self.rbf.centers.to(points.dtype)
         # |y - c|^2 expanded (no (P, K, n) temporary; cdist's shape-dependent paths would
-        # put guards on the batch size under torch.export)
-        d2 = (points * points).sum(-1, keepdim=True) - 2 * points @ c.T + (c * c).sum(-1)
+        # put guards on the batch size under torch.export), y . c coordinate by coordinate
+        # rather than as one matrix product, so that a row's bound does not depend on the
+        # other rows (BLAS blocks by the batch size; the descent law's fast path evaluates
+        # a subset of the rows its traced path does)
+        xc = points[:, :1] * c[:, 0]
+        for j in range(1, c.shape[1]):
+            xc = xc + points[:, j : j + 1] * c[:, j]
+        d2 = (points * points).sum(-1, keepdim=True) - 2 * xc + (c * c).sum(-1)
         d = d2.clamp_min(0).sqrt()  # (P, K)
         r = torch.as_tensor(radius, dtype=points.dtype, device=points.device)
         r = r[:, None] if r.ndim == 1 else r

@@ -351,8 +351,8 @@ class StablePolicy(nn.Module):
         ``g = grad V(z)`` may be passed when known.  Differentiable in ``z`` and ``u``;
         ``docs/stabilizer.md`` derives it.
         """
-        value, grad = self.energy_model.value_and_grad(z)
-        return self.law(self.energy_model, z, u, value, grad if g is None else g)
+        value, grad, H = self.energy_model.derivatives(z, hessian=self.law.needs_hessian)
+        return self.law(self.energy_model, z, u, value, grad if g is None else g, H)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``xdot``: ``(..., n)`` data-coordinate states -> ``(..., n)`` velocities.
@@ -372,9 +372,10 @@ class StablePolicy(nn.Module):
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         z = self.frame.to_canonical(x)
-        value, g = self.energy_model.value_and_grad(z)
+        hessian = self.project and self.law.needs_hessian
+        value, g, H = self.energy_model.derivatives(z, hessian=hessian)
         u = self.base_velocity(x, z, g)
-        v = self.law(self.energy_model, z, u, value, g) if self.project else u
+        v = self.law(self.energy_model, z, u, value, g, H) if self.project else u
         if self.barrier is not None:
             v = self.barrier.filter(z, v)
         return self.frame.velocity_to_data(v)
