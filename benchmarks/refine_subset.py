@@ -15,20 +15,22 @@ import torch
 
 from lsdtorch import fit, load_lasa
 from lsdtorch.check.metrics import score
+from lsdtorch.datasets import LASA_NAMES
 
 SUBSET = "Angle,Leaf_1,Sshape,GShape,BendedLine,Worm"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--shapes", default=SUBSET)
+    ap.add_argument("--shapes", default=SUBSET, help="comma-separated LASA names, or 'all'")
     ap.add_argument("--set", action="append", default=[], help="FitConfig field=int")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
     kw = {k: int(v) for k, v in (s.split("=") for s in args.set)}
     rows = []
-    for name in args.shapes.split(","):
+    names = LASA_NAMES if args.shapes == "all" else args.shapes.split(",")
+    for name in names:
         demos = load_lasa(name)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

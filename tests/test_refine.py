@@ -175,6 +175,13 @@ def test_energy_step_finds_no_new_minimum_planted(fits):
     assert rep2.converged and _kept(rep.rows, newer.weights.detach().numpy())
     assert _spurious_minima(newer, problem) == 0
 
+    # more damping, a shorter step, still certified (the retries of an energy step)
+    w0 = energy.weights.detach()
+    short, rep4 = energy_qp_step(problem, energy, grad, drop, plain.energy.rows, damping=4.0)
+    assert rep4.converged and _spurious_minima(short, problem) == 0
+    assert _kept(plain.energy.rows, short.weights.detach().numpy())
+    assert (short.weights.detach() - w0).norm() < (new.weights.detach() - w0).norm()
+
     # the planted case is a real one: without the re-run search the same QP makes a minimum
     class NoSearch:
         def __init__(self, *args):
