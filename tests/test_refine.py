@@ -71,6 +71,27 @@ def test_refinement_lowers_the_loss_and_reports_it(fits):
     torch.testing.assert_close(sea_refined, rep.sea_refined, rtol=1e-9, atol=0.0)
 
 
+def test_refinement_in_metres_equals_millimetres(fits):
+    """The refinement runs in the canonical frame: the same motion in metres gives the same
+    refined SEA (times 1e-6) and the same decisions, like the plain fit."""
+    demos, _, refined = fits
+    metres = Demonstrations(
+        [1e-3 * (p + demos.goal) for p in demos.positions],
+        times=demos.times,
+        goal=1e-3 * demos.goal,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        met = fit(metres, refine=4, refine_energy=1, **SMALL)
+    a, b = refined.refinement, met.refinement
+    assert met.verified and refined.verified
+    assert (b.kept, b.energy_accepted, b.iterations) == (a.kept, a.energy_accepted, a.iterations)
+    torch.testing.assert_close(b.sea_before / 1e-6, a.sea_before, rtol=1e-4, atol=0.0)
+    torch.testing.assert_close(b.sea_refined / 1e-6, a.sea_refined, rtol=1e-2, atol=0.0)
+    sea = score(met.policy, metres, dtw=False).sea
+    torch.testing.assert_close(sea, b.sea_refined, rtol=1e-9, atol=0.0)
+
+
 def test_a_refinement_that_raises_the_sea_keeps_the_plain_fit(fits, monkeypatch):
     """The loss is a surrogate on a coarser time grid; when the refined policy's SEA is not
     lower (here: a metric that says so), the result is the plain fit, outputs and reports."""
