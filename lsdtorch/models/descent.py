@@ -295,15 +295,15 @@ class DescentLaw(nn.Module):
         v: torch.Tensor,
         g: torch.Tensor,
         gn: torch.Tensor,
-        hessian: torch.Tensor | None = None,
-        p: dict[str, float | torch.Tensor] | None = None,
+        hessian: torch.Tensor | None,
+        p: dict[str, float | torch.Tensor],
     ) -> torch.Tensor:
-        """Steps 3-4: ``|v| <= max_speed`` and ``V(z + dt v) < V(z)``, keeping the descent.
+        """Steps 3-4: ``|v| <= max_speed`` and ``V(z + dt v) < V(z)``, keeping the descent
+        (``p``: :meth:`_params`).
 
         "No bound" is a huge finite speed rather than ``inf``, so that no ``inf * 0`` turns
         a gradient into NaN.
         """
-        p = self._params(z.dtype) if p is None else p
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         huge = torch.finfo(z.dtype).max ** 0.25
         ghat = g / gn.clamp_min(tiny)
@@ -336,8 +336,8 @@ class DescentLaw(nn.Module):
         wn: torch.Tensor,
         gn: torch.Tensor,
         S: float | torch.Tensor,
-        hessian: torch.Tensor | None = None,
-        p: dict[str, float | torch.Tensor] | None = None,
+        hessian: torch.Tensor | None,
+        p: dict[str, float | torch.Tensor],
     ) -> torch.Tensor:
         """``q = 2 (1 - delta) |g| / (K dt)``: the most speed along ``-g`` for which a step of
         ``dt`` still descends, with ``K`` of :meth:`step_curvature` (all ``(..., 1)``).
@@ -349,9 +349,8 @@ class DescentLaw(nn.Module):
         (:meth:`~lsdtorch.models.Energy.third_derivative_sup`, no pass over the centres);
         only the other rows pay for the local bound over their ball.  Same result, value and
         gradient, as the local bound everywhere (which ``torch.compile`` / ``torch.export``
-        take, branch-free).  ``hessian``: ``Hess V(z)`` when known.
+        take, branch-free).  ``hessian``: ``Hess V(z)`` when known; ``p``: :meth:`_params`.
         """
-        p = self._params(z.dtype) if p is None else p
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         huge = torch.finfo(z.dtype).max ** 0.25
         step = p["dt"]
