@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 
 from lsdtorch.exceptions import QPSolveError
-from lsdtorch.learn.qp import Cuts, StageReport, constraint_generation, solve_qp
+from lsdtorch.learn.qp import (
+    ConstraintGeneration,
+    Cuts,
+    StageReport,
+    best_of,
+    constraint_generation,
+    solve_qp,
+)
 
 
 def test_hand_checked_qp():
@@ -73,6 +80,55 @@ def test_stop_above_gives_up_once_the_objective_passes_the_bar():
     x = constraint_generation(P, q, oracle, report, verbose=False, stop_above=-14.0)
     assert report.converged
     np.testing.assert_allclose(x, [1, 1, 1], atol=1e-7)
+
+
+def _face_run(target, searched, name):
+    """min ||x - target||^2 over the unit cube, one face cut per iteration (see above)."""
+    t = np.asarray(target, dtype=float)
+
+    def oracle(x):
+        searched.append(name)
+        bad = np.nonzero(x > 1 + 1e-9)[0][:1]
+        return Cuts(np.eye(3)[bad], np.ones(len(bad)), "face", len(bad))
+
+    return ConstraintGeneration(2 * np.eye(3), -2 * t, oracle, StageReport(name), verbose=False)
+
+
+def test_best_of_picks_what_running_every_run_picks_for_less_work():
+    """Two runs of the cube problem with different targets: run to the end one by one,
+    the lower certified objective wins.  best_of must pick the same run, stop the loser
+    as soon as its objective passes the winner's, and never search a solution of the
+    loser above it."""
+    targets = {"A": (3.0, 3.0, 3.0), "B": (1.5, 1.5, 1.5)}
+    # exhaustive: each run to the end
+    final = {}
+    for name, t in targets.items():
+        log: list[str] = []
+        run = _face_run(t, log, name)
+        while not run.done:
+            run.solve()
+            run.search()
+        run.finish()
+        final[name] = (run.report.objective, len(log))
+    want = min(final, key=lambda k: final[k][0])
+    assert want == "A"  # f_A(1,1,1) = 3 * (4 - 9) = -15 < f_B(1,1,1) = 3 * (0.25 - 2.25) = -6
+    log = []
+    runs = [_face_run(targets["B"], log, "B"), _face_run(targets["A"], log, "A")]
+    k = best_of(runs)
+    assert runs[k].report.name == want and runs[k].report.converged
+    np.testing.assert_allclose(runs[k].finish(), [1, 1, 1], atol=1e-7)
+    loser = runs[1 - k]
+    assert not loser.report.converged and "can no longer beat" in loser.report.message
+    # B's free optimum (-6.75) is above A's certified -15: B is solved once and never searched
+    assert log.count("B") == 0 and log.count("A") == final["A"][1]
+    assert loser.report.iterations == 1
+
+
+def test_best_of_breaks_a_tie_for_the_first_run():
+    log: list[str] = []
+    runs = [_face_run((3.0, 3.0, 3.0), log, "first"), _face_run((3.0, 3.0, 3.0), log, "second")]
+    assert best_of(runs) == 0
+    assert runs[1].done and not runs[1].report.converged
 
 
 def test_infeasible_cuts_are_swapped_for_their_fallback():

@@ -45,10 +45,11 @@ def fit_controller_stage(
     t_start = time.perf_counter()
     report = StageReport("controller")
     ctrl = Controller(controller_bases(problem), energy, c.controller_structure)
-    sigma, cap = descent_margin(problem, energy)
-    P, q = controller_objective(problem, ctrl)
+    xi_grad = energy.grad(problem.xi)  # grad V on the demonstrations, shared by the three below
+    sigma, cap = descent_margin(problem, energy, xi_grad)
+    P, q = controller_objective(problem, ctrl, xi_grad)
     A = ctrl.features(torch.zeros(1, problem.demos.n, dtype=torch.float64))[0].numpy()  # f(0) = 0
-    search = ControllerSearch(problem, ctrl, sigma, cap)
+    search = ControllerSearch(problem, ctrl, sigma, cap, xi_grad)
     report.feature_seconds = time.perf_counter() - t_start
     with obstacle_infeasibility(problem, "controller", "eq. (7)"):
         theta = constraint_generation(
@@ -72,13 +73,16 @@ def controller_bases(problem: Problem) -> GaussianRBF:
     return GaussianRBF(grid_centers(lo, hi, count), c.controller_width * spacing)
 
 
-def descent_margin(problem: Problem, energy: Energy) -> tuple[float, float]:
+def descent_margin(
+    problem: Problem, energy: Energy, xi_grad: torch.Tensor | None = None
+) -> tuple[float, float]:
     """``sigma`` and ``cap`` of ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)``.
 
     ``cap`` is the median ``||grad V||`` on the moving demonstration points and
     ``sigma = descent_margin * (median demo speed) / cap`` (``FitConfig.descent_margin``).
+    ``xi_grad``: ``grad V(problem.xi)`` when known.
     """
-    gd = energy.grad(problem.xi)
+    gd = energy.grad(problem.xi) if xi_grad is None else xi_grad
     speed = problem.xi_dot.norm(dim=-1)
     moving = speed > 1e-9 * float(speed.max())
     cap = float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
@@ -86,13 +90,15 @@ def descent_margin(problem: Problem, energy: Energy) -> tuple[float, float]:
     return sigma, cap
 
 
-def controller_objective(problem: Problem, ctrl: Controller) -> tuple[np.ndarray, np.ndarray]:
+def controller_objective(
+    problem: Problem, ctrl: Controller, xi_grad: torch.Tensor | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``alpha_c J^cp + (1 - alpha_c) J^cd`` (eqs. 16-19) as the QP's ``(P, q)``, per point.
 
     ``g(x)`` (eq. 16) points to the nearest demonstration point at its speed -- but never
     slower than covering the distance in ``approach_time`` times the demonstrations'
     median duration (demonstrations end at rest, so eq. 16 alone leaves a crawl around
-    the goal).
+    the goal).  ``xi_grad``: ``grad V(problem.xi)`` when known.
     """
     c, n = problem.config, problem.demos.n
     offset = problem.near_points - problem.objective_points
@@ -103,32 +109,34 @@ def controller_objective(problem: Problem, ctrl: Controller) -> tuple[np.ndarray
     floor = torch.minimum(dist / (c.approach_time * duration), speed.max())
     target_p = torch.maximum(problem.near_speed[ok], floor)[:, None] * u[ok]
     terms = [
-        (problem.objective_points[ok], target_p, c.alpha_c),
-        (problem.xi, problem.xi_dot, 1 - c.alpha_c),
+        (problem.objective_points[ok], None, target_p, c.alpha_c),
+        (problem.xi, xi_grad, problem.xi_dot, 1 - c.alpha_c),
     ]
     rows: list[tuple] = []
-    for x, target, weight in terms:
+    for x, grad, target, weight in terms:
+        grad = ctrl.energy.grad(x) if grad is None else grad
         if ctrl.structure == "diagonal":  # f_j reads only the columns (i, j) and w_v
-            rows += _diagonal_rows(ctrl, x, target, weight)
+            rows += _diagonal_rows(ctrl, x, grad, target, weight)
         else:
-            F = ctrl.features(x)  # (N, n, n_vars)
+            F = ctrl.features(x, grad)  # (N, n, n_vars)
             rows.append((F.reshape(-1, ctrl.n_vars), target.reshape(-1), weight))
     P, q = least_squares(rows, c.controller_ridge, ctrl.n_vars)
     return P * n, q * n  # per point, not per coordinate
 
 
 def _diagonal_rows(
-    ctrl: Controller, x: torch.Tensor, target: torch.Tensor, weight: float
+    ctrl: Controller, x: torch.Tensor, eg: torch.Tensor, target: torch.Tensor, weight: float
 ) -> list[tuple]:
     """The rows ``f_j(x) = target_j`` of a diagonal controller, one block per coordinate ``j``
-    (:func:`~lsdtorch.learn.qp.least_squares`): columns ``(i, j)`` of every RBF and ``w_v``."""
+    (:func:`~lsdtorch.learn.qp.least_squares`): columns ``(i, j)`` of every RBF and ``w_v``
+    (``eg = grad V(x)``)."""
     n, k = ctrl.n, len(ctrl.rbf)
-    g = ctrl.rbf.gradients(x)  # (N, K, n)
-    eg = ctrl.energy.grad(x)  # (N, n)
+    a = ctrl.rbf.values(x) * ctrl.rbf.inv_var  # (N, K); d phi_i / d x_j = a_i (c_ij - x_j)
+    c = ctrl.rbf.centers
     out = []
     for j in range(n):
         cols = [i * n + j for i in range(k)] + [ctrl.n_vars - 1]
-        R = torch.cat([g[:, :, j], eg[:, j : j + 1]], dim=-1)
+        R = torch.cat([a * (c[:, j] - x[:, j : j + 1]), eg[:, j : j + 1]], dim=-1)
         out.append((R, target[:, j], weight, cols, len(x) * n))
     return out
 
@@ -138,12 +146,20 @@ class ControllerSearch:
 
     Level 0 first (the training nodes; with obstacles also eq. (7) on the boundary); only
     when it is clean, level 1 (a finer grid, or random states in the adaptive search).
+    ``xi_grad``: ``grad V(problem.xi)`` when known.
     """
 
-    def __init__(self, problem: Problem, ctrl: Controller, sigma: float, cap: float):
+    def __init__(
+        self,
+        problem: Problem,
+        ctrl: Controller,
+        sigma: float,
+        cap: float,
+        xi_grad: torch.Tensor | None = None,
+    ):
         self.problem, self.ctrl, self.sigma, self.cap = problem, ctrl, sigma, cap
         self.stats: dict[str, int] = {}
-        gd = ctrl.energy.grad(problem.xi)
+        gd = ctrl.energy.grad(problem.xi) if xi_grad is None else xi_grad
         self.grad_tol = 1e-6 * float(gd.norm(dim=-1).median())
         self.coarse = self._rows(0)
         self.fine: DescentRows | None = None
@@ -168,6 +184,8 @@ class ControllerSearch:
             self.grad_tol,
             self.problem.config.max_cuts,
             self.stats,
+            # level 1 is searched a few times only: f there, rows only for its violators
+            dense=level == 0,
         )
 
     def __call__(self, theta: np.ndarray) -> Cuts:
@@ -220,9 +238,9 @@ def descent_points(problem: Problem, level: int) -> torch.Tensor:
 class DescentRows:
     """Eq. (5) ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` at fixed points, for any controller weights.
 
-    ``grad V(x)^T F(x)`` rows are kept when they fit in ``DENSE_BYTES`` (each check is
-    then one matrix-vector product); otherwise ``f`` is evaluated in chunks and rows
-    are formed only for the violators.  At most ``max_cuts`` rows are returned per
+    With ``dense``, ``grad V(x)^T F(x)`` rows are kept when they fit in ``DENSE_BYTES``
+    (each check is then one matrix-vector product); otherwise ``f`` is evaluated in
+    chunks and rows are formed only for the violators.  At most ``max_cuts`` rows are returned per
     check, the most violated relative to their margin.
     """
 
@@ -235,6 +253,7 @@ class DescentRows:
         grad_tol: float,
         max_cuts: int,
         stats: dict,
+        dense: bool = True,
     ):
         g = torch.cat([ctrl.energy.grad(p) for p in points.split(65536)])
         keep = g.norm(dim=-1) > grad_tol
@@ -244,7 +263,7 @@ class DescentRows:
         self.max_cuts, self.stats = max_cuts, stats
         self.rows = (
             self._rows(torch.arange(len(self.points)))
-            if len(self.points) * ctrl.n_vars * 8 <= DENSE_BYTES
+            if dense and len(self.points) * ctrl.n_vars * 8 <= DENSE_BYTES
             else None
         )
 
@@ -263,10 +282,9 @@ class DescentRows:
         if self.rows is not None:
             value = self.rows @ theta
         else:
-            self.ctrl.weights.copy_(theta)
             value = torch.cat(
                 [
-                    (g * self.ctrl(p, g)).sum(-1)
+                    (g * self.ctrl(p, g, weights=theta)).sum(-1)
                     for p, g in zip(self.points.split(65536), self.g.split(65536), strict=True)
                 ]
             )

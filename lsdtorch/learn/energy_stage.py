@@ -28,45 +28,60 @@ from ..models.energy import Energy
 from .cuts import BoundaryRows, GridValues, grid_cuts, step_down
 from .data_bases import data_bases, near_search, weight_cap_cuts
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
-from .qp import Cuts, StageReport, constraint_generation, least_squares
+from .qp import ConstraintGeneration, Cuts, StageReport, least_squares
 
-__all__ = ["EnergySearch", "energy_bases", "energy_objective", "fit_energy_stage"]
+__all__ = ["EnergySearch", "EnergyStage", "energy_bases", "energy_objective", "fit_energy_stage"]
 
 
-def fit_energy_stage(
-    problem: Problem, stop_above: float | None = None
-) -> tuple[Energy, StageReport]:
-    """Learn ``V`` on a :class:`~lsdtorch.learn.problem.Problem` (see the module docstring).
-
-    ``stop_above``: give up (unconverged) once the QP objective exceeds it
-    (:func:`~lsdtorch.learn.qp.constraint_generation`).
-    """
-    c = problem.config
-    t_start = time.perf_counter()
-    report = StageReport("energy")
-    energy = Energy(energy_bases(problem))
-    P, q = energy_objective(problem, energy)
-    A, b, lb = origin_constraints(problem, energy)
-    search = EnergySearch(problem, energy)
-    report.feature_seconds = time.perf_counter() - t_start
+def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
+    """Learn ``V`` on a :class:`~lsdtorch.learn.problem.Problem` (see the module docstring)."""
+    stage = EnergyStage(problem)
     with obstacle_infeasibility(problem, "energy", "eq. (6)"):
-        theta = constraint_generation(
+        try:
+            while not stage.run.done:
+                stage.run.solve()
+                stage.run.search()
+        finally:
+            stage.run.close()
+    return stage.finish()
+
+
+class EnergyStage:
+    """Stage 1 set up on a problem, its constraint generation (``run``) not yet run.
+
+    :func:`fit_energy_stage` runs it to the end; :func:`~lsdtorch.learn.fit.fit` runs the
+    stages of its candidate frames side by side (:func:`~lsdtorch.learn.qp.best_of`).
+    """
+
+    def __init__(self, problem: Problem):
+        c = problem.config
+        self.t_start = time.perf_counter()
+        self.report = StageReport("energy")
+        self.energy = Energy(energy_bases(problem))
+        P, q = energy_objective(problem, self.energy)
+        A, b, lb = origin_constraints(problem, self.energy)
+        self.search = EnergySearch(problem, self.energy)
+        self.report.feature_seconds = time.perf_counter() - self.t_start
+        self.run = ConstraintGeneration(
             P,
             q,
-            search,
-            report,
+            self.search,
+            self.report,
             A=A,
             b=b,
             lb=lb,
             max_iter=c.max_iter,
             verbose=c.verbose,
-            stop_above=stop_above,
-            cuts=weight_cap_cuts(problem, energy),
+            cuts=weight_cap_cuts(problem, self.energy),
         )
-    energy.weights.copy_(torch.from_numpy(theta.copy()))
-    report.evaluations = sum(search.stats.values())
-    report.total_seconds = time.perf_counter() - t_start
-    return energy, report
+
+    def finish(self) -> tuple[Energy, StageReport]:
+        """The energy at the run's last solution, and the report (``total_seconds``: since set-up)."""
+        theta = self.run.finish()
+        self.energy.weights.copy_(torch.from_numpy(theta.copy()))
+        self.report.evaluations = sum(self.search.stats.values())
+        self.report.total_seconds = time.perf_counter() - self.t_start
+        return self.energy, self.report
 
 
 def energy_bases(problem: Problem) -> GaussianRBF:

@@ -27,15 +27,15 @@ from ..models.policy import StablePolicy
 from ..obstacles import ObstacleBarrier, Obstacles
 from .config import FitConfig
 from .controller_stage import fit_controller_stage
-from .energy_stage import fit_energy_stage
+from .energy_stage import EnergyStage, fit_energy_stage
 from .frame import (
     candidate_frames,
     canonical_demonstrations,
     canonical_frame,
     canonical_obstacles,
 )
-from .problem import Problem
-from .qp import StageReport
+from .problem import Problem, obstacle_infeasibility
+from .qp import StageReport, best_of
 from .refine import RefineReport, refine_policy
 
 __all__ = ["FitResult", "fit", "fit_controller", "fit_energy"]
@@ -251,23 +251,20 @@ def _best_energy(demos, config, workspace, obstacles):
     certified energy has the lowest objective (eq. 14) wins.  Returns its problem, frame,
     energy and report (the report's seconds count every candidate).
 
-    The turned frame goes first (it wins on 22 of the 30 LASA motions); a later candidate
-    stops as soon as its QP objective exceeds the certified one's, since further cuts
-    could only raise it (most losers stop within a few cheap grid iterations, before the
-    certificate's cell search)."""
-    best = None
-    spent = 0.0
-    for frame in reversed(candidate_frames(demos, config.axes)):
-        problem, _ = _canonical_problem(demos, config, workspace, obstacles, frame)
-        bar = best[0][1] if best is not None and not best[0][0] else None
-        energy, report = fit_energy_stage(problem, stop_above=bar)
-        spent += report.total_seconds
-        key = (not report.converged, report.objective)
-        if best is None or key < best[0]:
-            best = (key, problem, frame, energy, report)
-    _, problem, frame, energy, report = best
-    report.total_seconds = spent
-    return problem, frame, energy, report
+    The candidates' constraint generations run side by side, best-first
+    (:func:`~lsdtorch.learn.qp.best_of`): a candidate whose objective passes a certified
+    one's stops there, since further cuts could only raise it -- most losers stop within
+    a few cheap grid iterations, before the certificate's cell search.  The turned frame
+    comes first (it wins on 22 of the 30 LASA motions; it also wins a tie)."""
+    t0 = time.perf_counter()
+    frames = list(reversed(candidate_frames(demos, config.axes)))
+    problems = [_canonical_problem(demos, config, workspace, obstacles, f)[0] for f in frames]
+    stages = [EnergyStage(p) for p in problems]
+    with obstacle_infeasibility(problems[0], "energy", "eq. (6)"):
+        k = best_of([s.run for s in stages])
+    energy, report = stages[k].finish()
+    report.total_seconds = time.perf_counter() - t0
+    return problems[k], frames[k], energy, report
 
 
 def _canonical_problem(

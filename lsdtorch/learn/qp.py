@@ -20,12 +20,19 @@ from typing import Any
 
 import numpy as np
 import qpsolvers
-import torch
 from tqdm.auto import tqdm
 
 from ..exceptions import QPSolveError
 
-__all__ = ["Cuts", "StageReport", "constraint_generation", "least_squares", "solve_qp"]
+__all__ = [
+    "ConstraintGeneration",
+    "Cuts",
+    "StageReport",
+    "best_of",
+    "constraint_generation",
+    "least_squares",
+    "solve_qp",
+]
 
 # PIQP settings tried in turn: its defaults first, then stronger regularisation and
 # more iterations (RBFs far from the data leave near-zero curvature, see DESIGN.md).
@@ -62,25 +69,26 @@ def least_squares(
     """
     if n_vars is None:
         n_vars = next(r[0].shape[1] for r in rows if len(r) == 3)
-    P = torch.zeros(n_vars, n_vars, dtype=torch.float64)
-    q = torch.zeros(n_vars, dtype=torch.float64)
+    P = np.zeros((n_vars, n_vars))
+    q = np.zeros(n_vars)
     for term in rows:
         R, t, w = term[:3]
         cols, count = (term[3], term[4]) if len(term) > 3 else (None, len(R))
         if len(R) == 0 or w == 0:
             continue
         scale = 2 * w / count
+        Rn = np.ascontiguousarray(R.numpy())
+        gram = Rn.T @ Rn  # NumPy sees the transpose pair: a symmetric rank-k update (half the work)
         if cols is None:
-            P += scale * R.T @ R
-            q -= scale * R.T @ t
+            P += scale * gram
+            q -= scale * (Rn.T @ t.numpy())
         else:
-            idx = torch.as_tensor(cols)
-            P[idx[:, None], idx[None, :]] += scale * R.T @ R
-            q[idx] -= scale * R.T @ t
-    Pn = P.numpy()
-    Pn = 0.5 * (Pn + Pn.T)
-    Pn[np.diag_indices_from(Pn)] += ridge * float(np.median(np.diag(Pn)))
-    return Pn, q.numpy()
+            idx = np.asarray(cols)
+            P[np.ix_(idx, idx)] += scale * gram
+            q[idx] -= scale * (Rn.T @ t.numpy())
+    P = 0.5 * (P + P.T)
+    P[np.diag_indices_from(P)] += ridge * float(np.median(np.diag(P)))
+    return P, q
 
 
 def solve_qp(P, q, G=None, h=None, A=None, b=None, lb=None, ub=None) -> np.ndarray:
@@ -274,66 +282,185 @@ def constraint_generation(
     stop_above : float, optional
         Give up (``report.converged`` False, no search of that solution) as soon as a
         solve's objective exceeds it: every cut only shrinks the feasible set, so the
-        objective never comes back down (barring a fallback's swapped rows).  Used to drop
-        a candidate that can no longer beat one already certified.
+        objective never comes back down (barring a fallback's swapped rows).
 
     Returns
     -------
     np.ndarray, shape (n_vars,)
         The last solution.
+
+    :class:`ConstraintGeneration` runs the same loop one solve at a time.
     """
-    batches: list[Cuts] = [c for c in cuts if len(c)]
-    theta: np.ndarray | None = None
-    bar = tqdm(
-        total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP"
-    )
+    run = ConstraintGeneration(
+        P, q, find_violations, report, A=A, b=b, lb=lb, ub=ub, max_iter=max_iter,
+        verbose=verbose, cuts=cuts,
+    )  # fmt: skip
     try:
-        for _ in range(max_iter):
-            t0 = time.perf_counter()
-            theta = _solve_with_fallbacks(P, q, batches, report, A, b, lb, ub)
-            if not batches:  # the objective with the equalities alone: the cuts' cost is above it
-                report.free_objective = float(0.5 * theta @ P @ theta + q @ theta)
-            t1 = time.perf_counter()
-            objective = float(0.5 * theta @ P @ theta + q @ theta)
-            if stop_above is not None and objective > stop_above:
-                report.iterations += 1
-                report.qp_seconds += t1 - t0
-                report.message = (
-                    f"stopped: the QP objective {objective:.6g} exceeds {stop_above:.6g}"
+        while not run.done:
+            run.solve()
+            if stop_above is not None and run.objective > stop_above:
+                run.give_up(
+                    f"stopped: the QP objective {run.objective:.6g} exceeds {stop_above:.6g}"
                 )
-                break
-            found = find_violations(theta)
-            t2 = time.perf_counter()
-            report.iterations += 1
-            report.qp_seconds += t1 - t0
-            report.search_seconds += t2 - t1
-            bar.update(1)
-            bar.set_postfix(
-                constraints=sum(map(len, batches)), new=len(found), kind=found.kind or "-"
-            )
-            if len(found) == 0:
-                report.converged = True
-                report.message = "no violation left"
-                break
-            batches.append(found)
-        else:
-            report.message = f"reached max_iter={max_iter} QP solves with violations left"
+            else:
+                run.search()
     finally:
-        bar.close()
-    if theta is not None:
-        report.objective = float(0.5 * theta @ P @ theta + q @ theta)
-    report.constraints = sum(map(len, batches))
-    n_vars = len(q)
-    report.rows = Cuts(
-        np.vstack([c.G for c in batches]) if batches else np.zeros((0, n_vars)),
-        np.concatenate([c.h for c in batches]) if batches else np.zeros(0),
-        "stage rows",
-        report.constraints,
-    )
-    for c in batches:
-        report.cuts_by_kind[c.kind] = report.cuts_by_kind.get(c.kind, 0) + len(c)
-    assert theta is not None  # max_iter >= 1 solves
-    return theta
+        run.close()
+    return run.finish()
+
+
+class ConstraintGeneration:
+    """Algorithm 1 one step at a time: :meth:`solve`, then :meth:`search` that solution.
+
+    Several runs can then share one loop: :func:`best_of` advances whichever has the
+    lowest objective, and drops those that can no longer win.  The arguments are those of
+    :func:`constraint_generation`.
+
+    Attributes
+    ----------
+    objective : float
+        ``1/2 theta^T P theta + q^T theta`` at the last solution (``-inf`` before the
+        first); cuts only raise it.
+    done : bool
+        Converged, capped, or given up.
+    """
+
+    def __init__(
+        self,
+        P: np.ndarray,
+        q: np.ndarray,
+        find_violations: Callable[[np.ndarray], Cuts],
+        report: StageReport,
+        *,
+        A: np.ndarray | None = None,
+        b: np.ndarray | None = None,
+        lb: np.ndarray | None = None,
+        ub: np.ndarray | None = None,
+        max_iter: int = 50,
+        verbose: bool = True,
+        cuts: Sequence[Cuts] = (),
+    ):
+        self.P, self.q, self.find_violations, self.report = P, q, find_violations, report
+        self.A, self.b, self.lb, self.ub, self.max_iter = A, b, lb, ub, max_iter
+        self.batches: list[Cuts] = [c for c in cuts if len(c)]
+        self.theta: np.ndarray | None = None
+        self.objective = -np.inf
+        self.done = False
+        self._searched = True  # the last solution (none yet) needs no search
+        self._bar = tqdm(
+            total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP"
+        )
+
+    def _value(self, theta: np.ndarray) -> float:
+        return float(0.5 * theta @ self.P @ theta + self.q @ theta)
+
+    def solve(self) -> None:
+        """Solve the QP with every row so far (one IQP iteration begins)."""
+        assert not self.done and self._searched, "search() the last solution first"
+        t0 = time.perf_counter()
+        self.theta = _solve_with_fallbacks(
+            self.P, self.q, self.batches, self.report, self.A, self.b, self.lb, self.ub
+        )
+        self.objective = self._value(self.theta)
+        if not self.batches:  # the objective with the equalities alone: the cuts' cost is above it
+            self.report.free_objective = self.objective
+        self.report.iterations += 1
+        self.report.qp_seconds += time.perf_counter() - t0
+        self._searched = False
+
+    def search(self) -> None:
+        """Search the last solution; add its violations, or end the run when there are none."""
+        assert self.theta is not None and not self._searched, "solve() first"
+        t0 = time.perf_counter()
+        found = self.find_violations(self.theta)
+        self.report.search_seconds += time.perf_counter() - t0
+        self._searched = True
+        self._bar.update(1)
+        self._bar.set_postfix(
+            constraints=sum(map(len, self.batches)), new=len(found), kind=found.kind or "-"
+        )
+        if len(found) == 0:
+            self.report.converged = True
+            self.report.message = "no violation left"
+            self.done = True
+            return
+        self.batches.append(found)
+        if self.report.iterations >= self.max_iter:
+            self.report.message = f"reached max_iter={self.max_iter} QP solves with violations left"
+            self.done = True
+
+    def give_up(self, message: str) -> None:
+        """End the run unconverged (its last solution unsearched)."""
+        self.report.message = message
+        self.done = True
+        self._searched = True
+
+    def close(self) -> None:
+        """Close the progress bar (also on error)."""
+        self._bar.close()
+
+    def finish(self) -> np.ndarray:
+        """Fill in the report's objective and rows; return the last solution."""
+        self.close()
+        assert self.theta is not None  # max_iter >= 1 solves
+        report = self.report
+        report.objective = self._value(self.theta)
+        report.constraints = sum(map(len, self.batches))
+        n_vars = len(self.q)
+        report.rows = Cuts(
+            np.vstack([c.G for c in self.batches]) if self.batches else np.zeros((0, n_vars)),
+            np.concatenate([c.h for c in self.batches]) if self.batches else np.zeros(0),
+            "stage rows",
+            report.constraints,
+        )
+        for c in self.batches:
+            report.cuts_by_kind[c.kind] = report.cuts_by_kind.get(c.kind, 0) + len(c)
+        return self.theta
+
+
+def best_of(runs: Sequence[ConstraintGeneration]) -> int:
+    """Run several constraint generations of the same objective scale best-first; the index
+    of the winner: the converged run of lowest objective (the earliest on a tie), else the
+    unconverged one of lowest objective.
+
+    Each step goes to the unfinished run of lowest current objective.  Cuts only raise a
+    run's objective, so once a converged run's objective is at or below every other run's
+    current one, none of them can beat it: they are given up, unsearched.  The winner is
+    the one running every run to its end would pick, for less work (barring a fallback's
+    swapped rows, which can lower an objective).
+    """
+    assert runs, "best_of needs at least one run"
+    best: int | None = None  # the converged run of lowest objective so far
+    try:
+        while True:
+            live = [i for i, r in enumerate(runs) if not r.done]
+            if best is not None:
+                bar = runs[best].objective
+                for i in live:
+                    if (runs[i].objective, i) > (bar, best):
+                        runs[i].give_up(
+                            f"stopped: the QP objective {runs[i].objective:.6g} can no longer beat "
+                            f"a certified {bar:.6g}"
+                        )
+                live = [i for i in live if not runs[i].done]
+            if not live:
+                break
+            k = min(live, key=lambda i: (runs[i].objective, i))
+            run = runs[k]
+            if run._searched:
+                run.solve()
+            else:
+                run.search()
+                if run.report.converged and (
+                    best is None or (run.objective, k) < (runs[best].objective, best)
+                ):
+                    best = k
+    finally:
+        for r in runs:
+            r.close()
+    if best is not None:
+        return best
+    return min(range(len(runs)), key=lambda i: (runs[i].objective, i))
 
 
 def _solve_with_fallbacks(

@@ -155,7 +155,10 @@ class GaussianRBF(nn.Module):
         if factor is None:  # a basis pickled before the factor was kept
             factor = self._exponent_factor()
         xa = torch.cat([x, (x * x).sum(-1, keepdim=True), torch.ones_like(x[..., :1])], -1)
-        return torch.exp((xa @ factor.to(x.dtype)).clamp_max(0.0))  # (..., K)
+        e = xa @ factor.to(x.dtype)  # (..., K)
+        if torch.is_grad_enabled() and (x.requires_grad or factor.requires_grad):
+            return torch.exp(e.clamp_max(0.0))
+        return e.clamp_max_(0.0).exp_()  # in place: no second and third (..., K) buffer
 
     def gradients(self, x: torch.Tensor) -> torch.Tensor:
         """``grad phi_i(x) = -(x - c_i) phi_i / s_i^2``: ``(..., n) -> (..., K, n)``."""
