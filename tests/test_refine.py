@@ -108,13 +108,39 @@ def test_a_refinement_that_raises_the_sea_keeps_the_plain_fit(fits, monkeypatch)
         warnings.simplefilter("ignore")
         kept = fit(demos, refine=2, **SMALL)
     rep = kept.refinement
-    assert len(seen) == 2 and not rep.kept and "kept the plain fit" in rep.message
+    assert len(seen) == 1 + len(rep.sea_checked) and not rep.kept
+    assert "kept the plain fit" in rep.message
     assert rep.loss_after == rep.loss_before
     x = plain.policy.goal + 20 * torch.randn(
         64, 2, generator=torch.Generator().manual_seed(0), dtype=F64
     )
     torch.testing.assert_close(kept.policy(x), plain.policy(x), rtol=0, atol=0)
     assert kept.controller.iterations == plain.controller.iterations and kept.verified
+
+
+def test_the_iterate_of_lowest_full_resolution_sea_is_kept(fits, monkeypatch):
+    """The SQP's best iterate at each third of its iterations is scored at full resolution;
+    the lowest wins even when it is not the last (here a metric that ranks the first
+    lowest): the policy is that iterate, its real SEA the recorded one."""
+    demos, _, _ = fits
+    seen = []
+    real = refine_module.swept_area
+
+    def first_lowest(policy, problem, frame):
+        seen.append((real(policy, problem, frame), policy.base.weights.detach().clone()))
+        return [100.0, 10.0, 50.0, 70.0][len(seen) - 1]
+
+    monkeypatch.setattr(refine_module, "swept_area", first_lowest)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(demos, refine=6, **SMALL)
+    rep = r.refinement
+    assert len(rep.sea_checked) == 3 and len(seen) == 4, rep.sea_checked
+    assert rep.kept and rep.sea_refined == 10.0
+    torch.testing.assert_close(r.policy.base.weights, seen[1][1], rtol=0, atol=0)
+    assert not torch.equal(seen[1][1], seen[3][1])  # the last iterate was another
+    torch.testing.assert_close(score(r.policy, demos, dtw=False).sea, seen[1][0], rtol=1e-9, atol=0)
+    assert r.verified
 
 
 def test_refinement_keeps_f0_the_stage_rows_and_the_verification(fits):

@@ -47,13 +47,14 @@ def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
 
 
 class EnergyStage:
-    """Stage 1 set up on a problem, its constraint generation (``run``) not yet run.
+    """Stage 1 set up on a problem, its constraint generation (``run``) not yet run
+    (``label``: for its progress bar).
 
     :func:`fit_energy_stage` runs it to the end; :func:`~lsdtorch.learn.fit.fit` runs the
     stages of its candidate frames side by side (:func:`~lsdtorch.learn.qp.best_of`).
     """
 
-    def __init__(self, problem: Problem):
+    def __init__(self, problem: Problem, label: str = ""):
         c = problem.config
         self.t_start = time.perf_counter()
         self.report = StageReport("energy")
@@ -73,6 +74,7 @@ class EnergyStage:
             max_iter=c.max_iter,
             verbose=c.verbose,
             cuts=weight_cap_cuts(problem, self.energy),
+            label=label,
         )
 
     def finish(self) -> tuple[Energy, StageReport]:

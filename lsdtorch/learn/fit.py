@@ -259,7 +259,8 @@ def _best_energy(demos, config, workspace, obstacles):
     t0 = time.perf_counter()
     frames = list(reversed(candidate_frames(demos, config.axes)))
     problems = [_canonical_problem(demos, config, workspace, obstacles, f)[0] for f in frames]
-    stages = [EnergyStage(p) for p in problems]
+    labels = ["turned frame", "principal frame"] if len(frames) > 1 else [""]
+    stages = [EnergyStage(p, label) for p, label in zip(problems, labels, strict=True)]
     with obstacle_infeasibility(problems[0], "energy", "eq. (6)"):
         k = best_of([s.run for s in stages])
     energy, report = stages[k].finish()

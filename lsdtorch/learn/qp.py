@@ -314,7 +314,7 @@ class ConstraintGeneration:
 
     Several runs can then share one loop: :func:`best_of` advances whichever has the
     lowest objective, and drops those that can no longer win.  The arguments are those of
-    :func:`constraint_generation`.
+    :func:`constraint_generation`, and ``label`` names the run on its progress bar.
 
     Attributes
     ----------
@@ -339,6 +339,7 @@ class ConstraintGeneration:
         max_iter: int = 50,
         verbose: bool = True,
         cuts: Sequence[Cuts] = (),
+        label: str = "",
     ):
         self.P, self.q, self.find_violations, self.report = P, q, find_violations, report
         self.A, self.b, self.lb, self.ub, self.max_iter = A, b, lb, ub, max_iter
@@ -347,9 +348,8 @@ class ConstraintGeneration:
         self.objective = -np.inf
         self.done = False
         self._searched = True  # the last solution (none yet) needs no search
-        self._bar = tqdm(
-            total=max_iter, desc=f"{report.name} IQP", leave=False, disable=not verbose, unit="QP"
-        )
+        desc = f"{report.name} IQP" + (f" ({label})" if label else "")
+        self._bar = tqdm(total=max_iter, desc=desc, leave=False, disable=not verbose, unit="QP")
 
     def _value(self, theta: np.ndarray) -> float:
         return float(0.5 * theta @ self.P @ theta + self.q @ theta)

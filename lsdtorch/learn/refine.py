@@ -20,10 +20,11 @@ applied at every step -- and keeps every guarantee of the fit:
   set, the origin equalities and the bowl bound, with the stage-1 violation search
   re-run by constraint generation after the step -- so no spurious minimum appears --
   and then the controller re-solved by stage 2 on the new energy;
-* the best iterate is kept (never worse than the plain fit on the loss), and then
-  compared with the plain fit on the benchmark's own metric, the swept error area of
-  full-resolution Euler reproductions (:func:`~lsdtorch.check.metrics.score`): the loss
-  lives on a coarser time grid, and where it misleads the plain fit is kept;
+* the best iterate so far at each third of the controller SQP (:data:`SEA_CHECKS`) is
+  scored on the benchmark's own metric, the swept error area of full-resolution Euler
+  reproductions (:func:`~lsdtorch.check.metrics.score`), and the lowest is compared
+  with the plain fit's: the loss lives on a coarser time grid, and where it misleads
+  (late in the SQP, or at all) an earlier iterate or the plain fit is kept;
   :func:`~lsdtorch.fit` verifies the result like any fit.
 
 The loss (:class:`TrajectoryLoss`): the demonstrations in the fit's canonical frame,
@@ -82,6 +83,11 @@ ENERGY_DAMPING = (1.0, 4.0, 16.0)
 #: Growth of the model's curvature when no step lowers the loss.
 DAMPING_GROWTH = 4.0
 
+#: The controller SQP's best iterate so far at each of this many equal parts of its
+#: iterations is scored on the benchmark's metric (full-resolution SEA), and the lowest
+#: kept: the coarse-grid loss and the SEA can part ways late in the SQP.
+SEA_CHECKS = 3
+
 #: The model's curvature is halved after a full step that was the best of the line
 #: search (longer steps next time), doubled after the shortest (a trust-region rule).
 STEP_ADAPT = 2.0
@@ -115,6 +121,10 @@ class RefineReport:
         stage-2 re-solves (after an energy step) and in all.
     history : list of float
         The loss after each iteration (data units squared).
+    sea_checked : list of float
+        The swept error area of each iterate scored at full resolution (the controller
+        SQP's best so far at each of :data:`SEA_CHECKS` parts of its iterations; data
+        units squared): ``sea_refined`` is the lowest.
     message : str
     """
 
@@ -134,6 +144,7 @@ class RefineReport:
     stage_seconds: float = 0.0
     total_seconds: float = 0.0
     history: list[float] = field(default_factory=list)
+    sea_checked: list[float] = field(default_factory=list)
     message: str = ""
 
     def summary(self) -> str:
@@ -319,11 +330,19 @@ def refine_policy(
             policy, energy_report, controller_report, f = out
             report.energy_accepted += 1
         report.history.append(f * area)
+    iterates = [(policy.base.weights.detach().clone(), f)]
     if c.refine > 0:
-        policy, f = _refine_controller(problem, policy, loss, controller_report, f, report)
+        iterates = _refine_controller(problem, policy, loss, controller_report, f, report)
+    with torch.no_grad():  # the iterates' full-resolution SEA: the lowest is the result
+        for theta, _ in iterates:
+            policy.base.weights.copy_(theta)
+            sea = float(_timed(report, lambda: swept_area(policy, problem, frame)))
+            report.sea_checked.append(sea)
+        k = int(np.argmin(report.sea_checked))
+        theta, f = iterates[k]
+        policy.base.weights.copy_(theta)
     report.loss_after = f * area
-    with torch.no_grad():
-        report.sea_refined = float(_timed(report, lambda: swept_area(policy, problem, frame)))
+    report.sea_refined = report.sea_checked[k]
     report.kept = report.sea_refined < report.sea_before
     if report.kept:
         report.message = "done"
@@ -402,7 +421,12 @@ class _NullSpaceSearch:
 
 
 def _refine_controller(problem, policy, loss, controller_report, f, report):
-    """SQP on the controller weights (module docstring); returns the best policy and loss."""
+    """SQP on the controller weights (module docstring).
+
+    Returns the iterates to score: ``[(theta, loss)]``, the best so far at the end of each
+    of :data:`SEA_CHECKS` equal parts of the iterations (distinct ones, each re-checked
+    by the stage-2 search; the plain weights in place of one that fails it).  The
+    policy's weights are left as they were."""
     c = problem.config
     ctrl = policy.base
     sigma, cap = float(policy.law.sigma), float(policy.law.descent_cap)
@@ -423,8 +447,12 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
     f, g = _value_and_grad(report, loss, policy, theta_t)
     gy = N.T @ g
     B = _model_scale(Py, gy, f) * Py
-    best = (f, y)
-    for _ in range(c.refine):
+    best = f0 = (f, y)
+    checks = {math.ceil(c.refine * (j + 1) / SEA_CHECKS) for j in range(SEA_CHECKS)}
+    kept: list[tuple[float, np.ndarray]] = []
+    for i in range(1, c.refine + 1):
+        if i - 1 in checks and (not kept or kept[-1][0] != best[0]):
+            kept.append(best)
         report.iterations += 1
         rep = StageReport("controller refinement")
         try:
@@ -460,12 +488,15 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
         if f < best[0]:
             best = (f, y)
         report.history.append(best[0] * float(policy.frame.length) ** 2)
-    f, y = best
-    theta = search.theta(y)
-    if len(search.search(theta)):  # a line-search point between certified ones: re-check
-        theta, f = theta0, report.loss_before / float(policy.frame.length) ** 2
-    ctrl.weights.copy_(torch.from_numpy(theta))
-    return policy, f
+    if not kept or kept[-1][0] != best[0]:
+        kept.append(best)
+    out = []
+    for f, y in kept:
+        theta = search.theta(y)
+        if len(search.search(theta)):  # a line-search point between certified ones: re-check
+            theta, f = theta0, f0[0]
+        out.append((torch.from_numpy(theta), f))
+    return out
 
 
 def _bfgs(B: np.ndarray, s: np.ndarray, yv: np.ndarray) -> np.ndarray:
