@@ -330,17 +330,18 @@ def refine_policy(
             policy, energy_report, controller_report, f = out
             report.energy_accepted += 1
         report.history.append(f * area)
-    iterates = [(policy.base.weights.detach().clone(), f)]
+    weights = cast(Controller, policy.base).weights
+    iterates = [(weights.detach().clone(), f)]
     if c.refine > 0:
         iterates = _refine_controller(problem, policy, loss, controller_report, f, report)
     with torch.no_grad():  # the iterates' full-resolution SEA: the lowest is the result
         for theta, _ in iterates:
-            policy.base.weights.copy_(theta)
+            weights.copy_(theta)
             sea = float(_timed(report, lambda: swept_area(policy, problem, frame)))
             report.sea_checked.append(sea)
         k = int(np.argmin(report.sea_checked))
         theta, f = iterates[k]
-        policy.base.weights.copy_(theta)
+        weights.copy_(theta)
     report.loss_after = f * area
     report.sea_refined = report.sea_checked[k]
     report.kept = report.sea_refined < report.sea_before
