@@ -105,9 +105,7 @@ def test_best_of_picks_what_running_every_run_picks_for_less_work():
     for name, t in targets.items():
         log: list[str] = []
         run = _face_run(t, log, name)
-        while not run.done:
-            run.solve()
-            run.search()
+        run.to_end()
         run.finish()
         final[name] = (run.report.objective, len(log))
     want = min(final, key=lambda k: final[k][0])

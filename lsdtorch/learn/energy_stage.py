@@ -37,12 +37,7 @@ def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
     """Learn ``V`` on a :class:`~lsdtorch.learn.problem.Problem` (see the module docstring)."""
     stage = EnergyStage(problem)
     with obstacle_infeasibility(problem, "energy", "eq. (6)"):
-        try:
-            while not stage.run.done:
-                stage.run.solve()
-                stage.run.search()
-        finally:
-            stage.run.close()
+        stage.run.to_end()
     return stage.finish()
 
 

@@ -295,17 +295,7 @@ def constraint_generation(
         P, q, find_violations, report, A=A, b=b, lb=lb, ub=ub, max_iter=max_iter,
         verbose=verbose, cuts=cuts,
     )  # fmt: skip
-    try:
-        while not run.done:
-            run.solve()
-            if stop_above is not None and run.objective > stop_above:
-                run.give_up(
-                    f"stopped: the QP objective {run.objective:.6g} exceeds {stop_above:.6g}"
-                )
-            else:
-                run.search()
-    finally:
-        run.close()
+    run.to_end(stop_above)
     return run.finish()
 
 
@@ -388,6 +378,20 @@ class ConstraintGeneration:
         if self.report.iterations >= self.max_iter:
             self.report.message = f"reached max_iter={self.max_iter} QP solves with violations left"
             self.done = True
+
+    def to_end(self, stop_above: float | None = None) -> None:
+        """Solve and search until done (``stop_above``: as in :func:`constraint_generation`)."""
+        try:
+            while not self.done:
+                self.solve()
+                if stop_above is not None and self.objective > stop_above:
+                    self.give_up(
+                        f"stopped: the QP objective {self.objective:.6g} exceeds {stop_above:.6g}"
+                    )
+                else:
+                    self.search()
+        finally:
+            self.close()
 
     def give_up(self, message: str) -> None:
         """End the run unconverged (its last solution unsearched)."""
