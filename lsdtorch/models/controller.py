@@ -155,9 +155,14 @@ class Controller(nn.Module):
         """``d . f`` as a row in the weights (``d^T`` :meth:`features`) without
         ``(..., n, n_vars)`` temporaries: ``x, d (..., n) -> (..., n_vars)``."""
         check_last_dim(x, "x", self.n)
-        g = self.rbf.gradients(x)  # (..., K, n)
+        in_place = not (torch.is_grad_enabled() and (x.requires_grad or d.requires_grad))
+        if in_place:  # grad phi_i = a_i (c_i - x) in one (..., K, n) buffer
+            a = self.rbf.values(x).mul_(self.rbf.inv_var.to(x.dtype))
+            g = (self.rbf.centers.to(x.dtype) - x.unsqueeze(-2)).mul_(a.unsqueeze(-1))
+        else:
+            g = self.rbf.gradients(x)  # (..., K, n)
         if self.structure == "diagonal":  # variable (i, j): d_j d phi_i / d x_j
-            F = g * d.unsqueeze(-2)
+            F = g.mul_(d.unsqueeze(-2)) if in_place else g * d.unsqueeze(-2)
         else:  # variable (i, j, l): d_j d phi_i / d x_l
             F = d.unsqueeze(-2).unsqueeze(-1) * g.unsqueeze(-2)
         if energy_grad is None:

@@ -187,9 +187,13 @@ class Energy(nn.Module):
         """
         check_last_dim(x, "x", self.n)
         c = self.rbf.centers.to(x.dtype)
+        iv = self.rbf.inv_var.to(x.dtype)
         ux = (u * x).sum(-1, keepdim=True)  # (..., 1)
-        a = self.rbf.values(x) * self.rbf.inv_var.to(x.dtype)  # (..., K)
-        return torch.cat([2.0 * ux, a * (u @ c.T - ux)], dim=-1)
+        phi = self.rbf.values(x)  # (..., K)
+        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
+            return torch.cat([2.0 * ux, phi * iv * (u @ c.T - ux)], dim=-1)
+        rows = (u @ c.T).sub_(ux).mul_(phi).mul_(iv)  # in place: no further (..., K) buffers
+        return torch.cat([2.0 * ux, rows], dim=-1)
 
     def hessian_features(self, x: torch.Tensor) -> torch.Tensor:
         """``d Hess V / d theta``: ``(..., n) -> (..., K + 1, n, n)``."""
