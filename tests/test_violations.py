@@ -1,6 +1,11 @@
 import torch
 
-from lsdtorch.check.cells import critical_cells, local_lipschitz, spurious_minima
+from lsdtorch.check.cells import (
+    covering_cells,
+    critical_cells,
+    local_lipschitz,
+    spurious_minima,
+)
 from lsdtorch.check.grid import energy_first_expansion, grid_local_minima
 from lsdtorch.check.workspace import Workspace
 from lsdtorch.learn.cuts import descent_partners
@@ -100,3 +105,26 @@ def test_local_lipschitz_bounds_the_hessian(gen):
     )
     H = torch.linalg.matrix_norm(V.hessian(x), ord=2).amax(-1)
     assert (H <= L).all()
+
+
+def test_covering_cells_ball_only_keeps_every_cube_that_reaches_the_ball():
+    """``ball_only`` drops exactly the cubes wholly outside the ball: every point of the ball
+    lies in a kept cube (sampled), and every dropped cube's nearest point is outside it."""
+    lo = torch.tensor([-0.5, -2.0], dtype=torch.float64)
+    hi = torch.tensor([3.0, 0.5], dtype=torch.float64)
+    full, side, k = covering_cells(lo, hi, 1.3, 0.1)
+    kept, side_b, k_b = covering_cells(lo, hi, 1.3, 0.1, ball_only=True)
+    assert (side_b, k_b) == (side, k) and 0 < len(kept) < len(full)
+    g = torch.Generator().manual_seed(0)
+    u = torch.randn(20000, 2, generator=g, dtype=torch.float64)
+    pts = (
+        u
+        / u.norm(dim=-1, keepdim=True)
+        * 1.3
+        * torch.rand(20000, 1, generator=g, dtype=torch.float64).sqrt()
+    )
+    inside = ((pts[:, None, :] - kept[None]).abs() <= side / 2 + 1e-12).all(-1).any(-1)
+    assert bool(inside.all())
+    dropped = full[~((full[:, None, :] == kept[None]).all(-1).any(-1))]
+    nearest = (dropped.abs() - side / 2).clamp_min(0).norm(dim=-1)  # cube's nearest point to 0
+    assert bool((nearest > 1.3 - 1e-12).all())

@@ -34,7 +34,12 @@ __all__ = [
 
 
 def covering_cells(
-    lower: torch.Tensor, upper: torch.Tensor, radius: float, size: float, max_cells: int = 1 << 14
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    radius: float,
+    size: float,
+    max_cells: int = 1 << 14,
+    ball_only: bool = False,
 ) -> tuple[torch.Tensor, float, int]:
     """Cubes that cover the box ``[lower, upper]`` and the cube ``[-radius, radius]^n`` (goal-relative).
 
@@ -42,7 +47,9 @@ def covering_cells(
     critical point, so cells covering that ball (and the box) make the certificate hold
     on all of ``R^n``.  Cell centres sit on the goal-aligned grid of side ``size * 2**k``
     with the smallest ``k >= 0`` that keeps their number within ``max_cells`` (refine
-    them ``k`` more times to reach cells of side ``size``).
+    them ``k`` more times to reach cells of side ``size``).  ``ball_only`` keeps only the
+    cubes that reach into the ball ``|x| <= radius`` (enough where only critical points
+    are sought: about a quarter fewer in 2-D).
 
     Returns
     -------
@@ -68,7 +75,10 @@ def covering_cells(
         for a, b in zip(lo, hi, strict=True)
     ]  # node j covers [j side - side / 2, j side + side / 2]: the nodes reach past both ends
     mesh = torch.meshgrid(*axes, indexing="ij")
-    return torch.stack([m.reshape(-1) for m in mesh], -1), side, k
+    centers = torch.stack([m.reshape(-1) for m in mesh], -1)
+    if ball_only:  # a cube reaches into the ball when its centre is within radius + half diagonal
+        centers = centers[centers.norm(dim=-1) <= float(r) + 0.5 * side * len(axes) ** 0.5]
+    return centers, side, k
 
 
 def local_lipschitz(energy: Energy, centers: torch.Tensor, half: float) -> torch.Tensor:

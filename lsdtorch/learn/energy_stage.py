@@ -233,6 +233,7 @@ class EnergySearch:
                 region.upper - problem.demos.goal,
                 energy.bowl_radius(),
                 self.cell_size,
+                ball_only=floor == 0,  # a slope floor is sought over the whole region
             )
             if (
                 problem.obstacles is not None
