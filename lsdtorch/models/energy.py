@@ -216,10 +216,11 @@ class Energy(nn.Module):
         d = torch.cdist(points, self.rbf.centers.to(points.dtype))  # (P, K)
         r = torch.as_tensor(radius, dtype=points.dtype)
         r = r[:, None] if r.ndim == 1 else r
-        rho = (d - r).clamp_min(0) / s
-        # the envelope tabulated at rho rounded down (it decreases, so this bounds it): a gather
+        rho = d.sub_(r).clamp_min_(0).div_(s)  # in place (no gradient flows through a bound)
+        # the envelope tabulated at rho rounded down (it decreases, so this bounds it): a
+        # gather; rho >= 0, so truncation is the floor
         table = _envelope_table(points.dtype, points.device)
-        idx = (rho * _TABLE_STEPS).floor().long().clamp_max(len(table) - 1)
+        idx = rho.mul_(_TABLE_STEPS).long().clamp_max_(len(table) - 1)
         return 2 * w[0].abs() + table[idx] @ (w[1:].abs() / s**2)
 
     def third_derivative_bound(self, points: torch.Tensor, radius) -> torch.Tensor:
