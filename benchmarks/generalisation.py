@@ -90,7 +90,8 @@ def markdown(data: dict) -> str:
         return sum(vals) / len(vals) if vals else float("nan")
 
     cells = [f"**mean ({len(rows)})**", f"{mean('sea_clean'):.1f}"]
-    cells.append(f"{mean('sea_held_out'):.1f} / {mean('sea_in_sample'):.1f}")
+    held_out = any("sea_held_out" in r for r in rows)
+    cells.append(f"{mean('sea_held_out'):.1f} / {mean('sea_in_sample'):.1f}" if held_out else "–")
     cells += [f"{mean(f'sea_noise_{k}'):.1f}" for k in noise]
     lines.append("| " + " | ".join(cells) + " |")
     flags = [v for r in rows for k, v in r.items() if k.startswith("verified_")]
