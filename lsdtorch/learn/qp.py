@@ -313,6 +313,8 @@ class ConstraintGeneration:
         first); cuts only raise it.
     done : bool
         Converged, capped, or given up.
+    awaiting_search : bool
+        The last solution has not been searched yet (:meth:`search` is the next step).
     """
 
     def __init__(
@@ -337,7 +339,7 @@ class ConstraintGeneration:
         self.theta: np.ndarray | None = None
         self.objective = -np.inf
         self.done = False
-        self._searched = True  # the last solution (none yet) needs no search
+        self.awaiting_search = False  # the last solution (none yet) needs no search
         desc = f"{report.name} IQP" + (f" ({label})" if label else "")
         self._bar = tqdm(total=max_iter, desc=desc, leave=False, disable=not verbose, unit="QP")
 
@@ -346,7 +348,7 @@ class ConstraintGeneration:
 
     def solve(self) -> None:
         """Solve the QP with every row so far (one IQP iteration begins)."""
-        assert not self.done and self._searched, "search() the last solution first"
+        assert not self.done and not self.awaiting_search, "search() the last solution first"
         t0 = time.perf_counter()
         self.theta = _solve_with_fallbacks(
             self.P, self.q, self.batches, self.report, self.A, self.b, self.lb, self.ub
@@ -356,15 +358,15 @@ class ConstraintGeneration:
             self.report.free_objective = self.objective
         self.report.iterations += 1
         self.report.qp_seconds += time.perf_counter() - t0
-        self._searched = False
+        self.awaiting_search = True
 
     def search(self) -> None:
         """Search the last solution; add its violations, or end the run when there are none."""
-        assert self.theta is not None and not self._searched, "solve() first"
+        assert self.theta is not None and self.awaiting_search, "solve() first"
         t0 = time.perf_counter()
         found = self.find_violations(self.theta)
         self.report.search_seconds += time.perf_counter() - t0
-        self._searched = True
+        self.awaiting_search = False
         self._bar.update(1)
         self._bar.set_postfix(
             constraints=sum(map(len, self.batches)), new=len(found), kind=found.kind or "-"
@@ -397,7 +399,7 @@ class ConstraintGeneration:
         """End the run unconverged (its last solution unsearched)."""
         self.report.message = message
         self.done = True
-        self._searched = True
+        self.awaiting_search = False
 
     def close(self) -> None:
         """Close the progress bar (also on error)."""
@@ -408,7 +410,7 @@ class ConstraintGeneration:
         self.close()
         assert self.theta is not None  # max_iter >= 1 solves
         report = self.report
-        report.objective = self._value(self.theta)
+        report.objective = self.objective
         report.constraints = sum(map(len, self.batches))
         n_vars = len(self.q)
         report.rows = Cuts(
@@ -451,14 +453,14 @@ def best_of(runs: Sequence[ConstraintGeneration]) -> int:
                 break
             k = min(live, key=lambda i: (runs[i].objective, i))
             run = runs[k]
-            if run._searched:
-                run.solve()
-            else:
+            if run.awaiting_search:
                 run.search()
                 if run.report.converged and (
                     best is None or (run.objective, k) < (runs[best].objective, best)
                 ):
                     best = k
+            else:
+                run.solve()
     finally:
         for r in runs:
             r.close()

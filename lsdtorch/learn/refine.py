@@ -426,7 +426,7 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
 
     Returns the iterates to score: ``[(theta, loss)]``, the best so far at the end of each
     of :data:`SEA_CHECKS` equal parts of the iterations (distinct ones, each re-checked
-    by the stage-2 search; the plain weights in place of one that fails it).  The
+    by the stage-2 search; the weights it started from in place of one that fails it).  The
     policy's weights are left as they were."""
     c = problem.config
     ctrl = policy.base

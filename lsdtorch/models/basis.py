@@ -25,6 +25,11 @@ from ..exceptions import ConfigError, ShapeError
 __all__ = ["GaussianRBF", "grid_centers", "quadratic_bowl"]
 
 
+def without_grad(*tensors: torch.Tensor) -> bool:
+    """No gradient can flow from these tensors: a result may then be computed in place."""
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+
+
 def quadratic_bowl(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The bowl ``phi_0(x) = ||x||^2`` with its gradient and Hessian.
 
@@ -156,9 +161,9 @@ class GaussianRBF(nn.Module):
             factor = self._exponent_factor()
         xa = torch.cat([x, (x * x).sum(-1, keepdim=True), torch.ones_like(x[..., :1])], -1)
         e = xa @ factor.to(x.dtype)  # (..., K)
-        if torch.is_grad_enabled() and (x.requires_grad or factor.requires_grad):
-            return torch.exp(e.clamp_max(0.0))
-        return e.clamp_max_(0.0).exp_()  # in place: no second and third (..., K) buffer
+        if without_grad(x, factor):  # in place: no second and third (..., K) buffer
+            return e.clamp_max_(0.0).exp_()
+        return torch.exp(e.clamp_max(0.0))
 
     def gradients(self, x: torch.Tensor) -> torch.Tensor:
         """``grad phi_i(x) = -(x - c_i) phi_i / s_i^2``: ``(..., n) -> (..., K, n)``."""

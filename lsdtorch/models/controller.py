@@ -13,7 +13,7 @@ from torch import nn
 
 from .._validation import check_choice, check_last_dim
 from ..exceptions import ShapeError
-from .basis import GaussianRBF
+from .basis import GaussianRBF, without_grad
 from .energy import Energy
 
 __all__ = ["Controller"]
@@ -155,7 +155,7 @@ class Controller(nn.Module):
         """``d . f`` as a row in the weights (``d^T`` :meth:`features`) without
         ``(..., n, n_vars)`` temporaries: ``x, d (..., n) -> (..., n_vars)``."""
         check_last_dim(x, "x", self.n)
-        in_place = not (torch.is_grad_enabled() and (x.requires_grad or d.requires_grad))
+        in_place = without_grad(x, d)
         if in_place:  # grad phi_i = a_i (c_i - x) in one (..., K, n) buffer
             a = self.rbf.values(x).mul_(self.rbf.inv_var.to(x.dtype))
             g = (self.rbf.centers.to(x.dtype) - x.unsqueeze(-2)).mul_(a.unsqueeze(-1))

@@ -16,7 +16,7 @@ from torch import nn
 
 from .._validation import check_last_dim
 from ..exceptions import ShapeError
-from .basis import GaussianRBF, quadratic_bowl
+from .basis import GaussianRBF, quadratic_bowl, without_grad
 
 __all__ = ["Energy", "hessian_envelope"]
 
@@ -190,9 +190,10 @@ class Energy(nn.Module):
         iv = self.rbf.inv_var.to(x.dtype)
         ux = (u * x).sum(-1, keepdim=True)  # (..., 1)
         phi = self.rbf.values(x)  # (..., K)
-        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
-            return torch.cat([2.0 * ux, phi * iv * (u @ c.T - ux)], dim=-1)
-        rows = (u @ c.T).sub_(ux).mul_(phi).mul_(iv)  # in place: no further (..., K) buffers
+        if without_grad(x, u):  # in place: no further (..., K) buffers
+            rows = (u @ c.T).sub_(ux).mul_(phi).mul_(iv)
+        else:
+            rows = phi * iv * (u @ c.T - ux)
         return torch.cat([2.0 * ux, rows], dim=-1)
 
     def hessian_features(self, x: torch.Tensor) -> torch.Tensor:
