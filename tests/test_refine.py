@@ -12,7 +12,7 @@ from conftest import SMALL as SMALL_FIT
 
 import lsdtorch.learn.refine as refine_module
 from lsdtorch import FitConfig, fit, load_lasa
-from lsdtorch.check.metrics import score
+from lsdtorch.check.metrics import reproduce, score
 from lsdtorch.datasets import Demonstrations
 from lsdtorch.exceptions import ConfigError, DataError
 from lsdtorch.learn.controller_stage import ControllerSearch
@@ -97,13 +97,14 @@ def test_a_refinement_that_raises_the_sea_keeps_the_plain_fit(fits, monkeypatch)
     lower (here: a metric that says so), the result is the plain fit, outputs and reports."""
     demos, plain, _ = fits
     seen = []
-    real = refine_module.swept_area
+    real = refine_module.swept_areas
 
-    def worse(policy, problem, frame):
-        seen.append(real(policy, problem, frame))
-        return float(len(seen))  # the second (refined) call is always higher
+    def worse(policy, problem, frame, thetas=None):
+        out = real(policy, problem, frame, thetas)
+        seen.extend(out)
+        return [float(len(seen) - len(out) + i + 1) for i in range(len(out))]  # rising
 
-    monkeypatch.setattr(refine_module, "swept_area", worse)
+    monkeypatch.setattr(refine_module, "swept_areas", worse)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         kept = fit(demos, refine=2, **SMALL)
@@ -124,13 +125,15 @@ def test_the_iterate_of_lowest_full_resolution_sea_is_kept(fits, monkeypatch):
     lowest): the policy is that iterate, its real SEA the recorded one."""
     demos, _, _ = fits
     seen = []
-    real = refine_module.swept_area
+    real = refine_module.swept_areas
 
-    def first_lowest(policy, problem, frame):
-        seen.append((real(policy, problem, frame), policy.base.weights.detach().clone()))
-        return [100.0, 10.0, 50.0, 70.0][len(seen) - 1]
+    def first_lowest(policy, problem, frame, thetas=None):
+        out = real(policy, problem, frame, thetas)
+        weights = [policy.base.weights] if thetas is None else list(thetas)
+        seen.extend(zip(out, [w.detach().clone() for w in weights], strict=True))
+        return [100.0, 10.0, 50.0, 70.0][len(seen) - len(out) : len(seen)]
 
-    monkeypatch.setattr(refine_module, "swept_area", first_lowest)
+    monkeypatch.setattr(refine_module, "swept_areas", first_lowest)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = fit(demos, refine=6, **SMALL)
@@ -269,6 +272,39 @@ def test_rollout_gradients_match_finite_differences(fits):
     )
 
 
+@pytest.mark.parametrize("scheme", ["heun", "euler"])
+def test_adjoint_gradient_equals_autograd_through_the_rollout(fits, scheme):
+    """Rollouts.gradient (the adjoint of the steps, Jacobians from one batched pass) is the
+    gradient of backpropagating through every step, for any candidate of a batch, in the
+    controller weights and in the energy weights."""
+    demos, plain, _ = fits
+    loss = TrajectoryLoss(_problem(demos, plain).demos, stride=7, scheme=scheme)
+    policy = plain.policy
+    theta = policy.base.weights.detach()
+    w = policy.energy_model.weights.detach()
+    thetas = torch.stack([theta, 1.04 * theta, 0.97 * theta])
+    weights = torch.stack([w, 1.02 * w, 0.99 * w])
+    run = loss.run(policy, thetas, weights)
+    for k in (0, 2):
+        for wrt, x in (("controller", thetas[k]), ("energy", weights[k])):
+            x = x.clone().requires_grad_(True)
+            with torch.enable_grad():
+                if wrt == "controller":
+                    value = loss(policy, x, weights[k])
+                else:
+                    value = loss(policy, thetas[k], x)
+                (expected,) = torch.autograd.grad(value, x)
+            torch.testing.assert_close(run.values[k], value.detach(), rtol=1e-12, atol=0.0)
+            scale = float(expected.abs().max())
+            torch.testing.assert_close(
+                run.gradient(k, wrt), expected, rtol=1e-8, atol=1e-10 * scale
+            )
+    with pytest.raises(ConfigError, match="wrt: 'energy' needs"):
+        loss.run(policy, theta).gradient(0, "energy")
+    with pytest.raises(ConfigError, match="wrt: expected"):
+        run.gradient(0, "both")
+
+
 def test_loss_is_the_benchmark_sea_and_tracks_it(fits):
     """The loss measures with the benchmark's quadrilaterals, and its Heun rollout on the
     coarse grid follows the full-resolution Euler reproduction the benchmark scores."""
@@ -277,18 +313,24 @@ def test_loss_is_the_benchmark_sea_and_tracks_it(fits):
     policy, frame = plain.policy, plain.policy.frame
     fine = TrajectoryLoss(problem.demos, stride=1)
     zhat = torch.stack(
-        [frame.to_canonical(r) for r in refine_module.reproduce(policy, demos)]
+        [frame.to_canonical(r) for r in reproduce(policy, demos)]
     )  # the benchmark's reproductions, canonical
     from lsdtorch.check.metrics import swept_error_area
 
     area = float(frame.length) ** 2
     torch.testing.assert_close(
         fine.areas(zhat) * area,
-        swept_error_area(refine_module.reproduce(policy, demos), demos),
+        swept_error_area(reproduce(policy, demos), demos),
         rtol=1e-9,
         atol=1e-12,
     )
-    full = refine_module.swept_area(policy, problem, frame)
+    full = refine_module.swept_areas(policy, problem, frame)[0]
+    # the refinement's SEA (canonical, batched) is the benchmark's score
+    torch.testing.assert_close(full, score(policy, demos, dtw=False).sea, rtol=1e-9, atol=0.0)
+    theta = policy.base.weights.detach()
+    both = refine_module.swept_areas(policy, problem, frame, torch.stack([theta, 0.9 * theta]))
+    torch.testing.assert_close(both[0], full, rtol=1e-12, atol=0.0)
+    assert both[1] != both[0]
     with torch.no_grad():
         coarse = float(TrajectoryLoss(problem.demos, stride=5)(policy)) * area
     assert abs(coarse - full) < 0.05 * full, (coarse, full)
@@ -324,6 +366,8 @@ def test_config_errors(field, value, match):
 def test_trajectory_loss_errors_and_doctest():
     with pytest.raises(ConfigError, match="demos: expected"):
         TrajectoryLoss([1, 2])
+    with pytest.raises(ConfigError, match="scheme: expected"):
+        TrajectoryLoss(Demonstrations([torch.rand(3, 2, dtype=F64)], dt=0.1), scheme="rk4")
     result = doctest.testmod(refine_module, raise_on_error=False, verbose=False)
     assert result.attempted > 0 and result.failed == 0
 

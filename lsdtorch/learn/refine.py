@@ -51,8 +51,8 @@ from typing import cast
 import numpy as np
 import torch
 
-from .._validation import check_positive
-from ..check.metrics import quad_areas, reproduce, swept_error_area
+from .._validation import check_choice, check_positive
+from ..check.metrics import quad_areas
 from ..datasets import Demonstrations
 from ..exceptions import ConfigError, QPSolveError
 from ..models.controller import Controller
@@ -66,12 +66,16 @@ from .qp import Cuts, StageReport, constraint_generation
 
 __all__ = [
     "RefineReport",
+    "Rollouts",
     "TrajectoryLoss",
     "energy_qp_step",
     "refine_policy",
-    "swept_area",
+    "swept_areas",
     "velocity",
 ]
+
+#: Integration schemes of :class:`TrajectoryLoss`.
+SCHEMES = ("heun", "euler")
 
 #: Line-search steps tried together (one batched rollout) along the QP's step.
 LINE_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03)
@@ -87,6 +91,10 @@ DAMPING_GROWTH = 4.0
 #: iterations is scored on the benchmark's metric (full-resolution SEA), and the lowest
 #: kept: the coarse-grid loss and the SEA can part ways late in the SQP.
 SEA_CHECKS = 3
+
+#: The controller SQP's QPs keep the stage rows nearest to active, at most this many
+#: times the number of variables (PIQP's time grows with the rows; the rest are slack).
+KEPT_ROWS = 1
 
 #: The model's curvature is halved after a full step that was the best of the line
 #: search (longer steps next time), doubled after the shortest (a trust-region rule).
@@ -174,6 +182,9 @@ class TrajectoryLoss:
         In the policy's canonical frame (``Problem.demos``; goal at the origin).
     stride : int
         Keep every ``stride``-th point of each demonstration (and its last).
+    scheme : {"heun", "euler"}
+        The integration steps: Heun (the loss, module docstring) or explicit Euler
+        (with ``stride=1``, the benchmark's own reproduction: :func:`swept_areas`).
 
     Attributes
     ----------
@@ -195,12 +206,14 @@ class TrajectoryLoss:
     ((1, 11, 2), 0.0)
     """
 
-    def __init__(self, demos: Demonstrations, stride: int = 16):
+    def __init__(self, demos: Demonstrations, stride: int = 16, scheme: str = "heun"):
         if not isinstance(demos, Demonstrations):
             raise ConfigError(
                 f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
             )
         check_positive(stride, "stride", integer=True)
+        check_choice(scheme, "scheme", SCHEMES)
+        self.scheme = scheme
         pts, steps = [], []
         for p, t in zip(demos.positions, demos.times, strict=True):
             idx = torch.arange(0, len(p), stride)
@@ -255,7 +268,10 @@ class TrajectoryLoss:
         for k in range(dt.shape[1]):  # Heun: tracks the fine Euler reproduction (module docstring)
             h = dt[:, k, None]
             v = velocity(policy, z, theta, w)
-            z = z + 0.5 * h * (v + velocity(policy, z + h * v, theta, w))
+            if self.scheme == "euler":
+                z = z + h * v
+            else:
+                z = z + 0.5 * h * (v + velocity(policy, z + h * v, theta, w))
             out.append(z)
         traj = torch.stack(out, dim=-2)  # (C, n_demos, n_steps, n)
         return traj if batched else traj[0]
@@ -268,6 +284,113 @@ class TrajectoryLoss:
     ) -> torch.Tensor:
         """The loss (canonical area units): ``()`` or ``(C,)`` as :meth:`rollout`."""
         return self.areas(self.rollout(policy, theta, energy_weights)).mean(-1)
+
+    @torch.no_grad()
+    def run(
+        self,
+        policy: StablePolicy,
+        theta: torch.Tensor | None = None,
+        energy_weights: torch.Tensor | None = None,
+    ) -> Rollouts:
+        """The loss of ``C`` candidates from one batched rollout, no graph kept, with what
+        :meth:`Rollouts.gradient` needs for any one of them (the states the velocity was
+        evaluated at).  Arguments as :meth:`rollout`; the weights always get the ``C`` axis."""
+        theta = cast(Controller, policy.base).weights if theta is None else theta
+        theta = (theta if theta.ndim == 2 else theta[None]).detach()
+        w = None
+        if energy_weights is not None:
+            w = (energy_weights if energy_weights.ndim == 2 else energy_weights[None]).detach()
+        count = max(len(theta), 1 if w is None else len(w))
+        theta = theta.expand(count, -1)
+        w = None if w is None else w.expand(count, -1)
+        z = self.xi[:, 0].to(theta).expand(count, -1, -1)
+        dt = self.dt.to(theta)
+        traj, stages = [z], []
+        for k in range(dt.shape[1]):  # the same steps as rollout()
+            h = dt[:, k, None]
+            v = velocity(policy, z, theta, w)
+            if self.scheme == "euler":
+                stages.append(z[:, None])
+                z = z + h * v
+            else:
+                zh = z + h * v
+                stages.append(torch.stack([z, zh], 1))
+                z = z + 0.5 * h * (v + velocity(policy, zh, theta, w))
+            traj.append(z)
+        trajectory = torch.stack(traj, dim=-2)  # (C, n_demos, n_steps, n)
+        states = torch.stack(stages, 1)  # (C, n_steps - 1, stages, n_demos, n)
+        return Rollouts(self, policy, theta, w, trajectory, states)
+
+
+class Rollouts:
+    """Candidates' rollouts of :meth:`TrajectoryLoss.run`: their losses, and the gradient of
+    any one of them by the adjoint of the Heun steps.
+
+    With ``a = v(z_k)``, ``zh = z_k + h a``, ``b = v(zh)`` and
+    ``z_{k+1} = z_k + h/2 (a + b)``, the adjoint ``mu_k = dL / dz_k`` runs back from
+    ``mu_{T-1} = dL / dz_{T-1}``: ``t = (I + h J_b)^T mu_{k+1}``,
+    ``mu_k = dL / dz_k + mu_{k+1} + h/2 (J_b^T mu_{k+1} + J_a^T t)``, where ``J_a``, ``J_b``
+    are the velocity's Jacobians in the state at ``z_k`` and ``zh``; the weights' gradient is
+    one vector-Jacobian product of the velocity at every evaluated state, with
+    ``h/2 t`` at ``z_k`` and ``h/2 mu_{k+1}`` at ``zh`` (Euler steps ``z_{k+1} = z_k + h a``:
+    ``mu_k = dL / dz_k + mu_{k+1} + h J_a^T mu_{k+1}``, ``h mu_{k+1}`` at ``z_k``).  The Jacobians come from one batched
+    evaluation at all the states (a backward pass per dimension) instead of a backward pass
+    through the rollout's hundreds of small steps: the same gradient, up to rounding.
+
+    Attributes
+    ----------
+    values : torch.Tensor, shape (C,)
+        The loss of each candidate (canonical area units).
+    trajectory : torch.Tensor, shape (C, n_demos, n_steps, n)
+    """
+
+    def __init__(self, loss, policy, theta, w, trajectory, states):
+        self.loss, self.policy, self.theta, self.w = loss, policy, theta, w
+        self.trajectory, self.states = trajectory, states
+        self.values = loss.areas(trajectory).mean(-1)
+
+    def gradient(self, k: int = 0, wrt: str = "controller") -> torch.Tensor:
+        """The gradient of ``values[k]`` in candidate ``k``'s controller weights
+        (``wrt="controller"``, shape ``(n_vars,)``) or energy weights (``"energy"``,
+        ``(K + 1,)``; the run must have been given them)."""
+        check_choice(wrt, "wrt", ("controller", "energy"))
+        if wrt == "energy" and self.w is None:
+            raise ConfigError("wrt: 'energy' needs a run given energy_weights")
+        theta = self.theta[k : k + 1]
+        w = None if self.w is None else self.w[k : k + 1]
+        states = self.states[k]  # (n_steps - 1, stages, n_demos, n)
+        steps, per, demos, n = states.shape
+        with torch.enable_grad():
+            traj = self.trajectory[k].clone().requires_grad_(True)
+            (r,) = torch.autograd.grad(self.loss.areas(traj).mean(), traj)  # dL / dz_k direct
+            x = states.reshape(1, -1, n).clone().requires_grad_(True)
+            v = velocity(self.policy, x, theta, w)
+            rows = [
+                torch.autograd.grad(v[..., i].sum(), x, retain_graph=True)[0] for i in range(n)
+            ]
+        JT = torch.stack(rows, -1).reshape(steps, per, demos, n, n)  # [..., j, i] = dv_i / dz_j
+        dt = self.loss.dt.to(r)
+        weights = torch.empty(steps, per, demos, n, dtype=r.dtype)
+        mu = r[:, -1]
+        for s in range(steps - 1, -1, -1):
+            h = dt[:, s, None]
+            if per == 1:  # Euler
+                weights[s, 0] = h * mu
+                mu = r[:, s] + mu + h * (JT[s, 0] @ mu[..., None])[..., 0]
+                continue
+            Jb_mu = (JT[s, 1] @ mu[..., None])[..., 0]
+            t = mu + h * Jb_mu
+            weights[s, 0], weights[s, 1] = 0.5 * h * t, 0.5 * h * mu
+            mu = r[:, s] + mu + 0.5 * h * (Jb_mu + (JT[s, 0] @ t[..., None])[..., 0])
+        with torch.enable_grad():
+            param = (theta if wrt == "controller" else w).clone().requires_grad_(True)
+            at = states.reshape(1, -1, n)
+            if wrt == "controller":
+                v = velocity(self.policy, at, param, w)
+            else:
+                v = velocity(self.policy, at, theta, param)
+            (grad,) = torch.autograd.grad((v * weights.reshape(1, -1, n)).sum(), param)
+        return grad[0]
 
 
 def velocity(
@@ -319,28 +442,27 @@ def refine_policy(
     loss = TrajectoryLoss(problem.demos, c.refine_stride)
     area = float(frame.length) ** 2
     plain = (copy.deepcopy(policy), energy_report, controller_report)
-    with torch.no_grad():
-        f = float(_timed(report, lambda: loss(policy)))
-        report.sea_before = float(_timed(report, lambda: swept_area(policy, problem, frame)))
+    run = _run(report, loss, policy)
+    f = float(run.values[0])
+    report.sea_before = _timed(report, lambda: swept_areas(policy, problem, frame))[0]
     report.loss_before = f * area
     for _ in range(c.refine_energy):
-        out = _energy_step(problem, frame, policy, loss, energy_report, f, report, build)
+        out = _energy_step(problem, frame, policy, loss, run, energy_report, report, build)
         report.energy_steps += 1
         if out is not None:
-            policy, energy_report, controller_report, f = out
+            policy, energy_report, controller_report, run = out
+            f = float(run.values[0])
             report.energy_accepted += 1
         report.history.append(f * area)
     weights = cast(Controller, policy.base).weights
     iterates = [(weights.detach().clone(), f)]
     if c.refine > 0:
-        iterates = _refine_controller(problem, policy, loss, controller_report, f, report)
-    with torch.no_grad():  # the iterates' full-resolution SEA: the lowest is the result
-        for theta, _ in iterates:
-            weights.copy_(theta)
-            sea = float(_timed(report, lambda: swept_area(policy, problem, frame)))
-            report.sea_checked.append(sea)
-        k = int(np.argmin(report.sea_checked))
-        theta, f = iterates[k]
+        iterates = _refine_controller(problem, policy, loss, controller_report, run, report)
+    thetas = torch.stack([theta for theta, _ in iterates])  # their full-resolution SEA, one batch
+    report.sea_checked = _timed(report, lambda: swept_areas(policy, problem, frame, thetas))
+    k = int(np.argmin(report.sea_checked))  # the lowest is the result
+    theta, f = iterates[k]
+    with torch.no_grad():
         weights.copy_(theta)
     report.loss_after = f * area
     report.sea_refined = report.sea_checked[k]
@@ -358,17 +480,17 @@ def refine_policy(
     return policy, energy_report, controller_report, report
 
 
-def swept_area(policy: StablePolicy, problem: Problem, frame: Frame) -> float:
-    """The SEA of ``policy`` on the fit's demonstrations (data units squared, mean over them):
-    :func:`~lsdtorch.check.metrics.score`'s, on every demonstration point."""
-    canonical = problem.demos
-    T = float(frame.time)
-    demos = Demonstrations(
-        [frame.to_data(p) for p in canonical.positions],
-        times=[t * T for t in canonical.times],
-        goal=frame.origin.to(torch.float64),
-    )
-    return float(swept_error_area(reproduce(policy, demos), demos).mean())
+def swept_areas(
+    policy: StablePolicy, problem: Problem, frame: Frame, thetas: torch.Tensor | None = None
+) -> list[float]:
+    """The SEA of ``policy`` on the fit's demonstrations with each of the controller
+    weights ``thetas`` ``(C, n_vars)`` (default: its own), data units squared, mean over
+    the demonstrations: :func:`~lsdtorch.check.metrics.score`'s -- Euler at every
+    demonstration point, the benchmark's quadrilaterals -- run in the canonical frame,
+    all ``C`` in one batch (the same as :func:`~lsdtorch.check.metrics.reproduce` in data
+    coordinates, up to the rounding of the frame's transform)."""
+    full = TrajectoryLoss(problem.demos, stride=1, scheme="euler")
+    return [float(a) * float(frame.length) ** 2 for a in full.run(policy, thetas).values]
 
 
 def _timed(report: RefineReport, fn):
@@ -380,22 +502,17 @@ def _timed(report: RefineReport, fn):
         report.rollouts += 1
 
 
-def _value_and_grad(report, loss, policy, theta=None, energy_weights=None):
-    """The loss and its gradient in ``theta`` (or in ``energy_weights``, given); with
-    ``theta`` ``(C, n_vars)``, all ``C`` candidates from one batched rollout and one
-    backward pass (the candidates are independent: the gradient of their sum is theirs)."""
+def _run(report, loss, policy, theta=None, energy_weights=None) -> Rollouts:
+    """:meth:`TrajectoryLoss.run`, timed; the energy weights always given (default: the
+    policy's), so that :meth:`Rollouts.gradient` can take either gradient."""
+    if energy_weights is None:
+        energy_weights = policy.energy_model.weights
+    return _timed(report, lambda: loss.run(policy, theta, energy_weights))
 
-    def run():
-        with torch.enable_grad():
-            x = (theta if energy_weights is None else energy_weights).detach().clone()
-            x.requires_grad_(True)
-            value = loss(policy, x, None) if energy_weights is None else loss(policy, theta, x)
-            (grad,) = torch.autograd.grad(value.sum(), x)
-        if value.ndim:
-            return value.detach().numpy(), grad.numpy()
-        return float(value), grad.numpy()
 
-    return _timed(report, run)
+def _gradient(report, run: Rollouts, k: int = 0, wrt: str = "controller") -> np.ndarray:
+    """:meth:`Rollouts.gradient`, timed, as NumPy."""
+    return _timed(report, lambda: run.gradient(k, wrt)).numpy()
 
 
 def _model_scale(P: np.ndarray, g: np.ndarray, f: float) -> float:
@@ -421,7 +538,7 @@ class _NullSpaceSearch:
         return self.rows(self.search(self.theta(y)))
 
 
-def _refine_controller(problem, policy, loss, controller_report, f, report):
+def _refine_controller(problem, policy, loss, controller_report, run, report):
     """SQP on the controller weights (module docstring).
 
     Returns the iterates to score: ``[(theta, loss)]``, the best so far at the end of each
@@ -431,7 +548,7 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
     c = problem.config
     ctrl = policy.base
     sigma, cap = float(policy.law.sigma), float(policy.law.descent_cap)
-    theta0 = ctrl.weights.detach().numpy().copy()
+    theta0 = ctrl.weights.detach().numpy().copy()  # the weights of ``run``
     A = ctrl.features(torch.zeros(1, problem.demos.n, dtype=torch.float64))[0].numpy()
     # f(0) = A theta: move only in the null space of A, from the nearest point of it
     _, s, Vt = np.linalg.svd(A)
@@ -440,13 +557,11 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
     base = theta0 - np.linalg.pinv(A) @ (A @ theta0)
     search = _NullSpaceSearch(ControllerSearch(problem, ctrl, sigma, cap), base, N)
     rows = controller_report.rows
-    cuts = [] if rows is None or not len(rows) else [search.rows(rows)]
+    y = np.zeros(N.shape[1])  # theta0 up to the rounding of f(0) = 0
+    cuts = [] if rows is None or not len(rows) else [_nearest_rows(search.rows(rows), y)]
     P, _ = controller_objective(problem, ctrl)
     Py = N.T @ P @ N
-    y = np.zeros(N.shape[1])
-    theta_t = torch.from_numpy(search.theta(y))
-    f, g = _value_and_grad(report, loss, policy, theta_t)
-    gy = N.T @ g
+    f, gy = float(run.values[0]), N.T @ _gradient(report, run)
     B = _model_scale(Py, gy, f) * Py
     best = f0 = (f, y)
     checks = {math.ceil(c.refine * (j + 1) / SEA_CHECKS) for j in range(SEA_CHECKS)}
@@ -467,11 +582,12 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
         report._add(rep)
         if not rep.converged:
             break
-        cuts = [rep.rows]
+        cuts = [_nearest_rows(rep.rows, y_new)]
         d = y_new - y
         cand = np.stack([y + a * d for a in LINE_STEPS])
         thetas = torch.from_numpy(base[None] + cand @ N.T)
-        values, grads = _value_and_grad(report, loss, policy, thetas)
+        trial = _run(report, loss, policy, thetas)
+        values = trial.values.numpy()
         k = int(np.argmin(values))
         if values[k] >= f:
             B = B * DAMPING_GROWTH
@@ -479,7 +595,7 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
             continue
         report.accepted += 1
         y_next, f_next = cand[k], float(values[k])
-        gy_next = N.T @ grads[k]
+        gy_next = N.T @ _gradient(report, trial, k)  # only the step taken needs one
         B = _bfgs(B, y_next - y, gy_next - gy)
         if k == 0:
             B = B / STEP_ADAPT
@@ -498,6 +614,18 @@ def _refine_controller(problem, policy, loss, controller_report, f, report):
             theta, f = theta0, f0[0]
         out.append((torch.from_numpy(theta), f))
     return out
+
+
+def _nearest_rows(rows: Cuts, y: np.ndarray) -> Cuts:
+    """The rows of ``rows`` nearest to active at ``y``: at most :data:`KEPT_ROWS` times the
+    number of variables, by slack over the row's norm (the next QP's; the stage search
+    finds any other that the next step would break, so only the QP's size changes)."""
+    keep = KEPT_ROWS * len(y)
+    if len(rows) <= keep:
+        return rows
+    slack = (rows.h - rows.G @ y) / np.linalg.norm(rows.G, axis=1).clip(min=1e-300)
+    idx = np.sort(np.argpartition(slack, keep)[:keep])
+    return Cuts(rows.G[idx], rows.h[idx], rows.kind, rows.n_violations)
 
 
 def _bfgs(B: np.ndarray, s: np.ndarray, yv: np.ndarray) -> np.ndarray:
@@ -574,20 +702,22 @@ def energy_qp_step(
     return trial, rep
 
 
-def _energy_step(problem, frame, policy, loss, energy_report, f, report, build):
-    """One energy QP step; the new policy, reports and loss, or ``None`` if it does not lower the loss.
+def _energy_step(problem, frame, policy, loss, run, energy_report, report, build):
+    """One energy QP step from ``policy`` (``run``: its :func:`_run`); the new policy, reports
+    and run, or ``None`` if it does not lower the loss.
 
     The step is tried with the model's curvature times each of :data:`ENERGY_DAMPING` in
     turn (shorter steps) until the loss with the controller weights held falls; only
     then is stage 2 re-solved on the new energy (and the loss checked again)."""
     energy = policy.energy_model
     theta = policy.base.weights.detach().clone()
-    f_now, g = _value_and_grad(report, loss, policy, theta, energy.weights)
+    f = float(run.values[0])
+    g = _gradient(report, run, wrt="energy")
     trial = None
     for damping in ENERGY_DAMPING:
         rep = StageReport("energy refinement")
         try:
-            trial, rep = energy_qp_step(problem, energy, g, f_now, energy_report.rows, damping)
+            trial, rep = energy_qp_step(problem, energy, g, f, energy_report.rows, damping)
         except QPSolveError:
             return None
         finally:
@@ -608,9 +738,8 @@ def _energy_step(problem, frame, policy, loss, energy_report, f, report, build):
     report.stage_seconds += time.perf_counter() - t
     if not c_rep.converged:
         return None
-    with torch.no_grad():
-        f_new = float(_timed(report, lambda: loss(new)))
-    if f_new >= f:
+    run_new = _run(report, loss, new)
+    if float(run_new.values[0]) >= f:
         return None
     merged = StageReport(
         "energy",
@@ -629,4 +758,4 @@ def _energy_step(problem, frame, policy, loss, energy_report, f, report, build):
         free_objective=energy_report.free_objective,
         rows=rep.rows,
     )
-    return new, merged, c_rep, f_new
+    return new, merged, c_rep, run_new
