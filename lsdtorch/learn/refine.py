@@ -365,9 +365,7 @@ class Rollouts:
             (r,) = torch.autograd.grad(self.loss.areas(traj).mean(), traj)  # dL / dz_k direct
             x = states.reshape(1, -1, n).clone().requires_grad_(True)
             v = velocity(self.policy, x, theta, w)
-            rows = [
-                torch.autograd.grad(v[..., i].sum(), x, retain_graph=True)[0] for i in range(n)
-            ]
+            rows = [torch.autograd.grad(v[..., i].sum(), x, retain_graph=True)[0] for i in range(n)]
         JT = torch.stack(rows, -1).reshape(steps, per, demos, n, n)  # [..., j, i] = dv_i / dz_j
         dt = self.loss.dt.to(r)
         weights = torch.empty(steps, per, demos, n, dtype=r.dtype)
