@@ -38,6 +38,13 @@ Heun on the coarse grid follows that trajectory far more closely than Euler on t
 grid (LASA GShape, stride 16 vs Euler at stride 8: largest position error 0.9 vs 6.6 mm
 at about the same cost), so the loss tracks the score (GShape plain fit: loss 266.6,
 SEA 271.9 mm²; the earlier triangle-split surrogate read 403 there).
+
+The gradients (:meth:`Rollouts.gradient`): the rollout runs with no graph and keeps the
+states it evaluated the velocity at; the adjoint of the Heun steps then needs the
+velocity's Jacobians there, from one batched evaluation at all of them, and one
+vector-Jacobian product for the weights -- the gradient of backpropagating through every
+step, without a backward pass through hundreds of small steps, and only for the
+candidate the line search takes.
 """
 
 from __future__ import annotations
@@ -123,9 +130,10 @@ class RefineReport:
     energy_steps, energy_accepted : int
         Energy QP steps tried and kept.
     rollouts : int
-        Batched rollouts (one per loss, gradient or line-search evaluation).
+        Batched rollouts and their gradients (one per loss, line-search batch, gradient or
+        full-resolution score).
     rollout_seconds, qp_seconds, search_seconds, stage_seconds, total_seconds : float
-        Time in rollouts (forward and backward), in PIQP, in the violation searches, in
+        Time in rollouts (and their gradients), in PIQP, in the violation searches, in
         stage-2 re-solves (after an energy step) and in all.
     history : list of float
         The loss after each iteration (data units squared).
@@ -285,7 +293,7 @@ class TrajectoryLoss:
         """The loss (canonical area units): ``()`` or ``(C,)`` as :meth:`rollout`."""
         return self.areas(self.rollout(policy, theta, energy_weights)).mean(-1)
 
-    @torch.no_grad()
+    @torch.inference_mode()  # no graph, no version counters: 16% less per step than no_grad
     def run(
         self,
         policy: StablePolicy,
@@ -358,7 +366,7 @@ class Rollouts:
             raise ConfigError("wrt: 'energy' needs a run given energy_weights")
         theta = self.theta[k : k + 1]
         w = None if self.w is None else self.w[k : k + 1]
-        states = self.states[k]  # (n_steps - 1, stages, n_demos, n)
+        states = self.states[k].clone()  # (n_steps - 1, stages, n_demos, n); a normal tensor
         steps, per, demos, n = states.shape
         with torch.enable_grad():
             traj = self.trajectory[k].clone().requires_grad_(True)
