@@ -730,9 +730,7 @@ def _energy_step(problem, frame, policy, loss, run, energy_report, report, build
             report._add(rep)
         if not rep.converged:
             return None
-        with torch.no_grad():
-            w = trial.weights.detach()
-            f_held = float(_timed(report, lambda w=w: loss(policy, theta, w)))
+        f_held = float(_run(report, loss, policy, theta, trial.weights).values[0])
         if f_held < f:
             break
     else:
