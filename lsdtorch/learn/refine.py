@@ -57,6 +57,7 @@ from typing import cast
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from .._validation import check_choice, check_positive
 from ..check.metrics import quad_areas
@@ -572,45 +573,50 @@ def _refine_controller(problem, policy, loss, controller_report, run, report):
     best = f0 = (f, y)
     checks = {math.ceil(c.refine * (j + 1) / SEA_CHECKS) for j in range(SEA_CHECKS)}
     kept: list[tuple[float, np.ndarray]] = []
-    for i in range(1, c.refine + 1):
-        if i - 1 in checks and (not kept or kept[-1][0] != best[0]):
-            kept.append(best)
-        report.iterations += 1
-        rep = StageReport("controller refinement")
-        try:
-            y_new = constraint_generation(
-                B, gy - B @ y, search, rep, max_iter=c.max_iter, verbose=False, cuts=cuts
-            )
-        except QPSolveError:
+    area = float(policy.frame.length) ** 2
+    steps = tqdm(
+        range(1, c.refine + 1), desc="refinement SQP", leave=False, disable=not c.verbose, unit="it"
+    )
+    with steps:
+        for i in steps:
+            if i - 1 in checks and (not kept or kept[-1][0] != best[0]):
+                kept.append(best)
+            report.iterations += 1
+            rep = StageReport("controller refinement")
+            try:
+                y_new = constraint_generation(
+                    B, gy - B @ y, search, rep, max_iter=c.max_iter, verbose=False, cuts=cuts
+                )
+            except QPSolveError:
+                report._add(rep)
+                report.message = "a refinement QP failed; kept the best iterate"
+                break
             report._add(rep)
-            report.message = "a refinement QP failed; kept the best iterate"
-            break
-        report._add(rep)
-        if not rep.converged:
-            break
-        cuts = [_nearest_rows(rep.rows, y_new)]
-        d = y_new - y
-        cand = np.stack([y + a * d for a in LINE_STEPS])
-        thetas = torch.from_numpy(base[None] + cand @ N.T)
-        trial = _run(report, loss, policy, thetas)
-        values = trial.values.numpy()
-        k = int(np.argmin(values))
-        if values[k] >= f:
-            B = B * DAMPING_GROWTH
-            report.history.append(best[0] * float(policy.frame.length) ** 2)
-            continue
-        report.accepted += 1
-        y_next, f_next = cand[k], float(values[k])
-        gy_next = N.T @ _gradient(report, trial, k)  # only the step taken needs one
-        B = _bfgs(B, y_next - y, gy_next - gy)
-        if k == 0:
-            B = B / STEP_ADAPT
-        elif k == len(LINE_STEPS) - 1:
-            B = B * STEP_ADAPT
-        y, f, gy = y_next, f_next, gy_next
-        if f < best[0]:
-            best = (f, y)
-        report.history.append(best[0] * float(policy.frame.length) ** 2)
+            if not rep.converged:
+                break
+            cuts = [_nearest_rows(rep.rows, y_new)]
+            d = y_new - y
+            cand = np.stack([y + a * d for a in LINE_STEPS])
+            thetas = torch.from_numpy(base[None] + cand @ N.T)
+            trial = _run(report, loss, policy, thetas)
+            values = trial.values.numpy()
+            k = int(np.argmin(values))
+            if values[k] >= f:
+                B = B * DAMPING_GROWTH
+                _log(report, steps, best[0] * area)
+                continue
+            report.accepted += 1
+            y_next, f_next = cand[k], float(values[k])
+            gy_next = N.T @ _gradient(report, trial, k)  # only the step taken needs one
+            B = _bfgs(B, y_next - y, gy_next - gy)
+            if k == 0:
+                B = B / STEP_ADAPT
+            elif k == len(LINE_STEPS) - 1:
+                B = B * STEP_ADAPT
+            y, f, gy = y_next, f_next, gy_next
+            if f < best[0]:
+                best = (f, y)
+            _log(report, steps, best[0] * area)
     if not kept or kept[-1][0] != best[0]:
         kept.append(best)
     out = []
@@ -632,6 +638,12 @@ def _nearest_rows(rows: Cuts, y: np.ndarray) -> Cuts:
     slack = (rows.h - rows.G @ y) / np.linalg.norm(rows.G, axis=1).clip(min=1e-300)
     idx = np.sort(np.argpartition(slack, keep)[:keep])
     return Cuts(rows.G[idx], rows.h[idx], rows.kind, rows.n_violations)
+
+
+def _log(report: RefineReport, steps, loss: float) -> None:
+    """The best loss so far (data units squared) into the history and the progress bar."""
+    report.history.append(loss)
+    steps.set_postfix(loss=f"{loss:.4g}")
 
 
 def _bfgs(B: np.ndarray, s: np.ndarray, yv: np.ndarray) -> np.ndarray:
