@@ -223,9 +223,9 @@ class FitConfig:
         Trajectory-level refinement (:mod:`lsdtorch.learn.refine`): SQP iterations on the
         controller weights against the swept error area of differentiable coarse-grid
         rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off (the plain fit).
-        ``30`` with ``refine_energy=1``: LASA mean SEA 121.9 -> 83.2 mm² (80.0 in another
-        run: the path moves with rounding), about 21 s of learning a motion
-        (``docs/benchmarks.md``).
+        ``30`` with ``refine_energy=1``: LASA mean SEA 121.9 -> 79.0 mm² (the path moves
+        with rounding: 83.2 and 80.0 in earlier versions), about 9 s of learning a motion
+        on one core; ``20``: 85.7 mm², 6.7 s (``docs/benchmarks.md``).
     refine_energy : int
         Energy steps of the refinement (before the controller's): QPs on the
         trajectory loss under the stage-1 cut set, with the stage-1 search re-run after
