@@ -390,11 +390,13 @@ class Rollouts:
             weights[s, 0], weights[s, 1] = 0.5 * h * t, 0.5 * h * mu
             mu = r[:, s] + mu + 0.5 * h * (Jb_mu + (JT[s, 0] @ t[..., None])[..., 0])
         with torch.enable_grad():
-            param = (theta if wrt == "controller" else w).clone().requires_grad_(True)
             at = states.reshape(1, -1, n)
             if wrt == "controller":
+                param = theta.clone().requires_grad_(True)
                 v = velocity(self.policy, at, param, w)
             else:
+                assert w is not None  # checked above
+                param = w.clone().requires_grad_(True)
                 v = velocity(self.policy, at, theta, param)
             (grad,) = torch.autograd.grad((v * weights.reshape(1, -1, n)).sum(), param)
         return grad[0]
