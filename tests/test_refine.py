@@ -305,6 +305,29 @@ def test_adjoint_gradient_equals_autograd_through_the_rollout(fits, scheme):
         run.gradient(0, "both")
 
 
+def test_adjoint_gradient_in_three_dimensions():
+    """The adjoint takes one backward pass per dimension: the same gradient as autograd
+    through the rollout for a 3-D policy (LASA Angle lifted off its plane)."""
+    d = load_lasa("Angle")
+    lift = [
+        torch.cat([p, 0.3 * p[:, :1] + 5 * torch.sin(p[:, 1:2] / 20)], -1) for p in d.positions[:3]
+    ]
+    goal = torch.cat([d.goal, torch.zeros(1, dtype=d.goal.dtype)])
+    demos = Demonstrations([p + goal for p in lift], times=d.times[:3])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = fit(demos, verbose=False, verify_starts=0, verify_refine=1)
+    policy = plain.policy
+    loss = TrajectoryLoss(_problem(demos, plain).demos, stride=25)
+    theta = policy.base.weights.detach()
+    run = loss.run(policy, theta)
+    x = theta.clone().requires_grad_(True)
+    with torch.enable_grad():
+        (expected,) = torch.autograd.grad(loss(policy, x), x)
+    scale = float(expected.abs().max())
+    torch.testing.assert_close(run.gradient(0), expected, rtol=1e-8, atol=1e-10 * scale)
+
+
 def test_loss_is_the_benchmark_sea_and_tracks_it(fits):
     """The loss measures with the benchmark's quadrilaterals, and its Heun rollout on the
     coarse grid follows the full-resolution Euler reproduction the benchmark scores."""
