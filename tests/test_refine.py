@@ -14,7 +14,7 @@ import lsdtorch.learn.refine as refine_module
 from lsdtorch import FitConfig, fit, load_lasa
 from lsdtorch.check.metrics import reproduce, score
 from lsdtorch.datasets import Demonstrations
-from lsdtorch.exceptions import ConfigError, DataError
+from lsdtorch.exceptions import ConfigError, DataError, ShapeError
 from lsdtorch.learn.controller_stage import ControllerSearch
 from lsdtorch.learn.fit import _canonical_problem
 from lsdtorch.learn.refine import TrajectoryLoss, energy_qp_step
@@ -303,6 +303,10 @@ def test_adjoint_gradient_equals_autograd_through_the_rollout(fits, scheme):
         loss.run(policy, theta).gradient(0, "energy")
     with pytest.raises(ConfigError, match="wrt: expected"):
         run.gradient(0, "both")
+    with pytest.raises(ConfigError, match="k: expected a candidate 0 <= k < 3, got 3"):
+        run.gradient(3)
+    with pytest.raises(ShapeError, match="energy_weights: expected 1 or 3 candidates"):
+        loss.run(policy, thetas, weights[:2])
 
 
 def test_adjoint_gradient_in_three_dimensions():

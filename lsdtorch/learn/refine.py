@@ -62,7 +62,7 @@ from tqdm.auto import tqdm
 from .._validation import check_choice, check_positive
 from ..check.metrics import quad_areas
 from ..datasets import Demonstrations
-from ..exceptions import ConfigError, QPSolveError
+from ..exceptions import ConfigError, QPSolveError, ShapeError
 from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
@@ -249,7 +249,8 @@ class TrajectoryLoss:
         theta: torch.Tensor | None = None,
         energy_weights: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Canonical Euler reproductions from every demonstration's start.
+        """Canonical reproductions from every demonstration's start (:attr:`scheme` steps),
+        differentiable in the weights.
 
         Parameters
         ----------
@@ -264,26 +265,46 @@ class TrajectoryLoss:
         -------
         torch.Tensor, shape (C, n_demos, n_steps, n) (no ``C`` when neither weight has it)
         """
+        batched = (theta is not None and theta.ndim == 2) or (
+            energy_weights is not None and energy_weights.ndim == 2
+        )
+        traj, _ = self._integrate(policy, *self._candidates(policy, theta, energy_weights))
+        return traj if batched else traj[0]
+
+    @staticmethod
+    def _candidates(policy, theta, energy_weights):
+        """The weights with their candidate axis ``C``: ``(C, n_vars)`` and ``(C, K + 1)`` or ``None``."""
         theta = cast(Controller, policy.base).weights if theta is None else theta
-        batched = theta.ndim == 2 or (energy_weights is not None and energy_weights.ndim == 2)
         theta = theta if theta.ndim == 2 else theta[None]
         w = None
         if energy_weights is not None:
             w = energy_weights if energy_weights.ndim == 2 else energy_weights[None]
         count = max(len(theta), 1 if w is None else len(w))
-        z = self.xi[:, 0].to(theta).expand(count, -1, -1)  # (C, n_demos, n)
+        if w is not None and 1 < len(theta) != len(w) > 1:
+            raise ShapeError(
+                f"energy_weights: expected 1 or {len(theta)} candidates like theta, got {len(w)}"
+            )
+        return theta.expand(count, -1), None if w is None else w.expand(count, -1)
+
+    def _integrate(self, policy, theta, w) -> tuple[torch.Tensor, torch.Tensor]:
+        """The steps from every start: the trajectory ``(C, n_demos, n_steps, n)`` and the
+        states the velocity was evaluated at ``(C, n_steps - 1, stages, n_demos, n)`` (Heun:
+        ``z_k`` and ``z_k + h v(z_k)``; Euler: ``z_k``)."""
+        z = self.xi[:, 0].to(theta).expand(len(theta), -1, -1)  # (C, n_demos, n)
         dt = self.dt.to(theta)
-        out = [z]
+        traj, stages = [z], []
         for k in range(dt.shape[1]):  # Heun: tracks the fine Euler reproduction (module docstring)
             h = dt[:, k, None]
             v = velocity(policy, z, theta, w)
             if self.scheme == "euler":
+                stages.append(z[:, None])
                 z = z + h * v
             else:
-                z = z + 0.5 * h * (v + velocity(policy, z + h * v, theta, w))
-            out.append(z)
-        traj = torch.stack(out, dim=-2)  # (C, n_demos, n_steps, n)
-        return traj if batched else traj[0]
+                zh = z + h * v
+                stages.append(torch.stack([z, zh], 1))
+                z = z + 0.5 * h * (v + velocity(policy, zh, theta, w))
+            traj.append(z)
+        return torch.stack(traj, dim=-2), torch.stack(stages, 1)
 
     def __call__(
         self,
@@ -304,30 +325,9 @@ class TrajectoryLoss:
         """The loss of ``C`` candidates from one batched rollout, no graph kept, with what
         :meth:`Rollouts.gradient` needs for any one of them (the states the velocity was
         evaluated at).  Arguments as :meth:`rollout`; the weights always get the ``C`` axis."""
-        theta = cast(Controller, policy.base).weights if theta is None else theta
-        theta = (theta if theta.ndim == 2 else theta[None]).detach()
-        w = None
-        if energy_weights is not None:
-            w = (energy_weights if energy_weights.ndim == 2 else energy_weights[None]).detach()
-        count = max(len(theta), 1 if w is None else len(w))
-        theta = theta.expand(count, -1)
-        w = None if w is None else w.expand(count, -1)
-        z = self.xi[:, 0].to(theta).expand(count, -1, -1)
-        dt = self.dt.to(theta)
-        traj, stages = [z], []
-        for k in range(dt.shape[1]):  # the same steps as rollout()
-            h = dt[:, k, None]
-            v = velocity(policy, z, theta, w)
-            if self.scheme == "euler":
-                stages.append(z[:, None])
-                z = z + h * v
-            else:
-                zh = z + h * v
-                stages.append(torch.stack([z, zh], 1))
-                z = z + 0.5 * h * (v + velocity(policy, zh, theta, w))
-            traj.append(z)
-        trajectory = torch.stack(traj, dim=-2)  # (C, n_demos, n_steps, n)
-        states = torch.stack(stages, 1)  # (C, n_steps - 1, stages, n_demos, n)
+        theta, w = self._candidates(policy, theta, energy_weights)
+        theta, w = theta.detach(), None if w is None else w.detach()
+        trajectory, states = self._integrate(policy, theta, w)
         return Rollouts(self, policy, theta, w, trajectory, states)
 
 
@@ -341,10 +341,11 @@ class Rollouts:
     ``mu_k = dL / dz_k + mu_{k+1} + h/2 (J_b^T mu_{k+1} + J_a^T t)``, where ``J_a``, ``J_b``
     are the velocity's Jacobians in the state at ``z_k`` and ``zh``; the weights' gradient is
     one vector-Jacobian product of the velocity at every evaluated state, with
-    ``h/2 t`` at ``z_k`` and ``h/2 mu_{k+1}`` at ``zh`` (Euler steps ``z_{k+1} = z_k + h a``:
-    ``mu_k = dL / dz_k + mu_{k+1} + h J_a^T mu_{k+1}``, ``h mu_{k+1}`` at ``z_k``).  The Jacobians come from one batched
-    evaluation at all the states (a backward pass per dimension) instead of a backward pass
-    through the rollout's hundreds of small steps: the same gradient, up to rounding.
+    ``h/2 t`` at ``z_k`` and ``h/2 mu_{k+1}`` at ``zh`` (Euler steps, ``z_{k+1} = z_k + h a``:
+    ``mu_k = dL / dz_k + mu_{k+1} + h J_a^T mu_{k+1}``, and ``h mu_{k+1}`` at ``z_k``).  The
+    Jacobians come from one batched evaluation at all the states (a backward pass per
+    dimension) instead of a backward pass through the rollout's hundreds of small steps:
+    the same gradient, up to rounding.
 
     Attributes
     ----------
@@ -363,6 +364,8 @@ class Rollouts:
         (``wrt="controller"``, shape ``(n_vars,)``) or energy weights (``"energy"``,
         ``(K + 1,)``; the run must have been given them)."""
         check_choice(wrt, "wrt", ("controller", "energy"))
+        if not 0 <= k < len(self.values):
+            raise ConfigError(f"k: expected a candidate 0 <= k < {len(self.values)}, got {k}")
         if wrt == "energy" and self.w is None:
             raise ConfigError("wrt: 'energy' needs a run given energy_weights")
         theta = self.theta[k : k + 1]
