@@ -28,6 +28,7 @@ another output is refused, and every file is written atomically (``docs/robustne
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -159,12 +160,17 @@ def _train(args) -> int:
     result = fit(demos, obstacles=obstacles, **overrides)
     scores = score(result.policy, demos, dtw=not args.no_dtw)
     save_torch(result.policy, out)
+    refinement = result.refinement
+    split = f"energy {result.energy.total_seconds:.2f} s, controller {result.controller.total_seconds:.2f} s"
+    if refinement is not None:
+        split += f", refinement {refinement.total_seconds:.2f} s"
     lines = [
         f"motion: {name} ({demos.n_demos} demonstrations, n={demos.n})",
         f"SEA: {scores.sea:.2f} (data units^2){'' if args.no_dtw else f'   DTWD: {scores.dtwd:.1f}'}   velocity RMSE: {scores.vrmse:.3f}",
-        f"learning time: {result.seconds:.2f} s (energy {result.energy.total_seconds:.2f} s, controller {result.controller.total_seconds:.2f} s)",
+        f"learning time: {result.seconds:.2f} s ({split})",
         f"IQP iterations: energy {result.energy.iterations}, controller {result.controller.iterations}; "
         f"constraints: energy {result.energy.constraints}, controller {result.controller.constraints}",
+        *([refinement.summary()] if refinement is not None else []),
         result.verification.summary(),
         f"verified: {'yes' if result.verified else 'NO'}",
         f"policy saved to {out}",
@@ -195,6 +201,7 @@ def _train(args) -> int:
                     "train_seconds": result.seconds,
                     "energy": result.energy.as_dict(),
                     "controller": result.controller.as_dict(),
+                    "refinement": None if refinement is None else dataclasses.asdict(refinement),
                     "verified": result.verified,
                     "failures": result.verification.failures(),
                 },

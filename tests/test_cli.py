@@ -38,6 +38,19 @@ def test_train_lasa_writes_policy_figure_and_report(tmp_path, capsys):
     assert p(torch.zeros(3, 2, dtype=torch.float64)).shape == (3, 2)
 
 
+def test_train_reports_the_refinement(tmp_path, capsys):
+    """With --set refine=N the report says what the refinement did and how long it took."""
+    out, js = tmp_path / "p.pt", tmp_path / "r.json"
+    argv = ["train", "lasa:Multi_Models_1", "--out", str(out), "--json", str(js), "--quiet"]
+    rc = main([*argv, "--no-dtw", "--set", "refine=2", "--set", "verify_starts=16"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "refinement" in text.split("learning time:")[1].splitlines()[0]
+    assert "refine: loss" in text
+    report = json.loads(js.read_text())["refinement"]
+    assert report["iterations"] == 2 and report["sea_refined"] > 0 and len(report["history"]) == 2
+
+
 def test_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "p.pt"
     out.write_text("keep me")
