@@ -96,6 +96,20 @@ def test_deterministic_for_fixed_seed(cli_run):
     assert _numbers(again.to_dict()["shapes"][0]) == _numbers(data["shapes"][0])
 
 
+def test_refined_row_carries_the_refinement(capsys):
+    """A refined bench row: its SEA is the refinement's kept one, with the loss history
+    and the full-resolution checks in its extras."""
+    row = bench_shape(
+        "Multi_Models_1", overrides={**LIGHT_OVERRIDES, "refine": 2}, latency=False, dtw=False
+    )
+    ref = row.extra["refine"]
+    assert row.error is None and row.verified
+    assert ref["iterations"] == 2 and len(ref["loss_history_mm2"]) == 2
+    assert 1 <= len(ref["sea_checked_mm2"]) <= 3 and ref["accepted"] <= 2
+    kept = ref["sea_refined_mm2"] if ref["kept"] else ref["sea_plain_mm2"]
+    torch.testing.assert_close(row.sea_mm2, kept, rtol=1e-9, atol=0.0)
+
+
 @pytest.mark.parametrize(
     ("method", "overrides"),
     [
