@@ -165,11 +165,10 @@ def save_figure(ax, path: str | Path, dpi: int = 130) -> Path:
 
 def figure_format(path: str | Path, name: str = "path") -> str:
     """The matplotlib format of a figure path's suffix; :class:`ConfigError` if it has none."""
-    from matplotlib.backend_bases import FigureCanvasBase
-
     from .exceptions import ConfigError
 
-    kinds = FigureCanvasBase.get_supported_filetypes()
+    backend_bases = require("matplotlib.backend_bases", "lsdtorch.plotting")
+    kinds = backend_bases.FigureCanvasBase.get_supported_filetypes()
     fmt = Path(path).suffix[1:].lower()
     if fmt not in kinds:
         raise ConfigError(

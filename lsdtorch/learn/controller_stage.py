@@ -146,7 +146,10 @@ class ControllerSearch:
 
     Level 0 first (the training nodes; with obstacles also eq. (7) on the boundary); only
     when it is clean, level 1 (a finer grid, or random states in the adaptive search).
-    ``xi_grad``: ``grad V(problem.xi)`` when known.
+    ``xi_grad``: ``grad V(problem.xi)`` when known.  With ``all_levels``, both levels at
+    every call, each with its rows kept (a matrix-vector product per check, memory
+    permitting): for a caller that searches many nearby weights (the refinement's SQP),
+    one round of a constraint generation then finds what two did.
     """
 
     def __init__(
@@ -156,8 +159,10 @@ class ControllerSearch:
         sigma: float,
         cap: float,
         xi_grad: torch.Tensor | None = None,
+        all_levels: bool = False,
     ):
         self.problem, self.ctrl, self.sigma, self.cap = problem, ctrl, sigma, cap
+        self.all_levels = all_levels
         self.stats: dict[str, int] = {}
         gd = ctrl.energy.grad(problem.xi) if xi_grad is None else xi_grad
         self.grad_tol = 1e-6 * float(gd.norm(dim=-1).median())
@@ -185,7 +190,7 @@ class ControllerSearch:
             self.problem.config.max_cuts,
             self.stats,
             # level 1 is searched a few times only: f there, rows only for its violators
-            dense=level == 0,
+            dense=level == 0 or self.all_levels,
         )
 
     def __call__(self, theta: np.ndarray) -> Cuts:
@@ -195,15 +200,15 @@ class ControllerSearch:
         cuts = self.coarse.cuts(th, "grid")
         if self.boundary is not None:
             cuts = cuts.merge(self.boundary.cuts(th, 0, self.delta_b, "boundary (eq. 7)"))
-        if len(cuts):
+        if len(cuts) and not self.all_levels:
             return cuts
         if self.fine is None:
             self.fine = self._rows(1)
         kind = "fine grid" if self.problem.search == "grid" else "sampled states"
-        cuts = self.fine.cuts(th, kind)
+        fine = self.fine.cuts(th, kind)
         if self.boundary is not None:
-            cuts = cuts.merge(self.boundary.cuts(th, 1, self.delta_b, "fine boundary (eq. 7)"))
-        return cuts
+            fine = fine.merge(self.boundary.cuts(th, 1, self.delta_b, "fine boundary (eq. 7)"))
+        return cuts.merge(fine)
 
 
 def descent_points(problem: Problem, level: int) -> torch.Tensor:

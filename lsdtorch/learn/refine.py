@@ -67,6 +67,7 @@ from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
 from ..models.policy import StablePolicy
+from . import fused
 from .controller_stage import ControllerSearch, controller_objective, fit_controller_stage
 from .energy_stage import EnergySearch, energy_objective, origin_constraints
 from .problem import Problem
@@ -327,7 +328,15 @@ class TrajectoryLoss:
         evaluated at).  Arguments as :meth:`rollout`; the weights always get the ``C`` axis."""
         theta, w = self._candidates(policy, theta, energy_weights)
         theta, w = theta.detach(), None if w is None else w.detach()
-        trajectory, states = self._integrate(policy, theta, w)
+        if fused.supported(policy, theta.dtype):  # the same map, compiled (lsdtorch.learn.fused)
+            weights = policy.energy_model.weights.expand(len(theta), -1) if w is None else w
+            start = self.xi[:, 0].to(theta)
+            dt = self.dt.to(theta)
+            trajectory, states = fused.rollout(
+                policy, start, dt, theta, weights, self.scheme == "heun"
+            )
+        else:
+            trajectory, states = self._integrate(policy, theta, w)
         return Rollouts(self, policy, theta, w, trajectory, states)
 
 
@@ -372,37 +381,50 @@ class Rollouts:
         w = None if self.w is None else self.w[k : k + 1]
         states = self.states[k].clone()  # (n_steps - 1, stages, n_demos, n); a normal tensor
         steps, per, demos, n = states.shape
+        P = steps * per * demos
         with torch.enable_grad():
             traj = self.trajectory[k].clone().requires_grad_(True)
             (r,) = torch.autograd.grad(self.loss.areas(traj).mean(), traj)  # dL / dz_k direct
-            x = states.reshape(1, -1, n).clone().requires_grad_(True)
-            v = velocity(self.policy, x, theta, w)
-            rows = [torch.autograd.grad(v[..., i].sum(), x, retain_graph=True)[0] for i in range(n)]
-        JT = torch.stack(rows, -1).reshape(steps, per, demos, n, n)  # [..., j, i] = dv_i / dz_j
-        dt = self.loss.dt.to(r)
-        weights = torch.empty(steps, per, demos, n, dtype=r.dtype)
-        mu = r[:, -1]
-        for s in range(steps - 1, -1, -1):
-            h = dt[:, s, None]
-            if per == 1:  # Euler
-                weights[s, 0] = h * mu
-                mu = r[:, s] + mu + h * (JT[s, 0] @ mu[..., None])[..., 0]
-                continue
-            Jb_mu = (JT[s, 1] @ mu[..., None])[..., 0]
-            t = mu + h * Jb_mu
-            weights[s, 0], weights[s, 1] = 0.5 * h * t, 0.5 * h * mu
-            mu = r[:, s] + mu + 0.5 * h * (Jb_mu + (JT[s, 0] @ t[..., None])[..., 0])
-        with torch.enable_grad():
-            at = states.reshape(1, -1, n)
+            # one evaluation for every Jacobian row and the weights' product
+            x = states.reshape(1, P, n).clone().requires_grad_(True)
             if wrt == "controller":
                 param = theta.clone().requires_grad_(True)
-                v = velocity(self.policy, at, param, w)
+                v = velocity(self.policy, x, param, w)
             else:
                 assert w is not None  # checked above
                 param = w.clone().requires_grad_(True)
-                v = velocity(self.policy, at, theta, param)
-            (grad,) = torch.autograd.grad((v * weights.reshape(1, -1, n)).sum(), param)
+                v = velocity(self.policy, x, theta, param)
+            rows = [torch.autograd.grad(v[..., i].sum(), x, retain_graph=True)[0] for i in range(n)]
+        # JT[..., j, i] = dv_i / dz_j
+        JT = torch.stack(rows, -1).reshape(steps, per, demos, n, n).numpy()
+        weights = _adjoint_weights(JT, r.numpy(), self.loss.dt.to(r).numpy())
+        with torch.enable_grad():
+            (grad,) = torch.autograd.grad(
+                (v[0] * torch.from_numpy(weights).reshape(P, n)).sum(), param
+            )
         return grad[0]
+
+
+def _adjoint_weights(JT: np.ndarray, r: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """The adjoint of the steps (:class:`Rollouts`), back from the last state: the weight of
+    the velocity at every evaluated state in the weights' gradient, ``(steps, stages, D, n)``.
+
+    ``JT`` ``(steps, stages, D, n, n)`` holds ``dv_i / dz_j`` at ``[..., j, i]``, ``r``
+    ``(D, steps + 1, n)`` the loss's own derivative in every state, ``dt`` ``(D, steps)``."""
+    steps, per = JT.shape[:2]
+    weights = np.empty(JT.shape[:-1])
+    mu = r[:, -1]
+    for s in range(steps - 1, -1, -1):
+        h = dt[:, s, None]
+        if per == 1:  # Euler
+            weights[s, 0] = h * mu
+            mu = r[:, s] + mu + h * (JT[s, 0] @ mu[..., None])[..., 0]
+            continue
+        Jb_mu = (JT[s, 1] @ mu[..., None])[..., 0]
+        t = mu + h * Jb_mu
+        weights[s, 0], weights[s, 1] = 0.5 * h * t, 0.5 * h * mu
+        mu = r[:, s] + mu + 0.5 * h * (Jb_mu + (JT[s, 0] @ t[..., None])[..., 0])
+    return weights
 
 
 def velocity(
@@ -567,7 +589,7 @@ def _refine_controller(problem, policy, loss, controller_report, run, report):
     rank = int((s > s.max() * 1e-12).sum()) if len(s) else 0
     N = Vt[rank:].T  # (n_vars, n_vars - rank)
     base = theta0 - np.linalg.pinv(A) @ (A @ theta0)
-    search = _NullSpaceSearch(ControllerSearch(problem, ctrl, sigma, cap), base, N)
+    search = _NullSpaceSearch(ControllerSearch(problem, ctrl, sigma, cap, all_levels=True), base, N)
     rows = controller_report.rows
     y = np.zeros(N.shape[1])  # theta0 up to the rounding of f(0) = 0
     cuts = [] if rows is None or not len(rows) else [_nearest_rows(search.rows(rows), y)]
@@ -637,7 +659,7 @@ def _nearest_rows(rows: Cuts, y: np.ndarray) -> Cuts:
     """The rows of ``rows`` nearest to active at ``y``: at most :data:`KEPT_ROWS` times the
     number of variables, by slack over the row's norm (the next QP's; the stage search
     finds any other that the next step would break, so only the QP's size changes)."""
-    keep = KEPT_ROWS * len(y)
+    keep = int(KEPT_ROWS * len(y))
     if len(rows) <= keep:
         return rows
     slack = (rows.h - rows.G @ y) / np.linalg.norm(rows.G, axis=1).clip(min=1e-300)

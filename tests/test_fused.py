@@ -1,0 +1,140 @@
+"""The compiled rollout (lsdtorch.learn.fused) is the modules' map, branch by branch."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lsdtorch.datasets import Demonstrations
+from lsdtorch.learn import fused
+from lsdtorch.learn.refine import TrajectoryLoss, velocity
+from lsdtorch.models import Controller, Energy, GaussianRBF, StablePolicy
+
+F64 = torch.float64
+pytestmark = pytest.mark.skipif(fused.numba is None, reason="numba is not installed")
+
+
+def _policy(
+    n: int = 2, structure: str = "diagonal", seed: int = 0, gain: float = 3.0, **law
+) -> StablePolicy:
+    """A policy on random bases: a bowl with bumps (saddles and maxima), a controller that
+    climbs it in places, so that every part of the law acts somewhere."""
+    g = torch.Generator().manual_seed(seed)
+    e_rbf = GaussianRBF(
+        torch.rand(9, n, generator=g, dtype=F64) * 2 - 1,
+        0.3 + 0.2 * torch.rand(9, generator=g, dtype=F64),
+    )
+    w = torch.cat([torch.tensor([1.0], dtype=F64), 0.6 * torch.randn(9, generator=g, dtype=F64)])
+    energy = Energy(e_rbf, w)
+    c_rbf = GaussianRBF(torch.rand(7, n, generator=g, dtype=F64) * 2 - 1, 0.4)
+    ctrl = Controller(c_rbf, energy, structure)
+    with torch.no_grad():
+        ctrl.weights.copy_(gain * torch.randn(ctrl.n_vars, generator=g, dtype=F64))
+        ctrl.weights[-1] = -0.5
+    box = [[-1.5] * n, [1.5] * n]
+    return StablePolicy(energy, ctrl, goal=[0.0] * n, workspace=box, **law)
+
+
+def _loss(n: int = 2, scheme: str = "heun", seed: int = 1) -> TrajectoryLoss:
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0, 1, 61, dtype=F64)[:, None]
+    curves = [(torch.rand(n, generator=g, dtype=F64) * 2 - 1) * (1 - t) ** 2 for _ in range(3)]
+    demos = Demonstrations(curves, dt=0.05, goal=[0.0] * n, shift_to_goal=True)
+    return TrajectoryLoss(demos, stride=1 if scheme == "euler" else 4, scheme=scheme)
+
+
+def _candidates(policy: StablePolicy) -> tuple[torch.Tensor, torch.Tensor]:
+    theta = policy.base.weights.detach()
+    w = policy.energy_model.weights.detach()
+    return torch.stack([theta, 1.1 * theta, 0.8 * theta]), torch.stack([w, 0.95 * w, 1.05 * w])
+
+
+def _compare_map(policy: StablePolicy, n: int = 2) -> None:
+    """One Euler step of ``h = 1`` from 400 states over the box: ``z + v(z)``, so the
+    compiled map against :func:`~lsdtorch.learn.refine.velocity`, state by state."""
+    thetas, weights = _candidates(policy)
+    assert fused.supported(policy)
+    z = (torch.rand(400, n, generator=torch.Generator().manual_seed(5), dtype=F64) * 2 - 1) * 1.8
+    trajectory, states = fused.rollout(
+        policy, z, torch.ones(400, 1, dtype=F64), thetas, weights, False
+    )
+    with torch.no_grad():
+        expected = velocity(policy, z.expand(3, -1, -1), thetas, weights)
+    scale = float(expected.abs().max())
+    torch.testing.assert_close(trajectory[:, :, 1] - z, expected, rtol=1e-10, atol=1e-12 * scale)
+    torch.testing.assert_close(states[:, 0, 0], z.expand(3, -1, -1), rtol=0.0, atol=0.0)
+
+
+def _compare_rollout(policy: StablePolicy, loss: TrajectoryLoss) -> None:
+    """The steps: :meth:`TrajectoryLoss.run` (compiled) against :meth:`TrajectoryLoss.rollout`
+    (the modules step by step), trajectories and the states of every stage."""
+    thetas, weights = _candidates(policy)
+    run = loss.run(policy, thetas, weights)
+    with torch.no_grad():
+        expected = loss.rollout(policy, thetas, weights)
+        z = expected[:, :, :-1].transpose(1, 2)  # (C, S, D, n): where each step began
+        h = loss.dt.T[None, :, :, None]
+        v = velocity(policy, z.reshape(3, -1, z.shape[-1]), thetas, weights).reshape(z.shape)
+    scale = float(expected.abs().max())
+    torch.testing.assert_close(run.trajectory, expected, rtol=1e-10, atol=1e-12 * scale)
+    torch.testing.assert_close(run.states[:, :, 0], z, rtol=1e-10, atol=1e-12 * scale)
+    if loss.scheme == "heun":  # the second stage: z + h v(z)
+        torch.testing.assert_close(run.states[:, :, 1], z + h * v, rtol=1e-10, atol=1e-12 * scale)
+    else:
+        assert run.states.shape[2] == 1
+
+
+LAWS = {
+    "margin only": dict(sigma=0.2),
+    "cap, floor and rate": dict(
+        sigma=0.2, descent_cap=0.5, min_descent_speed=0.3, min_descent_radius=0.2, rate=0.8
+    ),
+    "speed bound": dict(sigma=0.2, max_speed=0.4, rate=2.0, rate_speed=0.3),
+    "control period": dict(sigma=0.2, dt=0.05, max_speed=3.0, rate=0.5),
+    "long control period": dict(sigma=0.2, dt=0.4, min_descent_speed=0.2, min_descent_radius=0.1),
+    "escape everywhere": dict(sigma=0.2, stationary_tol=1e3, escape_speed=0.7),
+    "unprojected": dict(sigma=0.2, project=False),
+}
+
+
+@pytest.mark.parametrize("law", sorted(LAWS))
+def test_compiled_map_equals_the_modules(law):
+    _compare_map(_policy(**LAWS[law]))
+
+
+@pytest.mark.parametrize("structure", ["diagonal", "full"])
+def test_compiled_map_in_three_dimensions(structure):
+    _compare_map(_policy(3, structure, seed=3, sigma=0.2, dt=0.05, max_speed=2.0, rate=0.5), 3)
+
+
+@pytest.mark.parametrize("scheme", ["heun", "euler"])
+@pytest.mark.parametrize("law", ["control period", "unprojected"])
+def test_compiled_steps_equal_the_modules(scheme, law):
+    _compare_rollout(_policy(gain=0.3, **LAWS[law]), _loss(scheme=scheme))
+
+
+def test_a_non_finite_base_velocity_is_pure_descent():
+    """A weight of inf makes ``u`` inf or NaN: the law replaces it by 0, in both paths."""
+    policy = _policy(gain=0.3, **LAWS["control period"])
+    loss = _loss()
+    thetas, weights = _candidates(policy)
+    thetas[1, 0] = float("inf")
+    run = loss.run(policy, thetas, weights)
+    with torch.no_grad():
+        expected = loss.rollout(policy, thetas, weights)
+    assert torch.isfinite(run.trajectory).all()
+    torch.testing.assert_close(run.trajectory, expected, rtol=1e-10, atol=1e-12)
+
+
+def test_what_it_supports():
+    policy = _policy(sigma=0.2)
+    assert fused.supported(policy) and not fused.supported(policy, torch.float32)
+
+    class Base(torch.nn.Module):
+        def forward(self, z):
+            return -z
+
+    other = StablePolicy(
+        policy.energy_model, Base(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.2
+    )
+    assert not fused.supported(other)
