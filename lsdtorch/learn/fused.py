@@ -1,20 +1,28 @@
-"""Fused no-grad rollouts of a stable policy: the refinement's batched runs in one compiled loop.
+"""Compiled rollouts and tangents of a stable policy: the refinement's inner loops in numba.
 
 The refinement (:mod:`lsdtorch.learn.refine`) rolls the stabilised policy out thousands of
 times per motion -- every line-search batch, every full-resolution score -- on a few dozen
 states at a time.  In eager PyTorch each velocity evaluation is some 375 tensor operations
-on tensors of 35 rows: overhead-bound, about 0.85 ms.  :func:`rollout` runs the same map
-(:func:`lsdtorch.learn.refine.velocity`: the energy's value, gradient and Hessian,
-the controller, the :class:`~lsdtorch.models.DescentLaw` -- projection, descent floor and
-rate, speed bound, the discrete-time step bound with its local third-derivative bound, the
-Lemma 3.2 escape) as one loop compiled by numba, state by state, for every step of every
-candidate: the same numbers up to rounding (the tests hold it to ``1e-10`` against the
-modules, branch by branch), some 50-100 times faster.
+on tensors of 35 rows: overhead-bound, about 0.85 ms.  This module runs the same map
+(:func:`lsdtorch.learn.refine.velocity`: the energy's value, gradient and Hessian, the
+controller, the :class:`~lsdtorch.models.DescentLaw` -- projection, descent floor and rate,
+speed bound, the discrete-time step bound with its local third-derivative bound, the
+Lemma 3.2 escape) as loops compiled by numba, state by state:
 
-It serves only runs without a graph; every gradient still comes from the modules under
-autograd.  :func:`supported` says when it applies: a :class:`~lsdtorch.models.Controller`
-base, no obstacle barrier, float64, and numba importable (a core dependency; without it,
-or for anything else, the refinement takes the modules' own path).
+* :func:`rollout`: every step of every candidate, no graph (LASA Angle, five candidates
+  of the line search: 17 ms against 111 ms; a full-resolution score 29 ms against 770 ms);
+* :func:`jacobians`: ``dv/dz`` and ``dv/du`` at given states by forward-mode tangents,
+  torch's derivative of every branch (``clamp`` passes at its bound, ``relu`` only above
+  0, ``maximum`` splits a tie), for the adjoint of :meth:`Rollouts.gradient
+  <lsdtorch.learn.refine.Rollouts.gradient>` (11 ms against 18 ms per gradient).
+
+The Gaussians are products of per-axis factors (:func:`_basis`), exact for any centres and
+a tenth of the exponentials on a grid.  The same numbers as the modules up to rounding:
+the tests hold the map, the steps and the tangents to ``1e-10`` against them, law branch
+by law branch.  :func:`supported` says when it applies: a
+:class:`~lsdtorch.models.Controller` base, no obstacle barrier, float64, and numba
+importable (a core dependency); otherwise the refinement takes the modules' own path.
+The first use on a machine compiles (about 10 s; numba caches the result on disk).
 """
 
 from __future__ import annotations
@@ -36,7 +44,7 @@ try:  # a core dependency; the refinement falls back to the modules without it
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
 
-__all__ = ["rollout", "supported"]
+__all__ = ["jacobians", "rollout", "supported"]
 
 _TINY = float(np.finfo(np.float64).tiny) ** 0.5
 _HUGE = float(np.finfo(np.float64).max) ** 0.25
@@ -58,7 +66,7 @@ _LAW = (
 
 
 def supported(policy: StablePolicy, dtype: torch.dtype = torch.float64) -> bool:
-    """Whether :func:`rollout` runs ``policy``'s map: numba present, a
+    """Whether :func:`rollout` and :func:`jacobians` run ``policy``'s map: numba present, a
     :class:`~lsdtorch.models.Controller` base, no barrier, float64 states."""
     return (
         numba is not None
@@ -100,25 +108,76 @@ def rollout(
     states : torch.Tensor, shape (C, S, stages, D, n)
         Where the velocity was evaluated (Heun: ``z`` and ``z + h v(z)``; Euler: ``z``).
     """
+    traj, states = _run(_np(start), _np(dt), _np(theta), _np(weights), _model(policy), bool(heun))
+    return torch.from_numpy(traj), torch.from_numpy(states)
+
+
+def jacobians(
+    policy: StablePolicy, states: torch.Tensor, theta: torch.Tensor, weights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """The map's Jacobians at ``states`` ``(P, n)`` for controller weights ``theta``
+    ``(n_vars,)`` and energy weights ``weights`` ``(K + 1,)``, by forward-mode tangents
+    (torch's derivatives of every branch of the law).
+
+    Returns
+    -------
+    dv_dz, dv_du : torch.Tensor, shape (P, n, n)
+        ``[p, i, j] = d v_i / d z_j`` and ``d v_i / d u_j`` (``u``: the controller's output).
+    grad : torch.Tensor, shape (P, n)
+        ``grad V`` at the states (for :meth:`Controller.features_along`).
+
+    ``None`` if a state is stationary (the escape, whose derivative goes through an
+    eigenvector: the caller takes autograd).
+    """
+    Jz, Ju, G, ok = _jacobians(_np(states), _np(theta), _np(weights), _model(policy))
+    if not ok:
+        return None
+    return torch.from_numpy(Jz), torch.from_numpy(Ju), torch.from_numpy(G)
+
+
+def _model(policy: StablePolicy) -> tuple:
+    """What the compiled map reads: the module's energy weights, both bases
+    (:func:`_basis`), the controller's structure, the law's parameters, whether it projects,
+    and the third-derivative bound's constants (:meth:`Energy.third_derivative_sup` and,
+    per RBF, ``s_i`` and ``|w_i| / s_i^3``, of the module's weights)."""
     energy = policy.energy_model
     ctrl = cast(Controller, policy.base)
-    e_rbf, c_rbf = energy.rbf, ctrl.rbf
-    traj, states = _run(
-        _np(start),
-        _np(dt),
-        _np(theta),
-        _np(weights),
-        _np(energy.weights),
-        _np(e_rbf.centers),
-        _np(e_rbf.inv_var),
-        _np(c_rbf.centers),
-        _np(c_rbf.inv_var),
+    wm = _np(energy.weights)
+    widths = _np(energy.rbf.widths)
+    bound = (widths, np.abs(wm[1:]) / widths**3)
+    sup = float(energy.third_derivative_sup())
+    return (
+        wm,
+        _basis(energy.rbf),
+        _basis(ctrl.rbf),
         ctrl.structure == "full",
         _law_params(policy),
         bool(policy.project),
-        bool(heun),
+        sup,
+        bound,
     )
-    return torch.from_numpy(traj), torch.from_numpy(states)
+
+
+def _basis(rbf) -> tuple:
+    """A basis as the compiled map reads it: centres ``(K, n)``, ``1 / s^2`` ``(K,)``, and its
+    Gaussians as products over the coordinates, ``phi_i = prod_j E[j, idx[i, j]]`` with
+    ``E[j, a] = exp(-(z_j - values[j, a])^2 / 2 * scales[j, a])`` over the distinct pairs
+    (coordinate, ``1 / s^2``) of each axis (``counts[j]`` of them): 12 + 12 exponentials
+    instead of 144 for a 12 x 12 grid of one width, and exact for any centres."""
+    c, iv = _np(rbf.centers), _np(rbf.inv_var)
+    K, n = c.shape
+    idx = np.empty((K, n), dtype=np.int64)
+    axes = []
+    for j in range(n):
+        pairs, inverse = np.unique(np.stack([c[:, j], iv], 1), axis=0, return_inverse=True)
+        idx[:, j] = inverse.reshape(-1)
+        axes.append(pairs)
+    A = max(len(a) for a in axes)
+    values, scales = np.zeros((n, A)), np.zeros((n, A))
+    for j, pairs in enumerate(axes):
+        values[j, : len(pairs)], scales[j, : len(pairs)] = pairs[:, 0], pairs[:, 1]
+    counts = np.array([len(a) for a in axes], dtype=np.int64)
+    return c, iv, values, scales, counts, idx
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -138,45 +197,54 @@ def _law_params(policy: StablePolicy) -> np.ndarray:
 def _jit(fn):
     """``numba.njit`` with the on-disk cache; the plain function without numba (never called:
     :func:`supported` is then false)."""
-    return fn if numba is None else numba.njit(cache=True, nogil=True)(fn)
+    return fn if numba is None else numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
 
 
 @_jit
-def _energy_at(z, w, ec, eiv, phi, g, H, hessian):
-    """``V``, ``grad V`` into ``g`` and (``hessian``) ``Hess V`` into ``H``; ``phi`` scratch."""
-    n, K = z.shape[0], ec.shape[0]
+def _gaussians(z, basis, E, phi):
+    """``phi_i(z)`` of ``basis`` (:func:`_basis`) into ``phi``: products of per-axis factors
+    (``E`` ``(n, A)`` scratch)."""
+    c, iv, values, scales, counts, idx = basis
+    n, K = z.shape[0], c.shape[0]
+    for j in range(n):
+        for a in range(counts[j]):
+            d = z[j] - values[j, a]
+            E[j, a] = math.exp(-0.5 * scales[j, a] * d * d)
+    for i in range(K):
+        p = E[0, idx[i, 0]]
+        for j in range(1, n):
+            p *= E[j, idx[i, j]]
+        phi[i] = p
+
+
+@_jit
+def _energy_at(z, w, eb, E, phi, g, H, hessian):
+    """``V`` (returned), ``grad V`` into ``g`` and (``hessian``) ``Hess V`` into ``H``, for the
+    weights ``w``; ``phi`` gets the Gaussians."""
+    c, iv = eb[0], eb[1]
+    n, K = z.shape[0], c.shape[0]
+    _gaussians(z, eb, E, phi)
     zz = 0.0
     for j in range(n):
         zz += z[j] * z[j]
+        g[j] = 2.0 * w[0] * z[j]
     value = w[0] * zz
-    sa = 0.0
-    for j in range(n):
-        g[j] = 0.0
     if hessian:
-        for j in range(n):
-            for k in range(n):
-                H[j, k] = 0.0
+        H[:, :] = 0.0
+    sa = 0.0
     for i in range(K):
-        d2 = 0.0
-        for j in range(n):
-            d = z[j] - ec[i, j]
-            d2 += d * d
-        e = -0.5 * eiv[i] * d2
-        p = math.exp(e if e < 0.0 else 0.0)
-        phi[i] = p
+        p = phi[i]
         value += w[i + 1] * p
-        a = p * eiv[i] * w[i + 1]
+        a = p * iv[i] * w[i + 1]
         sa += a
         for j in range(n):
-            g[j] += a * (ec[i, j] - z[j])
+            g[j] += a * (c[i, j] - z[j])
         if hessian:
-            b = a * eiv[i]
+            b = a * iv[i]
             for j in range(n):
-                dj = z[j] - ec[i, j]
+                dj = b * (z[j] - c[i, j])
                 for k in range(n):
-                    H[j, k] += b * dj * (z[k] - ec[i, k])
-    for j in range(n):
-        g[j] += 2.0 * w[0] * z[j]
+                    H[j, k] += dj * (z[k] - c[i, k])
     if hessian:
         for j in range(n):
             H[j, j] += 2.0 * w[0] - sa
@@ -184,59 +252,87 @@ def _energy_at(z, w, ec, eiv, phi, g, H, hessian):
 
 
 @_jit
-def _controller_at(z, theta, g, cc, civ, full, u):
-    """``f(z) = sum_i W_i grad phi_i + w_v g`` into ``u``."""
-    n, K = z.shape[0], cc.shape[0]
+def _controller_at(z, theta, g, cb, E, a, full, u):
+    """``u = f(z) = sum_i W_i grad phi_i + w_v g``; ``a`` gets ``phi_i / s_i^2`` (``grad phi_i =
+    a_i (c_i - z)``)."""
+    c, iv = cb[0], cb[1]
+    n, K = z.shape[0], c.shape[0]
+    _gaussians(z, cb, E, a)
     wv = theta[theta.shape[0] - 1]
     for j in range(n):
         u[j] = wv * g[j]
     for i in range(K):
-        d2 = 0.0
-        for j in range(n):
-            d = z[j] - cc[i, j]
-            d2 += d * d
-        e = -0.5 * civ[i] * d2
-        a = math.exp(e if e < 0.0 else 0.0) * civ[i]  # grad phi_i = a (c_i - z)
+        a[i] *= iv[i]
         if full:
             base = i * n * n
             for j in range(n):
                 s = 0.0
                 for k in range(n):
-                    s += theta[base + j * n + k] * (cc[i, k] - z[k])
-                u[j] += a * s
+                    s += theta[base + j * n + k] * (c[i, k] - z[k])
+                u[j] += a[i] * s
         else:
             for j in range(n):
-                u[j] += a * theta[i * n + j] * (cc[i, j] - z[j])
+                u[j] += a[i] * theta[i * n + j] * (c[i, j] - z[j])
 
 
 @_jit
-def _third_bound(z, reach, wm, ec, eiv):
-    """:meth:`Energy.third_derivative_bound` over the ball ``|y - z| <= reach``."""
-    n, K = z.shape[0], ec.shape[0]
+def _third_bound(z, reach, eb, bound):
+    """:meth:`Energy.third_derivative_bound` over the ball ``|y - z| <= reach`` (``bound``: the
+    widths and ``|w_i| / s_i^3`` of the module's weights)."""
+    c = eb[0]
+    s, coef = bound
+    n, K = z.shape[0], c.shape[0]
     total = 0.0
     for i in range(K):
         d2 = 0.0
         for j in range(n):
-            d = z[j] - ec[i, j]
+            d = z[j] - c[i, j]
             d2 += d * d
-        s = 1.0 / math.sqrt(eiv[i])
         rho = math.sqrt(d2) - reach
-        rho = (rho if rho > 0.0 else 0.0) / s
+        rho = (rho if rho > 0.0 else 0.0) / s[i]
         if rho <= _G3_KNEE:
             G = _G3_PEAK
         else:
             G = (rho**3 + 3.0 * rho) * math.exp(-0.5 * rho * rho)
-        total += G * abs(wm[i + 1]) / s**3
+        total += G * coef[i]
     return total
 
 
 @_jit
-def _law_at(z, u, value, g, H, p, M3sup, wm, ec, eiv, phi, Hm, v):
-    """:class:`DescentLaw` at one state into ``v`` (steps 1-4 and the escape)."""
+def _tie(x, y, dx, dy, out, larger):
+    """``max(x, y)`` (``larger``) or ``min(x, y)`` with its tangent into ``out`` (``dx``, ``dy``:
+    the tangents of ``x`` and ``y``): torch's ``maximum`` / ``minimum``, half each on a tie."""
+    first = x > y if larger else x < y
+    if x == y:
+        for k in range(out.shape[0]):
+            out[k] = 0.5 * (dx[k] + dy[k])
+        return x
+    if first:
+        out[:] = dx
+        return x
+    out[:] = dy
+    return y
+
+
+@_jit
+def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
+    """:class:`DescentLaw` at one state into ``v`` (steps 1-4 and the escape); with ``tan``,
+    forward-mode tangents too (``model``: :func:`_model`; ``W``: :func:`_scratch`):
+    ``dz``, ``du``, ``dval``, ``dg``, ``dHn`` those of ``z``, ``u``,
+    ``V``, ``g`` and ``||Hess V||_F`` in ``m`` directions (``(n, m)`` or ``(m,)``), ``dv`` the
+    velocity's (out), ``T`` ``(17, m)`` scratch; torch's derivatives branch for branch
+    (``clamp`` passes at the bound, ``relu`` only above 0, ``maximum`` splits a tie).
+    Returns ``False`` at a stationary point (the escape, whose tangent is not formed)."""
     n = z.shape[0]
+    wm, eb, p, M3sup, bound = model[0], model[1], model[4], model[6], model[7]
     sigma, cap, s0, r0, rate, rate_speed, S, dt, tol, goal_r, esc = (
         p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10],
     )  # fmt: skip
+    m = dv.shape[1]
+    d_g2, d_gn, d_zn, d_gu, d_rho, d_x, d_c, d_gnc, d_a, d_wn = (
+        T[0], T[1], T[2], T[3], T[4], T[5], T[6], T[7], T[8], T[9],
+    )  # fmt: skip
+    d_q, d_m1, d_an, d_r1, d_r2, d_room, d_sh = T[10], T[11], T[12], T[13], T[14], T[15], T[16]
     finite = True
     for j in range(n):
         if not math.isfinite(u[j]):
@@ -247,35 +343,91 @@ def _law_at(z, u, value, g, H, p, M3sup, wm, ec, eiv, phi, Hm, v):
     for j in range(n):
         if not finite:
             u[j] = 0.0
+            if tan:
+                du[j, :] = 0.0
         g2 += g[j] * g[j]
         zz += z[j] * z[j]
         gu += g[j] * u[j]
     gn = math.sqrt(g2)
     zn = math.sqrt(zz)
+    if tan:
+        for k in range(m):
+            s1 = s2 = s3 = 0.0
+            for j in range(n):
+                s1 += 2.0 * g[j] * dg[j, k]
+                s2 += z[j] * dz[j, k]
+                s3 += dg[j, k] * u[j] + g[j] * du[j, k]
+            d_g2[k], d_zn[k], d_gu[k] = s1, (s2 / zn if zn > 0.0 else 0.0), s3
+            d_gn[k] = s1 / (2.0 * gn)
+    # rho (DescentLaw._rho)
     rho = sigma * min(gn, cap)
+    if tan:
+        for k in range(m):
+            d_rho[k] = sigma * d_gn[k] if gn <= cap else 0.0
     if s0 > 0.0:
-        rho = max(rho, s0 * min(zn / r0, 1.0))
+        floor = s0 * min(zn / r0, 1.0)
+        if tan:
+            for k in range(m):
+                d_x[k] = s0 * d_zn[k] / r0 if zn / r0 <= 1.0 else 0.0
+        rho = _tie(rho, floor, d_rho, d_x, d_rho, True)
     if rate > 0.0:
-        want = rate * max(value, 0.0) / max(gn, _TINY)
-        rho = max(rho, min(want, rate_speed))
-    excess = gu + gn * rho
-    excess = excess if excess > 0.0 else 0.0
-    c = excess / max(g2, _TINY)
+        vc, gc = max(value, 0.0), max(gn, _TINY)
+        want = rate * vc / gc
+        capped = min(want, rate_speed)
+        if tan:
+            for k in range(m):
+                dvc = dval[k] if value >= 0.0 else 0.0
+                dgc = d_gn[k] if gn >= _TINY else 0.0
+                d_x[k] = rate * (dvc * gc - vc * dgc) / (gc * gc) if want <= rate_speed else 0.0
+        rho = _tie(rho, capped, d_rho, d_x, d_rho, True)
+    ex = gu + gn * rho
+    excess = ex if ex > 0.0 else 0.0
+    g2c = max(g2, _TINY)
+    c = excess / g2c
     for j in range(n):
         v[j] = u[j] - c * g[j]
-    # 3.-4. speed and step bounds
-    inv = 1.0 / max(gn, _TINY)
+    if tan:
+        for k in range(m):
+            dex = d_gu[k] + d_gn[k] * rho + gn * d_rho[k] if ex > 0.0 else 0.0
+            dg2c = d_g2[k] if g2 >= _TINY else 0.0
+            d_c[k] = (dex * g2c - excess * dg2c) / (g2c * g2c)
+        for j in range(n):
+            for k in range(m):
+                dv[j, k] = du[j, k] - d_c[k] * g[j] - c * dg[j, k]
+    # 3.-4. speed and step bounds (DescentLaw._bounded): v -> w (across g) and a (along -g)
+    gnc = max(gn, _TINY)
+    inv = 1.0 / gnc
+    if tan:
+        for k in range(m):
+            d_gnc[k] = d_gn[k] if gn >= _TINY else 0.0
     a = 0.0
     for j in range(n):
         a -= g[j] * inv * v[j]
+    if tan:
+        for k in range(m):
+            s1 = 0.0
+            for j in range(n):
+                dghat = (dg[j, k] * gnc - g[j] * d_gnc[k]) / (gnc * gnc)
+                s1 -= dghat * v[j] + g[j] * inv * dv[j, k]
+            d_a[k] = s1
     wn2 = 0.0
     for j in range(n):
         wj = v[j] + a * g[j] * inv
+        if tan:
+            for k in range(m):
+                dghat = (dg[j, k] * gnc - g[j] * d_gnc[k]) / (gnc * gnc)
+                dv[j, k] = dv[j, k] + d_a[k] * g[j] * inv + a * dghat  # dv holds dw from here
         v[j] = wj  # v holds the part across g from here
         wn2 += wj * wj
     wn = math.sqrt(wn2)
+    if tan:
+        for k in range(m):
+            s1 = 0.0
+            for j in range(n):
+                s1 += v[j] * dv[j, k]
+            d_wn[k] = s1 / wn if wn > 0.0 else 0.0
     S = min(S, _HUGE)
-    if dt > 0.0:
+    if dt > 0.0:  # DescentLaw._step_speed: K's reach and third-derivative bound carry no tangent
         speed = math.hypot(a, wn)
         reach = dt * min(speed, S)
         scale = 2.0 * (1.0 - STEP_SLACK) * gn / max(dt, _TINY)
@@ -284,57 +436,208 @@ def _law_at(z, u, value, g, H, p, M3sup, wm, ec, eiv, phi, Hm, v):
             for k in range(n):
                 Hn += H[j, k] * H[j, k]
         Hn = math.sqrt(Hn)
-        q = min(scale / max(Hn + M3sup * reach / 3.0, _TINY), _HUGE)
+        K = Hn + M3sup * reach / 3.0
+        q = min(scale / max(K, _TINY), _HUGE)
         a0 = min(a, S)
         if not (q >= a0 and a0 * (q - a0) >= wn * wn):
-            M3 = _third_bound(z, reach, wm, ec, eiv)
-            q = min(scale / max(Hn + M3 * reach / 3.0, _TINY), _HUGE)
+            K = Hn + _third_bound(z, reach, eb, bound) * reach / 3.0
+            q = min(scale / max(K, _TINY), _HUGE)
+        if tan:
+            Kc = max(K, _TINY)
+            for k in range(m):
+                ds = 2.0 * (1.0 - STEP_SLACK) * d_gn[k] / max(dt, _TINY)
+                dK = dHn[k] if K >= _TINY else 0.0
+                d_q[k] = (ds * Kc - scale * dK) / (Kc * Kc) if scale / Kc <= _HUGE else 0.0
     else:
         q = _HUGE
-    a_new = min(min(a, q), S)
-    room = min(S * S - a_new * a_new, a_new * (q - a_new))
+        if tan:
+            d_q[:] = 0.0
+    m1 = _tie(a, q, d_a, d_q, d_m1, False)
+    a_new = min(m1, S)
+    if tan:
+        for k in range(m):
+            d_an[k] = d_m1[k] if m1 <= S else 0.0
+    r1 = S * S - a_new * a_new
+    r2 = a_new * (q - a_new)
+    if tan:
+        for k in range(m):
+            d_r1[k] = -2.0 * a_new * d_an[k]
+            d_r2[k] = d_an[k] * (q - a_new) + a_new * (d_q[k] - d_an[k])
+    room = _tie(r1, r2, d_r1, d_r2, d_room, False)
     w_max = math.sqrt(room) if room > 0.0 else 0.0
-    shrink = w_max / max(wn, _TINY) if wn > w_max else 1.0
+    wnc = max(wn, _TINY)
+    shrink = w_max / wnc if wn > w_max else 1.0
+    if tan:
+        for k in range(m):
+            dwm = d_room[k] / (2.0 * w_max) if room > 0.0 else 0.0
+            dwnc = d_wn[k] if wn >= _TINY else 0.0
+            d_sh[k] = (dwm * wnc - w_max * dwnc) / (wnc * wnc) if wn > w_max else 0.0
     for j in range(n):
+        if tan:
+            for k in range(m):
+                dghat = (dg[j, k] * gnc - g[j] * d_gnc[k]) / (gnc * gnc)
+                dv[j, k] = dv[j, k] * shrink + v[j] * d_sh[k] - d_an[k] * g[j] * inv - a_new * dghat
         v[j] = v[j] * shrink - a_new * g[j] * inv
     # 2. escape at a stationary point away from the goal (module Hessian, as the law)
     if gn < tol and zn > goal_r:
-        _energy_at(z, wm, ec, eiv, phi, u, Hm, True)
+        E, phi, Hm = W[0], W[1], W[6]
+        _energy_at(z, wm, eb, E, phi, u, Hm, True)
         _, vec = np.linalg.eigh(Hm)
-        dz = 0.0
+        dzv = 0.0
         for j in range(n):
-            dz += vec[j, 0] * z[j]
-        sign = -1.0 if dz > 0.0 else 1.0
+            dzv += vec[j, 0] * z[j]
+        sign = -1.0 if dzv > 0.0 else 1.0
         for j in range(n):
             v[j] = esc * sign * vec[j, 0]
+        return False
+    return True
 
 
 @_jit
-def _velocity_at(z, theta, w, wm, ec, eiv, cc, civ, full, p, M3sup, project, scratch, v):
-    n = z.shape[0]
-    phi, g, u, H, Hm = scratch
-    hessian = project and p[7] > 0.0
-    value = _energy_at(z, w, ec, eiv, phi, g, H, hessian)
-    _controller_at(z, theta, g, cc, civ, full, u)
-    if project:
-        _law_at(z, u, value, g, H, p, M3sup, wm, ec, eiv, phi, Hm, v)
-    else:
+def _energy_tangents(z, w, eb, phi, g, H, step, dval, dg, dHn):
+    """Tangents of ``V``, ``g`` and ``||Hess V||_F`` (the latter with ``step``) along the first
+    ``n`` of the ``m`` directions (``z_l``; the rest, ``u``, are zero), after
+    :func:`_energy_at` with the Hessian: ``dV/dz = g``, ``dg/dz = H`` and
+    ``d||H||/dz_l = sum_jk H_jk dH_jk/dz_l / ||H||``, with
+    ``dH/dz_l = sum_i b_i (-d_l d d^T / s_i^2 + e_l d^T + d e_l^T + d_l I)`` (``d = z - c_i``,
+    ``b_i = w_i phi_i / s_i^4``)."""
+    c, iv = eb[0], eb[1]
+    n, K = z.shape[0], c.shape[0]
+    dval[:] = 0.0
+    dg[:, :] = 0.0
+    dHn[:] = 0.0
+    for j in range(n):
+        dval[j] = g[j]
+        for k in range(n):
+            dg[j, k] = H[j, k]
+    if not step:
+        return
+    Hn = 0.0
+    trace = 0.0
+    for j in range(n):
+        trace += H[j, j]
+        for k in range(n):
+            Hn += H[j, k] * H[j, k]
+    Hn = math.sqrt(Hn)
+    if Hn == 0.0:
+        return
+    for i in range(K):
+        b = w[i + 1] * phi[i] * iv[i] * iv[i]
+        dHd = 0.0
         for j in range(n):
-            v[j] = u[j]
+            Hd = 0.0
+            for k in range(n):
+                Hd += H[j, k] * (z[k] - c[i, k])
+            dHd += (z[j] - c[i, j]) * Hd
+            dHn[j] += b * 2.0 * Hd
+        for j in range(n):
+            dHn[j] += b * (trace - iv[i] * dHd) * (z[j] - c[i, j])
+    for j in range(n):
+        dHn[j] /= Hn
 
 
 @_jit
-def _run(z0, dts, thetas, ws, wm, ec, eiv, cc, civ, full, p, project, heun):
+def _controller_tangents(z, theta, H, cb, a, full, du):
+    """Tangents of ``u = f(z)`` after :func:`_controller_at` (``a``: its ``phi_i / s_i^2``):
+    ``du/dz_l = w_v H[:, l] + sum_i a_i (-d_l W_i (c_i - z) / s_i^2 - W_i[:, l])``
+    (``d = z - c_i``) in the first ``n`` directions, the identity in the last ``n`` (``u``
+    itself)."""
+    c, iv = cb[0], cb[1]
+    n, K = z.shape[0], c.shape[0]
+    wv = theta[theta.shape[0] - 1]
+    du[:, :] = 0.0
+    for j in range(n):
+        du[j, n + j] = 1.0
+        for q in range(n):
+            du[j, q] = wv * H[j, q]
+    for i in range(K):
+        for j in range(n):
+            if full:
+                base = i * n * n + j * n
+                s = 0.0
+                for k in range(n):
+                    s += theta[base + k] * (c[i, k] - z[k])
+                for q in range(n):
+                    du[j, q] -= a[i] * (iv[i] * (z[q] - c[i, q]) * s + theta[base + q])
+            else:
+                t = theta[i * n + j]
+                s = t * (c[i, j] - z[j])
+                for q in range(n):
+                    du[j, q] -= a[i] * iv[i] * (z[q] - c[i, q]) * s
+                du[j, j] -= a[i] * t
+
+
+@_jit
+def _scratch(n, model):
+    """The per-state work arrays: ``E`` and the energy's and controller's Gaussians, ``g``,
+    ``u``, ``H``, the escape's Hessian, and the tangents' (``dz = [I | 0]``, ``du``, ``dV``,
+    ``dg``, ``d||H||``, ``dv``, the law's ``(17, 2n)``)."""
+    eb, cb = model[1], model[2]
+    m = 2 * n
+    dz = np.zeros((n, m))
+    for j in range(n):
+        dz[j, j] = 1.0
+    A = max(eb[2].shape[1], cb[2].shape[1])
+    return (
+        np.empty((n, A)), np.empty(eb[0].shape[0]), np.empty(cb[0].shape[0]),
+        np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n)),
+        dz, np.empty((n, m)), np.empty(m), np.empty((n, m)), np.empty(m), np.empty((n, m)),
+        np.empty((17, m)),
+    )  # fmt: skip
+
+
+@_jit
+def _velocity_at(z, theta, w, model, W, v):
+    """The policy's canonical velocity at ``z`` into ``v`` (:func:`~lsdtorch.learn.refine.velocity`)."""
+    eb, cb, full, p, project = model[1], model[2], model[3], model[4], model[5]
+    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T = W
+    value = _energy_at(z, w, eb, E, phi, g, H, project and p[7] > 0.0)
+    _controller_at(z, theta, g, cb, E, a, full, u)
+    if project:
+        _law_at(z, u, value, g, H, model, W, v, False, dz, du, dval, dg, dHn, dv, T)
+    else:
+        v[:] = u
+
+
+@_jit
+def _jacobians(states, theta, w, model):
+    """``dv/dz`` and ``dv/du`` ``(P, n, n)`` and ``g = grad V`` ``(P, n)`` at every state, by
+    forward-mode tangents of the map; ``False`` as the last value if a state is stationary
+    (the escape: the caller takes autograd there)."""
+    P, n = states.shape
+    eb, cb, full, p, project = model[1], model[2], model[3], model[4], model[5]
+    W = _scratch(n, model)
+    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T = W
+    step = project and p[7] > 0.0
+    Jz, Ju, G = np.empty((P, n, n)), np.empty((P, n, n)), np.empty((P, n))
+    v = np.empty(n)
+    ok = True
+    for s in range(P):
+        z = states[s]
+        value = _energy_at(z, w, eb, E, phi, g, H, True)
+        _controller_at(z, theta, g, cb, E, a, full, u)
+        _energy_tangents(z, w, eb, phi, g, H, step, dval, dg, dHn)
+        _controller_tangents(z, theta, H, cb, a, full, du)
+        G[s] = g
+        if project:
+            ok &= _law_at(z, u, value, g, H, model, W, v, True, dz, du, dval, dg, dHn, dv, T)
+        else:
+            dv[:, :] = du
+        for j in range(n):
+            for k in range(n):
+                Jz[s, j, k] = dv[j, k]
+                Ju[s, j, k] = dv[j, n + k]
+    return Jz, Ju, G, ok
+
+
+@_jit
+def _run(z0, dts, thetas, ws, model, heun):
+    """Every candidate's steps from every start (:func:`rollout`)."""
     C, (D, n), S = thetas.shape[0], z0.shape, dts.shape[1]
     per = 2 if heun else 1
     traj = np.empty((C, D, S + 1, n))
     states = np.empty((C, S, per, D, n))
-    M3sup = 0.0
-    for i in range(ec.shape[0]):
-        M3sup += abs(wm[i + 1]) * eiv[i] ** 1.5
-    M3sup *= _G3_PEAK
-    K = ec.shape[0]
-    scratch = (np.empty(K), np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n)))
+    W = _scratch(n, model)
     va, vb, zh = np.empty(n), np.empty(n), np.empty(n)
     for c in range(C):
         theta, w = thetas[c], ws[c]
@@ -344,16 +647,12 @@ def _run(z0, dts, thetas, ws, wm, ec, eiv, cc, civ, full, p, project, heun):
             for s in range(S):
                 h = dts[d, s]
                 states[c, s, 0, d] = z
-                _velocity_at(
-                    z, theta, w, wm, ec, eiv, cc, civ, full, p, M3sup, project, scratch, va
-                )
+                _velocity_at(z, theta, w, model, W, va)
                 if heun:
                     for j in range(n):
                         zh[j] = z[j] + h * va[j]
                     states[c, s, 1, d] = zh
-                    _velocity_at(
-                        zh, theta, w, wm, ec, eiv, cc, civ, full, p, M3sup, project, scratch, vb
-                    )
+                    _velocity_at(zh, theta, w, model, W, vb)
                     for j in range(n):
                         z[j] = z[j] + 0.5 * h * (va[j] + vb[j])
                 else:

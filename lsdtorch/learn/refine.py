@@ -385,23 +385,38 @@ class Rollouts:
         with torch.enable_grad():
             traj = self.trajectory[k].clone().requires_grad_(True)
             (r,) = torch.autograd.grad(self.loss.areas(traj).mean(), traj)  # dL / dz_k direct
-            # one evaluation for every Jacobian row and the weights' product
-            x = states.reshape(1, P, n).clone().requires_grad_(True)
-            if wrt == "controller":
-                param = theta.clone().requires_grad_(True)
-                v = velocity(self.policy, x, param, w)
-            else:
-                assert w is not None  # checked above
-                param = w.clone().requires_grad_(True)
-                v = velocity(self.policy, x, theta, param)
-            rows = [torch.autograd.grad(v[..., i].sum(), x, retain_graph=True)[0] for i in range(n)]
-        # JT[..., j, i] = dv_i / dz_j
-        JT = torch.stack(rows, -1).reshape(steps, per, demos, n, n).numpy()
-        weights = _adjoint_weights(JT, r.numpy(), self.loss.dt.to(r).numpy())
-        with torch.enable_grad():
-            (grad,) = torch.autograd.grad(
-                (v[0] * torch.from_numpy(weights).reshape(P, n)).sum(), param
+        x = states.reshape(P, n)
+        jac = None
+        if wrt == "controller" and fused.supported(self.policy, x.dtype):
+            jac = fused.jacobians(  # the compiled tangents: dv/dz for the adjoint, dv/du for theta
+                self.policy, x, theta[0], self.policy.energy_model.weights if w is None else w[0]
             )
+        if jac is not None:
+            Jz, Ju, G = jac
+            JT = Jz.transpose(-1, -2).reshape(steps, per, demos, n, n).numpy()
+        else:
+            with torch.enable_grad():
+                # one evaluation for every Jacobian row and the weights' product
+                xg = x[None].clone().requires_grad_(True)
+                if wrt == "controller":
+                    param = theta.clone().requires_grad_(True)
+                    v = velocity(self.policy, xg, param, w)
+                else:
+                    assert w is not None  # checked above
+                    param = w.clone().requires_grad_(True)
+                    v = velocity(self.policy, xg, theta, param)
+                rows = [
+                    torch.autograd.grad(v[..., i].sum(), xg, retain_graph=True)[0] for i in range(n)
+                ]
+            # JT[..., j, i] = dv_i / dz_j
+            JT = torch.stack(rows, -1).reshape(steps, per, demos, n, n).numpy()
+        dt = self.loss.dt.to(r).numpy()
+        adjoint = torch.from_numpy(_adjoint_weights(JT, r.numpy(), dt)).reshape(P, n)
+        if jac is not None:  # sum_p adjoint_p . dv/du du/dtheta: the controller's rows along
+            d = (Ju * adjoint[:, :, None]).sum(1)  # (dv/du)^T adjoint
+            return cast(Controller, self.policy.base).features_along(x, d, G).sum(0)
+        with torch.enable_grad():
+            (grad,) = torch.autograd.grad((v[0] * adjoint).sum(), param)
         return grad[0]
 
 
