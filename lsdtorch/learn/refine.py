@@ -41,10 +41,12 @@ SEA 271.9 mm²; the earlier triangle-split surrogate read 403 there).
 
 The gradients (:meth:`Rollouts.gradient`): the rollout runs with no graph and keeps the
 states it evaluated the velocity at; the adjoint of the Heun steps then needs the
-velocity's Jacobians there, from one batched evaluation at all of them, and one
-vector-Jacobian product for the weights -- the gradient of backpropagating through every
-step, without a backward pass through hundreds of small steps, and only for the
-candidate the line search takes.
+velocity's Jacobians there, and one vector-Jacobian product for the weights -- the gradient
+of backpropagating through every step, without a backward pass through hundreds of small
+steps, and only for the candidate the line search takes.  The runs and the controller's
+Jacobians come from the compiled map of :mod:`lsdtorch.learn.fused` (the same numbers up
+to rounding, an order of magnitude faster); the energy's gradient, and any policy it does
+not support, from the modules under autograd (one batched evaluation at all the states).
 """
 
 from __future__ import annotations
@@ -349,10 +351,12 @@ class Rollouts:
     ``mu_{T-1} = dL / dz_{T-1}``: ``t = (I + h J_b)^T mu_{k+1}``,
     ``mu_k = dL / dz_k + mu_{k+1} + h/2 (J_b^T mu_{k+1} + J_a^T t)``, where ``J_a``, ``J_b``
     are the velocity's Jacobians in the state at ``z_k`` and ``zh``; the weights' gradient is
-    one vector-Jacobian product of the velocity at every evaluated state, with
+    one vector-Jacobian product of the velocity at every evaluated state (compiled: the
+    controller's rows along ``(dv/du)^T`` times the adjoint's weight), with
     ``h/2 t`` at ``z_k`` and ``h/2 mu_{k+1}`` at ``zh`` (Euler steps, ``z_{k+1} = z_k + h a``:
     ``mu_k = dL / dz_k + mu_{k+1} + h J_a^T mu_{k+1}``, and ``h mu_{k+1}`` at ``z_k``).  The
-    Jacobians come from one batched evaluation at all the states (a backward pass per
+    Jacobians come from the compiled tangents (:func:`lsdtorch.learn.fused.jacobians`) or
+    one batched evaluation of the modules at all the states (a backward pass per
     dimension) instead of a backward pass through the rollout's hundreds of small steps:
     the same gradient, up to rounding.
 
