@@ -536,6 +536,15 @@ def _check_overrides(method: str, overrides: dict | None) -> dict:
 def _worker_init(threads: int) -> None:
     torch.set_num_threads(threads)
     warnings.simplefilter("ignore")
+    _warm_up()
+
+
+def _warm_up() -> None:
+    """The refinement's compiled kernels, compiled (first use on a machine) or loaded from
+    numba's cache before any timing: a one-time cost, not the fit's."""
+    from .learn import fused
+
+    fused.warm_up()
 
 
 def _worker(args: tuple) -> ShapeResult:
@@ -648,6 +657,7 @@ def bench(
 
     try:
         if jobs == 1:
+            _warm_up()
             previous = torch.get_num_threads()
             torch.set_num_threads(threads)
             try:

@@ -33,9 +33,10 @@ from typing import Any, cast
 import numpy as np
 import torch
 
+from ..models.basis import GaussianRBF
 from ..models.controller import Controller
 from ..models.descent import STEP_SLACK
-from ..models.energy import _G3_KNEE, _G3_PEAK
+from ..models.energy import _G3_KNEE, _G3_PEAK, Energy
 from ..models.policy import StablePolicy
 
 numba: Any
@@ -44,7 +45,7 @@ try:  # a core dependency; the refinement falls back to the modules without it
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
 
-__all__ = ["jacobians", "rollout", "supported"]
+__all__ = ["jacobians", "rollout", "supported", "warm_up"]
 
 _TINY = float(np.finfo(np.float64).tiny) ** 0.5
 _HUGE = float(np.finfo(np.float64).max) ** 0.25
@@ -133,6 +134,29 @@ def jacobians(
     if not ok:
         return None
     return torch.from_numpy(Jz), torch.from_numpy(Ju), torch.from_numpy(G)
+
+
+def warm_up() -> None:
+    """Compile the kernels now (or load them from numba's on-disk cache: a fraction of a
+    second), so that no later timing sees it: the first use on a machine compiles for about
+    10 s.  A no-op without numba."""
+    if numba is None:
+        return
+    rbf = GaussianRBF(torch.tensor([[0.5, 0.0]], dtype=torch.float64), 1.0)
+    energy = Energy(rbf)
+    policy = StablePolicy(
+        energy,
+        Controller(rbf, energy),
+        goal=[0.0, 0.0],
+        workspace=[[-1.0, -1.0], [1.0, 1.0]],
+        sigma=0.1,
+        dt=0.01,
+    )
+    z = torch.tensor([[0.3, 0.2]], dtype=torch.float64)
+    theta, w = policy.base.weights.detach(), energy.weights.detach()
+    for heun in (True, False):
+        rollout(policy, z, torch.full((1, 2), 0.1, dtype=torch.float64), theta[None], w[None], heun)
+    jacobians(policy, z, theta, w)
 
 
 def _model(policy: StablePolicy) -> tuple:
