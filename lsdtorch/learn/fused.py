@@ -153,7 +153,7 @@ def warm_up() -> None:
         dt=0.01,
     )
     z = torch.tensor([[0.3, 0.2]], dtype=torch.float64)
-    theta, w = policy.base.weights.detach(), energy.weights.detach()
+    theta, w = cast(Controller, policy.base).weights.detach(), energy.weights.detach()
     for heun in (True, False):
         rollout(policy, z, torch.full((1, 2), 0.1, dtype=torch.float64), theta[None], w[None], heun)
     jacobians(policy, z, theta, w)
