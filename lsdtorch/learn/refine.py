@@ -92,8 +92,10 @@ SCHEMES = ("heun", "euler")
 LINE_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03)
 
 #: Factors on the energy model's curvature tried in turn (shorter steps) until a step
-#: lowers the loss.
-ENERGY_DAMPING = (1.0, 4.0, 16.0)
+#: lowers the loss.  The model's own step (factor 1) is too long: on 16 LASA motions 1 and
+#: 4 lowered the loss on 3, 16 on 9 more; 16 then 64 lower it on 14 (each try is a
+#: constraint generation with the energy certificate, a sixth of the refinement's time).
+ENERGY_DAMPING = (16.0, 64.0)
 
 #: Growth of the model's curvature when no step lowers the loss.
 DAMPING_GROWTH = 4.0
@@ -711,6 +713,7 @@ def energy_qp_step(
     loss: float,
     rows: Cuts | None = None,
     damping: float = 1.0,
+    objective: np.ndarray | None = None,
 ) -> tuple[Energy, StageReport]:
     """One certified energy step: the QP of a trajectory loss's linear model, under the cut set.
 
@@ -734,6 +737,9 @@ def energy_qp_step(
         The cut set to keep (``StageReport.rows`` of stage 1).
     damping : float
         A factor on the model's curvature (``tau``): larger, a shorter step.
+    objective : np.ndarray, shape (K + 1, K + 1), optional
+        ``P`` when known (:func:`~lsdtorch.learn.energy_stage.energy_objective` of
+        ``energy``; steps with several dampings share it).
 
     Returns
     -------
@@ -744,7 +750,7 @@ def energy_qp_step(
     """
     c = problem.config
     w0 = energy.weights.detach().numpy().copy()
-    P, _ = energy_objective(problem, energy)
+    P = energy_objective(problem, energy)[0] if objective is None else objective
     B = damping * _model_scale(P, grad, loss) * P
     A, b, lb = origin_constraints(problem, energy)
     trial = Energy(energy.rbf, energy.weights.detach().clone())
@@ -778,10 +784,11 @@ def _energy_step(problem, frame, policy, loss, run, energy_report, report, build
     f = float(run.values[0])
     g = _gradient(report, run, wrt="energy")
     trial = None
+    P, _ = energy_objective(problem, energy)
     for damping in ENERGY_DAMPING:
         rep = StageReport("energy refinement")
         try:
-            trial, rep = energy_qp_step(problem, energy, g, f, energy_report.rows, damping)
+            trial, rep = energy_qp_step(problem, energy, g, f, energy_report.rows, damping, P)
         except QPSolveError:
             return None
         finally:
