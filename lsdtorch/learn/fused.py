@@ -28,6 +28,7 @@ The first use on a machine compiles (about 10 s; numba caches the result on disk
 from __future__ import annotations
 
 import math
+import weakref
 from typing import Any, cast
 
 import numpy as np
@@ -182,7 +183,27 @@ def _model(policy: StablePolicy) -> tuple:
     )
 
 
+#: :func:`_basis` of each basis module, with the versions of the buffers it was read from.
+_BASES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _basis(rbf) -> tuple:
+    """:func:`_read_basis`, kept per module while its buffers are unchanged (the refinement
+    runs the same bases a few hundred times)."""
+    key = (
+        rbf.centers._version,
+        rbf.inv_var._version,
+        rbf.centers.data_ptr(),
+        rbf.inv_var.data_ptr(),
+    )
+    hit = _BASES.get(rbf)
+    if hit is None or hit[0] != key:
+        hit = (key, _read_basis(rbf))
+        _BASES[rbf] = hit
+    return hit[1]
+
+
+def _read_basis(rbf) -> tuple:
     """A basis as the compiled map reads it: centres ``(K, n)``, ``1 / s^2`` ``(K,)``, and its
     Gaussians as products over the coordinates, ``phi_i = prod_j E[j, idx[i, j]]`` with
     ``E[j, a] = exp(-(z_j - values[j, a])^2 / 2 * scales[j, a])`` over the distinct pairs
