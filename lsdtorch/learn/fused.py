@@ -46,7 +46,7 @@ try:  # a core dependency; the refinement falls back to the modules without it
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
 
-__all__ = ["jacobians", "rollout", "supported", "warm_up"]
+__all__ = ["adjoint", "gradient", "jacobians", "rollout", "supported", "warm_up"]
 
 _TINY = float(np.finfo(np.float64).tiny) ** 0.5
 _HUGE = float(np.finfo(np.float64).max) ** 0.25
@@ -137,6 +137,49 @@ def jacobians(
     return torch.from_numpy(Jz), torch.from_numpy(Ju), torch.from_numpy(G)
 
 
+def gradient(
+    policy: StablePolicy,
+    states: torch.Tensor,
+    r: torch.Tensor,
+    dt: torch.Tensor,
+    theta: torch.Tensor,
+    weights: torch.Tensor,
+) -> torch.Tensor | None:
+    """The gradient of a rollout's loss in the controller weights, by the adjoint of its
+    steps (:class:`~lsdtorch.learn.refine.Rollouts`), all compiled: the tangents of
+    :func:`jacobians` at every state, :func:`adjoint`, and the controller's rows along
+    ``(dv/du)^T`` times each state's weight.
+
+    Parameters
+    ----------
+    states : torch.Tensor, shape (S, stages, D, n)
+        Where the rollout evaluated the velocity (:func:`rollout`'s, one candidate).
+    r : torch.Tensor, shape (D, S + 1, n)
+        The loss's own derivative in every point of the trajectory.
+    dt : torch.Tensor, shape (D, S)
+    theta, weights : torch.Tensor, shape (n_vars,) and (K + 1,)
+        The candidate's controller and energy weights.
+
+    Returns
+    -------
+    torch.Tensor, shape (n_vars,), or ``None`` if a state is stationary (the escape: the
+    caller takes autograd).
+    """
+    grad, ok = _gradient(_np(states), _np(r), _np(dt), _np(theta), _np(weights), _model(policy))
+    return torch.from_numpy(grad) if ok else None
+
+
+def adjoint(J: np.ndarray, r: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """The adjoint of Heun (two stages) or Euler (one) steps, back from the last state: the
+    weight of the velocity at every evaluated state in the loss's gradient,
+    ``(S, stages, D, n)`` (:class:`~lsdtorch.learn.refine.Rollouts` gives the recursion).
+
+    ``J`` ``(S, stages, D, n, n)``: ``dv_i / dz_j`` at ``[..., i, j]``; ``r`` ``(D, S + 1, n)``:
+    the loss's own derivative in every state; ``dt`` ``(D, S)``.  Compiled with numba when
+    present, plain loops otherwise."""
+    return _adjoint(np.ascontiguousarray(J), np.ascontiguousarray(r), np.ascontiguousarray(dt))
+
+
 def warm_up() -> None:
     """Compile the kernels now (or load them from numba's on-disk cache: a fraction of a
     second), so that no later timing sees it: the first use on a machine compiles for about
@@ -158,6 +201,15 @@ def warm_up() -> None:
     for heun in (True, False):
         rollout(policy, z, torch.full((1, 2), 0.1, dtype=torch.float64), theta[None], w[None], heun)
     jacobians(policy, z, theta, w)
+    states = z.reshape(1, 1, 1, 2).expand(1, 2, 1, 2).contiguous()
+    gradient(
+        policy,
+        states,
+        torch.zeros(1, 2, 2, dtype=torch.float64),
+        torch.full((1, 1), 0.1, dtype=torch.float64),
+        theta,
+        w,
+    )
 
 
 def _model(policy: StablePolicy) -> tuple:
@@ -673,6 +725,78 @@ def _jacobians(states, theta, w, model):
                 Jz[s, j, k] = dv[j, k]
                 Ju[s, j, k] = dv[j, n + k]
     return Jz, Ju, G, ok
+
+
+@_jit
+def _adjoint(J, r, dt):
+    """:func:`adjoint`."""
+    S, per, D, n = J.shape[0], J.shape[1], J.shape[2], J.shape[3]
+    weights = np.empty((S, per, D, n))
+    mu = r[:, S].copy()  # (D, n)
+    t, Jmu = np.empty(n), np.empty(n)
+    for s in range(S - 1, -1, -1):
+        for d in range(D):
+            h = dt[d, s]
+            last = per - 1  # the last stage's J^T mu (Heun: at zh; Euler: at z)
+            for j in range(n):
+                acc = 0.0
+                for i in range(n):
+                    acc += J[s, last, d, i, j] * mu[d, i]
+                Jmu[j] = acc
+            if per == 1:
+                for j in range(n):
+                    weights[s, 0, d, j] = h * mu[d, j]
+                for j in range(n):
+                    mu[d, j] = r[d, s, j] + mu[d, j] + h * Jmu[j]
+                continue
+            for j in range(n):
+                t[j] = mu[d, j] + h * Jmu[j]
+                weights[s, 0, d, j] = 0.5 * h * t[j]
+                weights[s, 1, d, j] = 0.5 * h * mu[d, j]
+            for j in range(n):
+                acc = 0.0
+                for i in range(n):
+                    acc += J[s, 0, d, i, j] * t[i]
+                mu[d, j] = r[d, s, j] + mu[d, j] + 0.5 * h * (Jmu[j] + acc)
+    return weights
+
+
+@_jit
+def _gradient(states, r, dt, theta, w, model):
+    """:func:`gradient`: ``(grad, ok)``."""
+    S, per, D, n = states.shape
+    cb, full = model[2], model[3]
+    c, iv = cb[0], cb[1]
+    flat = states.reshape(S * per * D, n)
+    Jz, Ju, G, ok = _jacobians(flat, theta, w, model)
+    grad = np.zeros(theta.shape[0])
+    if not ok:
+        return grad, False
+    weights = _adjoint(Jz.reshape(S, per, D, n, n), r, dt).reshape(S * per * D, n)
+    W = _scratch(n, model)
+    E, a = W[0], W[2]
+    d = np.empty(n)
+    last = theta.shape[0] - 1
+    for p in range(flat.shape[0]):
+        z = flat[p]
+        for k in range(n):  # (dv/du)^T weight: the controller's output's weight here
+            acc = 0.0
+            for i in range(n):
+                acc += Ju[p, i, k] * weights[p, i]
+            d[k] = acc
+        _gaussians(z, cb, E, a)
+        for i in range(c.shape[0]):
+            ai = a[i] * iv[i]  # grad phi_i = ai (c_i - z); f_j += W_ij... (Controller)
+            if full:
+                for j in range(n):
+                    for k in range(n):
+                        grad[i * n * n + j * n + k] += d[j] * ai * (c[i, k] - z[k])
+            else:
+                for j in range(n):
+                    grad[i * n + j] += d[j] * ai * (c[i, j] - z[j])
+        for j in range(n):
+            grad[last] += d[j] * G[p, j]
+    return grad, True
 
 
 @_jit

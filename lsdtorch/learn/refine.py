@@ -391,61 +391,30 @@ class Rollouts:
         with torch.enable_grad():
             traj = self.trajectory[k].clone().requires_grad_(True)
             (r,) = torch.autograd.grad(self.loss.areas(traj).mean(), traj)  # dL / dz_k direct
-        x = states.reshape(P, n)
-        jac = None
-        if wrt == "controller" and fused.supported(self.policy, x.dtype):
-            jac = fused.jacobians(  # the compiled tangents: dv/dz for the adjoint, dv/du for theta
-                self.policy, x, theta[0], self.policy.energy_model.weights if w is None else w[0]
-            )
-        if jac is not None:
-            Jz, Ju, G = jac
-            JT = Jz.transpose(-1, -2).reshape(steps, per, demos, n, n).numpy()
-        else:
-            with torch.enable_grad():
-                # one evaluation for every Jacobian row and the weights' product
-                xg = x[None].clone().requires_grad_(True)
-                if wrt == "controller":
-                    param = theta.clone().requires_grad_(True)
-                    v = velocity(self.policy, xg, param, w)
-                else:
-                    assert w is not None  # checked above
-                    param = w.clone().requires_grad_(True)
-                    v = velocity(self.policy, xg, theta, param)
-                rows = [
-                    torch.autograd.grad(v[..., i].sum(), xg, retain_graph=True)[0] for i in range(n)
-                ]
-            # JT[..., j, i] = dv_i / dz_j
-            JT = torch.stack(rows, -1).reshape(steps, per, demos, n, n).numpy()
-        dt = self.loss.dt.to(r).numpy()
-        adjoint = torch.from_numpy(_adjoint_weights(JT, r.numpy(), dt)).reshape(P, n)
-        if jac is not None:  # sum_p adjoint_p . dv/du du/dtheta: the controller's rows along
-            d = (Ju * adjoint[:, :, None]).sum(1)  # (dv/du)^T adjoint
-            return cast(Controller, self.policy.base).features_along(x, d, G).sum(0)
+        dt = self.loss.dt.to(r)
+        if wrt == "controller" and fused.supported(self.policy, states.dtype):
+            w_k = self.policy.energy_model.weights if w is None else w[0]
+            grad = fused.gradient(self.policy, states, r, dt, theta[0], w_k)  # all compiled
+            if grad is not None:
+                return grad
         with torch.enable_grad():
-            (grad,) = torch.autograd.grad((v[0] * adjoint).sum(), param)
+            # one evaluation for every Jacobian row and the weights' product
+            x = states.reshape(1, P, n).clone().requires_grad_(True)
+            if wrt == "controller":
+                param = theta.clone().requires_grad_(True)
+                v = velocity(self.policy, x, param, w)
+            else:
+                assert w is not None  # checked above
+                param = w.clone().requires_grad_(True)
+                v = velocity(self.policy, x, theta, param)
+            rows = [torch.autograd.grad(v[..., i].sum(), x, retain_graph=True)[0] for i in range(n)]
+        J = torch.stack(rows, -2).reshape(steps, per, demos, n, n)  # [..., i, j] = dv_i / dz_j
+        adjoint = fused.adjoint(J.numpy(), r.numpy(), dt.numpy())
+        with torch.enable_grad():
+            (grad,) = torch.autograd.grad(
+                (v[0] * torch.from_numpy(adjoint).reshape(P, n)).sum(), param
+            )
         return grad[0]
-
-
-def _adjoint_weights(JT: np.ndarray, r: np.ndarray, dt: np.ndarray) -> np.ndarray:
-    """The adjoint of the steps (:class:`Rollouts`), back from the last state: the weight of
-    the velocity at every evaluated state in the weights' gradient, ``(steps, stages, D, n)``.
-
-    ``JT`` ``(steps, stages, D, n, n)`` holds ``dv_i / dz_j`` at ``[..., j, i]``, ``r``
-    ``(D, steps + 1, n)`` the loss's own derivative in every state, ``dt`` ``(D, steps)``."""
-    steps, per = JT.shape[:2]
-    weights = np.empty(JT.shape[:-1])
-    mu = r[:, -1]
-    for s in range(steps - 1, -1, -1):
-        h = dt[:, s, None]
-        if per == 1:  # Euler
-            weights[s, 0] = h * mu
-            mu = r[:, s] + mu + h * (JT[s, 0] @ mu[..., None])[..., 0]
-            continue
-        Jb_mu = (JT[s, 1] @ mu[..., None])[..., 0]
-        t = mu + h * Jb_mu
-        weights[s, 0], weights[s, 1] = 0.5 * h * t, 0.5 * h * mu
-        mu = r[:, s] + mu + 0.5 * h * (Jb_mu + (JT[s, 0] @ t[..., None])[..., 0])
-    return weights
 
 
 def velocity(
