@@ -106,8 +106,10 @@ DAMPING_GROWTH = 4.0
 SEA_CHECKS = 3
 
 #: The controller SQP's QPs keep the stage rows nearest to active, at most this many
-#: times the number of variables (PIQP's time grows with the rows; the rest are slack).
-KEPT_ROWS = 1
+#: times the number of variables (PIQP's time grows with the rows; the rest are slack,
+#: and the stage search finds any the step would break): LASA, 20 iterations, 0.5 against
+#: 1: 51.0 against 56.3 s in all, 76.7 against 77.5 mm² (another rounding path).
+KEPT_ROWS = 0.5
 
 #: The model's curvature is halved after a full step that was the best of the line
 #: search (longer steps next time), doubled after the shortest (a trust-region rule).
