@@ -223,9 +223,10 @@ class FitConfig:
         Trajectory-level refinement (:mod:`lsdtorch.learn.refine`): SQP iterations on the
         controller weights against the swept error area of differentiable coarse-grid
         rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off (the plain fit).
-        ``30`` with ``refine_energy=1``: LASA mean SEA 121.9 -> 79.0 mm² (the path moves
-        with rounding: 83.2 and 80.0 in earlier versions), about 9 s of learning a motion
-        on one core; ``20``: 85.7 mm², 6.7 s (``docs/benchmarks.md``).
+        ``20`` with ``refine_energy=1``: LASA mean SEA 121.9 -> 76.7 mm², 1.6 s of
+        learning a motion on one core (the rollouts and gradients compiled,
+        :mod:`lsdtorch.learn.fused`); ``30``: 75.4 mm², 2.4 s (the path moves with
+        rounding from version to version; ``docs/benchmarks.md``).
     refine_energy : int
         Energy steps of the refinement (before the controller's): QPs on the
         trajectory loss under the stage-1 cut set, with the stage-1 search re-run after
