@@ -36,7 +36,7 @@ import torch
 
 from ..models.basis import GaussianRBF
 from ..models.controller import Controller
-from ..models.descent import STEP_SLACK
+from ..models.descent import STEP_SLACK, DescentLaw
 from ..models.energy import _G3_KNEE, _G3_PEAK, Energy
 from ..models.policy import StablePolicy
 
@@ -50,21 +50,6 @@ __all__ = ["adjoint", "gradient", "jacobians", "rollout", "supported", "warm_up"
 
 _TINY = float(np.finfo(np.float64).tiny) ** 0.5
 _HUGE = float(np.finfo(np.float64).max) ** 0.25
-
-#: The law's hyperparameters in :func:`_law_params`' order.
-_LAW = (
-    "sigma",
-    "descent_cap",
-    "min_descent_speed",
-    "min_descent_radius",
-    "rate",
-    "rate_speed",
-    "max_speed",
-    "dt",
-    "stationary_tol",
-    "goal_radius",
-    "escape_speed",
-)
 
 
 def supported(policy: StablePolicy, dtype: torch.dtype = torch.float64) -> bool:
@@ -282,13 +267,10 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 def _law_params(policy: StablePolicy) -> np.ndarray:
-    """The law's hyperparameters as plain numbers (``rate_speed`` defaulting to ``max_speed``,
-    as :meth:`DescentLaw._params`)."""
-    law = policy.law
-    p = {k: float(getattr(law, k)) for k in _LAW}
-    if not math.isfinite(p["rate_speed"]):
-        p["rate_speed"] = p["max_speed"]
-    return np.array([p[k] for k in _LAW], dtype=np.float64)
+    """The law's hyperparameters as plain numbers, in :data:`DescentLaw.PARAMETERS
+    <lsdtorch.models.DescentLaw.PARAMETERS>`' order (the kernels read them by position)."""
+    values = policy.law.values()
+    return np.array([values[k] for k in DescentLaw.PARAMETERS], dtype=np.float64)
 
 
 def _jit(fn):

@@ -189,31 +189,39 @@ class DescentLaw(nn.Module):
         return curvature + (M3 * flat / 3).reshape(reach.shape)
 
     # -- the law --------------------------------------------------------------------------
+    #: The hyperparameters the law reads, in this order (:meth:`values`).
+    PARAMETERS = (
+        "sigma",
+        "descent_cap",
+        "min_descent_speed",
+        "min_descent_radius",
+        "rate",
+        "rate_speed",
+        "max_speed",
+        "dt",
+        "stationary_tol",
+        "goal_radius",
+        "escape_speed",
+    )
+
+    def values(self) -> dict[str, float]:
+        """The hyperparameters (:data:`PARAMETERS`) as plain numbers, ``rate_speed``
+        defaulting to ``max_speed`` (what the law reads; ``inf`` / ``0``: off)."""
+        q = {k: float(getattr(self, k)) for k in self.PARAMETERS}
+        if not math.isfinite(q["rate_speed"]):
+            q["rate_speed"] = q["max_speed"]
+        return q
+
     def _params(self, dtype: torch.dtype) -> dict[str, float | torch.Tensor]:
         """The hyperparameters for one call: plain floats in eager mode (no tensor op per
-        use), the buffers themselves under ``torch.compile`` / ``torch.export`` (so the
-        traced graph keeps reading them)."""
-        names = (
-            "sigma",
-            "descent_cap",
-            "min_descent_speed",
-            "min_descent_radius",
-            "rate",
-            "rate_speed",
-            "max_speed",
-            "dt",
-            "stationary_tol",
-            "goal_radius",
-        )
+        use, :meth:`values`), the buffers themselves under ``torch.compile`` /
+        ``torch.export`` (so the traced graph keeps reading them)."""
         if _tracing():
-            t = {k: getattr(self, k).to(dtype) for k in names}
+            t = {k: getattr(self, k).to(dtype) for k in self.PARAMETERS}
             rs = t["rate_speed"]
             t["rate_speed"] = torch.where(torch.isfinite(rs), rs, t["max_speed"])
             return dict(t)
-        q = {k: float(getattr(self, k)) for k in names}
-        if not math.isfinite(q["rate_speed"]):
-            q["rate_speed"] = q["max_speed"]
-        return dict(q)
+        return dict(self.values())
 
     @property
     def needs_hessian(self) -> bool:
