@@ -420,3 +420,35 @@ def test_savitzky_golay_intake_smooths_noise_and_validates():
             Demonstrations([clean], dt=0.005, smooth=bad)
     with pytest.raises(DataError, match="smooth: expected demonstrations of at least 301"):
         Demonstrations([clean], dt=0.005, smooth=301)
+
+
+def test_a_refined_policy_that_fails_the_verification_gives_way_to_the_plain_fit(fits, monkeypatch):
+    """The refinement keeps the certificate by construction, not every check of the
+    verification: when the refined policy fails one and the plain fit passes, fit returns
+    the plain fit, verified, and says why."""
+    import importlib
+
+    fit_module = importlib.import_module("lsdtorch.learn.fit")  # the module, not the function
+    demos, plain, _ = fits
+    real = fit_module.verify_policy
+    seen = []
+
+    def verify(policy, **kw):
+        report = real(policy, **kw)
+        seen.append(policy)
+        if len(seen) == 1:  # the refined policy: make one check fail
+            report.goal_min_eigenvalue = -1.0
+        return report
+
+    monkeypatch.setattr(fit_module, "verify_policy", verify)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = fit(demos, refine=2, **SMALL)
+    assert len(seen) == 2 and seen[0] is not seen[1]
+    assert result.verified and result.policy is seen[1]
+    rep = result.refinement
+    assert not rep.kept and "failed the verification" in rep.message, rep.message
+    torch.testing.assert_close(
+        result.policy.base.weights, plain.policy.base.weights, rtol=0.0, atol=0.0
+    )
+    assert "plain fit kept" in rep.summary()

@@ -226,7 +226,8 @@ class FitConfig:
         ``20`` with ``refine_energy=1``: LASA mean SEA 121.9 -> 76.7 mm², 1.6 s of
         learning a motion on one core (the rollouts and gradients compiled,
         :mod:`lsdtorch.learn.fused`); ``30``: 75.4 mm², 2.4 s (the path moves with
-        rounding from version to version; ``docs/benchmarks.md``).
+        rounding from version to version; ``docs/benchmarks.md``).  A refined policy
+        that fails the verification gives way to the plain fit when that one passes.
     refine_energy : int
         Energy steps of the refinement (before the controller's): QPs on the
         trajectory loss under the stage-1 cut set, with the stage-1 search re-run after

@@ -7,6 +7,7 @@ Everything trains in float64.  The stages are :mod:`lsdtorch.learn.energy_stage`
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import time
@@ -224,21 +225,40 @@ def fit(
         ctrl, sigma, cap, c_report = fit_controller_stage(problem, energy)
         policy = stable_policy(problem, frame, energy, ctrl, sigma, cap)
         refinement = None
+        plain = (policy, e_report, c_report)
         if (config.refine or config.refine_energy) and isinstance(policy.base, Controller):
+            plain = (copy.deepcopy(policy), e_report, c_report)
             policy, e_report, c_report, refinement = refine_policy(
                 problem, frame, policy, e_report, c_report, stable_policy
             )
     seconds = time.perf_counter() - t0
-    verification = verify_policy(
-        policy,
-        refine=config.verify_refine,
-        eps=problem.eps * float(frame.length),
-        n_starts=config.verify_starts,
-        seed=config.seed,
-        horizon=float(max(t[-1] for t in demos.times)),
-        search=problem.search if config.verify_search == "auto" else config.verify_search,
-        coarse=config.coarse,
-    )
+
+    def verify(policy):
+        return verify_policy(
+            policy,
+            refine=config.verify_refine,
+            eps=problem.eps * float(frame.length),
+            n_starts=config.verify_starts,
+            seed=config.seed,
+            horizon=float(max(t[-1] for t in demos.times)),
+            search=problem.search if config.verify_search == "auto" else config.verify_search,
+            coarse=config.coarse,
+        )
+
+    verification = verify(policy)
+    if refinement is not None and refinement.kept and not verification.verified:
+        # the refinement keeps the certificate by construction, but not every check (a
+        # slower arrival): a verified plain fit beats an unverified refined one
+        fallback = verify(plain[0])
+        if fallback.verified:
+            failed = "; ".join(verification.failures())
+            policy, e_report, c_report = plain
+            verification = fallback
+            refinement.kept = False
+            refinement.message = (
+                f"the refined policy failed the verification ({failed}); kept the plain fit, "
+                "which passes it"
+            )
     result = FitResult(policy, e_report, c_report, verification, config, seconds, refinement)
     if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()
