@@ -7,7 +7,6 @@ Everything trains in float64.  The stages are :mod:`lsdtorch.learn.energy_stage`
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import time
@@ -225,9 +224,8 @@ def fit(
         ctrl, sigma, cap, c_report = fit_controller_stage(problem, energy)
         policy = stable_policy(problem, frame, energy, ctrl, sigma, cap)
         refinement = None
-        plain = (policy, e_report, c_report)
+        plain = (policy, e_report, c_report)  # refine_policy leaves it as it was
         if (config.refine or config.refine_energy) and isinstance(policy.base, Controller):
-            plain = (copy.deepcopy(policy), e_report, c_report)
             policy, e_report, c_report, refinement = refine_policy(
                 problem, frame, policy, e_report, c_report, stable_policy
             )

@@ -455,7 +455,8 @@ def refine_policy(
         The fit's set-up (canonical).
     frame : Frame
     policy : StablePolicy
-        The plain fit (its controller a :class:`~lsdtorch.models.Controller`).
+        The plain fit (its controller a :class:`~lsdtorch.models.Controller`); left as it
+        was (the refinement works on a copy), and returned when the refined one is not kept.
     energy_report, controller_report : StageReport
         Of the stages that produced it (their :attr:`StageReport.rows` are the rows kept).
     build : callable
@@ -467,7 +468,8 @@ def refine_policy(
     report = RefineReport()
     loss = TrajectoryLoss(problem.demos, c.refine_stride)
     area = float(frame.length) ** 2
-    plain = (copy.deepcopy(policy), energy_report, controller_report)
+    plain = (policy, energy_report, controller_report)
+    policy = copy.deepcopy(policy)
     run = _run(report, loss, policy)
     f = float(run.values[0])
     report.sea_before = _timed(report, lambda: swept_areas(policy, problem, frame))[0]
