@@ -21,6 +21,7 @@ Velocity RMSE
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ import torch
 from torch import nn
 
 from ..datasets import Demonstrations
+from ..exceptions import ConfigError
 from .rollout import rollout
 
 __all__ = [
@@ -84,29 +86,52 @@ def quad_areas(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, d: torch.Tenso
 def reproduce(policy: nn.Module, demos: Demonstrations) -> list[torch.Tensor]:
     """The Euler reproductions of every demonstration (data coordinates, each ``(T, n)``).
 
-    Demonstrations of the same length are integrated as one batch, each with its own
-    time steps.
+    Demonstrations of the same length and goal are integrated as one batch, each with
+    its own time steps.  Demonstrations with goals of their own
+    (:attr:`~lsdtorch.datasets.Demonstrations.goals`) are reproduced with the policy
+    re-targeted to each (``policy.goal``, restored afterwards).
     """
     out: list[torch.Tensor | None] = [None] * demos.n_demos
     dts = demos.dts()
-    groups: dict[int, list[int]] = {}
+    groups: dict[tuple[int, int], list[int]] = {}
+    shared = demos.shared_goal
     for k, dt in enumerate(dts):
-        groups.setdefault(len(dt), []).append(k)
+        groups.setdefault((len(dt), 0 if shared else k), []).append(k)
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
     for ks in groups.values():
-        x0 = torch.stack([demos.positions[k][0] + demos.goal for k in ks]).to(dtype)
+        x0 = torch.stack([demos.demonstration(k)[0] for k in ks]).to(dtype)
         steps = torch.stack([dts[k] for k in ks]).to(dtype)  # (B, T - 1)
-        traj = rollout(policy, x0, steps, method="euler")
+        with _at_goal(policy, None if shared else demos.goals[ks[0]]):
+            traj = rollout(policy, x0, steps, method="euler")
         for i, k in enumerate(ks):
             out[k] = traj[i].to(torch.float64)
     return out  # type: ignore[return-value]
 
 
+@contextlib.contextmanager
+def _at_goal(policy: nn.Module, goal: torch.Tensor | None):
+    """``policy`` re-targeted to ``goal`` for the block (``None``: as it is)."""
+    if goal is None:
+        yield
+        return
+    if not hasattr(policy, "goal"):
+        raise ConfigError(
+            f"policy: demonstrations with goals of their own are scored with the policy moved to "
+            f"each goal; expected a policy with a settable goal, got {type(policy).__name__}"
+        )
+    before = policy.goal.detach().clone()
+    policy.goal = goal.to(before)
+    try:
+        yield
+    finally:
+        policy.goal = before
+
+
 def swept_error_area(reproductions: list[torch.Tensor], demos: Demonstrations) -> torch.Tensor:
     """SEA of each demonstration, shape ``(n_demos,)`` (data units squared)."""
     areas = []
-    for xh, xi in zip(reproductions, demos.positions, strict=True):
-        xi = xi + demos.goal
+    for k, xh in enumerate(reproductions):
+        xi = demos.demonstration(k)
         areas.append(quad_areas(xh[:-1], xh[1:], xi[1:], xi[:-1]).sum())
     return torch.stack(areas)
 
@@ -132,11 +157,17 @@ def dtw_distance(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor) -> 
 
 def velocity_rmse(policy: nn.Module, demos: Demonstrations) -> float:
     """``sqrt(mean ||f(xi) - xi_dot||^2)`` over all demonstration points."""
-    xi, xi_dot = demos.stacked()
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
+    shared = demos.shared_goal
+    errors = []
     with torch.no_grad():
-        f = policy((xi + demos.goal).to(dtype)).to(torch.float64)
-    return float(((f - xi_dot) ** 2).sum(-1).mean().sqrt())
+        for ks in [range(demos.n_demos)] if shared else [[k] for k in range(demos.n_demos)]:
+            xi = torch.cat([demos.demonstration(k) for k in ks]).to(dtype)
+            xi_dot = torch.cat([demos.velocities[k] for k in ks])
+            with _at_goal(policy, None if shared else demos.goals[ks[0]]):
+                f = policy(xi).to(torch.float64)
+            errors.append(((f - xi_dot) ** 2).sum(-1))
+    return float(torch.cat(errors).mean().sqrt())
 
 
 @dataclass
@@ -182,8 +213,8 @@ def score(policy: nn.Module, demos: Demonstrations, *, dtw: bool = True) -> Scor
         float(
             np.mean(
                 [
-                    dtw_distance(r, p + demos.goal)
-                    for r, p in zip(reps, demos.positions, strict=True)
+                    dtw_distance(r, demos.demonstration(k))
+                    for k, r in enumerate(reps)
                 ]
             )
         )

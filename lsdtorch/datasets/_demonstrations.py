@@ -6,6 +6,7 @@ import warnings
 from collections.abc import Sequence
 from typing import cast
 
+import numpy as np
 import torch
 
 from .._validation import as_tensor, check_finite, check_positive
@@ -59,10 +60,15 @@ def _savgol(pos: list[torch.Tensor], window) -> list[torch.Tensor]:
 
 
 class Demonstrations:
-    """Demonstrations of one motion that ends at a common goal.
+    """Demonstrations of one motion, each ending at the goal -- a common one, or its own.
 
-    Positions are stored relative to the goal (the goal is the origin); the goal
-    itself is kept in :attr:`goal` (data coordinates).
+    Positions are stored relative to each demonstration's goal (the goal is the
+    origin); the goals are kept in :attr:`goals` (data coordinates) and their mean in
+    :attr:`goal`, the goal a fitted policy starts with.  A robot task whose target moves
+    from episode to episode (a drawer, a cube) gives each demonstration's own goal
+    (``goals=``) or the target it saw (``targets=``, the offset from target to end point
+    then learned); the policy learns the motion goal-relative and is re-targeted per
+    episode (``policy.goal = g`` or ``policy.target = t``).
 
     Parameters
     ----------
@@ -76,16 +82,34 @@ class Demonstrations:
     times : list of array, each shape (n_steps_k,), optional
         Time stamps, strictly increasing.  One of ``times`` and ``dt`` is required.
     goal : array, shape (n,), optional
-        The goal.  Default: the mean of the demonstrations' end points.
+        The common goal.  Default: the mean of the demonstrations' end points.
+    goals : array, shape (n_demos, n), optional
+        Each demonstration's own goal (data coordinates): demonstrations that end at
+        different points (a target that moved between recordings).  Each is learned
+        relative to its goal; :attr:`goal` is their mean.  Exclusive with ``goal`` and
+        ``targets``.
+    targets : array, shape (n_demos, n), optional
+        The target each demonstration was recorded for (e.g. the object's position the
+        robot saw), when the motion ends at a fixed offset from it rather than at it:
+        each demonstration is learned relative to its own end point, and the offset
+        from target to end point is learned as the mean of ``end_k - target_k``
+        (:attr:`target_offset`, with the spread of the ends about it in
+        :attr:`target_spread`); a fitted policy carries it, so ``policy.target = t``
+        sets its goal to ``t + target_offset``.  Exclusive with ``goal`` and ``goals``.
+        An offset longer than the data scale (targets in other units or another frame)
+        raises :class:`DataError`.
     goal_tol : float, optional
-        How far (data units) a demonstration may end from the goal and still be used.
+        How far (data units) a demonstration may end from its goal and still be used.
         Default: ``END_TOLERANCE`` (10%) of the data scale, the largest distance of a
-        demonstration point from the goal.  A demonstration that ends off the goal but
+        demonstration point from its goal.  A demonstration that ends off its goal but
         within it is translated onto the goal (recorded data: sensor noise, a subsampling
         that drops the exact end), and a :class:`~lsdtorch.exceptions.DataWarning` says
         which and by how much; one that ends farther away raises :class:`DataError`.
+        With ``targets``: the spread of the end points about ``target + target_offset``
+        beyond it gives a :class:`~lsdtorch.exceptions.DataWarning` (a policy
+        re-targeted from a target ends that far from where the demonstrations did).
     shift_to_goal : bool
-        Translate every demonstration onto the goal, however far it ends (no warning).
+        Translate every demonstration onto its goal, however far it ends (no warning).
     smooth : int, optional
         Savitzky-Golay smoothing of noisy recorded positions before anything else
         (``scipy.signal.savgol_filter``, cubic, this odd window length in samples; each
@@ -101,6 +125,13 @@ class Demonstrations:
     >>> demos = Demonstrations([xi], dt=t[1].item())
     >>> demos.n, demos.n_demos, demos.goal.tolist()
     (2, 1, [0.0, 0.0])
+
+    Two recordings of one motion towards targets 1 m apart, each ending 5 cm past its target:
+
+    >>> ends = torch.tensor([[0.0, 0.0], [1.0, 0.0]], dtype=torch.float64)
+    >>> two = Demonstrations([xi + ends[0] + 0.05, xi + ends[1] + 0.05], dt=t[1].item(), targets=ends)
+    >>> [round(v, 6) for v in two.target_offset.tolist()], two.goals.tolist()
+    ([0.05, 0.05], [[0.05, 0.05], [1.05, 0.05]])
     """
 
     def __init__(
@@ -111,6 +142,8 @@ class Demonstrations:
         dt: float | Sequence[float] | None = None,
         times=None,
         goal=None,
+        goals=None,
+        targets=None,
         goal_tol: float | None = None,
         shift_to_goal: bool = False,
         smooth: int | None = None,
@@ -152,45 +185,128 @@ class Demonstrations:
             vel = [self._finite_difference(p, t) for p, t in zip(pos, times_l, strict=True)]
 
         ends = torch.stack([p[-1] for p in pos])
-        if goal is None:
-            goal_t = ends.mean(0)
+        given = [k for k, v in (("goal", goal), ("goals", goals), ("targets", targets)) if v is not None]
+        if len(given) > 1:
+            raise DataError(
+                f"{given[1]}: expected one of goal (a common goal), goals (one per demonstration) "
+                f"and targets (one per demonstration, offset learned), got {' and '.join(given)}"
+            )
+        self.targets: torch.Tensor | None = None
+        self.target_offset: torch.Tensor | None = None
+        self.target_spread = 0.0
+        if targets is not None:
+            self.targets = self._per_demo(targets, "targets", len(pos))
+            self.target_offset = (ends - self.targets).mean(0)
+            goal_k = ends.clone()  # each demonstration relative to its own end point
+        elif goals is not None:
+            goal_k = self._per_demo(goals, "goals", len(pos))
         else:
-            goal_t = as_tensor(goal, "goal", dtype=torch.float64).reshape(-1)
-            if goal_t.shape != (self.n,):
-                raise ShapeError(
-                    f"goal: expected shape ({self.n},), got shape {tuple(goal_t.shape)}"
-                )
-            check_finite(goal_t, "goal")
-        scale = float((torch.cat(pos) - goal_t).norm(dim=-1).max()) or 1.0
+            if goal is None:
+                goal_t = ends.mean(0)
+            else:
+                goal_t = as_tensor(goal, "goal", dtype=torch.float64).reshape(-1)
+                if goal_t.shape != (self.n,):
+                    raise ShapeError(
+                        f"goal: expected shape ({self.n},), got shape {tuple(goal_t.shape)}"
+                    )
+                check_finite(goal_t, "goal")
+            goal_k = goal_t.expand(len(pos), -1)
+        scale = max(float((p - g).norm(dim=-1).max()) for p, g in zip(pos, goal_k, strict=True))
+        scale = scale or 1.0
         if goal_tol is None:
             goal_tol = END_TOLERANCE * scale
         check_positive(goal_tol, "goal_tol", allow_zero=True)
-        miss = (ends - goal_t).norm(dim=-1)
+        if self.targets is not None:
+            self._check_offset(ends, scale, goal_tol)
+        miss = (ends - goal_k).norm(dim=-1)
+        where = "its goal" if goals is not None else "the goal"
         if not shift_to_goal and (miss > goal_tol).any():
             k = int(miss.argmax())
+            hint = (
+                "pass shift_to_goal=True to translate each demonstration onto its goal, or a larger goal_tol"
+                if goals is not None
+                else "demonstrations that end at different points: pass goals= (each one's own goal) "
+                "or targets= (the target each was recorded for; the offset is learned); "
+                "shift_to_goal=True translates each demonstration onto the goal; or a larger goal_tol"
+            )
             raise DataError(
-                f"positions[{k}]: expected every demonstration to end at the goal {goal_t.tolist()} "
+                f"positions[{k}]: expected every demonstration to end at {where} "
+                f"{[round(float(c), 6) for c in goal_k[k]]} "
                 f"(within goal_tol={goal_tol:.3g}, {goal_tol / scale:.1%} of the data scale {scale:.4g}), "
                 f"but it ends {float(miss[k]):.4g} away ({int((miss > goal_tol).sum())} of {len(pos)} miss); "
-                f"pass shift_to_goal=True to translate each demonstration onto the goal, or a larger goal_tol"
+                f"{hint}"
             )
         off = miss > 1e-9 * scale
-        if off.any():
-            if not shift_to_goal:
-                which = off.nonzero()[:, 0].tolist()
-                warnings.warn(
-                    f"Demonstrations: {len(which)} of {len(pos)} demonstrations end off the goal "
-                    f"{[round(float(c), 6) for c in goal_t]} (by up to {float(miss.max()):.4g}, "
-                    f"{float(miss.max()) / scale:.2%} of the data scale; goal_tol={goal_tol:.3g}); "
-                    f"translated onto it: demonstrations {which}",
-                    DataWarning,
-                    stacklevel=2,
-                )
-            pos = [p - (p[-1] - goal_t) for p in pos]
-        self.goal = goal_t
-        self.positions = [p - goal_t for p in pos]
+        if off.any() and not shift_to_goal:
+            which = off.nonzero()[:, 0].tolist()
+            warnings.warn(
+                f"Demonstrations: {len(which)} of {len(pos)} demonstrations end off {where} "
+                f"(by up to {float(miss.max()):.4g}, {float(miss.max()) / scale:.2%} of the data "
+                f"scale; goal_tol={goal_tol:.3g}); translated onto it: demonstrations {which}",
+                DataWarning,
+                stacklevel=2,
+            )
+        if off.any():  # each onto its goal (translated by how far it ends off it)
+            pos = [p - (p[-1] - g) for p, g in zip(pos, goal_k, strict=True)]
+        self.positions = [p - g for p, g in zip(pos, goal_k, strict=True)]
+        self.goals = goal_k.clone()
+        self.goal = self.goals.mean(0) if given and given[0] != "goal" else goal_k[0].clone()
         self.velocities = vel
         self.times = times_l
+
+    def _per_demo(self, value, name: str, count: int) -> torch.Tensor:
+        """``goals`` / ``targets``: one finite ``(n,)`` point per demonstration, ``(count, n)``."""
+        if isinstance(value, Sequence) and not isinstance(value, str) and value:
+            rows = [as_tensor(v, f"{name}[{k}]", dtype=torch.float64) for k, v in enumerate(value)]
+            if any(r.shape != (self.n,) for r in rows):
+                k = next(k for k, r in enumerate(rows) if r.shape != (self.n,))
+                raise ShapeError(
+                    f"{name}[{k}]: expected a point of shape ({self.n},), got shape {tuple(rows[k].shape)}"
+                )
+            t = torch.stack(rows)
+        else:
+            t = as_tensor(value, name, dtype=torch.float64)
+        if t.shape != (count, self.n):
+            raise ShapeError(
+                f"{name}: expected one point per demonstration, shape ({count}, {self.n}), "
+                f"got shape {tuple(t.shape)}"
+            )
+        check_finite(t, name)
+        return t
+
+    def _check_offset(self, ends: torch.Tensor, scale: float, goal_tol: float) -> None:
+        """The learned target offset: no longer than the data scale; its spread reported."""
+        assert self.targets is not None and self.target_offset is not None
+        length = float(self.target_offset.norm())
+        if length > scale:
+            raise DataError(
+                f"targets: the demonstrations end {length:.4g} from their targets on average "
+                f"(offset {[round(float(c), 6) for c in self.target_offset]}), more than the data "
+                f"scale {scale:.4g}; expected targets in the positions' coordinates and units"
+            )
+        spread = (ends - self.targets - self.target_offset).norm(dim=-1)
+        self.target_spread = float(spread.max())
+        if self.target_spread > goal_tol:
+            k = int(spread.argmax())
+            warnings.warn(
+                f"Demonstrations: the end points scatter about target + offset by up to "
+                f"{self.target_spread:.4g} (demonstration {k}; goal_tol={goal_tol:.3g}, "
+                f"{self.target_spread / scale:.1%} of the data scale): a policy re-targeted from a "
+                "target ends about that far from where a demonstration would",
+                DataWarning,
+                stacklevel=3,
+            )
+
+    def demonstration(self, k: int) -> torch.Tensor:
+        """Demonstration ``k`` in data coordinates, ``(n_steps_k, n)``: its positions about its goal."""
+        if isinstance(k, bool) or not isinstance(k, int) or not -self.n_demos <= k < self.n_demos:
+            raise DataError(f"k: expected a demonstration index in [0, {self.n_demos}), got {k!r}")
+        return self.positions[k] + self.goals[k]
+
+    @property
+    def shared_goal(self) -> bool:
+        """Whether every demonstration has the same goal (:attr:`goal`)."""
+        return bool((self.goals == self.goal).all())
 
     @staticmethod
     def _times(pos: list[torch.Tensor], dt, times) -> list[torch.Tensor]:
@@ -222,11 +338,21 @@ class Demonstrations:
             return out
         if dt is None:
             raise DataError("dt: expected a time step (or times=...), got neither")
-        dts = (
-            list(dt)
-            if isinstance(dt, Sequence | torch.Tensor) and not isinstance(dt, str)
-            else [dt] * len(pos)
-        )
+        if isinstance(dt, str | bytes | bool) or not isinstance(
+            dt, int | float | Sequence | np.ndarray | np.number | torch.Tensor
+        ):
+            raise DataError(
+                f"dt: expected a positive number or one per demonstration, got {type(dt).__name__}"
+            )
+        arr = dt.detach().cpu().numpy() if isinstance(dt, torch.Tensor) else np.asarray(dt)
+        if arr.dtype.kind not in "fiu":
+            raise DataError(f"dt: expected a number or numbers, got {arr.dtype} values")
+        if arr.ndim > 1:
+            raise ShapeError(
+                f"dt: expected a number or one per demonstration, shape ({len(pos)},), "
+                f"got shape {arr.shape}"
+            )
+        dts = [float(arr)] * len(pos) if arr.ndim == 0 else [float(d) for d in arr]
         if len(dts) != len(pos):
             raise ShapeError(
                 f"dt: expected one step or {len(pos)} (one per demonstration), got {len(dts)}"
@@ -264,4 +390,5 @@ class Demonstrations:
 
     def __repr__(self) -> str:
         steps = sorted({p.shape[0] for p in self.positions})
-        return f"Demonstrations(n_demos={self.n_demos}, n={self.n}, n_steps={steps}, goal={self.goal.tolist()})"
+        goal = f"goal={self.goal.tolist()}" if self.shared_goal else f"goals={self.goals.tolist()}"
+        return f"Demonstrations(n_demos={self.n_demos}, n={self.n}, n_steps={steps}, {goal})"

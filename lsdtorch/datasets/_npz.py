@@ -8,7 +8,11 @@ Format (NumPy ``.npz``, all arrays float unless noted):
   ``times`` (``(n_demos, n_steps)`` or ``times_<k>``), ``dt`` (scalar or ``(n_demos,)``);
   with velocities alone the time stamps are recovered from the path: a step takes its
   length over the mean of its two end speeds;
-* optionally ``goal`` ``(n,)`` (default: the common end point).
+* optionally ``goal`` ``(n,)`` (default: the common end point), **or** ``goals``
+  ``(n_demos, n)`` (or ``goals_<k>``, each ``(n,)``: each demonstration's own goal), **or**
+  ``targets`` ``(n_demos, n)`` (or ``targets_<k>`` / ``target_<k>``: the target each
+  demonstration was recorded for; the offset from target to end point is learned,
+  :class:`Demonstrations`).
 
 Other keys are ignored (they may carry extra data such as dependent dimensions).  A file
 that is not a readable ``.npz`` (empty, truncated, corrupt, text, pickled or object
@@ -124,7 +128,20 @@ def load_npz(path: str | Path, **kwargs) -> Demonstrations:
     dt: float | list[float] | None = None
     if dt_array is not None:
         dt = float(dt_array) if np.ndim(dt_array) == 0 else [float(v) for v in np.ravel(dt_array)]
-    goal = arrays["goal"] if "goal" in arrays else kwargs.pop("goal", None)
+    points = {
+        "goal": arrays.get("goal"),
+        "goals": _points(arrays, "goals"),
+        "targets": _points(arrays, "targets", "target"),
+    }
+    for key, value in points.items():
+        if value is not None and kwargs.get(key) is not None:
+            raise DataError(
+                f"{key}: given both in {path} (key {key!r}) and as an argument; expected one of them"
+            )
+        if value is None:
+            points[key] = kwargs.pop(key, None)
+        else:
+            kwargs.pop(key, None)
     if velocities is None and times is None and dt is None:
         raise DataError(
             f"{path}: expected one of 'velocities', 'times' or 'dt' besides the positions"
@@ -140,8 +157,18 @@ def load_npz(path: str | Path, **kwargs) -> Demonstrations:
                 f"got {len(velocities)}"
             )
     return Demonstrations(
-        positions, velocities, dt=dt if times is None else None, times=times, goal=goal, **kwargs
+        positions, velocities, dt=dt if times is None else None, times=times, **points, **kwargs
     )
+
+
+def _points(arrays: dict, *keys: str):
+    """One point per demonstration under ``key`` ``(n_demos, n)`` or ``key_<k>`` (the first
+    of ``keys`` found), as an array or a list, or ``None``."""
+    for key in keys:
+        value = _collect(arrays, key)
+        if value is not None:
+            return value
+    return None
 
 
 def save_npz(path: str | Path, demos: Demonstrations) -> None:
@@ -149,9 +176,15 @@ def save_npz(path: str | Path, demos: Demonstrations) -> None:
 
     Written atomically (a failed write keeps any previous file); ``.npz`` is appended to
     a path without it, as :func:`numpy.savez` does."""
-    arrays: dict[str, Any] = {"goal": demos.goal.numpy()}
+    arrays: dict[str, Any] = (
+        {"targets": demos.targets.numpy()}
+        if demos.targets is not None
+        else {"goal": demos.goal.numpy()}
+        if demos.shared_goal
+        else {"goals": demos.goals.numpy()}
+    )
     for k, (p, v, t) in enumerate(zip(demos.positions, demos.velocities, demos.times, strict=True)):
-        arrays[f"positions_{k}"] = (p + demos.goal).numpy()
+        arrays[f"positions_{k}"] = demos.demonstration(k).numpy()
         arrays[f"velocities_{k}"] = v.numpy()
         arrays[f"times_{k}"] = t.numpy()
     from .._files import atomic_write

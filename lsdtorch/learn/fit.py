@@ -257,6 +257,8 @@ def fit(
                 f"the refined policy failed the verification ({failed}); kept the plain fit, "
                 "which passes it"
             )
+    if demos.target_offset is not None:  # re-targeting: goal = target + offset
+        policy.target_offset = demos.target_offset
     result = FitResult(policy, e_report, c_report, verification, config, seconds, refinement)
     if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()

@@ -249,6 +249,8 @@ class StablePolicy(nn.Module):
         )
         self.register_buffer("_box", ws.clone())  # canonical training box
         self.register_buffer("_region", region_t.clone())  # canonical constraint region
+        # data units: where the motion ends relative to a task's target (goal = target + offset)
+        self.register_buffer("_target_offset", torch.zeros(n, dtype=ws.dtype))
         self.barrier = barrier
         self.project = bool(project)
         self.base_frame = base_frame
@@ -273,6 +275,57 @@ class StablePolicy(nn.Module):
             raise ShapeError(f"goal: expected shape ({self.n},), got {tuple(g.shape)}")
         check_finite(g, "goal")
         o.copy_(g)
+
+    @property
+    def target_offset(self) -> torch.Tensor:
+        """``(n,)``, data units: where the motion ends relative to a task's target.
+
+        ``policy.target = t`` puts the goal at ``t + target_offset``.  :func:`~lsdtorch.fit`
+        sets it from demonstrations recorded with ``targets=``
+        (:attr:`~lsdtorch.datasets.Demonstrations.target_offset`); zero otherwise.
+        """
+        off = self._buffers.get("_target_offset")  # absent in checkpoints of lsdtorch 0.1.0
+        return torch.zeros_like(self.frame.origin) if off is None else off
+
+    @target_offset.setter
+    def target_offset(self, value) -> None:
+        o = self.frame.origin
+        t = as_tensor(value, "target_offset", dtype=o.dtype, device=o.device).reshape(-1)
+        if t.shape != (self.n,):
+            raise ShapeError(f"target_offset: expected shape ({self.n},), got {tuple(t.shape)}")
+        check_finite(t, "target_offset")
+        if "_target_offset" in self._buffers:
+            self._buffers["_target_offset"].copy_(t)
+        else:
+            self.register_buffer("_target_offset", t.clone())
+
+    @property
+    def target(self) -> torch.Tensor:
+        """``(n,)``, data coordinates: the task target the goal is placed from,
+        ``goal - target_offset``.  Assign to re-target the policy (an episode's new
+        target): the goal moves to ``target + target_offset``.
+
+        Examples
+        --------
+        >>> import torch
+        >>> from lsdtorch.models import Energy, GaussianRBF
+        >>> V = Energy(GaussianRBF(torch.zeros(1, 2, dtype=torch.float64), 1.0))
+        >>> policy = StablePolicy(V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.1)
+        >>> policy.target_offset = [0.0, 0.05]   # the hand ends 5 cm past the handle
+        >>> policy.target = [0.3, 0.7]
+        >>> [round(v, 6) for v in policy.goal.tolist()]
+        [0.3, 0.75]
+        """
+        return self.goal - self.target_offset
+
+    @target.setter
+    def target(self, value) -> None:
+        o = self.frame.origin
+        t = as_tensor(value, "target", dtype=o.dtype, device=o.device).reshape(-1)
+        if t.shape != (self.n,):
+            raise ShapeError(f"target: expected shape ({self.n},), got {tuple(t.shape)}")
+        check_finite(t, "target")
+        self.goal = t + self.target_offset
 
     @property
     def workspace(self) -> torch.Tensor:
