@@ -7,13 +7,12 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from conftest import SMALL
 
 from lsdtorch import converge, fit
 from lsdtorch.check.metrics import reproduce
 from lsdtorch.datasets import Demonstrations, load_npz, save_npz
 from lsdtorch.exceptions import DataError, DataWarning, ShapeError
-
-from conftest import SMALL
 
 
 def _approach(n_steps: int = 60) -> torch.Tensor:
@@ -86,14 +85,38 @@ def test_goals_per_demonstration():
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
-        ({"targets": TARGETS[:2]}, ShapeError, r"targets: expected one point per demonstration, shape \(3, 2\), got shape \(2, 2\)"),
-        ({"targets": TARGETS[:, :1]}, ShapeError, r"targets: expected one point per demonstration, shape \(3, 2\), got shape \(3, 1\)"),
-        ({"targets": [[0.0, 0.0], [1.0], [0.0, 1.0]]}, ShapeError, r"targets\[1\]: expected a point of shape \(2,\), got shape \(1,\)"),
+        (
+            {"targets": TARGETS[:2]},
+            ShapeError,
+            r"targets: expected one point per demonstration, shape \(3, 2\), got shape \(2, 2\)",
+        ),
+        (
+            {"targets": TARGETS[:, :1]},
+            ShapeError,
+            r"targets: expected one point per demonstration, shape \(3, 2\), got shape \(3, 1\)",
+        ),
+        (
+            {"targets": [[0.0, 0.0], [1.0], [0.0, 1.0]]},
+            ShapeError,
+            r"targets\[1\]: expected a point of shape \(2,\), got shape \(1,\)",
+        ),
         ({"targets": TARGETS * float("nan")}, DataError, "targets: expected finite values"),
-        ({"targets": TARGETS * 1000}, DataError, "targets: the demonstrations end .* more than the data scale"),
+        (
+            {"targets": TARGETS * 1000},
+            DataError,
+            "targets: the demonstrations end .* more than the data scale",
+        ),
         ({"goals": TARGETS[:1]}, ShapeError, r"goals: expected one point per demonstration"),
-        ({"goal": [0.0, 0.0], "goals": TARGETS}, DataError, "goals: expected one of goal .* got goal and goals"),
-        ({"goals": TARGETS, "targets": TARGETS}, DataError, "targets: expected one of goal .* got goals and targets"),
+        (
+            {"goal": [0.0, 0.0], "goals": TARGETS},
+            DataError,
+            "goals: expected one of goal .* got goal and goals",
+        ),
+        (
+            {"goals": TARGETS, "targets": TARGETS},
+            DataError,
+            "targets: expected one of goal .* got goals and targets",
+        ),
     ],
 )
 def test_bad_goals_and_targets(kwargs, error, match):
@@ -120,7 +143,9 @@ def test_demonstrations_that_miss_the_goal_point_to_goals_and_targets():
         Demonstrations([shape + t for t in TARGETS], dt=0.0125)
 
 
-@pytest.mark.parametrize("dt", [np.float64(0.0125), np.array(0.0125), torch.tensor(0.0125), np.full(3, 0.0125)])
+@pytest.mark.parametrize(
+    "dt", [np.float64(0.0125), np.array(0.0125), torch.tensor(0.0125), np.full(3, 0.0125)]
+)
 def test_dt_as_numpy_or_tensor(dt):
     demos = Demonstrations([_approach() + t for t in TARGETS], dt=dt, goals=TARGETS)
     torch.testing.assert_close(demos.dts()[0], torch.full((59,), 0.0125, dtype=torch.float64))

@@ -210,14 +210,7 @@ def score(policy: nn.Module, demos: Demonstrations, *, dtw: bool = True) -> Scor
     reps = reproduce(policy, demos)
     sea = swept_error_area(reps, demos)
     dtwd = (
-        float(
-            np.mean(
-                [
-                    dtw_distance(r, demos.demonstration(k))
-                    for k, r in enumerate(reps)
-                ]
-            )
-        )
+        float(np.mean([dtw_distance(r, demos.demonstration(k)) for k, r in enumerate(reps)]))
         if dtw
         else float("nan")
     )

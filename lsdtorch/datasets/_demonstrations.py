@@ -185,7 +185,9 @@ class Demonstrations:
             vel = [self._finite_difference(p, t) for p, t in zip(pos, times_l, strict=True)]
 
         ends = torch.stack([p[-1] for p in pos])
-        given = [k for k, v in (("goal", goal), ("goals", goals), ("targets", targets)) if v is not None]
+        given = [
+            k for k, v in (("goal", goal), ("goals", goals), ("targets", targets)) if v is not None
+        ]
         if len(given) > 1:
             raise DataError(
                 f"{given[1]}: expected one of goal (a common goal), goals (one per demonstration) "

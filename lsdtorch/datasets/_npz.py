@@ -183,7 +183,7 @@ def save_npz(path: str | Path, demos: Demonstrations) -> None:
         if demos.shared_goal
         else {"goals": demos.goals.numpy()}
     )
-    for k, (p, v, t) in enumerate(zip(demos.positions, demos.velocities, demos.times, strict=True)):
+    for k, (v, t) in enumerate(zip(demos.velocities, demos.times, strict=True)):
         arrays[f"positions_{k}"] = demos.demonstration(k).numpy()
         arrays[f"velocities_{k}"] = v.numpy()
         arrays[f"times_{k}"] = t.numpy()
