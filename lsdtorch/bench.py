@@ -173,6 +173,7 @@ class BenchResult:
             "dtwd",
             "vrmse",
             "train_seconds",
+            "verification_seconds",
             "energy_iterations",
             "controller_iterations",
             "latency_ms_100k",
@@ -210,6 +211,9 @@ class BenchResult:
             "shapes": [asdict(r) for r in self.rows],
             "means": self.means(),
             "total_train_seconds": totals["train_seconds"],
+            "total_verification_seconds": totals["verification_seconds"],
+            "total_seconds_to_verified_policies": totals["train_seconds"]
+            + totals["verification_seconds"],
             "totals": totals,
             "all_verified": all(r.verified for r in self.rows),
             "wall_seconds": self.wall_seconds,
@@ -224,22 +228,25 @@ class BenchResult:
             width = int(fmt.split(".")[0] or 0)
             return "-".rjust(width) if v is None else format(v, fmt)
 
-        head = f"{'shape':<18} {'SEA mm2':>9} {'DTWD':>8} {'Vrmse':>7} {'train s':>8} {'E it':>4} {'C it':>4} {'verified':>8} {'100k ms':>8}"
+        head = f"{'shape':<18} {'SEA mm2':>9} {'DTWD':>8} {'Vrmse':>7} {'train s':>8} {'verify s':>8} {'E it':>4} {'C it':>4} {'verified':>8} {'100k ms':>8}"
         lines = [f"method: {self.method}", head, "-" * len(head)]
         for r in self.rows:
             lines.append(
-                f"{r.shape:<18} {f(r.sea_mm2, '9.1f')} {f(r.dtwd, '8.1f')} {f(r.vrmse, '7.2f')} {r.train_seconds:8.2f} "
+                f"{r.shape:<18} {f(r.sea_mm2, '9.1f')} {f(r.dtwd, '8.1f')} {f(r.vrmse, '7.2f')} {r.train_seconds:8.2f} {r.verification_seconds:8.2f} "
                 f"{r.energy_iterations:4d} {r.controller_iterations:4d} {('yes' if r.verified else 'NO'):>8} {f(r.latency_ms_100k, '8.1f')}"
                 + (f"  ERROR: {r.error}" if r.error else "")
             )
         m = self.means()
         lines.append("-" * len(head))
         lines.append(
-            f"{'mean':<18} {f(m['sea_mm2'], '9.1f')} {f(m['dtwd'], '8.1f')} {f(m['vrmse'], '7.2f')} {f(m['train_seconds'], '8.2f')} "
+            f"{'mean':<18} {f(m['sea_mm2'], '9.1f')} {f(m['dtwd'], '8.1f')} {f(m['vrmse'], '7.2f')} {f(m['train_seconds'], '8.2f')} {f(m['verification_seconds'], '8.2f')} "
             f"{f(m['energy_iterations'], '4.1f')} {f(m['controller_iterations'], '4.1f')} {m['n_verified']:>5d}/{m['n_shapes']:<2d} {f(m['latency_ms_100k'], '8.1f')}"
         )
+        t = self.totals()
         lines.append(
-            f"total learning time: {self.totals()['train_seconds']:.2f} s   (whole run, with verification and scoring: {self.wall_seconds:.1f} s)"
+            f"time to verified policies: {t['train_seconds'] + t['verification_seconds']:.2f} s "
+            f"(learning {t['train_seconds']:.2f} s + verification {t['verification_seconds']:.2f} s; "
+            f"whole run, with scoring and the pool: {self.wall_seconds:.1f} s)"
         )
         return "\n".join(lines)
 

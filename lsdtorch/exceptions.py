@@ -47,9 +47,12 @@ class OutputError(LSDError, OSError):
 class QPSolveError(LSDError, RuntimeError):
     """The QP solver reported a status other than *solved*."""
 
-    def __init__(self, message: str, status: str | None = None):
+    def __init__(self, message: str, status: str | None = None, conflicts: list | None = None):
         super().__init__(message)
         self.status = status
+        #: an infeasible QP: its conflicting rows, ``[(kind, count, largest relaxation)]``
+        #: (:func:`lsdtorch.learn.qp.conflicting_rows`); ``None`` when not diagnosed
+        self.conflicts = conflicts
 
 
 class MissingDependencyError(LSDError, ImportError):

@@ -2,9 +2,10 @@
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
-from conftest import fitted
+from conftest import SMALL, fitted
 from problems import linear_system_demos
 
 from lsdtorch import FitConfig, NotVerifiedWarning, Workspace, converge, fit
@@ -166,3 +167,42 @@ def test_the_candidate_that_stops_early_could_not_have_won(name):
     torch.testing.assert_close(frame.rotation, winner[2].rotation, rtol=0, atol=0)
     assert report.converged and report.iterations == winner[3]
     torch.testing.assert_close(report.objective, winner[1], rtol=1e-12, atol=0)
+
+
+def test_an_infeasible_energy_stage_falls_back_to_the_verified_bowl(monkeypatch):
+    """A planted contradictory pair of rows (theta_1 <= -1 and theta_1 >= 1) makes stage 1
+    infeasible: the fit names the rows, falls back to the quadratic bowl and verifies it."""
+    from lsdtorch.learn import energy_stage
+    from lsdtorch.learn.qp import Cuts
+
+    search = energy_stage.EnergySearch.__call__
+    planted = {"done": False}
+
+    def contradictory(self, theta):
+        if planted["done"]:
+            return search(self, theta)
+        planted["done"] = True
+        G = np.zeros((2, len(theta)))
+        G[0, 1], G[1, 1] = 1.0, -1.0
+        return Cuts(G, np.array([-1.0, -1.0]), "planted", 2)
+
+    monkeypatch.setattr(energy_stage.EnergySearch, "__call__", contradictory)
+    r = fit(linear_system_demos(), **SMALL)
+    assert planted["done"]
+    assert "2 planted rows" in r.energy.recovery and "quadratic bowl" in r.energy.recovery
+    assert "RECOVERED" in r.energy.summary()
+    w = r.policy.energy_model.weights
+    torch.testing.assert_close(w[1:], torch.zeros_like(w[1:]), rtol=0, atol=0)
+    assert r.verified, r.summary()
+
+
+def test_conflicting_rows_names_the_rows_that_conflict():
+    from lsdtorch.learn.qp import Cuts, conflicting_rows
+
+    P, q = np.eye(3), np.zeros(3)
+    ok = Cuts(np.array([[0.0, 0.0, 1.0]]), np.array([5.0]), "slack", 1)
+    bad = Cuts(np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), np.array([-1.0, -1.0]), "pair", 2)
+    out = conflicting_rows(P, q, [ok, bad])
+    assert [k for k, _, _ in out] == ["pair"]
+    kind, count, relaxed = out[0]
+    assert count >= 1 and 0.5 < relaxed <= 2.0 + 1e-6

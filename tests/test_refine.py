@@ -20,8 +20,9 @@ from lsdtorch.learn.fit import _canonical_problem
 from lsdtorch.learn.refine import TrajectoryLoss, energy_qp_step
 
 F64 = torch.float64
-#: Two demonstrations of Angle, every 10th point (100 points each), a small fit.
-SMALL = dict(SMALL_FIT, refine_stride=5)
+#: Two demonstrations of Angle, every 10th point (100 points each), a small fit; the
+#: refinement's mechanics on the demonstrations it sees (the held-out selection: below).
+SMALL = dict(SMALL_FIT, refine_stride=5, refine_folds=0)
 
 
 def _short() -> Demonstrations:
@@ -452,3 +453,46 @@ def test_a_refined_policy_that_fails_the_verification_gives_way_to_the_plain_fit
         result.policy.base.weights, plain.policy.base.weights, rtol=0.0, atol=0.0
     )
     assert "plain fit kept" in rep.summary()
+
+
+def test_choose_length_never_picks_a_length_worse_than_plain_on_a_fold():
+    ratios = np.array(
+        [
+            [1.0, 1.0, 0.70, 0.60, 0.90],  # fold 0
+            [1.0, 1.0, 1.02, 0.95, 0.97],  # fold 1: the second length raises it
+        ]
+    )
+    assert refine_module.choose_length(ratios) == 3  # lowest mean where every fold <= 1
+    assert refine_module.choose_length(ratios[:, :3]) == 0  # only a worse one: plain
+    assert refine_module.choose_length(np.ones((2, 4))) == 0  # ties: the shortest
+    with pytest.raises(ConfigError, match="refine_folds: expected 0 .* got 1"):
+        FitConfig(refine_folds=1)
+
+
+def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
+    """Four demonstrations, two folds: whatever length is chosen has, on each fold, a
+    held-out SEA no higher than the plain fit's -- and the chosen policy's own held-out
+    SEA on each fold is what the report says."""
+    d = load_lasa("Worm")
+    demos = Demonstrations(
+        [p[::10] + d.goal for p in d.positions[:4]],
+        dt=10 * float(d.dts()[0][0]),
+        shift_to_goal=True,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(demos, **dict(SMALL, refine=6, refine_folds=2))
+    rep = r.refinement
+    assert len(rep.held_out) == 2
+    assert [h["held_out"] for h in rep.held_out] == [[0, 2], [1, 3]]
+    ratios = np.array([h["ratio"] for h in rep.held_out])
+    assert ratios.shape == (2, 1 + 1 + 6)
+    np.testing.assert_array_equal(ratios[:, 0], 1.0)
+    j = refine_module.choose_length(ratios)
+    assert (ratios[:, j] <= 1.0).all()
+    if j == 0:
+        assert not rep.kept and "kept the plain fit" in rep.message
+    else:
+        assert rep.held_out_ratio == pytest.approx(ratios[:, j].mean())
+        assert f"{j - 1} of 6 controller iterations" in rep.message
+    assert r.verified, r.summary()

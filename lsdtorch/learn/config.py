@@ -235,6 +235,16 @@ class FitConfig:
     refine_stride : int
         The refinement's rollouts use every ``refine_stride``-th demonstration point
         (the time grid coarsened by that factor; Heun steps on it).
+    refine_folds : int
+        The refinement's length (its energy steps and how many of its ``refine``
+        iterations) is chosen on held-out demonstrations: dealt into this many folds,
+        the refinement run on the others' loss and scored on each fold's own
+        (:func:`~lsdtorch.learn.refine.held_out_schedule`), the length with the lowest
+        mean held-out SEA kept if it lowers it on every fold, else the plain fit; then
+        the refinement runs on all demonstrations for that long.  It costs
+        ``refine_folds`` refinements on part of the data.  ``0``: no selection, the
+        refinement as configured (it fits the demonstrations it sees; on new starts it
+        can do worse than the plain fit).
     """
 
     eps: float | None = None
@@ -278,6 +288,7 @@ class FitConfig:
     refine: int = 0
     refine_energy: int = 0
     refine_stride: int = 16
+    refine_folds: int = 2
     centers: str = "auto"
     center_spacing: float | None = None
     center_shell: int = 1
@@ -321,6 +332,11 @@ class FitConfig:
         for name in ("coarse", "refine", "refine_energy"):
             check_positive(getattr(self, name), name, integer=True, allow_zero=True)
         check_positive(self.refine_stride, "refine_stride", integer=True)
+        check_positive(self.refine_folds, "refine_folds", integer=True, allow_zero=True)
+        if self.refine_folds == 1:
+            raise ConfigError(
+                "refine_folds: expected 0 (no held-out selection) or at least 2 folds, got 1"
+            )
         check_choice(self.search, "search", SEARCHES)
         check_choice(self.centers, "centers", CENTERS)
         check_choice(self.certificate, "certificate", CERTIFICATES)

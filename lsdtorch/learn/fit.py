@@ -13,13 +13,14 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from .._validation import budget
 from ..check.verify import VerificationReport, verify_policy
 from ..check.workspace import Workspace
 from ..datasets import Demonstrations
-from ..exceptions import ConfigError, DataError, NotVerifiedWarning
+from ..exceptions import ConfigError, DataError, NotVerifiedWarning, QPSolveError
 from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
@@ -35,7 +36,7 @@ from .frame import (
     canonical_obstacles,
 )
 from .problem import Problem, obstacle_infeasibility
-from .qp import StageReport, best_of
+from .qp import Cuts, StageReport, best_of
 from .refine import RefineReport, refine_policy
 
 __all__ = ["FitResult", "fit", "fit_controller", "fit_energy"]
@@ -54,7 +55,10 @@ class FitResult:
     verification : VerificationReport
     config : FitConfig
     seconds : float
-        Wall time of both stages and the refinement (without the verification).
+        Learning: wall time of both stages and the refinement (without the verification).
+    verify_seconds : float
+        The independent verification's wall time (a user waits for both:
+        :attr:`total_seconds`).
     refinement : RefineReport or None
         What the trajectory-level refinement did (``FitConfig.refine`` /
         ``refine_energy``), or ``None`` when it was off.
@@ -73,6 +77,16 @@ class FitResult:
         self.stages_converged = self.energy.converged and self.controller.converged
 
     @property
+    def verify_seconds(self) -> float:
+        """Wall time of the verification (every check it ran, a fallback's included)."""
+        return float(self.verification.seconds)
+
+    @property
+    def total_seconds(self) -> float:
+        """Learning and verification: the time to a verified policy."""
+        return self.seconds + self.verify_seconds
+
+    @property
     def verified(self) -> bool:
         """Both stages converged and the independent verification passed."""
         return self.stages_converged and self.verification.verified
@@ -83,7 +97,8 @@ class FitResult:
             self.energy.summary(),
             self.controller.summary(),
             *([self.refinement.summary()] if self.refinement is not None else []),
-            f"training: {self.seconds:.2f} s",
+            f"learning: {self.seconds:.2f} s, verification: {self.verify_seconds:.2f} s, "
+            f"total {self.total_seconds:.2f} s",
             self.verification.summary(),
             f"VERIFIED: {'yes' if self.verified else 'NO'}",
         ]
@@ -248,6 +263,7 @@ def fit(
         # the refinement keeps the certificate by construction, but not every check (a
         # slower arrival): a verified plain fit beats an unverified refined one
         fallback = verify(plain[0])
+        fallback.seconds += verification.seconds  # the user waited for both
         if fallback.verified:
             failed = "; ".join(verification.failures())
             policy, e_report, c_report = plain
@@ -281,11 +297,47 @@ def _best_energy(demos, config, workspace, obstacles):
     problems = [_canonical_problem(demos, config, workspace, obstacles, f)[0] for f in frames]
     labels = ["turned frame", "principal frame"] if len(frames) > 1 else [""]
     stages = [EnergyStage(p, label) for p, label in zip(problems, labels, strict=True)]
-    with obstacle_infeasibility(problems[0], "energy", "eq. (6)"):
-        k = best_of([s.run for s in stages])
-    energy, report = stages[k].finish()
+    try:
+        with obstacle_infeasibility(problems[0], "energy", "eq. (6)"):
+            k = best_of([s.run for s in stages])
+    except QPSolveError as e:
+        if e.conflicts is None or obstacles is not None:  # the bowl breaks eq. (6)
+            raise
+        k = 0
+        energy, report = bowl_energy(stages[k], e)
+    else:
+        energy, report = stages[k].finish()
     report.total_seconds = time.perf_counter() - t0
     return problems[k], frames[k], energy, report
+
+
+def bowl_energy(stage: EnergyStage, error: QPSolveError) -> tuple[Energy, StageReport]:
+    """The recovery of an energy stage whose QP has no solution: the quadratic bowl
+    ``V = w_0 |z|^2`` (every RBF weight 0), which has no critical point but the goal, with
+    the bowl weight that minimises the stage's objective alone (at least its bound).
+    The stage's search re-checks it; the report names the rows that conflicted."""
+    run, energy = stage.run, stage.energy
+    theta = np.zeros(len(run.q))
+    theta[0] = max(float(run.lb[0]), -float(run.q[0]) / float(run.P[0, 0]))
+    run.close()
+    energy.weights.copy_(torch.from_numpy(theta))
+    report = stage.report
+    left = stage.search(theta)
+    report.converged = len(left) == 0
+    report.objective = float(0.5 * theta @ run.P @ theta + run.q @ theta)
+    report.rows = Cuts.none(len(theta))
+    report.evaluations = sum(stage.search.stats.values())
+    conflicts = "; ".join(f"{n} {k} rows" for k, n, _ in error.conflicts or []) or "none found"
+    report.recovery = (
+        f"the QP had no solution (conflicting rows: {conflicts}); fell back to the quadratic "
+        f"bowl V = {theta[0]:.4g} |z|^2"
+    )
+    report.message = (
+        "recovered: quadratic bowl"
+        if report.converged
+        else (f"the quadratic bowl fails the energy search ({len(left)} {left.kind} rows)")
+    )
+    return energy, report
 
 
 def _canonical_problem(

@@ -29,6 +29,7 @@ __all__ = [
     "Cuts",
     "StageReport",
     "best_of",
+    "conflicting_rows",
     "constraint_generation",
     "least_squares",
     "solve_qp",
@@ -195,6 +196,9 @@ class StageReport:
     fallbacks : int
         Times an infeasible QP was repaired by swapping cuts for their
         :attr:`Cuts.fallback` rows.
+    recovery : str
+        How the stage recovered from a QP with no solution (which rows conflicted, what
+        it fell back to); empty when none was needed.
     evaluations : int
         Points at which the violation searches evaluated ``V`` / ``grad V`` / ``f``
         (grid nodes and sampled states per search, cells of the certificate, Newton
@@ -222,6 +226,7 @@ class StageReport:
     total_seconds: float = 0.0
     evaluations: int = 0
     fallbacks: int = 0
+    recovery: str = ""
     cuts_by_kind: dict[str, int] = field(default_factory=dict)
     message: str = ""
     objective: float = float("nan")
@@ -240,8 +245,9 @@ class StageReport:
         kinds = ", ".join(f"{k}: {v}" for k, v in self.cuts_by_kind.items()) or "none"
         return (
             f"{self.name}: {self.iterations} IQP iterations, {self.constraints} constraints ({kinds}), "
-            f"{self.evaluations} evaluations, "
+            f"{int(self.evaluations)} evaluations, "
             + (f"{self.fallbacks} fallbacks, " if self.fallbacks else "")
+            + (f"RECOVERED ({self.recovery}), " if self.recovery else "")
             + f"QP {self.qp_seconds:.3f} s, search {self.search_seconds:.3f} s, features {self.feature_seconds:.3f} s, "
             f"total {self.total_seconds:.3f} s, {'converged' if self.converged else 'NOT converged: ' + self.message}"
         )
@@ -469,6 +475,47 @@ def best_of(runs: Sequence[ConstraintGeneration]) -> int:
     return min(range(len(runs)), key=lambda i: (runs[i].objective, i))
 
 
+def conflicting_rows(
+    P: np.ndarray, q: np.ndarray, batches: Sequence[Cuts], A=None, b=None, lb=None, ub=None
+) -> list[tuple[str, int, float]]:
+    """Which inequality rows make a QP infeasible: ``[(kind, count, largest relaxation)]``.
+
+    The elastic QP: every row ``g_i theta <= h_i`` (scaled to unit norm) gets a slack
+    ``s_i >= 0``, ``g_i theta - s_i <= h_i``, with ``rho sum s_i`` added to the objective
+    (``rho`` a thousand times the objective's gradient scale, so the slacks go only
+    where no theta meets the rows); the rows with ``s_i`` above ``1e-7`` conflict, by
+    kind, the kinds with the largest relaxation first.  Always feasible when the
+    equalities and bounds are (``[]`` when even they are not).
+    """
+    G = np.vstack([c.G for c in batches])
+    h = np.concatenate([c.h for c in batches])
+    kinds = np.concatenate([[c.kind or "rows"] * len(c) for c in batches])
+    rn = np.linalg.norm(G, axis=1).clip(min=1e-300)
+    G, h = G / rn[:, None], h / rn
+    n, m = P.shape[0], len(h)
+    scale = float(np.mean(np.abs(np.diag(P)))) or 1.0
+    rho = 1e3 * max(1.0, float(np.abs(q).max()) / scale)
+    Pe = np.zeros((n + m, n + m))
+    Pe[:n, :n] = P / scale
+    Pe[n:, n:] = 1e-9 * np.eye(m)
+    qe = np.concatenate([q / scale, np.full(m, rho)])
+    Ge = np.hstack([G, -np.eye(m)])
+    Ae = None if A is None else np.hstack([A, np.zeros((len(A), m))])
+    lbe = np.concatenate([np.full(n, -np.inf) if lb is None else lb, np.zeros(m)])
+    ube = None if ub is None else np.concatenate([ub, np.full(m, np.inf)])
+    try:
+        x = solve_qp(Pe, qe, Ge, h, Ae, b, lbe, ube)
+    except QPSolveError:
+        return []
+    slack = x[n:]
+    out = []
+    for kind in dict.fromkeys(kinds):
+        s = slack[kinds == kind]
+        if (s > 1e-7).any():
+            out.append((str(kind), int((s > 1e-7).sum()), float(s.max())))
+    return sorted(out, key=lambda t: -t[2])
+
+
 def _solve_with_fallbacks(
     P: np.ndarray, q: np.ndarray, batches: list[Cuts], report: StageReport, A, b, lb, ub
 ) -> np.ndarray:
@@ -485,7 +532,18 @@ def _solve_with_fallbacks(
             return solve_qp(P, q, G, h, A, b, lb, ub)
         except QPSolveError as e:
             pending = [i for i, c in enumerate(batches) if c.fallback is not None]
-            if "infeasible" not in str(e.status).lower() or not pending:
+            infeasible = "infeasible" in str(e.status).lower()
+            if infeasible and not pending and rows:
+                conflicts = conflicting_rows(P, q, rows, A, b, lb, ub)
+                named = "; ".join(
+                    f"{n} {k} rows (relaxed by up to {r:.3g})" for k, n, r in conflicts
+                )
+                raise QPSolveError(
+                    f"{report.name} stage: {e}; the rows that conflict: {named or 'none found'}",
+                    status=e.status,
+                    conflicts=conflicts,
+                ) from e
+            if not infeasible or not pending:
                 raise
             swap = pending[-1:] if pending[-1] == len(batches) - 1 else pending
             for i in swap:

@@ -79,7 +79,9 @@ __all__ = [
     "RefineReport",
     "Rollouts",
     "TrajectoryLoss",
+    "choose_length",
     "energy_qp_step",
+    "held_out_schedule",
     "refine_policy",
     "swept_areas",
     "velocity",
@@ -149,6 +151,15 @@ class RefineReport:
         The swept error area of each iterate scored at full resolution (the controller
         SQP's best so far at each of :data:`SEA_CHECKS` parts of its iterations; data
         units squared): ``sea_refined`` is the lowest.
+    held_out : list of dict
+        The held-out selection (:func:`held_out_schedule`), one entry per fold: the
+        demonstrations held out (``held_out``), the plain fit's SEA on them
+        (``sea_plain``, data units squared) and ``ratio``, their SEA over the plain fit's
+        for the plain fit, after the energy steps and after each controller iteration.
+    held_out_ratio : float
+        The mean held-out ratio of the length chosen (``nan`` without the selection).
+    held_out_message : str
+        What the selection chose, in words.
     message : str
     """
 
@@ -169,6 +180,9 @@ class RefineReport:
     total_seconds: float = 0.0
     history: list[float] = field(default_factory=list)
     sea_checked: list[float] = field(default_factory=list)
+    held_out: list[dict] = field(default_factory=list)
+    held_out_ratio: float = math.nan
+    held_out_message: str = ""
     message: str = ""
 
     def summary(self) -> str:
@@ -449,6 +463,10 @@ def refine_policy(
 ) -> tuple[StablePolicy, StageReport, StageReport, RefineReport]:
     """Refine a fitted policy (module docstring); returns it with the stages' reports and the refinement's.
 
+    With ``FitConfig.refine_folds`` (default 2) the refinement's length is chosen on
+    demonstrations it did not see first (:func:`held_out_schedule`), then the refinement
+    runs on all of them for that long.
+
     Parameters
     ----------
     problem : Problem
@@ -466,37 +484,46 @@ def refine_policy(
     c = problem.config
     t0 = time.perf_counter()
     report = RefineReport()
-    loss = TrajectoryLoss(problem.demos, c.refine_stride)
-    area = float(frame.length) ** 2
     plain = (policy, energy_report, controller_report)
-    policy = copy.deepcopy(policy)
-    run = _run(report, loss, policy)
-    f = float(run.values[0])
     report.sea_before = _timed(report, lambda: swept_areas(policy, problem, frame))[0]
-    report.loss_before = f * area
-    for _ in range(c.refine_energy):
-        out = _energy_step(problem, frame, policy, loss, run, energy_report, report, build)
-        report.energy_steps += 1
-        if out is not None:
-            policy, energy_report, controller_report, run = out
-            f = float(run.values[0])
-            report.energy_accepted += 1
-        report.history.append(f * area)
-    weights = cast(Controller, policy.base).weights
-    iterates = [(weights.detach().clone(), f)]
-    if c.refine > 0:
-        iterates = _refine_controller(problem, policy, loss, controller_report, run, report)
+    energy_steps, iterations = c.refine_energy, c.refine
+    if c.refine_folds:
+        energy_steps, iterations = held_out_schedule(
+            problem, frame, policy, energy_report, controller_report, build, report
+        )
+    if energy_steps < 0:  # the held-out demonstrations chose the plain fit
+        report.loss_before = report.loss_after = math.nan
+        report.sea_refined = report.sea_before
+        report.message = "held-out selection: " + report.held_out_message
+        report.total_seconds = time.perf_counter() - t0
+        return *plain, report
+    loss = TrajectoryLoss(problem.demos, c.refine_stride)
+    policy, energy_report, controller_report, iterates = _refine(
+        problem,
+        frame,
+        policy,
+        energy_report,
+        controller_report,
+        build,
+        loss,
+        report,
+        energy_steps,
+        iterations,
+    )
     thetas = torch.stack([theta for theta, _ in iterates])  # their full-resolution SEA, one batch
     report.sea_checked = _timed(report, lambda: swept_areas(policy, problem, frame, thetas))
     k = int(np.argmin(report.sea_checked))  # the lowest is the result
     theta, f = iterates[k]
     with torch.no_grad():
-        weights.copy_(theta)
+        cast(Controller, policy.base).weights.copy_(theta)
+    area = float(frame.length) ** 2
     report.loss_after = f * area
     report.sea_refined = report.sea_checked[k]
     report.kept = report.sea_refined < report.sea_before
     if report.kept:
-        report.message = "done"
+        report.message = "done" + (
+            f"; held-out selection: {report.held_out_message}" if c.refine_folds else ""
+        )
     else:
         policy, energy_report, controller_report = plain
         report.loss_after = report.loss_before
@@ -506,6 +533,146 @@ def refine_policy(
         )
     report.total_seconds = time.perf_counter() - t0
     return policy, energy_report, controller_report, report
+
+
+def _refine(
+    problem,
+    frame,
+    policy,
+    energy_report,
+    controller_report,
+    build,
+    loss,
+    report,
+    energy_steps: int,
+    iterations: int,
+    trace: list | None = None,
+):
+    """``energy_steps`` energy steps, then ``iterations`` controller SQP iterations on
+    ``loss``, from a copy of ``policy``: the policy (its energy and controller re-solved
+    by the energy steps), the reports, and the controller iterates to score
+    (:func:`_refine_controller`).  ``trace`` (a list) receives the best controller
+    weights so far after each iteration (the first: the weights the SQP started from)."""
+    area = float(frame.length) ** 2
+    policy = copy.deepcopy(policy)
+    run = _run(report, loss, policy)
+    f = float(run.values[0])
+    if math.isnan(report.loss_before):
+        report.loss_before = f * area
+    for _ in range(energy_steps):
+        out = _energy_step(problem, frame, policy, loss, run, energy_report, report, build)
+        report.energy_steps += 1
+        if out is not None:
+            policy, energy_report, controller_report, run = out
+            f = float(run.values[0])
+            report.energy_accepted += 1
+        report.history.append(f * area)
+    weights = cast(Controller, policy.base).weights
+    iterates = [(weights.detach().clone(), f)]
+    if trace is not None:
+        trace.append(weights.detach().clone())
+    if iterations > 0:
+        iterates = _refine_controller(
+            problem, policy, loss, controller_report, run, report, iterations, trace
+        )
+    return policy, energy_report, controller_report, iterates
+
+
+def held_out_schedule(
+    problem, frame, policy, energy_report, controller_report, build, report
+) -> tuple[int, int]:
+    """The refinement's length, chosen on demonstrations it did not see: ``(energy_steps,
+    iterations)``, ``(-1, 0)`` for the plain fit.
+
+    The demonstrations are dealt into ``FitConfig.refine_folds`` folds (demonstration
+    ``k`` into fold ``k mod folds``).  For each fold, the refinement (``refine_energy``
+    energy steps, then ``refine`` controller iterations) runs on the trajectory loss of
+    the other folds' demonstrations, and the benchmark's SEA of the fold's own
+    (full-resolution Euler reproductions) is scored for the plain fit and after every
+    iteration (the best iterate so far on the loss).  The length chosen has the lowest
+    mean ratio of held-out SEA to the plain fit's over the folds among those where no
+    fold's ratio exceeds 1 -- so it is never one whose held-out SEA exceeds the plain
+    fit's; none: the plain fit.  The curves go into
+    :attr:`RefineReport.held_out`."""
+    c = problem.config
+    demos = problem.demos
+    folds = [list(range(j, demos.n_demos, c.refine_folds)) for j in range(c.refine_folds)]
+    folds = [f for f in folds if f]
+    if len(folds) < 2:
+        report.held_out_message = (
+            f"{demos.n_demos} demonstration: none to hold out, kept the plain fit"
+        )
+        return -1, 0
+    area = float(frame.length) ** 2
+    ratios = []
+    for held in folds:
+        train = [k for k in range(demos.n_demos) if k not in held]
+        loss = TrajectoryLoss(_subset(demos, train), c.refine_stride)
+        score = TrajectoryLoss(_subset(demos, held), stride=1, scheme="euler")
+        before = float(_timed(report, lambda s=score: s.run(policy).values[0]))
+        fold_report = RefineReport()
+        trace: list[torch.Tensor] = []
+        fold_policy, *_ = _refine(
+            problem,
+            frame,
+            policy,
+            energy_report,
+            controller_report,
+            build,
+            loss,
+            fold_report,
+            c.refine_energy,
+            c.refine,
+            trace,
+        )
+        report.rollouts += fold_report.rollouts
+        report.rollout_seconds += fold_report.rollout_seconds
+        report.qp_seconds += fold_report.qp_seconds
+        report.search_seconds += fold_report.search_seconds
+        report.stage_seconds += fold_report.stage_seconds
+        thetas = torch.stack(trace)
+        after = _timed(report, lambda s=score, p=fold_policy, t=thetas: s.run(p, t).values)
+        curve = [1.0] + [float(a) / max(before, 1e-300) for a in after]
+        # a fold whose SQP stopped early keeps its last iterate for the later lengths
+        curve += [curve[-1]] * (c.refine + 2 - len(curve))
+        ratios.append(curve)
+        report.held_out.append({"held_out": held, "sea_plain": before * area, "ratio": curve})
+    r = np.array(ratios)  # (folds, 1 + 1 + refine): plain, after the energy steps, iterations
+    j = choose_length(r)
+    mean, worst = r.mean(0), r.max(0)
+    report.held_out_ratio = float(mean[j])
+    if j == 0:
+        report.held_out_message = (
+            f"{len(folds)} folds: no refinement length lowered the held-out SEA on every fold "
+            f"(best mean ratio {float(mean[1:].min()):.3f}); kept the plain fit"
+        )
+        return -1, 0
+    iterations = j - 1
+    report.held_out_message = (
+        f"{len(folds)} folds chose {c.refine_energy} energy steps and {iterations} of "
+        f"{c.refine} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
+        f"worst fold {worst[j]:.3f} x)"
+    )
+    return c.refine_energy, iterations
+
+
+def choose_length(ratios: np.ndarray) -> int:
+    """The column of ``ratios`` ``(folds, lengths)`` (held-out SEA over the plain fit's;
+    column 0 the plain fit, all ones) with the lowest mean among those where no fold
+    exceeds 1; the first on a tie, so the shortest.  ``0`` when none is below 1."""
+    r = np.asarray(ratios, dtype=float)
+    allowed = (r <= 1.0).all(0)
+    allowed[0] = True
+    return int(np.argmin(np.where(allowed, r.mean(0), np.inf)))
+
+
+def _subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
+    """The canonical demonstrations ``keep`` (their positions and times)."""
+    return Demonstrations(
+        [demos.positions[k] for k in keep],
+        times=[demos.times[k] for k in keep],
+        goal=torch.zeros(demos.n, dtype=torch.float64),
+    )
 
 
 def swept_areas(
@@ -566,13 +733,16 @@ class _NullSpaceSearch:
         return self.rows(self.search(self.theta(y)))
 
 
-def _refine_controller(problem, policy, loss, controller_report, run, report):
-    """SQP on the controller weights (module docstring).
+def _refine_controller(
+    problem, policy, loss, controller_report, run, report, iterations: int, trace=None
+):
+    """``iterations`` SQP iterations on the controller weights (module docstring).
 
     Returns the iterates to score: ``[(theta, loss)]``, the best so far at the end of each
     of :data:`SEA_CHECKS` equal parts of the iterations (distinct ones, each re-checked
     by the stage-2 search; the weights it started from in place of one that fails it).  The
-    policy's weights are left as they were."""
+    policy's weights are left as they were.  ``trace`` (a list) receives the best weights
+    so far after each iteration (not re-checked: for scoring only)."""
     c = problem.config
     ctrl = policy.base
     sigma, cap = float(policy.law.sigma), float(policy.law.descent_cap)
@@ -592,11 +762,15 @@ def _refine_controller(problem, policy, loss, controller_report, run, report):
     f, gy = float(run.values[0]), N.T @ _gradient(report, run)
     B = _model_scale(Py, gy, f) * Py
     best = f0 = (f, y)
-    checks = {math.ceil(c.refine * (j + 1) / SEA_CHECKS) for j in range(SEA_CHECKS)}
+    checks = {math.ceil(iterations * (j + 1) / SEA_CHECKS) for j in range(SEA_CHECKS)}
     kept: list[tuple[float, np.ndarray]] = []
     area = float(policy.frame.length) ** 2
     steps = tqdm(
-        range(1, c.refine + 1), desc="refinement SQP", leave=False, disable=not c.verbose, unit="it"
+        range(1, iterations + 1),
+        desc="refinement SQP",
+        leave=False,
+        disable=not c.verbose,
+        unit="it",
     )
     with steps:
         for i in steps:
@@ -625,6 +799,8 @@ def _refine_controller(problem, policy, loss, controller_report, run, report):
             if values[k] >= f:
                 B = B * DAMPING_GROWTH
                 _log(report, steps, best[0] * area)
+                if trace is not None:
+                    trace.append(torch.from_numpy(search.theta(best[1])))
                 continue
             report.accepted += 1
             y_next, f_next = cand[k], float(values[k])
@@ -638,6 +814,8 @@ def _refine_controller(problem, policy, loss, controller_report, run, report):
             if f < best[0]:
                 best = (f, y)
             _log(report, steps, best[0] * area)
+            if trace is not None:
+                trace.append(torch.from_numpy(search.theta(best[1])))
     if not kept or kept[-1][0] != best[0]:
         kept.append(best)
     out = []
