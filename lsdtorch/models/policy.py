@@ -367,9 +367,13 @@ class StablePolicy(nn.Module):
 
     @property
     def dt(self) -> float | None:
-        """The control period (data time units) of the discrete-time guarantee, or ``None``."""
+        """The control period (data time units) of the discrete-time guarantee, or ``None``.
+
+        The law keeps it in canonical time; back in data time the product's last-bit
+        rounding is dropped (15 significant digits), so demonstrations sampled every
+        0.0125 s give ``policy.dt == 0.0125``."""
         step = float(self.law.dt)
-        return None if step == 0 else step * float(self.frame.time)
+        return None if step == 0 else float(f"{step * float(self.frame.time):.15g}")
 
     @property
     def max_speed(self) -> float | None:
