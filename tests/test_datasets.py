@@ -1,9 +1,11 @@
+import warnings
+
 import numpy as np
 import pytest
 import torch
 
 from lsdtorch.datasets import LASA_NAMES, Demonstrations, load_lasa, load_npz, save_npz
-from lsdtorch.exceptions import DataError, ShapeError
+from lsdtorch.exceptions import DataError, DataWarning, ShapeError
 
 
 def _line(n_steps=20, offset=0.0):
@@ -126,3 +128,51 @@ def test_npz_round_trip_and_ragged(tmp_path):
         load_npz(tmp_path / "bad.npz")
     with pytest.raises(DataError, match="expected an existing .npz file"):
         load_npz(tmp_path / "missing.npz")
+
+
+def _noisy_spiral(sigma, seed=0, n_steps=1000):
+    t = torch.linspace(0, 1, n_steps, dtype=torch.float64)
+    clean = torch.stack([(1 - t) * torch.cos(25 * t), (1 - t) * torch.sin(25 * t)], -1) * 100
+    clean = clean - clean[-1]
+    g = torch.Generator().manual_seed(seed)
+    noise = sigma * torch.randn(clean.shape, generator=g, dtype=torch.float64)
+    noise[0] = noise[-1] = 0.0
+    return clean, clean + noise
+
+
+@pytest.mark.parametrize(("sigma", "seed"), [(0.5, 0), (2.0, 1), (5.0, 2)])
+def test_auto_smoothing_recovers_the_best_window(sigma, seed):
+    """GCV's window is (nearly) the one of least error against the clean curve."""
+    from scipy.signal import savgol_filter
+
+    from lsdtorch.datasets._demonstrations import AUTO_WINDOWS, gcv_window
+
+    clean, noisy = _noisy_spiral(sigma, seed)
+
+    def error(w):
+        return float(
+            ((torch.from_numpy(savgol_filter(noisy.numpy(), w, 3, axis=0)) - clean) ** 2).mean()
+        )
+
+    errors = {w: error(w) for w in AUTO_WINDOWS}
+    best = min(errors, key=errors.get)
+    chosen = gcv_window(noisy)
+    assert errors[chosen] <= 1.1 * errors[best], (chosen, best)
+    assert abs(chosen - best) <= 0.15 * best, (chosen, best)
+    with pytest.warns(DataWarning, match=f"noise detected in 1 of 1 .*windows \\[{chosen}\\]"):
+        demos = Demonstrations([noisy], dt=0.01)
+    assert demos.smoothing == [chosen]
+    raw = Demonstrations([noisy], dt=0.01, smooth=None)
+    assert raw.smoothing == [None]
+    torch.testing.assert_close(raw.positions[0], noisy - noisy[-1])
+
+
+def test_clean_data_is_not_smoothed():
+    clean, _ = _noisy_spiral(0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        demos = Demonstrations([clean], dt=0.01)
+    assert demos.smoothing == [None]
+    torch.testing.assert_close(demos.positions[0], clean)
+    d = load_lasa("Angle")
+    assert d.smoothing == [None] * d.n_demos

@@ -35,6 +35,7 @@ from .rollout import rollout
 __all__ = [
     "Scores",
     "dtw_distance",
+    "path_distance",
     "quad_areas",
     "reproduce",
     "score",
@@ -125,6 +126,18 @@ def _at_goal(policy: nn.Module, goal: torch.Tensor | None):
         yield
     finally:
         policy.goal = before
+
+
+def path_distance(reproductions: list[torch.Tensor], demos: Demonstrations) -> torch.Tensor:
+    """The symmetric Hausdorff distance between each reproduction and its demonstration,
+    shape ``(n_demos,)`` (data units): the farthest any point of either path is from the
+    other path (points to points; the paths' own sampling, so at most half a step more
+    than the distance between the curves)."""
+    out = []
+    for k, xh in enumerate(reproductions):
+        d = torch.cdist(xh.to(torch.float64), demos.demonstration(k))
+        out.append(torch.maximum(d.min(0).values.max(), d.min(1).values.max()))
+    return torch.stack(out)
 
 
 def swept_error_area(reproductions: list[torch.Tensor], demos: Demonstrations) -> torch.Tensor:

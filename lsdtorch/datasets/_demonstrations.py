@@ -12,7 +12,7 @@ import torch
 from .._validation import as_tensor, check_finite, check_positive
 from ..exceptions import DataError, DataWarning, ShapeError
 
-__all__ = ["END_TOLERANCE", "Demonstrations"]
+__all__ = ["END_TOLERANCE", "NOISE_RATIO", "Demonstrations", "gcv_window", "roughness"]
 
 #: How far a demonstration may end from the goal, as a fraction of the data scale (the
 #: largest distance of a point from the goal), and still be translated onto it.
@@ -39,6 +39,50 @@ def _as_list(value, name: str) -> list[torch.Tensor]:
     raise DataError(
         f"{name}: expected a tensor/array or a list of them, got {type(value).__name__}"
     )
+
+
+#: Noise is detected in a demonstration whose rms second difference exceeds this fraction
+#: of its rms first difference: white noise of standard deviation ``sigma`` on steps of
+#: length ``s`` gives ``sqrt(6 sigma^2 / (s^2 + 2 sigma^2))`` (``0.5``: ``sigma = 0.21 s``;
+#: ``1.73`` for noise alone); the 30 clean LASA motions give at most 0.04, with noise of
+#: 0.5 or 2 mm at least 1.69 (measured over every demonstration).
+NOISE_RATIO = 0.5
+
+#: The Savitzky-Golay windows ``smooth="auto"`` chooses among (odd, samples).
+AUTO_WINDOWS = tuple(range(5, 202, 2))
+
+
+def roughness(p: torch.Tensor) -> float:
+    """The rms second difference of a demonstration over its rms first difference
+    (:data:`NOISE_RATIO`), ``(n_steps, n) -> float``."""
+    d1 = p.diff(dim=0)
+    d2 = d1.diff(dim=0)
+    den = float(d1.pow(2).sum(-1).mean().sqrt())
+    return float(d2.pow(2).sum(-1).mean().sqrt()) / den if den > 0 and len(d2) else 0.0
+
+
+def gcv_window(p: torch.Tensor, windows: Sequence[int] = AUTO_WINDOWS) -> int:
+    """The Savitzky-Golay window (cubic) of least generalised cross-validation score
+    ``(RSS / N) / (1 - c_0(w))^2`` for one demonstration ``(n_steps, n)`` (``c_0``: the
+    filter's central weight, the diagonal of its smoother matrix inside the curve)."""
+    from scipy.signal import savgol_coeffs, savgol_filter
+
+    y = p.numpy()
+    best, best_score = None, np.inf
+    for w in windows:
+        if w > len(y) - 2 or w <= 3:
+            break
+        rss = float(((savgol_filter(y, w, 3, axis=0, mode="interp") - y) ** 2).sum()) / y.size
+        c0 = float(savgol_coeffs(w, 3)[w // 2])
+        score = rss / (1 - c0) ** 2
+        if score < best_score:
+            best, best_score = w, score
+    if best is None:
+        raise DataError(
+            f"smooth: expected demonstrations of at least {min(windows) + 2} points to choose a "
+            f"window, got {len(y)}"
+        )
+    return best
 
 
 def _savgol(pos: list[torch.Tensor], window) -> list[torch.Tensor]:
@@ -110,12 +154,17 @@ class Demonstrations:
         re-targeted from a target ends that far from where the demonstrations did).
     shift_to_goal : bool
         Translate every demonstration onto its goal, however far it ends (no warning).
-    smooth : int, optional
-        Savitzky-Golay smoothing of noisy recorded positions before anything else
+    smooth : int, "auto" or None
+        Savitzky-Golay smoothing of noisy recorded positions
         (``scipy.signal.savgol_filter``, cubic, this odd window length in samples; each
-        demonstration's first and last points are kept): for finite-difference
+        demonstration's first and last points are kept), for finite-difference
         velocities of noisy data (``benchmarks/generalisation.py`` measures it).
-        Default: none.
+        ``"auto"`` (default): only the demonstrations where noise is detected (rms
+        second difference above :data:`NOISE_RATIO` of the rms first difference; clean
+        LASA is far below it), each with the window of least generalised
+        cross-validation score (:func:`gcv_window`), said in a
+        :class:`~lsdtorch.exceptions.DataWarning`; the windows are in
+        :attr:`smoothing`.  ``None``: the positions as given.
 
     Examples
     --------
@@ -146,10 +195,10 @@ class Demonstrations:
         targets=None,
         goal_tol: float | None = None,
         shift_to_goal: bool = False,
-        smooth: int | None = None,
+        smooth: int | str | None = "auto",
     ):
         pos = _as_list(positions, "positions")
-        if smooth is not None:
+        if smooth is not None and smooth != "auto":
             pos = _savgol(pos, smooth)
         if not pos:
             raise DataError("positions: expected at least one demonstration, got none")
@@ -167,6 +216,10 @@ class Demonstrations:
                     f"positions[{k}]: expected a demonstration that moves, got {p.shape[0]} identical points"
                 )
         self.n = int(cast(int, n))  # checked above: every demonstration has n columns
+        #: the Savitzky-Golay window applied to each demonstration (``None``: none)
+        self.smoothing: list[int | None] = [smooth if isinstance(smooth, int) else None] * len(pos)
+        if smooth == "auto":
+            pos = self._auto_smooth(pos)
 
         times_l = self._times(pos, dt, times)
         vel = _as_list(velocities, "velocities")
@@ -255,6 +308,29 @@ class Demonstrations:
         self.goal = self.goals.mean(0) if given and given[0] != "goal" else goal_k[0].clone()
         self.velocities = vel
         self.times = times_l
+
+    def _auto_smooth(self, pos: list[torch.Tensor]) -> list[torch.Tensor]:
+        """``smooth="auto"``: each demonstration where noise is detected (:func:`roughness`
+        above :data:`NOISE_RATIO`) smoothed with its :func:`gcv_window`, said in a
+        :class:`DataWarning`; the others as they are."""
+        noisy = [k for k, p in enumerate(pos) if len(p) >= 7 and roughness(p) > NOISE_RATIO]
+        if not noisy:
+            return pos
+        out = list(pos)
+        for k in noisy:
+            w = gcv_window(pos[k])
+            out[k] = _savgol([pos[k]], w)[0]
+            self.smoothing[k] = w
+        windows = [self.smoothing[k] for k in noisy]
+        warnings.warn(
+            f"Demonstrations: noise detected in {len(noisy)} of {len(pos)} demonstrations "
+            f"(rms second difference above {NOISE_RATIO} of the first): smoothed with "
+            f"Savitzky-Golay windows {windows} (cubic, chosen by generalised cross-validation; "
+            "Demonstrations.smoothing); smooth=None keeps the positions as recorded",
+            DataWarning,
+            stacklevel=3,
+        )
+        return out
 
     def _per_demo(self, value, name: str, count: int) -> torch.Tensor:
         """``goals`` / ``targets``: one finite ``(n,)`` point per demonstration, ``(count, n)``."""

@@ -72,6 +72,7 @@ def canonical_demonstrations(demos: Demonstrations, frame: Frame) -> Demonstrati
         [frame.velocity_to_canonical(v) for v in demos.velocities],
         times=[t / T for t in demos.times],
         goal=torch.zeros(demos.n, dtype=torch.float64),
+        smooth=None,  # as given (smoothed on intake, if at all)
     )
 
 

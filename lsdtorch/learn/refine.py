@@ -672,6 +672,7 @@ def _subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
         [demos.positions[k] for k in keep],
         times=[demos.times[k] for k in keep],
         goal=torch.zeros(demos.n, dtype=torch.float64),
+        smooth=None,  # as given (smoothed on intake, if at all)
     )
 
 
