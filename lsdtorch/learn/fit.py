@@ -291,9 +291,13 @@ def _best_energy(demos, config, workspace, obstacles):
     (:func:`~lsdtorch.learn.qp.best_of`): a candidate whose objective passes a certified
     one's stops there, since further cuts could only raise it -- most losers stop within
     a few cheap grid iterations, before the certificate's cell search.  The turned frame
-    comes first (it wins on 22 of the 30 LASA motions; it also wins a tie)."""
+    comes first (it wins on 22 of the 30 LASA motions; it also wins a tie).  With RBF
+    centres along the data (``centers="data"``, the default beyond 2-D) there is no grid
+    of centres whose orientation matters: the principal frame alone."""
     t0 = time.perf_counter()
     frames = list(reversed(candidate_frames(demos, config.axes)))
+    if config.resolved_centers(demos.n) == "data":  # centres along the data: no grid to turn
+        frames = frames[-1:]
     problems = [_canonical_problem(demos, config, workspace, obstacles, f)[0] for f in frames]
     labels = ["turned frame", "principal frame"] if len(frames) > 1 else [""]
     stages = [EnergyStage(p, label) for p, label in zip(problems, labels, strict=True)]
