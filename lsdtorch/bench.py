@@ -314,6 +314,7 @@ def bench_shape(
     save_dir: str | Path | None = None,
     latency: bool = True,
     dtw: bool = True,
+    overwrite: bool = True,
 ) -> ShapeResult:
     """Train, time and score ``method`` on one LASA motion (one row of :func:`bench`).
 
@@ -333,6 +334,9 @@ def bench_shape(
         Also time one forward on 100,000 states (``latency_ms_100k``).
     dtw : bool
         Compute the DTW distance (the slowest metric).
+    overwrite : bool
+        ``False``: an existing ``save_dir/<shape>.pt`` is an
+        :class:`~lsdtorch.exceptions.OutputError`, never replaced.
 
     Returns
     -------
@@ -368,7 +372,7 @@ def bench_shape(
     if save_dir is not None:
         from ._files import save_torch
 
-        save_torch(policy, Path(save_dir) / f"{shape}.pt")
+        save_torch(policy, Path(save_dir) / f"{shape}.pt", overwrite=overwrite)
     return row
 
 
@@ -572,6 +576,7 @@ def bench(
     verbose: bool = True,
     threads: int | None = None,
     on_row=None,
+    overwrite: bool = True,
 ) -> BenchResult:
     """Run ``method`` on LASA motions, score and time each, and collect the table.
 
@@ -598,6 +603,8 @@ def bench(
     on_row : callable, optional
         Called with the :class:`BenchResult` so far after every finished motion (the
         CLI uses it to keep the JSON file current during a long run).
+    overwrite : bool
+        See :func:`bench_shape`.
 
     Returns
     -------
@@ -621,6 +628,7 @@ def bench(
         "save_dir": save_dir,
         "latency": latency,
         "dtw": dtw,
+        "overwrite": overwrite,
     }
     from tqdm.auto import tqdm
 

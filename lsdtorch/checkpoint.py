@@ -286,6 +286,9 @@ def save(obj, path: str | os.PathLike, *, format: str = "auto") -> None:
         function), named with its path.
     ConfigError
         An unknown ``format``.
+    OutputError
+        The file cannot be written (a full disk, ...); written atomically, so a previous
+        file at ``path`` is left as it was.
 
     Examples
     --------
@@ -295,8 +298,9 @@ def save(obj, path: str | os.PathLike, *, format: str = "auto") -> None:
 
     check_choice(format, "format", ("auto", "safetensors", "torch"))
     config, tensors = _config_and_tensors(obj)
+    from ._files import atomic_write, write_error
+
     text = json.dumps(config)
-    path = Path(path)
     if format == "safetensors" or (format == "auto" and _have_safetensors()):
         try:
             from safetensors.torch import save_file
@@ -304,9 +308,23 @@ def save(obj, path: str | os.PathLike, *, format: str = "auto") -> None:
             raise CheckpointError(
                 "format: 'safetensors' needs the safetensors package (pip install safetensors)"
             ) from e
-        save_file(tensors, str(path), metadata={_CONFIG_KEY: text})
+
+        def write(tmp: Path) -> None:
+            save_file(tensors, str(tmp), metadata={_CONFIG_KEY: text})
     else:
-        torch.save({_CONFIG_KEY: text, _TENSORS_KEY: tensors}, path)
+
+        def write(tmp: Path) -> None:
+            torch.save({_CONFIG_KEY: text, _TENSORS_KEY: tensors}, tmp)
+
+    def written(tmp: Path) -> None:
+        try:
+            write(tmp)
+        except OSError:
+            raise
+        except Exception as e:  # torch's RuntimeError, safetensors' SafetensorError: a failed write
+            raise write_error(e, tmp) from e
+
+    atomic_write(path, written)
 
 
 # -- reading ---------------------------------------------------------------------------------

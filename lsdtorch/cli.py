@@ -159,7 +159,7 @@ def _train(args) -> int:
         obstacles = load_obstacles(args.obstacles)  # data coordinates, like the demonstrations
     result = fit(demos, obstacles=obstacles, **overrides)
     scores = score(result.policy, demos, dtw=not args.no_dtw)
-    save_torch(result.policy, out)
+    save_torch(result.policy, out, overwrite=args.overwrite)
     refinement = result.refinement
     split = f"energy {result.energy.total_seconds:.2f} s, controller {result.controller.total_seconds:.2f} s"
     if refinement is not None:
@@ -188,7 +188,8 @@ def _train(args) -> int:
                 obstacles=shown,
                 title=f"{name}: SEA {scores.sea:.1f}",
             )
-        lines.append(f"figure saved to {save_figure(ax, paths['--plot'])}")
+        saved = save_figure(ax, paths["--plot"], overwrite=args.overwrite)
+        lines.append(f"figure saved to {saved}")
     if args.json:
         write_text(
             paths["--json"],
@@ -207,6 +208,7 @@ def _train(args) -> int:
                 },
                 indent=2,
             ),
+            overwrite=args.overwrite,
         )
         lines.append(f"report saved to {paths['--json']}")
     print("\n".join(lines))
@@ -263,11 +265,14 @@ def _bench(args) -> int:
             if out is not None and p.resolve() == out.resolve():
                 raise UsageError(f"--save-dir: {str(p)!r} is also the --json output")
 
+    created = []  # after its first write the --json file is this run's own
+
     def write(result) -> None:
         assert out is not None  # only called with --json
         data = result.to_dict()
         data["command"] = _bench_command(args)
-        write_text(out, json.dumps(data, indent=2))
+        write_text(out, json.dumps(data, indent=2), overwrite=args.overwrite or bool(created))
+        created.append(True)
 
     result = bench(
         args.shapes,
@@ -280,6 +285,7 @@ def _bench(args) -> int:
         dtw=not args.no_dtw,
         verbose=not args.quiet,
         on_row=write if out else None,
+        overwrite=args.overwrite,
     )
     print(result.table())
     if out:

@@ -143,11 +143,12 @@ def plot_policy(
     return ax
 
 
-def save_figure(ax, path: str | Path, dpi: int = 130) -> Path:
+def save_figure(ax, path: str | Path, dpi: int = 130, *, overwrite: bool = True) -> Path:
     """Save the figure of ``ax`` as ``path`` (parents created, written atomically) and close it.
 
     The format is the suffix's (``.png``, ``.pdf``, ``.svg``, ...); an unknown one raises
-    :class:`~lsdtorch.exceptions.ConfigError`.
+    :class:`~lsdtorch.exceptions.ConfigError`.  ``overwrite=False``: an existing ``path``
+    is an :class:`~lsdtorch.exceptions.OutputError`, never replaced.
     """
     from ._files import atomic_write
 
@@ -157,7 +158,7 @@ def save_figure(ax, path: str | Path, dpi: int = 130) -> Path:
     fig = ax.figure
     try:
         fig.tight_layout()
-        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt), overwrite=overwrite)
     finally:
         plt.close(fig)
     return path

@@ -1,0 +1,167 @@
+"""Issue 29: nothing lost, round 2 (a test per case class: files, checkpoints, newcomer items)."""
+
+from __future__ import annotations
+
+import errno
+import os
+import stat
+import threading
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import lsdtorch
+from lsdtorch import Demonstrations, FitConfig, OutputError, fit
+from lsdtorch._files import atomic_write, check_outputs, save_torch, write_text
+from lsdtorch.cli import main
+
+LIGHT = dict(verbose=False, verify_starts=0, verify_refine=1)
+
+
+def tiny_positions(n_steps: int = 40) -> np.ndarray:
+    """One 2-D demonstration (1, n_steps, 2) ending at the origin."""
+    t = np.linspace(0.0, 1.0, n_steps)
+    return np.stack([np.cos(1.5 * t) * (1 - t), np.sin(1.5 * t) * (1 - t)], -1)[None]
+
+
+@pytest.fixture(scope="module")
+def tiny_fit():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit(Demonstrations(tiny_positions(), dt=0.025), **LIGHT)
+
+
+@pytest.fixture
+def npz(tmp_path):
+    path = tmp_path / "demos.npz"
+    np.savez(path, positions=tiny_positions(), dt=0.025)
+    return path
+
+
+def _fake_fit(monkeypatch, result, wait=None):
+    """CLI tests: return the tiny fit at once (after ``wait()``, to line up two runs)."""
+    import lsdtorch.learn
+
+    def fake(demos, obstacles=None, **overrides):
+        FitConfig(**overrides)
+        if wait is not None:
+            wait()
+        return result
+
+    monkeypatch.setattr(lsdtorch.learn, "fit", fake)
+
+
+# ---- part 1: files -------------------------------------------------------------------------
+
+
+def test_two_concurrent_writers_never_replace_each_other(tmp_path):
+    path = tmp_path / "out.txt"
+    barrier = threading.Barrier(2)
+    outcome: dict[int, str] = {}
+
+    def writer(i: int) -> None:
+        def write(tmp):
+            tmp.write_text(f"writer {i}")
+            barrier.wait()  # both have passed any up-front check and written their file
+
+        try:
+            atomic_write(path, write, overwrite=False)
+            outcome[i] = "written"
+        except OutputError as e:
+            outcome[i] = str(e)
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    winners = [i for i, o in outcome.items() if o == "written"]
+    assert len(winners) == 1, outcome
+    assert "exists" in outcome[1 - winners[0]]
+    assert path.read_text() == f"writer {winners[0]}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]  # no temporary left
+
+
+def test_two_concurrent_train_runs_onto_one_out(npz, tmp_path, monkeypatch, tiny_fit):
+    barrier = threading.Barrier(2)
+    _fake_fit(monkeypatch, tiny_fit, wait=barrier.wait)  # both pass the check, then write
+    out = tmp_path / "s.pt"
+    codes: list[int] = []
+    argv = ["train", str(npz), "--out", str(out), "--quiet", "--no-dtw"]
+    threads = [threading.Thread(target=lambda: codes.append(main(argv))) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(codes) == sorted([0 if tiny_fit.verified else 3, 2])
+    assert isinstance(torch.load(out, weights_only=True), lsdtorch.StablePolicy)
+
+
+def test_a_full_disk_is_exit_2_and_keeps_the_old_file(npz, tmp_path, monkeypatch, tiny_fit, capsys):
+    _fake_fit(monkeypatch, tiny_fit)
+    out = tmp_path / "p.pt"
+    out.write_bytes(b"old policy")
+
+    def full(obj, f, *a, **k):  # what torch's stream writer raises on ENOSPC
+        with open(f, "wb") as fh:
+            fh.write(b"trunc")
+        raise RuntimeError(
+            "[enforce fail at inline_container.cc:778] . PytorchStreamWriter failed writing "
+            "file data/0: file write failed"
+        )
+
+    monkeypatch.setattr(torch, "save", full)
+    argv = ["train", str(npz), "--out", str(out), "--overwrite", "--quiet", "--no-dtw"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "cannot write" in err and "file write failed" in err and "Traceback" not in err
+    assert out.read_bytes() == b"old policy"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.npz", "p.pt"]
+
+
+def test_enospc_of_any_writer_is_an_output_error(tmp_path, monkeypatch):
+    path = tmp_path / "r.json"
+    path.write_text("old")
+
+    def enospc(self, *a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(type(path), "write_text", enospc)
+    with pytest.raises(OutputError, match="No space left"):
+        write_text(path, "new")
+    monkeypatch.undo()
+    assert path.read_text() == "old"
+
+
+def test_too_little_free_space_is_refused_before_the_fit(npz, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import lsdtorch.learn
+
+    monkeypatch.setattr(lsdtorch.learn, "fit", lambda *a, **k: pytest.fail("trained"))
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=64 << 10))
+    assert main(["train", str(npz), "--out", str(tmp_path / "p.pt"), "--quiet"]) == 2
+    assert "MiB free" in capsys.readouterr().err
+    with pytest.raises(OutputError, match="64 KiB"):
+        check_outputs({"--json": tmp_path / "r.json"}, {})
+
+
+def test_outputs_get_the_mode_torch_save_gives(tmp_path):
+    old = os.umask(0o022)
+    try:
+        torch.save({"a": 1}, tmp_path / "ref.pt")
+        save_torch({"a": 1}, tmp_path / "p.pt")
+        write_text(tmp_path / "r.json", "{}")
+        lsdtorch.save(torch.nn.Linear(2, 2), tmp_path / "c.lsd")
+    finally:
+        os.umask(old)
+    want = stat.S_IMODE(os.stat(tmp_path / "ref.pt").st_mode)
+    assert want == 0o644
+    for name in ("p.pt", "r.json", "c.lsd"):
+        assert stat.S_IMODE(os.stat(tmp_path / name).st_mode) == want, name
+    (tmp_path / "r.json").chmod(0o600)  # a replaced file keeps its own mode
+    write_text(tmp_path / "r.json", "[]")
+    assert stat.S_IMODE(os.stat(tmp_path / "r.json").st_mode) == 0o600
