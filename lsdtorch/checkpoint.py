@@ -45,9 +45,15 @@ True
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 import math
 import os
+import pickle
+import re
+import struct
+import sys
+import textwrap
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -56,7 +62,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .exceptions import CheckpointError
+from .exceptions import CheckpointError, LSDError
 
 __all__ = [
     "FORMAT",
@@ -100,6 +106,13 @@ _MODULE_INTERNALS = frozenset(vars(nn.Module()))
 
 #: Module prefixes whose classes :func:`load` builds without being asked (data only).
 _TORCH_NN = "torch.nn.modules."
+
+#: Limits checked before anything is parsed or built: the nesting depth of the config JSON
+#: (a policy's is 12), the bytes of the config and of a safetensors header.
+MAX_DEPTH = 100
+MAX_CONFIG_BYTES = 64 << 20
+#: Elements :func:`build` allocates at most (zero tensors from the config alone).
+MAX_BUILD_ELEMENTS = 1 << 30
 
 
 def _resolve(spec: str) -> type:
@@ -163,18 +176,21 @@ def _decode(value):
     if isinstance(value, list):
         return [_decode(v) for v in value]
     if isinstance(value, dict):
-        if "__tuple__" in value:
-            return tuple(_decode(v) for v in value["__tuple__"])
-        if "__float__" in value:
-            return float(value["__float__"])
-        if "__dict__" in value:
-            return {k: _decode(v) for k, v in value["__dict__"].items()}
-        if "__dtype__" in value:
-            dtype = getattr(torch, value["__dtype__"], None)
+        if len(value) != 1:
+            raise CheckpointError(f"load: malformed config value {str(value)[:80]}")
+        ((tag, inner),) = value.items()
+        if tag == "__tuple__" and isinstance(inner, list):
+            return tuple(_decode(v) for v in inner)
+        if tag == "__float__" and inner in ("nan", "inf", "-inf"):
+            return float(inner)
+        if tag == "__dict__" and isinstance(inner, dict):
+            return {k: _decode(v) for k, v in inner.items()}
+        if tag == "__dtype__" and isinstance(inner, str):
+            dtype = getattr(torch, inner, None)
             if not isinstance(dtype, torch.dtype):
-                raise CheckpointError(f"load: unknown dtype {value['__dtype__']!r}")
+                raise CheckpointError(f"load: unknown dtype {inner!r}")
             return dtype
-        raise CheckpointError(f"load: malformed config value {value!r}")
+        raise CheckpointError(f"load: malformed config value {str(value)[:80]}")
     return value
 
 
@@ -356,19 +372,44 @@ def _read(path: Path):
                 f"{path}: a safetensors checkpoint; reading it needs the safetensors package "
                 "(pip install safetensors)"
             ) from e
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            if _CONFIG_KEY not in meta:
-                raise CheckpointError(
-                    f"{path}: a safetensors file without an lsdtorch config (not written by "
-                    "lsdtorch.save); load its tensors with safetensors.torch.load_file"
-                )
-            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+        with open(path, "rb") as fh:
+            (header,) = struct.unpack("<Q", fh.read(8))
+        size = path.stat().st_size
+        if header > min(size - 8, MAX_CONFIG_BYTES + (1 << 20)):
+            raise CheckpointError(
+                f"{path}: a safetensors file whose header claims {header} bytes, expected at most "
+                f"{min(size - 8, MAX_CONFIG_BYTES + (1 << 20))} (the file is truncated or not one)"
+            )
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                meta = f.metadata() or {}
+                if _CONFIG_KEY not in meta:
+                    raise CheckpointError(
+                        f"{path}: a safetensors file without an lsdtorch config (not written by "
+                        "lsdtorch.save); load its tensors with safetensors.torch.load_file"
+                    )
+                tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+        except CheckpointError:
+            raise
+        except Exception as e:  # SafetensorError: truncated, overlapping or bad offsets
+            raise CheckpointError(
+                f"{path}: a malformed safetensors file ({type(e).__name__}: {e})"
+            ) from e
         return _parse(meta[_CONFIG_KEY], path), tensors
+    if _kind(path) == "pickle":
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+        if head[:1] != b"\x80":  # every pickle torch writes opens with the PROTO opcode
+            raise CheckpointError(
+                f"{path}: not a checkpoint (neither lsdtorch.save's safetensors or torch file "
+                f"nor a torch.save file; it begins {head!r})"
+            )
     register_safe_classes()
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # UnpicklingError, or what torch raises for a refused global
+        if not isinstance(e, pickle.UnpicklingError):  # a corrupt zip, a truncated pickle
+            raise _unreadable(path, e) from e
         raise CheckpointError(
             f"{path}: refused to unpickle it -- it needs {_refused(e, path)}, which a safe load does "
             "not import (it could run code).  If the file comes from a source you trust "
@@ -377,7 +418,14 @@ def _read(path: Path):
             "torch.serialization.safe_globals([...your classes...])"
         ) from e
     if isinstance(obj, dict) and _CONFIG_KEY in obj:
-        return _parse(obj[_CONFIG_KEY], path), obj.get(_TENSORS_KEY, {})
+        tensors = obj.get(_TENSORS_KEY, {})
+        if not isinstance(obj[_CONFIG_KEY], str) or not (
+            isinstance(tensors, dict) and all(isinstance(t, torch.Tensor) for t in tensors.values())
+        ):
+            raise CheckpointError(
+                f"{path}: expected an lsdtorch config (a JSON string) and a dict of tensors"
+            )
+        return _parse(obj[_CONFIG_KEY], path), tensors
     return None, obj
 
 
@@ -397,7 +445,7 @@ def _refused(e: Exception, path: Path) -> str:
         shown = ", ".join(names[:5]) + (", ..." if len(names) > 5 else "")
         return f"the global{'s' if len(names) > 1 else ''} {shown}"
     first = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
-    return f"something torch's weights_only unpickler refuses ({first[:120]})"
+    return f"something torch's weights_only unpickler refuses ({textwrap.shorten(first, 300)})"
 
 
 def _pickle_globals(data: bytes) -> list[str]:
@@ -416,10 +464,29 @@ def _pickle_globals(data: bytes) -> list[str]:
     return out
 
 
+def _check_depth(text: str, path) -> None:
+    """Refuse a config nested deeper than :data:`MAX_DEPTH` before parsing it."""
+    depth = deepest = 0
+    for ch in re.findall(r"[\[\]{}]", re.sub(r'"(?:[^"\\]|\\.)*"', "", text)):
+        depth += 1 if ch in "[{" else -1
+        deepest = max(deepest, depth)
+        if deepest > MAX_DEPTH:
+            raise CheckpointError(
+                f"{path}: the lsdtorch config nests deeper than {MAX_DEPTH} levels; not a "
+                "checkpoint lsdtorch.save writes"
+            )
+
+
 def _parse(text: str, path) -> dict:
+    if len(text) > MAX_CONFIG_BYTES:
+        raise CheckpointError(
+            f"{path}: the lsdtorch config has {len(text)} characters, expected at most "
+            f"{MAX_CONFIG_BYTES}"
+        )
+    _check_depth(text, path)
     try:
         config = json.loads(text)
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, RecursionError) as e:
         raise CheckpointError(f"{path}: the lsdtorch config is not valid JSON: {e}") from e
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise CheckpointError(f"{path}: expected an {FORMAT!r} config, got {str(text)[:80]!r}")
@@ -433,8 +500,20 @@ def _parse(text: str, path) -> dict:
 
 
 def read_config(path: str | os.PathLike) -> dict:
-    """The config of a checkpoint written by :func:`save` (nothing is built)."""
-    config, _ = _read(_open(path))
+    """The config of a checkpoint written by :func:`save` (nothing is built).
+
+    Raises
+    ------
+    CheckpointError
+        A missing, malformed or hostile file (too deep, truncated, not a checkpoint).
+    """
+    p = _open(path)
+    try:
+        config, _ = _read(p)
+    except LSDError:
+        raise
+    except Exception as e:  # noqa: BLE001 - whatever a malformed file triggers
+        raise _unreadable(p, e) from e
     if config is None:
         raise CheckpointError(f"{path}: a whole-module file, not an lsdtorch.save checkpoint")
     return config
@@ -456,7 +535,10 @@ def _lookup(name: str, allowed: dict[str, type]) -> type:
         return allowed[name]
     module, _, qualname = name.partition(":")
     if module.startswith(_TORCH_NN) and "." not in qualname:
-        cls = getattr(importlib.import_module(module), qualname, None)
+        try:
+            cls = getattr(importlib.import_module(module), qualname, None)
+        except ImportError:  # a module path torch does not have
+            cls = None
         if isinstance(cls, type) and issubclass(cls, nn.Module):
             return cls
     raise CheckpointError(
@@ -466,43 +548,192 @@ def _lookup(name: str, allowed: dict[str, type]) -> type:
     )
 
 
-def _build(node: dict, tensors, allowed, made: dict[str, nn.Module], path: str) -> nn.Module:
+def _slots() -> dict[type, dict[str, tuple]]:
+    """The classes lsdtorch's modules need in their child slots (``None``: may be empty)."""
+    from .models import Controller, DescentLaw, Energy, Frame, GaussianRBF, StablePolicy
+
+    slots: dict[type, dict[str, tuple]] = {
+        StablePolicy: {"energy_model": (Energy,), "frame": (Frame,), "law": (DescentLaw,)},
+        Controller: {"rbf": (GaussianRBF,), "energy": (Energy, None)},
+        Energy: {"rbf": (GaussianRBF,)},
+    }
+    try:
+        from .obstacles import ObstacleBarrier
+    except ImportError:  # pragma: no cover - the obstacle layer is part of the core
+        return slots
+    slots[StablePolicy]["barrier"] = (ObstacleBarrier, None)
+    return slots
+
+
+def _where(path: str, cls_name: object = None) -> str:
+    name = f" ({cls_name})" if isinstance(cls_name, str) else ""
+    return f"module {path or '<root>'!r}{name}"
+
+
+def _expect_dict(value, what: str, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise CheckpointError(
+            f"load: {where}: expected {what} to be a JSON object, got {type(value).__name__}"
+        )
+    return value
+
+
+def _check_slot(child: object, expected: tuple | None, where: str, name: str) -> None:
+    if expected is None or (child is None and None in expected):
+        return
+    if not any(t is not None and isinstance(child, t) for t in expected):
+        raise CheckpointError(
+            f"load: {where}: expected the child {name!r} to be {_want(expected)}, the "
+            f"checkpoint has a {type(child).__name__}"
+        )
+
+
+def _want(expected: tuple) -> str:
+    return " or ".join("nothing" if t is None else f"a {t.__name__}" for t in expected)
+
+
+def _shadows(cls: type, name: str) -> bool:
+    """``name`` is a method, property or other descriptor of ``cls`` (``forward``, ``n``)."""
+    attr = inspect.getattr_static(cls, name, None)
+    return callable(attr) or hasattr(attr, "__get__")
+
+
+def _build(
+    node, tensors, allowed, made: dict[str, nn.Module], path: str, expected: tuple | None = None
+) -> nn.Module:
+    where = _where(path)
+    node = _expect_dict(node, "the node", where)
     if "ref" in node:
-        if node["ref"] not in made:
-            raise CheckpointError(f"load: dangling module reference {node['ref']!r}")
-        return made[node["ref"]]
-    cls: Any = _lookup(node["class"], allowed)  # an nn.Module subclass
+        ref = node["ref"]
+        if not isinstance(ref, str) or ref not in made:
+            raise CheckpointError(f"load: {where}: dangling module reference {str(ref)[:80]!r}")
+        return made[ref]  # its class is checked by the parent (_check_slot)
+    name = node.get("class")
+    if not isinstance(name, str):
+        raise CheckpointError(f"load: {where}: expected a 'class' name, got {str(name)[:80]!r}")
+    where = _where(path, name)
+    cls: Any = _lookup(name, allowed)  # an nn.Module subclass
+    if expected is not None and not any(t is not None and issubclass(cls, t) for t in expected):
+        parent, _, slot = path.rpartition(".")
+        raise CheckpointError(
+            f"load: {_where(parent)}: expected the child {slot!r} to be {_want(expected)}, the "
+            f"checkpoint has a {name.replace(':', '.')}"
+        )
+    try:
+        return _build_node(node, cls, tensors, allowed, made, path, where)
+    except CheckpointError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a malformed or hostile node: say which
+        raise CheckpointError(
+            f"load: {where}: cannot be built from the checkpoint ({type(e).__name__}: {e})"
+        ) from e
+
+
+def _build_node(node: dict, cls, tensors, allowed, made, path: str, where: str) -> nn.Module:
     module = cls.__new__(cls)
     nn.Module.__init__(module)
     made[path] = module
-    for k, v in node.get("attributes", {}).items():
-        if not k.isidentifier() or k.startswith("__") or k in _MODULE_INTERNALS:
-            raise CheckpointError(f"load: {node['class']}: refused attribute name {k!r}")
-        object.__setattr__(module, k, _decode(v))
+    for k, v in _expect_dict(node.get("attributes", {}), "'attributes'", where).items():
+        if not k.isidentifier() or k.startswith("__") or k in _MODULE_INTERNALS or _shadows(cls, k):
+            raise CheckpointError(f"load: {where}: refused attribute name {k!r}")
+        try:
+            value = _decode(v)
+        except CheckpointError as e:
+            raise CheckpointError(f"{e} (attribute {k!r} of {where})") from None
+        object.__setattr__(module, k, value)
     prefix = f"{path}." if path else ""
-    for name, spec in node.get("tensors", {}).items():
+    for name, spec in _expect_dict(node.get("tensors", {}), "'tensors'", where).items():
+        spec = _expect_dict(spec, f"tensor {name!r}", where)
+        if spec.get("kind") not in ("parameter", "buffer"):
+            raise CheckpointError(
+                f"load: {where}: tensor {name!r}: expected kind 'parameter' or 'buffer', got "
+                f"{str(spec.get('kind'))[:40]!r}"
+            )
         if spec.get("none"):
             t = None
         else:
-            dtype = _decode({"__dtype__": spec["dtype"]})
-            t = tensors(prefix + name, spec["shape"], dtype)
+            shape, dtype = spec.get("shape"), spec.get("dtype")
+            if not (
+                isinstance(shape, list)
+                and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+                and isinstance(dtype, str)
+            ):
+                raise CheckpointError(
+                    f"load: {where}: tensor {name!r}: expected a shape (non-negative integers) "
+                    f"and a dtype name, got {str(shape)[:40]} and {str(dtype)[:40]!r}"
+                )
+            t = tensors(prefix + name, shape, _decode({"__dtype__": dtype}))
         if spec["kind"] == "parameter":
             module._parameters[name] = (
-                None if t is None else nn.Parameter(t, requires_grad=spec["requires_grad"])
+                None
+                if t is None
+                else nn.Parameter(t, requires_grad=bool(spec.get("requires_grad", False)))
             )
         else:
             module._buffers[name] = t
             if not spec.get("persistent", True):
                 module._non_persistent_buffers_set.add(name)
-    for name, child in node.get("children", {}).items():
+    slots = next((v for c, v in _slots().items() if issubclass(cls, c)), {})
+    for name, child in _expect_dict(node.get("children", {}), "'children'", where).items():
         module._modules[name] = (
-            None if child is None else _build(child, tensors, allowed, made, prefix + name)
+            None
+            if child is None
+            else _build(child, tensors, allowed, made, prefix + name, slots.get(name))
         )
+        _check_slot(module._modules[name], slots.get(name), where, name)
+    for name, expected in slots.items():
+        if None not in expected and name not in module._modules:
+            raise CheckpointError(f"load: {where}: the child {name!r} is missing")
     if "extra_state" in node:
         module.set_extra_state(_decode(node["extra_state"]))
     if cls.__setstate__ is not nn.Module.__setstate__:  # e.g. SerialRobot: reset its caches
         module.__setstate__(dict(module.__dict__))
     return module
+
+
+def _check_values(obj, p) -> None:
+    """The hyperparameters lsdtorch's constructors validate, checked on a loaded tree, and
+    every :class:`~lsdtorch.StablePolicy` called once on its goal and workspace corners."""
+    from .models import Energy, GaussianRBF, StablePolicy
+
+    roots = obj.items() if isinstance(obj, dict) else [("", obj)]
+    for root, top in roots:
+        for sub, m in top.named_modules(prefix=root):
+            where = _where(sub, _class_name(type(m)))
+
+            def bad(what: str, got) -> CheckpointError:
+                return CheckpointError(f"{p}: {where}: expected {what}, got {got}")  # noqa: B023
+
+            if isinstance(m, StablePolicy):
+                c = m.chunk_size
+                if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
+                    raise bad("chunk_size a positive integer or None", repr(c))
+            if isinstance(m, GaussianRBF):
+                for name in ("centers", "inv_var"):
+                    if not torch.isfinite(getattr(m, name)).all():
+                        raise bad(f"finite {name}", "non-finite values")
+                if not (m.inv_var > 0).all():
+                    raise bad("inv_var > 0 (1 / width^2)", f"min {float(m.inv_var.min()):.3g}")
+            if isinstance(m, Energy) and not torch.isfinite(m.weights).all():
+                raise bad("finite weights", "non-finite values")
+            if isinstance(m, StablePolicy):
+                try:
+                    with torch.no_grad():
+                        m(torch.cat([m.goal[None], m.workspace]))
+                except Exception as e:  # noqa: BLE001 - builds, but is not a working policy
+                    raise CheckpointError(
+                        f"{p}: {where}: loads, but a call on its goal and workspace corners "
+                        f"fails ({type(e).__name__}: {str(e)[:200]})"
+                    ) from e
+            robot = getattr(sys.modules.get("lsdtorch.robot.model"), "SerialRobot", None)
+            if robot is not None and isinstance(m, robot):
+                try:
+                    m.chain  # noqa: B018 - built from the stored URDF text
+                except Exception as e:  # noqa: BLE001 - e.g. XMLSyntaxError of a bad URDF
+                    raise CheckpointError(
+                        f"{p}: {where}: its URDF does not build a chain "
+                        f"({type(e).__name__}: {str(e)[:200]})"
+                    ) from e
 
 
 def _from_config(config: dict, tensors, classes: Iterable[type]):
@@ -511,7 +742,8 @@ def _from_config(config: dict, tensors, classes: Iterable[type]):
     if "module" in config:
         return _build(config["module"], tensors, allowed, made, "")
     if "modules" in config:
-        return {k: _build(v, tensors, allowed, made, k) for k, v in config["modules"].items()}
+        modules = _expect_dict(config["modules"], "'modules'", "the config")
+        return {k: _build(v, tensors, allowed, made, k) for k, v in modules.items()}
     raise CheckpointError("load: the config holds neither 'module' nor 'modules'")
 
 
@@ -531,6 +763,11 @@ def build(config: dict, *, classes: Iterable[type] = ()):
     """
 
     def zeros(key, shape, dtype):
+        if math.prod(shape) > MAX_BUILD_ELEMENTS:
+            raise CheckpointError(
+                f"build: tensor {key!r} of shape {tuple(shape)}: more than "
+                f"{MAX_BUILD_ELEMENTS} elements"
+            )
         return torch.zeros(shape, dtype=dtype)
 
     return _from_config(config, zeros, classes)
@@ -576,6 +813,21 @@ def load(
     """
     p = _open(path)
     try:
+        return _load(p, classes, trusted, map_location)
+    except LSDError:
+        raise
+    except Exception as e:  # noqa: BLE001 - whatever a malformed or hostile file triggers
+        raise _unreadable(p, e) from e
+
+
+def _unreadable(p: Path, e: Exception) -> CheckpointError:
+    return CheckpointError(
+        f"{p}: cannot be loaded ({type(e).__name__}: {textwrap.shorten(str(e), 300)})"
+    )
+
+
+def _load(p: Path, classes: Iterable[type], trusted: bool, map_location):
+    try:
         config, data = _read(p)
     except CheckpointError:
         if not trusted or _kind(p) == "safetensors":
@@ -584,7 +836,7 @@ def load(
             f"lsdtorch.load: unpickling {p} with weights_only=False (trusted=True): this runs "
             "whatever code the file holds; re-save it with lsdtorch.save",
             UserWarning,
-            stacklevel=2,
+            stacklevel=4,
         )
         obj = torch.load(p, map_location=map_location or "cpu", weights_only=False)
         return obj
@@ -594,8 +846,12 @@ def load(
                 f"lsdtorch.load: {p} is a whole-module torch.save file (loaded with "
                 "weights_only=True); lsdtorch.save (config + tensors) is the recommended format",
                 UserWarning,
-                stacklevel=2,
+                stacklevel=4,
             )
+        if isinstance(data, nn.Module) or (
+            isinstance(data, dict) and data and all(isinstance(v, nn.Module) for v in data.values())
+        ):
+            _check_values(data, p)
         return data if map_location is None else _moved(data, map_location)
 
     def stored(key, shape, dtype):
@@ -610,6 +866,7 @@ def load(
         return t.clone()
 
     obj = _from_config(config, stored, classes)
+    _check_values(obj, p)
     return obj if map_location is None else _moved(obj, map_location)
 
 

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import errno
+import json
 import os
+import re
 import stat
+import struct
 import threading
 import warnings
 
@@ -15,6 +18,7 @@ import torch
 import lsdtorch
 from lsdtorch import Demonstrations, FitConfig, OutputError, fit
 from lsdtorch._files import atomic_write, check_outputs, save_torch, write_text
+from lsdtorch.checkpoint import read_config
 from lsdtorch.cli import main
 
 LIGHT = dict(verbose=False, verify_starts=0, verify_refine=1)
@@ -165,3 +169,157 @@ def test_outputs_get_the_mode_torch_save_gives(tmp_path):
     (tmp_path / "r.json").chmod(0o600)  # a replaced file keeps its own mode
     write_text(tmp_path / "r.json", "[]")
     assert stat.S_IMODE(os.stat(tmp_path / "r.json").st_mode) == 0o600
+
+
+# ---- part 2: checkpoints -------------------------------------------------------------------
+
+
+def _saved(policy, path):
+    """``(config, tensors)`` of ``policy`` saved in lsdtorch's torch format at ``path``."""
+    lsdtorch.save(policy, path, format="torch")
+    blob = torch.load(path, weights_only=True)
+    return json.loads(blob["lsdtorch_config"]), blob["tensors"]
+
+
+def _write(path, config, tensors):
+    text = config if isinstance(config, str) else json.dumps(config)
+    torch.save({"lsdtorch_config": text, "tensors": tensors}, path)
+    return path
+
+
+def _energy_as(cls):
+    def edit(c):
+        node = {"class": cls, "attributes": {}, "tensors": {}, "children": {}}
+        c["module"]["children"]["energy_model"] = node
+
+    return edit
+
+
+def _attr(name, value):
+    return lambda c: c["module"]["attributes"].__setitem__(name, value)
+
+
+HOSTILE = {  # a case -> (edit of the config, a part of the message)
+    "missing module path": (
+        lambda c: c["module"].__setitem__("class", "torch.nn.modules.nothere:Foo"),
+        "nothere",
+    ),
+    "LSTM as the energy": (_energy_as("torch.nn.modules.rnn:LSTM"), "'energy_model'"),
+    "MultiheadAttention as the energy": (
+        _energy_as("torch.nn.modules.activation:MultiheadAttention"),
+        "'energy_model'",
+    ),
+    "LazyLinear as the energy": (_energy_as("torch.nn.modules.linear:LazyLinear"), "Energy"),
+    "Identity as the energy": (_energy_as("torch.nn.modules.linear:Identity"), "Energy"),
+    "forward='x'": (_attr("forward", "x"), "'forward'"),
+    "chunk_size 0": (_attr("chunk_size", 0), "chunk_size"),
+    "chunk_size -5": (_attr("chunk_size", -5), "chunk_size"),
+    "a bad tuple node": (_attr("search", {"__tuple__": 5}), "'search'"),
+    "a bad number node": (_attr("grid_eps", {"__float__": "abc"}), "'grid_eps'"),
+    "a law that is a Frame": (
+        lambda c: c["module"]["children"].__setitem__("law", {"ref": "frame"}),
+        "'law'",
+    ),
+    "a node without a class": (
+        lambda c: c["module"]["children"]["frame"].pop("class"),
+        "'frame'",
+    ),
+    "a node that is a list": (
+        lambda c: c["module"]["children"].__setitem__("frame", [1]),
+        "'frame'",
+    ),
+    "a tensor without a dtype": (
+        lambda c: c["module"]["tensors"]["_box"].pop("dtype"),
+        "'_box'",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE))
+def test_hostile_configs_are_checkpoint_errors_naming_the_node(case, tmp_path, tiny_fit, capsys):
+    config, tensors = _saved(tiny_fit.policy, tmp_path / "good.lsd")
+    edit, where = HOSTILE[case]
+    edit(config)
+    path = _write(tmp_path / "bad.lsd", config, tensors)
+    with pytest.raises(lsdtorch.CheckpointError, match=re.escape(where)):
+        lsdtorch.load(path)
+    assert main(["verify", str(path), "--starts", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and where in err
+
+
+def test_a_negative_inv_var_is_refused(tmp_path, tiny_fit):
+    config, tensors = _saved(tiny_fit.policy, tmp_path / "good.lsd")
+    tensors["energy_model.rbf.inv_var"] = -tensors["energy_model.rbf.inv_var"]
+    path = _write(tmp_path / "bad.lsd", config, tensors)
+    with pytest.raises(lsdtorch.CheckpointError, match="energy_model.rbf.*inv_var > 0"):
+        lsdtorch.load(path)
+
+
+def test_a_deep_config_is_refused_before_parsing(tmp_path, tiny_fit):
+    config, tensors = _saved(tiny_fit.policy, tmp_path / "good.lsd")
+    text = json.dumps(config).replace(
+        '"project": true', '"project": ' + "[" * 50_000 + "]" * 50_000
+    )
+    path = _write(tmp_path / "deep.lsd", text, tensors)
+    for reader in (lsdtorch.load, read_config):
+        with pytest.raises(lsdtorch.CheckpointError, match="nests deeper than"):
+            reader(path)
+
+
+def test_truncated_and_oversized_safetensors_are_refused(tmp_path, tiny_fit):
+    pytest.importorskip("safetensors")
+    good = tmp_path / "good.safetensors"
+    lsdtorch.save(tiny_fit.policy, good, format="safetensors")
+    raw = good.read_bytes()
+    (tmp_path / "trunc.safetensors").write_bytes(raw[: len(raw) // 2])
+    (tmp_path / "huge.safetensors").write_bytes(struct.pack("<Q", 2**62) + raw[8:])
+    for name, msg in (("trunc", "malformed safetensors"), ("huge", "header claims")):
+        for reader in (lsdtorch.load, read_config):
+            with pytest.raises(lsdtorch.CheckpointError, match=msg):
+                reader(tmp_path / f"{name}.safetensors")
+
+
+def test_a_bad_urdf_in_a_robot_checkpoint_is_refused(tmp_path):
+    pytest.importorskip("pytorch_kinematics")
+    from lsdtorch.robot import load_panda
+
+    config, tensors = _saved(load_panda(), tmp_path / "robot.lsd")
+    bad = "<robot name='x'><link name="
+    config["module"]["attributes"]["urdf"] = bad
+    config["module"]["extra_state"]["__dict__"]["urdf"] = bad
+    path = _write(tmp_path / "bad.lsd", config, tensors)
+    with pytest.raises(lsdtorch.CheckpointError, match="URDF"):
+        lsdtorch.load(path)
+
+
+def test_a_text_file_is_not_a_checkpoint_and_the_message_is_whole(tmp_path, capsys):
+    url = "https://example.com/" + "a/" * 60 + "end"
+    path = tmp_path / "notes.pt"
+    path.write_text(f"see {url}\n")
+    with pytest.raises(lsdtorch.CheckpointError, match="not a checkpoint"):
+        lsdtorch.load(path)
+    assert main(["verify", str(path)]) == 2
+    assert "not a checkpoint" in capsys.readouterr().err
+
+
+def test_a_whole_module_pickle_with_a_hostile_attribute_is_refused(tmp_path, tiny_fit):
+    import copy
+
+    policy = copy.deepcopy(tiny_fit.policy)
+    policy.forward = "x"
+    torch.save(policy, tmp_path / "p.pt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(lsdtorch.CheckpointError, match="goal and workspace corners"):
+            lsdtorch.load(tmp_path / "p.pt")
+
+
+def test_huge_consistent_energy_weights_get_a_verdict(tmp_path, tiny_fit, capsys):
+    config, tensors = _saved(tiny_fit.policy, tmp_path / "good.lsd")
+    tensors["energy_model.weights"] = tensors["energy_model.weights"] * 1e6
+    path = _write(tmp_path / "big.lsd", config, tensors)
+    code = main(["verify", str(path), "--starts", "0", "--resolution", "1"])
+    out = capsys.readouterr()
+    assert code in (0, 3, 2) and "Traceback" not in out.err
+    assert "verified:" in out.out or "lsdtorch: error:" in out.err
