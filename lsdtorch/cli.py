@@ -179,6 +179,7 @@ def _train(args) -> int:
         from .plotting import plot_policy, save_figure
 
         shown = None if obstacles is None else result.policy.obstacles
+        units = "mm" if args.demos.startswith("lasa:") else "data units"
         with warnings.catch_warnings():  # the field is drawn inside the obstacles too
             warnings.simplefilter("ignore", ObstacleWarning)
             ax = plot_policy(
@@ -186,7 +187,9 @@ def _train(args) -> int:
                 demos,
                 reproductions=reproduce(result.policy, demos),
                 obstacles=shown,
-                title=f"{name}: SEA {scores.sea:.1f}",
+                title=f"{name}: SEA {scores.sea:.1f} {units}², "
+                f"{'verified' if result.verified else 'NOT verified'}",
+                units=units,
             )
         saved = save_figure(ax, paths["--plot"], overwrite=args.overwrite)
         lines.append(f"figure saved to {saved}")

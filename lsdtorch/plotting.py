@@ -43,6 +43,9 @@ def plot_policy(
     energy_levels: int = 25,
     obstacles=None,
     title: str | None = None,
+    units: str | None = None,
+    colorbar: bool = True,
+    legend: bool = True,
 ):
     """Streamlines of ``policy`` over a box, the energy's contours, demos and reproductions.
 
@@ -64,6 +67,11 @@ def plot_policy(
         The two coordinates to show; for ``n > 2`` the others are held at the goal's.
     obstacles : optional
         An object with ``polygons`` (list of ``(k, 2)`` arrays) to fill in grey.
+    title : str, optional
+    units : str, optional
+        The unit of the coordinates, in the axis labels (``"mm"`` for LASA).
+    colorbar, legend : bool
+        A colour bar of the energy, a legend of the drawn lines.
 
     Returns
     -------
@@ -89,15 +97,20 @@ def plot_policy(
         vel = policy(pts.to(dtype)).to(torch.float64)
         energy_of = cast(nn.Module | None, getattr(policy, "energy", None))
         energy = energy_of(pts.to(dtype)).to(torch.float64) if energy_of is not None else None
+        at_goal = float(energy_of(goal[None].to(dtype))[0]) if energy_of is not None else None
     U = vel[:, i].reshape(X.shape).numpy()
     W = vel[:, j].reshape(X.shape).numpy()
     if energy is not None:
         E = energy.reshape(X.shape).numpy()
-        levels = np.quantile(E, np.linspace(0.0, 1.0, energy_levels + 2)[1:-1])
-        ax.contourf(X.numpy(), Y.numpy(), E, levels=np.unique(levels), cmap="viridis", alpha=0.35)
-        ax.contour(
-            X.numpy(), Y.numpy(), E, levels=np.unique(levels), colors="k", linewidths=0.3, alpha=0.5
-        )
+        # from the lowest value up: the band round the goal (the minimum) is filled too
+        levels = np.quantile(E, np.linspace(0.0, 1.0, energy_levels + 1))
+        if at_goal is not None:  # the goal's value, between the grid's nodes
+            levels[0] = min(levels[0], at_goal)
+        levels = np.unique(levels)
+        filled = ax.contourf(X.numpy(), Y.numpy(), E, levels=levels, cmap="viridis", alpha=0.35)
+        ax.contour(X.numpy(), Y.numpy(), E, levels=levels, colors="k", linewidths=0.3, alpha=0.5)
+        if colorbar:
+            ax.figure.colorbar(filled, ax=ax, label="energy V (level sets)", format="%.2g")
     speed = np.hypot(U, W)
     ax.streamplot(
         xs.numpy(),
@@ -135,12 +148,25 @@ def plot_policy(
     ax.plot(
         float(goal[i]), float(goal[j]), "*", color="gold", ms=12, mec="k", zorder=6, label="goal"
     )
+    ax.plot([], [], "-", color=_plt_color("Blues"), lw=0.7, label="policy streamlines")
     ax.set_xlim(float(box[0, i]), float(box[1, i]))
     ax.set_ylim(float(box[0, j]), float(box[1, j]))
     ax.set_aspect("equal")
+    unit = f" ({units})" if units else ""
+    ax.set_xlabel(f"x{i + 1}{unit}")
+    ax.set_ylabel(f"x{j + 1}{unit}")
+    if legend:
+        ax.legend(loc="best", fontsize="small", framealpha=0.8)
     if title:
         ax.set_title(title)
     return ax
+
+
+def _plt_color(cmap: str):
+    """A representative colour of a colour map (for a legend entry)."""
+    import matplotlib
+
+    return matplotlib.colormaps[cmap](0.7)
 
 
 def save_figure(ax, path: str | Path, dpi: int = 130, *, overwrite: bool = True) -> Path:
