@@ -41,7 +41,6 @@ import math
 import os
 import platform
 import subprocess
-import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -630,15 +629,9 @@ def bench(
         "dtw": dtw,
         "overwrite": overwrite,
     }
-    from tqdm.auto import tqdm
+    from .learn.qp import progress
 
-    bar = tqdm(
-        total=len(names),
-        desc=f"bench {method}",
-        unit="motion",
-        disable=not verbose,
-        file=sys.stderr,
-    )
+    bar = progress(len(names), f"bench {method}", verbose, unit="motion", leave=True)
     rows: dict[str, ShapeResult] = {}
     settings = {
         "seed": seed,

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import errno
+import io
 import json
 import os
 import re
 import stat
 import struct
+import sys
 import threading
 import warnings
 
@@ -384,3 +386,39 @@ def test_the_train_figure_is_labelled_and_has_no_hole_at_the_goal(tiny_fit):
         assert filled.levels[0] <= float(energy.min()) + 1e-12  # the goal's band is filled
     finally:
         _plt().close(ax.figure)
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_bars_one_per_stage_only_on_a_terminal_and_off_in_a_library(
+    npz, monkeypatch, tmp_path, capsys
+):
+    import lsdtorch.learn.qp as qp
+
+    assert FitConfig().verbose is False  # a library call prints no bars unless asked
+    made = []
+    original = qp.progress
+
+    def spy(total, desc, verbose, *a, **k):
+        bar = original(total, desc, verbose, *a, **k)
+        made.append((desc, bar.disable))
+        return bar
+
+    monkeypatch.setattr(qp, "progress", spy)
+    term = _Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    fit(Demonstrations(tiny_positions(), dt=0.025), verbose=True, verify_starts=0)
+    energy = [d for d, off in made if d.startswith("energy IQP")]
+    assert len(energy) == 1 and not any(off for _, off in made)  # shown, one energy bar
+    assert "energy IQP" in term.getvalue()
+    monkeypatch.undo()
+    made.clear()
+    monkeypatch.setattr(qp, "progress", spy)
+    argv = ["train", str(npz), "--out", str(tmp_path / "p.pt"), "--no-dtw"]
+    main([*argv, "--set", "verify_starts=0"])
+    err = capsys.readouterr().err
+    assert made and all(off for _, off in made)  # stderr is not a terminal here: no bars
+    assert "\r" not in err

@@ -184,7 +184,9 @@ class FitConfig:
     seed : int
         Seeds the verification's random starts.
     verbose : bool
-        Progress bars and the loud warning on a failed verification.
+        Progress bars on stderr while fitting, shown only when stderr is a terminal (or
+        in a notebook); default ``False``: a library call prints nothing (the
+        ``lsdtorch`` command line turns them on unless ``--quiet``).
     stability : bool
         ``False`` drops every stability constraint and the runtime projection: the
         same bases and objectives fitted by one unconstrained QP.  This is the
@@ -277,7 +279,7 @@ class FitConfig:
     verify_starts: int = 256
     verify_search: str = "auto"
     seed: int = 0
-    verbose: bool = True
+    verbose: bool = False
     stability: bool = True
     obstacle_margin: float = 0.05
     axes: str = "principal"

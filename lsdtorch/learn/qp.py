@@ -13,6 +13,7 @@ until the search finds none.  This is the only module that imports qpsolvers.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -253,6 +254,14 @@ class StageReport:
         )
 
 
+def progress(total: int | None, desc: str, verbose: bool, unit: str = "QP", leave: bool = False):
+    """A tqdm bar on stderr: shown when ``verbose`` and stderr is a terminal (or in a
+    notebook); a log that is not one gets no ``\\r`` frames (tqdm's ``disable=None``)."""
+    notebook = "notebook" in getattr(tqdm, "__module__", "")  # a widget: no frames to leak
+    off = True if not verbose else (False if notebook else None)
+    return tqdm(total=total, desc=desc, leave=leave, disable=off, unit=unit, file=sys.stderr)
+
+
 def constraint_generation(
     P: np.ndarray,
     q: np.ndarray,
@@ -346,8 +355,22 @@ class ConstraintGeneration:
         self.objective = -np.inf
         self.done = False
         self.awaiting_search = False  # the last solution (none yet) needs no search
-        desc = f"{report.name} IQP" + (f" ({label})" if label else "")
-        self._bar = tqdm(total=max_iter, desc=desc, leave=False, disable=not verbose, unit="QP")
+        self.label = label
+        self._bar_args = (
+            max_iter,
+            f"{report.name} IQP" + (f" ({label})" if label else ""),
+            verbose,
+        )
+        self._bar: Any = None  # made on the first step (best_of may give a shared one first)
+        self._owns_bar = True
+
+    @property
+    def bar(self):
+        """This run's progress bar (:func:`progress`), made on first use."""
+        if self._bar is None:
+            total, desc, verbose = self._bar_args
+            self._bar = progress(total, desc, verbose)
+        return self._bar
 
     def _value(self, theta: np.ndarray) -> float:
         return float(0.5 * theta @ self.P @ theta + self.q @ theta)
@@ -373,9 +396,13 @@ class ConstraintGeneration:
         found = self.find_violations(self.theta)
         self.report.search_seconds += time.perf_counter() - t0
         self.awaiting_search = False
-        self._bar.update(1)
-        self._bar.set_postfix(
-            constraints=sum(map(len, self.batches)), new=len(found), kind=found.kind or "-"
+        self.bar.update(1)
+        postfix = {"run": self.label} if not self._owns_bar and self.label else {}
+        self.bar.set_postfix(
+            **postfix,
+            constraints=sum(map(len, self.batches)),
+            new=len(found),
+            kind=found.kind or "-",
         )
         if len(found) == 0:
             self.report.converged = True
@@ -408,8 +435,9 @@ class ConstraintGeneration:
         self.awaiting_search = False
 
     def close(self) -> None:
-        """Close the progress bar (also on error)."""
-        self._bar.close()
+        """Close the progress bar (also on error); a shared one is closed by its owner."""
+        if self._bar is not None and self._owns_bar:
+            self._bar.close()
 
     def finish(self) -> np.ndarray:
         """Fill in the report's objective and rows; return the last solution."""
@@ -443,6 +471,13 @@ def best_of(runs: Sequence[ConstraintGeneration]) -> int:
     """
     assert runs, "best_of needs at least one run"
     best: int | None = None  # the converged run of lowest objective so far
+    shared = None
+    if len(runs) > 1:  # one bar for them all: two bars' frames would interleave
+        total, _, verbose = runs[0]._bar_args
+        desc = f"{runs[0].report.name} IQP ({len(runs)} candidates)"
+        shared = progress(total * len(runs), desc, any(r._bar_args[2] for r in runs))
+        for r in runs:
+            r._bar, r._owns_bar = shared, False
     try:
         while True:
             live = [i for i, r in enumerate(runs) if not r.done]
@@ -470,6 +505,8 @@ def best_of(runs: Sequence[ConstraintGeneration]) -> int:
     finally:
         for r in runs:
             r.close()
+        if shared is not None:
+            shared.close()
     if best is not None:
         return best
     return min(range(len(runs)), key=lambda i: (runs[i].objective, i))

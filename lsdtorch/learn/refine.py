@@ -59,7 +59,6 @@ from typing import cast
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from .._validation import check_choice, check_positive
 from ..check.metrics import quad_areas
@@ -73,7 +72,7 @@ from . import fused
 from .controller_stage import ControllerSearch, controller_objective, fit_controller_stage
 from .energy_stage import EnergySearch, energy_objective, origin_constraints
 from .problem import Problem
-from .qp import Cuts, StageReport, constraint_generation
+from .qp import Cuts, StageReport, constraint_generation, progress
 
 __all__ = [
     "RefineReport",
@@ -766,15 +765,10 @@ def _refine_controller(
     checks = {math.ceil(iterations * (j + 1) / SEA_CHECKS) for j in range(SEA_CHECKS)}
     kept: list[tuple[float, np.ndarray]] = []
     area = float(policy.frame.length) ** 2
-    steps = tqdm(
-        range(1, iterations + 1),
-        desc="refinement SQP",
-        leave=False,
-        disable=not c.verbose,
-        unit="it",
-    )
+    steps = progress(iterations, "refinement SQP", c.verbose, unit="it")
     with steps:
-        for i in steps:
+        for i in range(1, iterations + 1):
+            steps.update()
             if i - 1 in checks and (not kept or kept[-1][0] != best[0]):
                 kept.append(best)
             report.iterations += 1
