@@ -38,24 +38,53 @@ True
 
 __version__ = "0.1.0"
 
-from .check import Scores, VerificationReport, Workspace, converge, rollout, score, verify_policy
-from .checkpoint import load, register_safe_classes, save
-from .datasets import LASA_NAMES, Demonstrations, load_lasa, load_lasa_lifted, load_npz, save_npz
-from .exceptions import (
-    CheckpointError,
-    ConfigError,
-    DataError,
-    DataWarning,
-    LSDError,
-    MissingDependencyError,
-    NotVerifiedWarning,
-    OutputError,
-    QPSolveError,
-    ShapeError,
-)
-from .export import export_policy, load_exported
-from .learn import FitConfig, FitResult, StageReport, fit, fit_controller, fit_energy
-from .models import Controller, Energy, GaussianRBF, StablePolicy, stabilize
+import os as _os
+import sys as _sys
+
+try:  # torch and the solvers take a second or two to import
+    from .check import (
+        Scores,
+        VerificationReport,
+        Workspace,
+        converge,
+        rollout,
+        score,
+        verify_policy,
+    )
+    from .checkpoint import load, register_safe_classes, save
+    from .datasets import (
+        LASA_NAMES,
+        Demonstrations,
+        load_lasa,
+        load_lasa_lifted,
+        load_npz,
+        save_npz,
+    )
+    from .exceptions import (
+        CheckpointError,
+        ConfigError,
+        DataError,
+        DataWarning,
+        LSDError,
+        MissingDependencyError,
+        NotVerifiedWarning,
+        OutputError,
+        QPSolveError,
+        ShapeError,
+    )
+    from .export import export_policy, load_exported
+    from .learn import FitConfig, FitResult, StageReport, fit, fit_controller, fit_energy
+    from .models import Controller, Energy, GaussianRBF, StablePolicy, stabilize
+except KeyboardInterrupt:
+    # Ctrl-C while the `lsdtorch` command (or `python -m lsdtorch`) is still importing: the
+    # command's own message and status, not a traceback; any other importer gets the error.
+    if not (
+        _os.path.basename(_sys.argv[0] if _sys.argv else "") == "lsdtorch"
+        or _sys.argv[:1] == ["-m"]
+    ):
+        raise
+    print("lsdtorch: interrupted", file=_sys.stderr)
+    raise SystemExit(130) from None
 
 register_safe_classes()  # plain torch.load(path) (weights_only=True) reads lsdtorch modules
 

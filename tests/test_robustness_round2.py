@@ -422,3 +422,75 @@ def test_progress_bars_one_per_stage_only_on_a_terminal_and_off_in_a_library(
     err = capsys.readouterr().err
     assert made and all(off for _, off in made)  # stderr is not a terminal here: no bars
     assert "\r" not in err
+
+
+def test_python_dash_m_lsdtorch_runs_the_command_line():
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root)
+    out = subprocess.run(
+        [sys.executable, "-m", "lsdtorch", "--version"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert out.returncode == 0 and out.stdout.strip() == f"lsdtorch {lsdtorch.__version__}"
+
+
+@pytest.mark.parametrize("argv0, quiet", [("/venv/bin/lsdtorch", True), ("script.py", False)])
+def test_ctrl_c_while_the_command_imports_prints_no_traceback(argv0, quiet):
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = f"""
+import sys
+sys.argv[0] = {argv0!r}
+class Interrupt:  # Ctrl-C while torch and the solvers are imported
+    def find_spec(self, name, path=None, target=None):
+        if name == "lsdtorch.check":
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, Interrupt())
+import lsdtorch
+"""
+    env = dict(os.environ, PYTHONPATH=root)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    if quiet:  # the lsdtorch command: its message and status 130
+        assert out.returncode == 130 and out.stderr.strip() == "lsdtorch: interrupted"
+    else:  # any other importer gets the KeyboardInterrupt as usual
+        assert "KeyboardInterrupt" in out.stderr
+
+
+def test_summary_prints_evaluation_counts_as_integers():
+    from lsdtorch.learn.qp import StageReport, evaluation_count
+
+    stats = {"nodes": 1200, "cells": 30, "bowl_cleared": 4, "bowl_volume": 0.37}
+    assert evaluation_count(stats) == 1234
+    report = StageReport("energy")
+    report.evaluations = 1234.0
+    assert "1234 evaluations" in report.summary()
+
+
+def test_score_of_a_tensor_is_a_clear_error(tiny_fit):
+    with pytest.raises(lsdtorch.ConfigError, match="demos: expected lsdtorch.Demonstrations"):
+        lsdtorch.score(tiny_fit.policy, torch.zeros(1, 40, 2, dtype=torch.float64))
+
+
+def test_goal_in_the_npz_and_as_an_argument_is_a_data_error(tmp_path):
+    path = tmp_path / "g.npz"
+    np.savez(path, positions=tiny_positions(), dt=0.025, goal=np.zeros(2))
+    with pytest.raises(lsdtorch.DataError, match="given both"):
+        lsdtorch.load_npz(path, goal=[0.0, 0.0])
+
+
+def test_obstacles_with_3d_demonstrations_are_a_clear_error():
+    from lsdtorch.obstacles import Obstacles
+
+    t = np.linspace(0, 1, 60)[:, None]
+    demos = Demonstrations(np.stack([(1 - t) * np.array([1.0, 0.5, -0.3])]), dt=1 / 59)
+    obstacles = Obstacles([[[0.4, 0.6], [0.5, 0.6], [0.5, 0.7]]])
+    with pytest.raises(lsdtorch.DataError, match="obstacles: .*2-D demonstrations, got n=3"):
+        fit(demos, obstacles=obstacles, **LIGHT)

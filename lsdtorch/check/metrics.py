@@ -220,6 +220,13 @@ def score(policy: nn.Module, demos: Demonstrations, *, dtw: bool = True) -> Scor
     >>> s.sea < 0.1
     True
     """
+    if not isinstance(demos, Demonstrations):
+        raise ConfigError(
+            f"demos: expected lsdtorch.Demonstrations, got {type(demos).__name__}; wrap "
+            "positions first, e.g. score(policy, Demonstrations(positions, dt=...))"
+        )
+    if not isinstance(policy, nn.Module):
+        raise ConfigError(f"policy: expected an nn.Module, got {type(policy).__name__}")
     reps = reproduce(policy, demos)
     sea = swept_error_area(reps, demos)
     dtwd = (

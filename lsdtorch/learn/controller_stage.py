@@ -26,7 +26,7 @@ from ..models.energy import Energy
 from .cuts import DENSE_BYTES, BoundaryRows
 from .data_bases import data_bases, near_data_samples
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
-from .qp import Cuts, StageReport, constraint_generation, least_squares
+from .qp import Cuts, StageReport, constraint_generation, evaluation_count, least_squares
 
 __all__ = [
     "ControllerSearch",
@@ -56,7 +56,7 @@ def fit_controller_stage(
             P, q, search, report, A=A, b=np.zeros(len(A)), max_iter=c.max_iter, verbose=c.verbose
         )
     ctrl.weights.copy_(torch.from_numpy(theta.copy()))
-    report.evaluations = sum(search.stats.values())
+    report.evaluations = evaluation_count(search.stats)
     report.total_seconds = time.perf_counter() - t_start
     return ctrl, sigma, cap, report
 

@@ -28,7 +28,7 @@ from ..models.energy import Energy
 from .cuts import BoundaryRows, GridValues, grid_cuts, step_down
 from .data_bases import data_bases, near_search, weight_cap_cuts
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
-from .qp import ConstraintGeneration, Cuts, StageReport, least_squares
+from .qp import ConstraintGeneration, Cuts, StageReport, evaluation_count, least_squares
 
 __all__ = ["EnergySearch", "EnergyStage", "energy_bases", "energy_objective", "fit_energy_stage"]
 
@@ -76,7 +76,7 @@ class EnergyStage:
         """The energy at the run's last solution, and the report (``total_seconds``: since set-up)."""
         theta = self.run.finish()
         self.energy.weights.copy_(torch.from_numpy(theta.copy()))
-        self.report.evaluations = sum(self.search.stats.values())
+        self.report.evaluations = evaluation_count(self.search.stats)
         self.report.total_seconds = time.perf_counter() - self.t_start
         return self.energy, self.report
 

@@ -365,6 +365,11 @@ def _canonical_problem(
         box = frame.box_to_canonical(workspace.as_tensor())
         workspace = Workspace(box[0], box[1])
     if obstacles is not None and isinstance(obstacles, Obstacles) and obstacles.n_polygons:
+        if demos.n != 2:
+            raise DataError(
+                f"obstacles: polygonal obstacles live in the plane, expected 2-D "
+                f"demonstrations, got n={demos.n}"
+            )
         obstacles = canonical_obstacles(obstacles, frame)
     if config.eps is not None:  # data units -> canonical
         config = dataclasses.replace(config, eps=config.eps / float(frame.length))

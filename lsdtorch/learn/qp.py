@@ -254,6 +254,12 @@ class StageReport:
         )
 
 
+def evaluation_count(stats: dict) -> int:
+    """The evaluations of a search's ``stats``: its integer counts (nodes, cells, Newton
+    steps), not its measures (``bowl_volume``, a float)."""
+    return int(sum(v for v in stats.values() if isinstance(v, int) and not isinstance(v, bool)))
+
+
 def progress(total: int | None, desc: str, verbose: bool, unit: str = "QP", leave: bool = False):
     """A tqdm bar on stderr: shown when ``verbose`` and stderr is a terminal (or in a
     notebook); a log that is not one gets no ``\\r`` frames (tqdm's ``disable=None``)."""

@@ -1,0 +1,8 @@
+"""``python -m lsdtorch``: the ``lsdtorch`` command line (:mod:`lsdtorch.cli`)."""
+
+import sys
+
+from .cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())
