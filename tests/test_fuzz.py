@@ -1,7 +1,8 @@
 """Property-based fuzzing (hypothesis) of every entry a user feeds (issue 14).
 
 The property: an :class:`~lsdtorch.LSDError` subclass or a (verified or unverified) result,
-never another exception, and no input file changed.  Small examples, tiny demonstrations.
+never another exception, and no input file changed.  Issue 29 adds checkpoints: edited
+config JSON and flipped or cut safetensors bytes end in a module or a ``CheckpointError``.  Small examples, tiny demonstrations.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
+import lsdtorch  # noqa: E402
 from lsdtorch import Demonstrations, FitConfig, FitResult, LSDError, fit, load_npz  # noqa: E402
+from lsdtorch.checkpoint import read_config  # noqa: E402
 from lsdtorch.cli import main  # noqa: E402
 
 FAST = settings(
@@ -275,3 +278,108 @@ def test_cli_verify_arguments(tmp_path, tiny_fit, which, resolution, starts, sam
     before = {p: _digest(p) for p in (path, npz)}
     assert main(argv) in (0, 2, 3), argv
     assert {p: _digest(p) for p in before} == before
+
+
+# ---- checkpoints (issue 29): a config's JSON and a safetensors file's bytes -------------------
+JSON_VALUES = st.recursive(
+    st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-(2**70), 2**70),
+        st.floats(allow_nan=False, allow_infinity=False),
+        st.text(max_size=8),
+        st.sampled_from(["forward", "torch.nn.modules.linear:Identity", "frame", "float64"]),
+    ),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=3),
+        st.dictionaries(
+            st.sampled_from(["__tuple__", "__float__", "__dict__", "__dtype__", "ref", "class"]),
+            inner,
+            max_size=2,
+        ),
+    ),
+    max_leaves=6,
+)
+
+
+def _paths(node, at=()):
+    """Every place in a JSON tree: key paths to its dicts' values and its lists' items."""
+    yield at
+    items = (
+        node.items()
+        if isinstance(node, dict)
+        else enumerate(node)
+        if isinstance(node, list)
+        else ()
+    )
+    for k, v in items:
+        yield from _paths(v, (*at, k))
+
+
+@pytest.fixture(scope="module")
+def saved_config(tiny_fit, tmp_path_factory):
+    import json
+
+    path = tmp_path_factory.mktemp("ckpt") / "good.lsd"
+    lsdtorch.save(tiny_fit.policy, path, format="torch")
+    blob = torch.load(path, weights_only=True)
+    config = json.loads(blob["lsdtorch_config"])
+    return config, blob["tensors"], [p for p in _paths(config) if p]
+
+
+@FAST
+@given(data=st.data())
+def test_checkpoint_configs(saved_config, tmp_path, data):
+    import copy
+    import json
+
+    config, tensors, paths = saved_config
+    config = copy.deepcopy(config)
+    for _ in range(data.draw(st.integers(1, 3))):
+        at = data.draw(st.sampled_from(paths))
+        node = config
+        try:
+            for k in at[:-1]:
+                node = node[k]
+            node[at[-1]] = data.draw(JSON_VALUES)
+        except (KeyError, IndexError, TypeError):  # an earlier edit replaced the way there
+            continue
+    path = tmp_path / "fuzz.lsd"
+    torch.save({"lsdtorch_config": json.dumps(config), "tensors": tensors}, path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for reader in (lsdtorch.load, read_config):
+            try:
+                reader(path)
+            except LSDError:
+                pass
+
+
+@pytest.fixture(scope="module")
+def safetensors_bytes(tiny_fit, tmp_path_factory):
+    pytest.importorskip("safetensors")
+    path = tmp_path_factory.mktemp("st") / "good.safetensors"
+    lsdtorch.save(tiny_fit.policy, path, format="safetensors")
+    return path.read_bytes()
+
+
+@FAST
+@given(
+    cut=st.one_of(st.none(), st.integers(0, 30_000)),
+    flips=st.lists(st.tuples(st.integers(0, 30_000), st.integers(0, 255)), max_size=6),
+)
+def test_safetensors_bytes(safetensors_bytes, tmp_path, cut, flips):
+    raw = bytearray(safetensors_bytes)
+    for at, b in flips:
+        raw[at % len(raw)] = b
+    data = bytes(raw if cut is None else raw[:cut])
+    path = tmp_path / "fuzz.safetensors"
+    path.write_bytes(data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for reader in (lsdtorch.load, read_config):
+            try:
+                reader(path)
+            except LSDError:
+                pass
+    assert path.read_bytes() == data
