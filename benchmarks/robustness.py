@@ -707,14 +707,16 @@ def _(c):
     fit(load_lasa("Angle"), eps=0.01, verbose=False)
 
 
-@case("resources", "n=5 demonstrations (cell splitting)")
+@case("resources", "n=5 demonstrations (cell splitting; fits now, verified)", "ok")
 def _(c):
-    fit(demos_n(5), verbose=False)
+    r = fit(demos_n(5), verbose=False)
+    return f"verified={r.verified} in {r.seconds:.1f} s"
 
 
-@case("resources", "n=7, 3 x 200 points (features)")
+@case("resources", "n=7, 3 x 200 points (features; fits now)", "ok")
 def _(c):
-    fit(demos_n(7), verbose=False)
+    r = fit(demos_n(7), verbose=False)
+    return f"verified={r.verified} in {r.seconds:.1f} s"
 
 
 @case("resources", "energy_centers=200 in 2-D (features)")

@@ -589,7 +589,10 @@ def _check_slot(child: object, expected: tuple | None, where: str, name: str) ->
 
 
 def _want(expected: tuple) -> str:
-    return " or ".join("nothing" if t is None else f"a {t.__name__}" for t in expected)
+    def article(name: str) -> str:
+        return f"{'an' if name[0] in 'AEIOU' else 'a'} {name}"
+
+    return " or ".join("nothing" if t is None else article(t.__name__) for t in expected)
 
 
 def _shadows(cls: type, name: str) -> bool:
