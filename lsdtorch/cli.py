@@ -268,7 +268,7 @@ def _bench(args) -> int:
             if out is not None and p.resolve() == out.resolve():
                 raise UsageError(f"--save-dir: {str(p)!r} is also the --json output")
 
-    created = []  # after its first write the --json file is this run's own
+    created: list[bool] = []  # after its first write the --json file is this run's own
 
     def write(result) -> None:
         assert out is not None  # only called with --json
