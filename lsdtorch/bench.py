@@ -41,7 +41,6 @@ import math
 import os
 import platform
 import subprocess
-import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -314,6 +313,7 @@ def bench_shape(
     save_dir: str | Path | None = None,
     latency: bool = True,
     dtw: bool = True,
+    overwrite: bool = True,
 ) -> ShapeResult:
     """Train, time and score ``method`` on one LASA motion (one row of :func:`bench`).
 
@@ -333,6 +333,9 @@ def bench_shape(
         Also time one forward on 100,000 states (``latency_ms_100k``).
     dtw : bool
         Compute the DTW distance (the slowest metric).
+    overwrite : bool
+        ``False``: an existing ``save_dir/<shape>.pt`` is an
+        :class:`~lsdtorch.exceptions.OutputError`, never replaced.
 
     Returns
     -------
@@ -368,7 +371,7 @@ def bench_shape(
     if save_dir is not None:
         from ._files import save_torch
 
-        save_torch(policy, Path(save_dir) / f"{shape}.pt")
+        save_torch(policy, Path(save_dir) / f"{shape}.pt", overwrite=overwrite)
     return row
 
 
@@ -572,6 +575,7 @@ def bench(
     verbose: bool = True,
     threads: int | None = None,
     on_row=None,
+    overwrite: bool = True,
 ) -> BenchResult:
     """Run ``method`` on LASA motions, score and time each, and collect the table.
 
@@ -598,6 +602,8 @@ def bench(
     on_row : callable, optional
         Called with the :class:`BenchResult` so far after every finished motion (the
         CLI uses it to keep the JSON file current during a long run).
+    overwrite : bool
+        See :func:`bench_shape`.
 
     Returns
     -------
@@ -621,16 +627,11 @@ def bench(
         "save_dir": save_dir,
         "latency": latency,
         "dtw": dtw,
+        "overwrite": overwrite,
     }
-    from tqdm.auto import tqdm
+    from .learn.qp import progress
 
-    bar = tqdm(
-        total=len(names),
-        desc=f"bench {method}",
-        unit="motion",
-        disable=not verbose,
-        file=sys.stderr,
-    )
+    bar = progress(len(names), f"bench {method}", verbose, unit="motion", leave=True)
     rows: dict[str, ShapeResult] = {}
     settings = {
         "seed": seed,
