@@ -88,6 +88,7 @@ class ActionMap:
             raise ShapeError(f"v: expected the shape of x {tuple(x.shape)}, got {tuple(v.shape)}")
         if self.kind == "velocity":
             return v / self.scale
+        assert self.dt is not None  # checked at construction
         step = v * self.dt
         return (step if self.kind == "delta" else x + step) / self.scale
 

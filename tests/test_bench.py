@@ -100,7 +100,10 @@ def test_refined_row_carries_the_refinement(capsys):
     """A refined bench row: its SEA is the refinement's kept one, with the loss history
     and the full-resolution checks in its extras."""
     row = bench_shape(
-        "Multi_Models_1", overrides={**LIGHT_OVERRIDES, "refine": 2}, latency=False, dtw=False
+        "Multi_Models_1",
+        overrides={**LIGHT_OVERRIDES, "refine": 2, "refine_folds": 0},
+        latency=False,
+        dtw=False,
     )
     ref = row.extra["refine"]
     assert row.error is None and row.verified

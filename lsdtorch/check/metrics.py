@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
@@ -120,7 +121,7 @@ def _at_goal(policy: nn.Module, goal: torch.Tensor | None):
             f"policy: demonstrations with goals of their own are scored with the policy moved to "
             f"each goal; expected a policy with a settable goal, got {type(policy).__name__}"
         )
-    before = policy.goal.detach().clone()
+    before = cast(torch.Tensor, policy.goal).detach().clone()
     policy.goal = goal.to(before)
     try:
         yield

@@ -81,8 +81,10 @@ class FitConfig:
         ``centers="data"``: every energy RBF weight is kept within
         ``|w_i| <= energy_cap * s_i * w_0`` (``s_i``: its width), linear rows of the
         stage-1 QP from the first solve on, so the bowl dominates ``V`` wherever few RBFs
-        reach and the near-centre certificate stays cheap in high ``n``.  ``None``: by
-        the dimension, off for ``n <= 3``, ``0.05`` beyond; ``inf``: off.
+        reach and the near-centre certificate stays cheap beyond 2-D.  ``None``: by
+        the dimension, off for ``n <= 2``, ``0.05`` beyond (the recorded 3-D drawer
+        demonstrations: 2 energy iterations and 2.3 M evaluations with it, 34 and 12.6 M
+        without, the same SEA within 3%); ``inf``: off.
     certificate : {"auto", "cells", "near"}
         How the adaptive search and the verification bracket the critical points of
         ``V`` (``docs/method.md``).  ``"cells"``: cubes covering the region and the ball
@@ -373,7 +375,7 @@ class FitConfig:
         """:attr:`energy_cap` for states of dimension ``n`` (``None``: off)."""
         cap = self.energy_cap
         if cap is None:
-            cap = math.inf if n <= 3 else 0.05
+            cap = math.inf if n <= 2 else 0.05
         return None if math.isinf(cap) else cap
 
     def spacing(self, n: int) -> float:

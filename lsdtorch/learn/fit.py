@@ -322,7 +322,8 @@ def bowl_energy(stage: EnergyStage, error: QPSolveError) -> tuple[Energy, StageR
     The stage's search re-checks it; the report names the rows that conflicted."""
     run, energy = stage.run, stage.energy
     theta = np.zeros(len(run.q))
-    theta[0] = max(float(run.lb[0]), -float(run.q[0]) / float(run.P[0, 0]))
+    bound = -np.inf if run.lb is None else float(run.lb[0])
+    theta[0] = max(bound, -float(run.q[0]) / float(run.P[0, 0]))
     run.close()
     energy.weights.copy_(torch.from_numpy(theta))
     report = stage.report

@@ -186,6 +186,11 @@ class RefineReport:
 
     def summary(self) -> str:
         """One line for logs."""
+        if self.held_out_message and not self.kept and self.iterations == 0:
+            return (
+                f"refine: SEA {self.sea_before:.4g} (plain fit kept: {self.held_out_message}); "
+                f"{self.rollouts} rollouts, total {self.total_seconds:.2f} s"
+            )
         return (
             f"refine: loss {self.loss_before:.4g} -> {self.loss_after:.4g}, "
             f"SEA {self.sea_before:.4g} -> {self.sea_refined:.4g} "
@@ -660,7 +665,7 @@ def choose_length(ratios: np.ndarray) -> int:
     column 0 the plain fit, all ones) with the lowest mean among those where no fold
     exceeds 1; the first on a tie, so the shortest.  ``0`` when none is below 1."""
     r = np.asarray(ratios, dtype=float)
-    allowed = (r <= 1.0).all(0)
+    allowed = np.array((r <= 1.0).all(0))
     allowed[0] = True
     return int(np.argmin(np.where(allowed, r.mean(0), np.inf)))
 
@@ -784,6 +789,7 @@ def _refine_controller(
             report._add(rep)
             if not rep.converged:
                 break
+            assert rep.rows is not None  # constraint_generation fills them in
             cuts = [_nearest_rows(rep.rows, y_new)]
             d = y_new - y
             cand = np.stack([y + a * d for a in LINE_STEPS])

@@ -294,8 +294,9 @@ class StablePolicy(nn.Module):
         if t.shape != (self.n,):
             raise ShapeError(f"target_offset: expected shape ({self.n},), got {tuple(t.shape)}")
         check_finite(t, "target_offset")
-        if "_target_offset" in self._buffers:
-            self._buffers["_target_offset"].copy_(t)
+        buf = self._buffers.get("_target_offset")
+        if buf is not None:
+            buf.copy_(t)
         else:
             self.register_buffer("_target_offset", t.clone())
 
