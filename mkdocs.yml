@@ -45,6 +45,7 @@ nav:
       - Robot: api/robot.md
       - Pick and place: api/experiments.md
       - Simulation: api/sim.md
+      - Control: api/control.md
       - Baselines: api/baselines.md
       - Benchmark: api/bench.md
       - Export: api/export.md

@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 
 from lsdtorch import fit, load_lasa
+from lsdtorch.bench import METHODS, train_method
 from lsdtorch.check.metrics import path_distance, reproduce, score
 from lsdtorch.datasets import LASA_NAMES, Demonstrations, load_npz
 
@@ -51,10 +52,27 @@ def _scores(policy, demos: Demonstrations) -> tuple[float, float]:
     return sea, float(path_distance(reps, demos).mean())
 
 
-def _fit(demos, kw):
+class _Fit:
+    """What the rows need of a trained policy, for every method alike."""
+
+    def __init__(self, policy, verified, seconds, verify_seconds):
+        self.policy, self.verified = policy, verified
+        self.seconds, self.verify_seconds = seconds, verify_seconds
+
+
+METHOD = "lsd-iqp"  # --method
+
+
+def _fit(demos, kw) -> _Fit:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return fit(demos, verbose=False, **kw)
+        if METHOD == "lsd-iqp":
+            r = fit(demos, verbose=False, **kw)
+            return _Fit(r.policy, r.verified, r.seconds, r.verify_seconds)
+        policy, row = train_method(METHOD, demos, overrides=kw)
+        if policy is None:
+            raise RuntimeError(f"{METHOD}: {row.error}")
+        return _Fit(policy, row.verified, row.train_seconds, row.verification_seconds)
 
 
 def leave_one_out(demos: Demonstrations, folds: int, kw: dict) -> list[dict]:
@@ -146,6 +164,7 @@ def main() -> None:
     ap.add_argument("--noise", default="0.5,2", help="noise levels, mm")
     ap.add_argument("--smooth", type=int, default=None, help="also fit noisy data smoothed so")
     ap.add_argument("--npz", default=None, help="leave-one-out on these demonstrations instead")
+    ap.add_argument("--method", default="lsd-iqp", choices=METHODS, help="as lsdtorch bench")
     ap.add_argument("--set", action="append", default=[], help="FitConfig field=int")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None, help="print the table of this --json file and exit")
@@ -154,6 +173,8 @@ def main() -> None:
         print(markdown(json.loads(Path(args.markdown).read_text())))
         return
     torch.set_num_threads(1)
+    global METHOD
+    METHOD = args.method
     kw = {k: int(v) for k, v in (s.split("=") for s in args.set)}
     levels = [float(s) for s in args.noise.split(",") if s]
     if args.npz:
@@ -187,7 +208,9 @@ def main() -> None:
                 row[key.replace("sea_", "verified_")] = r.verified
         rows.append(row)
         if args.json:  # after every motion, so a long run can be read while it goes
-            Path(args.json).write_text(json.dumps({"config": kw, "rows": rows}, indent=1))
+            Path(args.json).write_text(
+                json.dumps({"method": METHOD, "config": kw, "rows": rows}, indent=1)
+            )
         print(
             json.dumps(
                 {

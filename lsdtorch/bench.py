@@ -59,6 +59,7 @@ __all__ = [
     "bench",
     "bench_shape",
     "machine_info",
+    "train_method",
     "per_shape_fields",
 ]
 
@@ -341,19 +342,10 @@ def bench_shape(
     -------
     ShapeResult
     """
-    overrides = _check_overrides(method, overrides)
     shape = _check_shapes([shape])[0]
     demos = load_lasa(shape)
-    row = ShapeResult(shape)
-    try:
-        if method == "seds":
-            policy = _run_seds(demos, row, seed, overrides)
-        elif method == "clf-dm":
-            policy = _run_clfdm(demos, row, seed, overrides)
-        else:
-            policy = _run_iqp(demos, row, seed, overrides, stability=(method == "lsd-iqp"))
-    except LSDError as e:
-        row.error = f"{type(e).__name__}: {e}"
+    policy, row = train_method(method, demos, seed=seed, overrides=overrides, name=shape)
+    if policy is None:
         return row
     t0 = time.perf_counter()
     scores = _score(policy, demos, dtw)
@@ -373,6 +365,34 @@ def bench_shape(
 
         save_torch(policy, Path(save_dir) / f"{shape}.pt", overwrite=overwrite)
     return row
+
+
+def train_method(
+    method: str,
+    demos,
+    *,
+    seed: int = 0,
+    overrides: dict | None = None,
+    name: str = "",
+):
+    """Train ``method`` on any demonstrations as the benchmark does: ``(policy, row)``.
+
+    The row (:class:`ShapeResult` named ``name``) holds the training time, the
+    verification's verdict and time (lsd-iqp) and any error (``policy`` then ``None``);
+    held-out and noisy comparisons (``benchmarks/generalisation.py --method``) train every
+    method through it, so they follow the same protocol as ``lsdtorch bench``.
+    """
+    overrides = _check_overrides(method, overrides)
+    row = ShapeResult(name)
+    try:
+        if method == "seds":
+            return _run_seds(demos, row, seed, overrides), row
+        if method == "clf-dm":
+            return _run_clfdm(demos, row, seed, overrides), row
+        return _run_iqp(demos, row, seed, overrides, stability=(method == "lsd-iqp")), row
+    except LSDError as e:
+        row.error = f"{type(e).__name__}: {e}"
+        return None, row
 
 
 def _score(policy, demos, dtw):

@@ -410,13 +410,13 @@ def test_savitzky_golay_intake_smooths_noise_and_validates():
     clean = clean - clean[-1]
     noise = 0.01 * torch.randn(clean.shape, generator=torch.Generator().manual_seed(0), dtype=F64)
     noise[0] = noise[-1] = 0.0
-    raw = Demonstrations([clean + noise], dt=0.005, goal=[0.0, 0.0])
+    raw = Demonstrations([clean + noise], dt=0.005, goal=[0.0, 0.0], smooth=None)
     smooth = Demonstrations([clean + noise], dt=0.005, goal=[0.0, 0.0], smooth=21)
     err_raw = (raw.positions[0] - clean).norm(dim=-1).mean()
     err_smooth = (smooth.positions[0] - clean).norm(dim=-1).mean()
     assert err_smooth < 0.5 * err_raw
     torch.testing.assert_close(smooth.positions[0][[0, -1]], clean[[0, -1]], rtol=0, atol=1e-12)
-    for bad in (4, 20, True):
+    for bad in (4, 20, True, "cubic"):
         with pytest.raises(DataError, match="smooth: expected an odd window"):
             Demonstrations([clean], dt=0.005, smooth=bad)
     with pytest.raises(DataError, match="smooth: expected demonstrations of at least 301"):
