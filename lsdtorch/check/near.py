@@ -311,6 +311,7 @@ def near_defects(
     dedupe_size: float | None = None,
     max_boxes: int | None = None,
     stats: dict | None = None,
+    stop_at_flat: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Spurious minima of ``V``, and states flatter than ``floor``, anywhere in ``[lower, upper]``.
 
@@ -335,6 +336,11 @@ def near_defects(
         See :func:`near_critical_boxes`.
     stats : dict, optional
         Adds ``"newton"`` (seeds times steps) to :func:`near_critical_boxes`'s counts.
+    stop_at_flat : bool
+        Return as soon as flat states are found, without the Newton descent (no minima):
+        for a constraint generation, whose next search after the slope-floor cuts runs
+        the whole check again (the Newton descent from every open box is most of a
+        search's time when many boxes are open).
 
     Returns
     -------
@@ -365,6 +371,8 @@ def near_defects(
         if len(flat):
             flat = flat[gn.argsort()]
             flat = flat[first_of_each(torch.floor(flat / (dedupe_size or finest)))]
+        if stop_at_flat and len(flat):
+            return empty, flat
     pts, lam = local_minima(energy, boxes, step=max(finest / 2, 1e-12), grad_tol=1e-9)
     if stats is not None:
         stats["newton"] = stats.get("newton", 0) + 30 * len(boxes)

@@ -108,6 +108,7 @@ def near_search(problem, energy, finest: float, floor: float, stats: dict):
         floor_radius=problem.eps,
         dedupe_size=problem.eps / 2**problem.config.coarse,
         stats=stats,
+        stop_at_flat=True,  # the slope-floor cuts first; the next search checks it all again
     )
 
 
