@@ -16,6 +16,9 @@ autograd.
 
 from __future__ import annotations
 
+import weakref
+from typing import NamedTuple
+
 import torch
 from torch import nn
 
@@ -23,6 +26,110 @@ from .._validation import as_tensor, check_finite, check_last_dim
 from ..exceptions import ConfigError, ShapeError
 
 __all__ = ["GaussianRBF", "grid_centers", "quadratic_bowl"]
+
+#: The per-axis factorisation (:meth:`GaussianRBF.grid`) is used up to this dimension.
+GRID_MAX_DIM = 3
+
+
+class Grid(NamedTuple):
+    """A basis whose centres are a full Cartesian grid with one width (:meth:`GaussianRBF.grid`).
+
+    ``phi_i(x) = prod_j exp(-(x_j - a_{j, i_j})^2 / (2 s^2))``: ``n m`` exponentials per
+    state instead of ``K``.  ``knots (n, m)``: the axes' values (an axis with fewer than
+    ``m`` knots is padded by repeating its last, weighted 0); ``index (K,)``: each centre's
+    flat position in the padded ``m^n`` grid (``ij`` order); ``iv ()``: ``1 / s^2``.
+    """
+
+    knots: torch.Tensor
+    index: torch.Tensor
+    m: int
+    iv: torch.Tensor
+
+
+#: Derived data of a module, rebuilt when the tensors it came from change (compared by
+#: value, so that an in-place change through ``.data`` is seen too): module -> {name: (sources, value)}.
+_DERIVED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def cached(module: nn.Module, name: str, sources: tuple[torch.Tensor, ...], make):
+    """``make()``, kept for ``module`` until one of ``sources`` changes (by value, dtype or device).
+
+    Nothing is stored on the module (checkpoints and ``state_dict`` are unchanged); a
+    copy of the module (``deepcopy``, ``.to()``) builds its own.  Not under
+    ``torch.compile`` / ``torch.export`` tracing (callers take their plain path there).
+    """
+    slot = _DERIVED.setdefault(module, {})
+    hit = slot.get(name)
+    if hit is not None:
+        old, value = hit
+        if all(
+            a.dtype == b.dtype and a.device == b.device and a.shape == b.shape and torch.equal(a, b)
+            for a, b in zip(old, sources, strict=True)
+        ):
+            return value
+    value = make()
+    slot[name] = (tuple(t.detach().clone() for t in sources), value)
+    return value
+
+
+def _grid_of(centers: torch.Tensor, inv_var: torch.Tensor) -> Grid | None:
+    """The :class:`Grid` of these centres and widths, or ``None`` when they are not one."""
+    K, n = centers.shape
+    if n > GRID_MAX_DIM or K < 2 or not bool((inv_var == inv_var[0]).all()):
+        return None
+    axes = [torch.unique(centers[:, j]) for j in range(n)]
+    sizes = [len(a) for a in axes]
+    m = max(sizes)
+    if m**n > 4 * K or int(torch.tensor(sizes).prod()) != K:
+        return None
+    pos = [torch.searchsorted(a, centers[:, j].contiguous()) for j, a in enumerate(axes)]
+    index = pos[0]
+    for p in pos[1:]:
+        index = index * m + p
+    if torch.unique(index).numel() != K:
+        return None
+    knots = torch.stack([torch.cat([a, a[-1:].expand(m - len(a))]) for a in axes])  # (n, m)
+    return Grid(knots, index, m, inv_var[0].clone())
+
+
+def grid_factors(grid: Grid, x: torch.Tensor) -> torch.Tensor:
+    """``(2, B, n, m)``: the per-axis factors ``E_j = exp(-d_j^2 s^-2 / 2)`` (``[0]``) and their
+    derivatives ``-d_j E_j / s^2`` (``[1]``), ``d_j = x_j - a_j``, at ``x (B, n)``.
+
+    Far states are exact: ``d_j^2`` overflowing to ``inf`` gives ``E_j = 0`` and a zero
+    derivative (not ``inf * 0``), so ``x`` may be any finite state.
+    """
+    d = x.unsqueeze(-1) - grid.knots.to(x.dtype)  # (B, n, m)
+    iv = grid.iv.to(x.dtype)
+    E = torch.exp(d * d * (-0.5 * iv))
+    dE = E * d * (-iv)  # E * d first: 0 * (finite d), never 0 * inf
+    return torch.stack([E, dE])
+
+
+def grid_contract(grid: Grid, F: torch.Tensor, Wt: torch.Tensor, M: int) -> torch.Tensor:
+    """``sum_i W_{i r} D phi_i`` for ``M`` weight columns ``r``: ``(B, M, n + 1)``, entry
+    ``[:, r, 0]`` the weighted value and ``[:, r, 1 + l]`` its derivative along ``x_l``.
+
+    ``F``: :func:`grid_factors`; ``Wt (m, M m^(n-1))``: the weights on the padded grid,
+    laid out by :meth:`GaussianRBF.grid_weights`.
+    """
+    n, m, B = F.shape[2], grid.m, F.shape[1]
+    T = F[:, :, n - 1] @ Wt  # (2, B, M m^(n-1)): the last axis contracted, [1] differentiated
+    # partial contractions: (tensor (B, M m^j), differentiated axis or -1)
+    parts = [(T[0], -1), (T[1], n - 1)]
+    for j in range(n - 2, -1, -1):
+        E, dE = F[0, :, j].unsqueeze(1), F[1, :, j].unsqueeze(1)  # (B, 1, m)
+        new = []
+        for t, ax in parts:
+            t = t.reshape(B, -1, m)
+            new.append(((t * E).sum(-1), ax))
+            if ax < 0:
+                new.append(((t * dE).sum(-1), j))
+        parts = new
+    out = [None] * (n + 1)
+    for t, ax in parts:
+        out[ax + 1] = t.reshape(B, M)
+    return torch.stack(out, -1)  # type: ignore[arg-type]
 
 
 def without_grad(*tensors: torch.Tensor) -> bool:
@@ -143,6 +250,23 @@ class GaussianRBF(nn.Module):
     def widths(self) -> torch.Tensor:
         """Standard deviations ``s_i``, shape ``(K,)``."""
         return self.inv_var.rsqrt()
+
+    def grid(self) -> Grid | None:
+        """The per-axis factorisation (:class:`Grid`) when the centres are a full Cartesian
+        grid with one width (as :func:`grid_centers` makes them) in at most
+        :data:`GRID_MAX_DIM` dimensions, else ``None``.  Derived from the centres and
+        widths, rebuilt when they change."""
+        return cached(
+            self, "grid", (self.centers, self.inv_var), lambda: _grid_of(self.centers, self.inv_var)
+        )
+
+    def grid_weights(self, grid: Grid, w: torch.Tensor) -> torch.Tensor:
+        """Weights ``(K, M)`` (``M`` columns) on the padded grid, as :func:`grid_contract`
+        reads them: ``(m, M m^(n-1))``."""
+        K, M = w.shape
+        n, m = self.n, grid.m
+        pad = w.new_zeros(m**n, M).index_copy(0, grid.index.to(w.device), w)  # (m^n, M)
+        return pad.reshape(m ** (n - 1), m, M).permute(1, 2, 0).reshape(m, M * m ** (n - 1))
 
     def _check(self, x: torch.Tensor) -> None:
         check_last_dim(x, "x", self.n)

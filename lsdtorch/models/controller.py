@@ -13,8 +13,8 @@ from torch import nn
 
 from .._validation import check_choice, check_last_dim
 from ..exceptions import ShapeError
-from .basis import GaussianRBF, without_grad
-from .energy import Energy
+from .basis import GaussianRBF, cached, grid_contract, grid_factors, without_grad
+from .energy import Energy, _tracing
 
 __all__ = ["Controller"]
 
@@ -105,6 +105,10 @@ class Controller(nn.Module):
         in them; differentiable); ``C`` of them need ``x`` of shape ``(C, ..., n)``.
         """
         check_last_dim(x, "x", self.n)
+        if weights is None:
+            fast = self._grid_forward(x, energy_grad)
+            if fast is not None:
+                return fast
         W, wv = self._matrices(x.dtype, weights)
         shape = x.shape
         if wv.ndim:  # C weight vectors: x as (C, P, n), one batch of states each
@@ -127,6 +131,34 @@ class Controller(nn.Module):
         if energy_grad is None:
             energy_grad = self.energy.grad(x)
         return (f + wv * energy_grad).reshape(shape)
+
+    def _grid_forward(self, x: torch.Tensor, energy_grad: torch.Tensor | None) -> torch.Tensor | None:
+        """``f(x)`` from per-axis factors (:meth:`GaussianRBF.grid`, as
+        :meth:`Energy._grid_derivatives`); ``None`` where that does not apply."""
+        if _tracing() or (self.weights.requires_grad and torch.is_grad_enabled()):
+            return None
+        rbf = self.rbf
+        grid = rbf.grid()
+        if grid is None:
+            return None
+        n, k = self.n, len(rbf)
+        w = self.weights
+
+        def make() -> torch.Tensor:
+            W = w.detach()[:-1].reshape(k, n if self.structure == "diagonal" else n * n)
+            return rbf.grid_weights(grid, W)
+
+        Wt = cached(self, "grid_weights", (w, rbf.centers, rbf.inv_var), make)
+        flat = x.reshape(-1, n)
+        M = n if self.structure == "diagonal" else n * n
+        out = grid_contract(grid, grid_factors(grid, flat), Wt.to(x.dtype), M)  # (B, M, n + 1)
+        if self.structure == "diagonal":  # f_j = sum_i W_ij d phi_i / d x_j
+            f = out[:, :, 1:].diagonal(dim1=1, dim2=2)
+        else:  # f_j = sum_il W_ijl d phi_i / d x_l
+            f = out[:, :, 1:].reshape(-1, n, n, n).diagonal(dim1=2, dim2=3).sum(-1)
+        if energy_grad is None:
+            energy_grad = self.energy.grad(x)
+        return f.reshape(x.shape) + w[-1].to(x.dtype) * energy_grad
 
     def features(self, x: torch.Tensor, energy_grad: torch.Tensor | None = None) -> torch.Tensor:
         """``d f / d theta``: ``(..., n) -> (..., n, n_vars)``.

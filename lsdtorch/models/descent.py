@@ -62,6 +62,17 @@ def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.T
     return v.clone()
 
 
+def _norm(x: torch.Tensor) -> torch.Tensor:
+    """``|x|`` over the last axis, keepdim; in eager mode without overflow where ``x * x``
+    would (far states): there the largest entry is factored out first."""
+    r = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+    if _tracing() or bool(torch.isfinite(r).all()):
+        return r
+    m = x.abs().amax(-1, keepdim=True)
+    scaled = m * torch.linalg.vector_norm(x / torch.where(m > 0, m, 1.0), dim=-1, keepdim=True)
+    return torch.where(torch.isinf(r) & torch.isfinite(m), scaled, r)
+
+
 def _off(value: float | None, off: float) -> float:
     return off if value is None else float(value)
 
@@ -207,7 +218,14 @@ class DescentLaw(nn.Module):
     def values(self) -> dict[str, float]:
         """The hyperparameters (:data:`PARAMETERS`) as plain numbers, ``rate_speed``
         defaulting to ``max_speed`` (what the law reads; ``inf`` / ``0``: off)."""
-        q = {k: float(getattr(self, k)) for k in self.PARAMETERS}
+        # one stack and one transfer rather than a float() per buffer (a call's overhead)
+        q = dict(
+            zip(
+                self.PARAMETERS,
+                torch.stack([getattr(self, k) for k in self.PARAMETERS]).tolist(),
+                strict=True,
+            )
+        )
         if not math.isfinite(q["rate_speed"]):
             q["rate_speed"] = q["max_speed"]
         return q
@@ -242,8 +260,9 @@ class DescentLaw(nn.Module):
             floor = p["min_descent_speed"] * (zn / p["min_descent_radius"]).clamp_max(1.0)
             rho = torch.maximum(rho, floor)
         if value is not None and (tracing or p["rate"] > 0):
-            tiny = torch.finfo(gn.dtype).tiny ** 0.5
-            want = p["rate"] * value.clamp_min(0) / gn.clamp_min(tiny)
+            info = torch.finfo(gn.dtype)
+            # V clamped to the largest float: finite where V itself overflows (|z| ~ 1e154)
+            want = p["rate"] * value.clamp(0, info.max) / gn.clamp_min(info.tiny**0.5)
             rho = torch.maximum(rho, want.clamp_max(p["rate_speed"]))
         return rho
 
@@ -279,17 +298,17 @@ class DescentLaw(nn.Module):
         first (so ``v`` is pure descent there).
         """
         if value is None or g is None:
-            value, g, hessian = energy.derivatives(z, hessian=self.needs_hessian)
+            value, g, hessian = energy.derivatives(z, hessian=_tracing())
         p = self._params(z.dtype)
         u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, 0.0)
         tiny = torch.finfo(z.dtype).tiny ** 0.5
-        g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
-        gn = g2.sqrt()
-        zn = torch.linalg.vector_norm(z, dim=-1, keepdim=True)
-        margin = gn * self._rho(zn, gn, value.unsqueeze(-1), p)
-        excess = torch.relu((g * u).sum(-1, keepdim=True) + margin)
-        v = u - (excess / g2.clamp_min(tiny)) * g  # 1. projection
-        v = self._bounded(energy, z, v, g, gn, hessian, p)  # 3.-4.
+        gn = _norm(g)  # (..., 1), no overflow at far states
+        ghat = g / gn.clamp_min(tiny)
+        zn = _norm(z)
+        rho = self._rho(zn, gn, value.unsqueeze(-1), p)
+        # 1. projection, g . v <= -|g| rho, written with g / |g| (no |g|^2 to overflow)
+        v = u - torch.relu((ghat * u).sum(-1, keepdim=True) + rho) * ghat
+        v = self._bounded(energy, z, v, g, gn, hessian, p, ghat)  # 3.-4.
         stationary = gn < p["stationary_tol"]
         if not _tracing() and not bool(stationary.any()):
             return v
@@ -305,19 +324,21 @@ class DescentLaw(nn.Module):
         gn: torch.Tensor,
         hessian: torch.Tensor | None,
         p: dict[str, float | torch.Tensor],
+        ghat: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Steps 3-4: ``|v| <= max_speed`` and ``V(z + dt v) < V(z)``, keeping the descent
-        (``p``: :meth:`_params`).
+        (``p``: :meth:`_params`; ``ghat = g / |g|`` when known).
 
         "No bound" is a huge finite speed rather than ``inf``, so that no ``inf * 0`` turns
         a gradient into NaN.
         """
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         huge = torch.finfo(z.dtype).max ** 0.25
-        ghat = g / gn.clamp_min(tiny)
+        if ghat is None:
+            ghat = g / gn.clamp_min(tiny)
         a = -(ghat * v).sum(-1, keepdim=True)  # speed along -g (>= rho >= 0)
         w = v + a * ghat  # the part across g
-        wn = torch.linalg.vector_norm(w, dim=-1, keepdim=True)
+        wn = _norm(w)
         S = p["max_speed"]
         S = S.clamp_max(huge) if isinstance(S, torch.Tensor) else min(S, huge)
         # q: the largest speed along -g at which a step of dt still descends ("huge" without dt)
@@ -373,20 +394,33 @@ class DescentLaw(nn.Module):
             return (scale / K.clamp_min(tiny)).clamp_max(huge)
         scale = 2 * (1 - STEP_SLACK) * gn / max(float(step), tiny)
         n = z.shape[-1]
-        H = energy.hessian(z) if hessian is None else hessian
-        Hn = torch.linalg.matrix_norm(H).unsqueeze(-1)  # Frobenius >= spectral
-        K = Hn + energy.third_derivative_sup().to(z.dtype) * reach.detach() / 3
-        q = (scale / K.clamp_min(tiny)).clamp_max(huge)
+        M3 = self._third_sup(energy, z.dtype)
         a0 = a.clamp_max(S)
+        if hessian is None:
+            # the cell-wise bound of ||Hess V||_F (no Hessian); the exact one on the other rows
+            Hn = energy.curvature_bound(z)
+        else:
+            Hn = torch.linalg.matrix_norm(hessian).unsqueeze(-1)  # Frobenius >= spectral
+        K = Hn + M3 * reach.detach() / 3
+        q = (scale / K.clamp_min(tiny)).clamp_max(huge)
         settled = (q >= a0) & (a0 * (q - a0) >= wn * wn)
         rows = ~settled.reshape(-1)
         if bool(rows.any()):  # the local bound where the global one may change the velocity
             flat_z, flat_r = z.reshape(-1, n)[rows], reach.reshape(-1)[rows].detach()
-            M3 = energy.third_derivative_bound(flat_z.detach(), flat_r)
-            K_local = Hn.reshape(-1)[rows] + M3 * flat_r / 3
+            if hessian is None:
+                Hn_rows = torch.linalg.matrix_norm(energy.hessian(flat_z))
+            else:
+                Hn_rows = Hn.reshape(-1)[rows]
+            M3_local = energy.third_derivative_bound(flat_z.detach(), flat_r)
+            K_local = Hn_rows + M3_local * flat_r / 3
             q_local = (scale.reshape(-1)[rows] / K_local.clamp_min(tiny)).clamp_max(huge)
             q = q.reshape(-1).index_put((rows.nonzero().squeeze(-1),), q_local).reshape(q.shape)
         return q
+
+    @staticmethod
+    def _third_sup(energy: Energy, dtype: torch.dtype) -> float:
+        """:meth:`Energy.third_derivative_sup` as a plain number."""
+        return float(energy.third_derivative_sup())
 
     def _escape(
         self, energy: Energy, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor

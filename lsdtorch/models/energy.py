@@ -10,15 +10,21 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import torch
 from torch import nn
 
 from .._validation import check_last_dim
 from ..exceptions import ShapeError
-from .basis import GaussianRBF, quadratic_bowl, without_grad
+from .basis import GaussianRBF, cached, grid_contract, grid_factors, quadratic_bowl, without_grad
 
-__all__ = ["Energy", "hessian_envelope"]
+__all__ = ["CurvatureTable", "Energy", "frobenius_envelope", "hessian_envelope"]
+
+
+def _tracing() -> bool:
+    """Under ``torch.compile`` / ``torch.export``: the plain, cache-free paths."""
+    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
 
 #: ``G`` peaks at ``rho = sqrt(3)`` with ``2 exp(-3/2)``; ``exp(-rho^2 / 2)`` reaches that value here.
 _G_PEAK = 2 * math.exp(-1.5)
@@ -62,6 +68,76 @@ def _envelope_table(dtype: torch.dtype, device) -> torch.Tensor:
     (``G(12) < 1e-29``)."""
     rho = torch.arange(_TABLE_RANGE * _TABLE_STEPS + 1, dtype=torch.float64) / _TABLE_STEPS
     return torch.cat([hessian_envelope(rho), rho.new_zeros(1)]).to(dtype=dtype, device=device)
+
+
+def frobenius_envelope(rho: torch.Tensor, n: int) -> torch.Tensor:
+    """``F(rho) >= sup_{r >= rho} ||Hess phi||_F s^2``, elementwise, for a Gaussian in ``n`` dimensions.
+
+    ``||Hess phi||_F = sqrt((r^2 - 1)^2 + n - 1) exp(-r^2 / 2) / s^2`` at distance ``r s``
+    (eigenvalues ``(r^2 - 1) phi / s^2`` once and ``-phi / s^2`` ``n - 1`` times), at most
+    both ``sqrt(n) G(r)`` and ``G(r) + sqrt(n - 1) exp(-r^2 / 2)``
+    (:func:`hessian_envelope` ``G``, ``|r^2 - 1| <= max(1, r^2 - 1)``); both decrease in ``r``.
+    """
+    G = hessian_envelope(rho)
+    return torch.minimum(math.sqrt(n) * G, G + math.sqrt(n - 1) * torch.exp(-0.5 * rho * rho))
+
+
+#: The curvature table (:meth:`Energy.curvature_bound`): about this many cells, a margin of
+#: this many widths round the centres (beyond it one bound holds), cells enlarged by this
+#: fraction against rounding at their faces, and bounds by this factor against the rounding
+#: of the Hessian they stand in for.
+_TABLE_CELLS = 16384
+_TABLE_MARGIN = 5.0
+_TABLE_FACE = 1e-2
+_TABLE_SAFETY = 1e-4
+
+
+class CurvatureTable(NamedTuple):
+    """Cell-wise bounds of ``||Hess V||_F`` (:meth:`Energy.curvature_table`)."""
+
+    offset: torch.Tensor  # (n,): 1 - lo / h, so that z / h + offset is the bordered cell index
+    inv_h: torch.Tensor  # (n,): 1 / cell side
+    limit: float  # N + 1: the last (border) cell index along an axis
+    strides: torch.Tensor  # (n,): flat strides of the (N + 2)^n table
+    bounds: torch.Tensor  # ((N + 2)^n,)
+
+
+def _curvature_table(energy: Energy) -> CurvatureTable:
+    """Build :class:`CurvatureTable` (float64): inner cells over the centres' box grown by
+    ``_TABLE_MARGIN`` widths, one border cell on each side for everything beyond."""
+    w = energy.weights.detach().double()
+    c = energy.rbf.centers.detach().double()
+    s = energy.rbf.widths.detach().double()
+    n = c.shape[1]
+    coeff = w[1:].abs() / s**2  # (K,)
+    bowl = 2 * float(w[0].abs()) * math.sqrt(n)
+    margin = _TABLE_MARGIN * float(s.max())
+    lo, hi = c.amin(0) - margin, c.amax(0) + margin
+    N = max(1, int(_TABLE_CELLS ** (1 / n)))
+    h = (hi - lo) / N
+    axes = [lo[j] + (torch.arange(N, dtype=torch.float64) + 0.5) * h[j] for j in range(n)]
+    centres = torch.stack([a.reshape(-1) for a in torch.meshgrid(*axes, indexing="ij")], -1)
+    half = 0.5 * float(h.norm()) * (1 + _TABLE_FACE)  # a cell (a little enlarged) in this ball
+    inner = torch.cat(
+        [
+            frobenius_envelope((torch.cdist(p, c) - half).clamp_min(0) / s, n) @ coeff
+            for p in centres.split(4096)
+        ]
+    )
+    # beyond the box every centre is at least `margin` away (less a rounding of the index)
+    far = float(frobenius_envelope((1 - _TABLE_FACE) * margin / s, n) @ coeff)
+    table = torch.full((N + 2,) * n, far, dtype=torch.float64)
+    table[(slice(1, N + 1),) * n] = inner.reshape((N,) * n)
+    bounds = (bowl + table.reshape(-1)) * (1 + _TABLE_SAFETY)
+    strides = torch.tensor([(N + 2) ** (n - 1 - j) for j in range(n)], dtype=torch.float64)
+    return CurvatureTable(1 - lo / h, 1 / h, float(N + 1), strides, bounds)
+
+
+def _up(bounds: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``bounds`` in ``like``'s dtype and device, rounded up (never below the float64 value)."""
+    b = bounds.to(like)
+    low = b.double() < bounds.to(like.device)
+    return torch.where(low, torch.nextafter(b, torch.full_like(b, math.inf)), b)
 
 
 def _grad_envelope(rho: torch.Tensor) -> torch.Tensor:
@@ -156,6 +232,10 @@ class Energy(nn.Module):
         value (...), grad (..., n), hessian (..., n, n) or None
         """
         check_last_dim(x, "x", self.n)
+        if weights is None and not hessian:
+            fast = self._grid_derivatives(x)
+            if fast is not None:
+                return fast
         w = self.weights.to(x.dtype) if weights is None else weights.to(x.dtype)
         w0 = w[..., 0]
         if w.ndim > 1:  # (C,) -> (C, 1, ..., 1) against the states' batch axes
@@ -168,6 +248,37 @@ class Energy(nn.Module):
             eye = torch.eye(self.n, dtype=x.dtype, device=x.device)
             H = H + 2.0 * w0.unsqueeze(-1) * eye if w.ndim > 1 else H + 2.0 * w0 * eye
         return value, grad, H
+
+    def _grid_derivatives(
+        self, x: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, None] | None:
+        """``V`` and ``grad V`` from per-axis factors (:meth:`GaussianRBF.grid`): ``n m``
+        exponentials per state instead of ``K`` and no ``(..., K)`` temporary; ``None``
+        when the bases are no grid, under tracing, or when the weights carry a gradient.
+
+        The same numbers as :meth:`GaussianRBF.weighted` up to rounding (each ``phi_i`` a
+        product of exponentials rather than one), and finite at any finite ``x``.
+        """
+        if _tracing() or (self.weights.requires_grad and torch.is_grad_enabled()):
+            return None
+        rbf = self.rbf
+        grid = rbf.grid()
+        if grid is None:
+            return None
+        w = self.weights
+        Wt = cached(
+            self,
+            "grid_weights",
+            (w, rbf.centers, rbf.inv_var),
+            lambda: rbf.grid_weights(grid, w.detach()[1:, None]),
+        )
+        n = self.n
+        flat = x.reshape(-1, n)
+        out = grid_contract(grid, grid_factors(grid, flat), Wt.to(x.dtype), 1)  # (B, 1, n + 1)
+        w0 = w[0].to(x.dtype)
+        value = w0 * (flat * flat).sum(-1) + out[:, 0, 0]
+        grad = 2.0 * w0 * flat + out[:, 0, 1:]
+        return value.reshape(x.shape[:-1]), grad.reshape(x.shape), None
 
     # -- features: V, grad V and Hess V are linear in theta ------------------------------
     def value_features(self, x: torch.Tensor) -> torch.Tensor:
@@ -253,7 +364,47 @@ class Energy(nn.Module):
         """A bound of the third derivative's norm on all of R^n: :meth:`third_derivative_bound`
         over every ball (each Gaussian at its peak ``G_3(0) / s_i^3``); a ``()`` tensor."""
         w = self.weights.detach()
-        return _G3_PEAK * (w[1:].abs() @ self.rbf.inv_var.to(w.dtype) ** 1.5)
+        if _tracing():
+            return _G3_PEAK * (w[1:].abs() @ self.rbf.inv_var.to(w.dtype) ** 1.5)
+        return cached(
+            self,
+            "third_sup",
+            (w, self.rbf.inv_var),
+            lambda: _G3_PEAK * (w[1:].abs() @ self.rbf.inv_var.to(w.dtype) ** 1.5),
+        )
+
+    def curvature_table(self) -> CurvatureTable:
+        """Cell-wise upper bounds of ``||Hess V||_F`` (float64), built once per energy (on
+        first use, about 20 ms; rebuilt when the weights, centres or widths change) and
+        kept outside the module, so checkpoints are unchanged.
+
+        The cells tile the centres' bounding box grown by five widths (about 16,384 of
+        them); a cell's bound is ``2 |w_0| sqrt(n) + sum_i |w_i| F(rho_i) / s_i^2`` with the
+        decreasing envelope :func:`frobenius_envelope` at the nearest distance
+        ``rho_i = (|p - c_i| - r)_+ / s_i`` of the ball (centre ``p``, radius ``r`` a little
+        over the half diagonal) that holds the cell; states beyond the box share one
+        border bound (every centre at least five widths away).  :meth:`curvature_bound`
+        looks it up.
+        """
+        w, rbf = self.weights, self.rbf
+        return cached(self, "curvature", (w, rbf.centers, rbf.inv_var), lambda: _curvature_table(self))
+
+    def curvature_bound(self, z: torch.Tensor) -> torch.Tensor:
+        """An upper bound of ``||Hess V(z)||_F`` (hence of the spectral norm) from
+        :meth:`curvature_table`: one lookup per state, no pass over the centres.
+        ``(..., n) -> (..., 1)``, in ``z``'s dtype (a NaN state gets the border bound)."""
+        t = self.curvature_table()
+        if t.bounds.dtype != z.dtype or t.bounds.device != z.device:
+            t = cached(
+                self,
+                f"curvature:{z.dtype}:{z.device}",
+                (t.bounds,),
+                lambda: CurvatureTable(
+                    t.offset.to(z), t.inv_h.to(z), t.limit, t.strides.to(z), _up(t.bounds, z)
+                ),
+            )
+        cell = torch.addcmul(t.offset, z, t.inv_h).floor_().nan_to_num_(0.0).clamp_(0, t.limit)
+        return t.bounds[(cell @ t.strides).long()].unsqueeze(-1)
 
     def bowl_radius(self) -> float:
         """A radius ``R`` beyond which the bowl dominates: ``x . grad V(x) > 0`` for ``|x| >= R``.

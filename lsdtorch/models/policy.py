@@ -34,7 +34,7 @@ from .._validation import (
     check_positive,
     check_state,
 )
-from ..exceptions import ConfigError, ShapeError
+from ..exceptions import ConfigError, DataError, ShapeError
 from .controller import Controller
 from .descent import DescentLaw, _tracing
 from .energy import Energy
@@ -409,29 +409,55 @@ class StablePolicy(nn.Module):
         ``g = grad V(z)`` may be passed when known.  Differentiable in ``z`` and ``u``;
         ``docs/stabilizer.md`` derives it.
         """
-        value, grad, H = self.energy_model.derivatives(z, hessian=self.law.needs_hessian)
+        value, grad, H = self.energy_model.derivatives(z, hessian=_tracing())
         return self.law(self.energy_model, z, u, value, grad if g is None else g, H)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``xdot``: ``(..., n)`` data-coordinate states -> ``(..., n)`` velocities.
 
-        ``x`` must be a floating tensor (else :class:`~lsdtorch.exceptions.DataError`).
+        ``x`` must be a floating tensor (else :class:`~lsdtorch.exceptions.DataError`) on
+        the policy's device.  It is computed in the policy's dtype (that of its energy's
+        weights; float32 in float32: no bound needs float64) and returned in ``x``'s: a
+        float16, bfloat16 or float32 state into a float64 policy gives the float64
+        answer, rounded once; a float64 state into a float32 policy the float32 one.  Any finite state gives a finite velocity (far
+        states included: no square of ``|x|`` is formed where it would overflow).
+
+        One state and small batches take one pass (validation once, no chunk loop, no
+        Hessian: the discrete-time step bound reads a cell-wise curvature table and
+        computes the exact local bound only on the rows where the table could change the
+        velocity, :class:`~lsdtorch.models.DescentLaw`); batches of more than
+        ``chunk_size`` states go in chunks of that many.
+
         NaN policy: rows are independent, a row holding NaN/inf gives a non-finite
         velocity and leaves the other rows' velocities unchanged (no error, so a batch
         of rollouts keeps going; :func:`~lsdtorch.check.converge` flags such rows).
         """
         check_state(x, "x", self.n)
+        origin = self.frame.origin
+        if x.device != origin.device and not _tracing():
+            hint = (
+                "the meta device holds no values; evaluate real states"
+                if x.device.type == "meta"
+                else f"move it with x.to({str(origin.device)!r}) or the policy with policy.to(x.device)"
+            )
+            raise DataError(f"x: expected a tensor on the policy's device {origin.device}, got {x.device} ({hint})")
+        out, work = x.dtype, self.energy_model.weights.dtype
+        if work != out:
+            x = x.to(work)
         c = self.chunk_size
+        if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
+            raise ConfigError(f"chunk_size: expected a positive integer or None, got {c!r}")
         if c is not None and not _tracing() and x.numel() > c * self.n:
             flat = x.reshape(-1, self.n)
-            v = torch.cat([self._forward(xc) for xc in flat.split(c)])
-            return v.reshape(x.shape)
-        return self._forward(x)
+            v = torch.cat([self._forward(xc) for xc in flat.split(c)]).reshape(x.shape)
+        else:
+            v = self._forward(x)
+        return v if work == out else v.to(out)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         z = self.frame.to_canonical(x)
-        hessian = self.project and self.law.needs_hessian
-        value, g, H = self.energy_model.derivatives(z, hessian=hessian)
+        # the Hessian only for the traced, branch-free law; eager: cell bounds, exact rows
+        value, g, H = self.energy_model.derivatives(z, hessian=self.project and _tracing())
         u = self.base_velocity(x, z, g)
         v = self.law(self.energy_model, z, u, value, g, H) if self.project else u
         if self.barrier is not None:
