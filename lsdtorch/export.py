@@ -25,7 +25,7 @@ from torch import nn
 from ._validation import as_tensor, check_last_dim
 from .exceptions import ConfigError, LSDError
 
-__all__ = ["export_policy", "load_exported"]
+__all__ = ["ExportedPolicy", "export_policy", "load_exported"]
 
 
 def export_policy(
@@ -128,8 +128,9 @@ def load_exported(path: str | os.PathLike, *, trusted: bool = False) -> nn.Modul
 
     Returns
     -------
-    nn.Module
-        ``(B, n) -> (B, n)``.
+    ExportedPolicy
+        ``(..., n) -> (..., n)`` (the program's ``(B, n)`` batches, any leading shape in
+        and out; a wrong last axis is a :class:`~lsdtorch.exceptions.ShapeError`).
 
     Raises
     ------
@@ -139,7 +140,47 @@ def load_exported(path: str | os.PathLike, *, trusted: bool = False) -> nn.Modul
     """
     if not trusted:
         _check_archive(os.fspath(path))
-    return torch.export.load(os.fspath(path)).module()
+    program = torch.export.load(os.fspath(path))
+    return ExportedPolicy(program.module(), *_input_spec(program))
+
+
+def _input_spec(program: torch.export.ExportedProgram) -> tuple[int | None, torch.dtype | None]:
+    """The state dimension and dtype of the program's one input, where it states them."""
+    names = set(program.graph_signature.user_inputs)
+    for node in program.graph.nodes:
+        val = node.meta.get("val") if node.op == "placeholder" and node.name in names else None
+        if isinstance(val, torch.Tensor) and val.ndim == 2:
+            n = val.shape[-1]
+            return (n if isinstance(n, int) else None), val.dtype
+    return None, None
+
+
+class ExportedPolicy(nn.Module):
+    """An exported program (:func:`load_exported`) that takes states of any batch shape.
+
+    The program itself takes ``(B, n)`` in its dtype; this wrapper reshapes ``(n,)`` and
+    ``(..., n)`` to ``(B, n)`` and back, computes in the program's dtype and returns in
+    the input's, and says what it expected where the last axis is not ``n``.
+    """
+
+    def __init__(self, program: nn.Module, n: int | None, dtype: torch.dtype | None):
+        super().__init__()
+        self.program = program
+        self.n = n
+        self.dtype = dtype
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from ._validation import check_state
+
+        if self.n is None:  # a program that does not state its input: as it is
+            return self.program(x)
+        check_state(x, "x", self.n)
+        flat = x.reshape(-1, self.n)
+        if self.dtype is not None and flat.dtype != self.dtype:
+            flat = flat.to(self.dtype)
+        if flat.shape[0] == 0:
+            return x.new_empty(x.shape)
+        return self.program(flat).to(x.dtype).reshape(x.shape)
 
 
 def _check_archive(path: str) -> None:

@@ -28,7 +28,9 @@ def _planted(gen, n: int = 2, per: int = 9, width: float = 0.05) -> Energy:
     curvature up to about 1e6, concentrated at the centres."""
     lo, hi = -torch.ones(n, dtype=F64), torch.ones(n, dtype=F64)
     c = grid_centers(lo, hi, per)
-    w = torch.cat([torch.tensor([0.5], dtype=F64), 50 * torch.randn(len(c), generator=gen, dtype=F64)])
+    w = torch.cat(
+        [torch.tensor([0.5], dtype=F64), 50 * torch.randn(len(c), generator=gen, dtype=F64)]
+    )
     return Energy(GaussianRBF(c, width), w)
 
 
@@ -69,7 +71,12 @@ def test_curvature_bound_holds_between_cells(gen, jitter):
     z = _cell_lattice(energy, jitter)
     exact = _exact_frobenius(energy, z)
     assert bool((energy.curvature_bound(z).squeeze(-1) >= exact).all())
-    assert bool((energy.to(torch.float32).curvature_bound(z.float()).squeeze(-1).double() >= exact * (1 - 1e-5)).all())
+    assert bool(
+        (
+            energy.to(torch.float32).curvature_bound(z.float()).squeeze(-1).double()
+            >= exact * (1 - 1e-5)
+        ).all()
+    )
 
 
 def test_curvature_bound_beyond_the_table_and_at_any_state(gen):
@@ -81,8 +88,14 @@ def test_curvature_bound_beyond_the_table_and_at_any_state(gen):
     z = torch.cat([far, edge])
     bound = energy.curvature_bound(z).squeeze(-1)
     assert bool(torch.isfinite(bound).all())
-    assert bool((bound >= _exact_frobenius(energy, edge).new_zeros(len(z)).index_copy(
-        0, torch.arange(3, 6), _exact_frobenius(energy, edge))).all())
+    assert bool(
+        (
+            bound
+            >= _exact_frobenius(energy, edge)
+            .new_zeros(len(z))
+            .index_copy(0, torch.arange(3, 6), _exact_frobenius(energy, edge))
+        ).all()
+    )
     nan = energy.curvature_bound(torch.tensor([[float("nan"), 0.0]], dtype=F64))
     assert bool(torch.isfinite(nan).all())  # a NaN state looks up a border cell, no error
 
@@ -124,7 +137,9 @@ def test_the_cheap_bound_gives_the_exact_bound_velocity(gen, period):
         value, g, _ = energy.derivatives(z)
         u = slow.base(z, energy_grad=g)
         cheap = law(energy, z, u, value, g, None)
-        torch.testing.assert_close(cheap, law(energy, z, u, value, g, energy.hessian(z)), rtol=0, atol=0)
+        torch.testing.assert_close(
+            cheap, law(energy, z, u, value, g, energy.hessian(z)), rtol=0, atol=0
+        )
         torch.testing.assert_close(slow(x), slow.frame.velocity_to_data(cheap), rtol=0, atol=0)
         free = copy.deepcopy(law)
         free.dt.fill_(0.0)
@@ -165,7 +180,13 @@ def test_per_axis_gaussians_equal_the_general_formula(gen):
             torch.testing.assert_close(ctrl(z), ctrl(z, weights=ctrl.weights), rtol=0, atol=1e-12)
     scattered = GaussianRBF(torch.randn(20, 2, generator=gen, dtype=F64), 0.3)
     assert scattered.grid() is None
-    assert GaussianRBF(grid_centers(-torch.ones(2), torch.ones(2), 3).double(), torch.linspace(0.2, 0.4, 9, dtype=F64)).grid() is None
+    assert (
+        GaussianRBF(
+            grid_centers(-torch.ones(2), torch.ones(2), 3).double(),
+            torch.linspace(0.2, 0.4, 9, dtype=F64),
+        ).grid()
+        is None
+    )
 
 
 def test_one_state_small_batches_and_chunks_equal_one_pass(gen):
@@ -176,7 +197,9 @@ def test_one_state_small_batches_and_chunks_equal_one_pass(gen):
         whole = policy(x)
         one = torch.stack([policy(xi) for xi in x])
         torch.testing.assert_close(one, whole, rtol=0, atol=1e-12)
-        torch.testing.assert_close(policy(x.reshape(3, 20, 2)), whole.reshape(3, 20, 2), rtol=0, atol=1e-12)
+        torch.testing.assert_close(
+            policy(x.reshape(3, 20, 2)), whole.reshape(3, 20, 2), rtol=0, atol=1e-12
+        )
         chunked = stabilize(policy.base, policy)
         chunked.chunk_size = 7
         unchunked = stabilize(policy.base, policy)
@@ -188,8 +211,17 @@ def test_one_state_small_batches_and_chunks_equal_one_pass(gen):
 def test_a_bad_chunk_size_is_a_clear_error(bad):
     V = Energy(GaussianRBF(torch.zeros(1, 2, dtype=F64), 1.0))
     with pytest.raises(ConfigError, match="chunk_size"):
-        StablePolicy(V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.1, chunk_size=bad)
-    policy = StablePolicy(V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.1)
+        StablePolicy(
+            V,
+            torch.nn.Identity(),
+            goal=[0.0, 0.0],
+            workspace=[[-1, -1], [1, 1]],
+            sigma=0.1,
+            chunk_size=bad,
+        )
+    policy = StablePolicy(
+        V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.1
+    )
     policy.chunk_size = bad  # e.g. from a hand-edited checkpoint
     with pytest.raises(ConfigError, match="chunk_size"):
         policy(torch.zeros(3, 2, dtype=F64))
@@ -215,9 +247,10 @@ def test_far_states_give_finite_bounded_velocities(scale):
         assert bool(torch.isfinite(v).all())
         assert bool((v.norm(dim=-1) <= policy.max_speed * (1 + 1e-9)).all())
         assert bool(((v * d).sum(-1) < 0).all())  # towards the goal
-        v32 = policy.to(torch.float32)(policy.goal.float() + 1e30 * d.float()) if scale == 1e150 else v
+        p32 = copy.deepcopy(policy).to(torch.float32)
+        v32 = p32(p32.goal + min(scale, 1e30) * d.float())  # float32 overflows its squares at 2e19
         assert bool(torch.isfinite(v32).all())
-    policy.to(F64)
+        assert bool(((v32 * d.float()).sum(-1) < 0).all())
 
 
 def test_a_rollout_from_1e300_stays_finite():
@@ -226,7 +259,8 @@ def test_a_rollout_from_1e300_stays_finite():
     with torch.no_grad():
         traj = rollout(policy, x0, dt=policy.dt, n_steps=200)
     assert bool(torch.isfinite(traj).all())
-    assert bool((traj[0, -1] - policy.goal).norm() < (x0[0] - policy.goal).norm())
+    with torch.no_grad():  # at the policy's bounded speed, towards the goal (1e300 is far)
+        assert bool((policy(traj[0, -1]) * (x0[0] - policy.goal) / 1e300).sum() < 0)
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])

@@ -344,9 +344,10 @@ class GaussianRBF(nn.Module):
         m = (b @ c).unsqueeze(-1)  # (..., n, 1)
         cc = (c.unsqueeze(-1) * c.unsqueeze(-2)).reshape(-1, n * n)  # (K, n*n)
         xo = x.unsqueeze(-1)  # (..., n, 1)
-        H = (b @ cc).reshape(*x.shape[:-1], n, n) + b.sum(-1)[..., None, None] * (
-            xo * xo.transpose(-1, -2)
-        )
+        sb = b.sum(-1)[..., None, None]
+        # x x^T overflows at far states, where every b_i is 0: 0 there, not inf * 0
+        far = torch.where(sb != 0, sb * (xo * xo.transpose(-1, -2)), 0.0)
+        H = (b @ cc).reshape(*x.shape[:-1], n, n) + far
         H = H - xo * m.transpose(-1, -2) - m * xo.transpose(-1, -2)
         eye = torch.eye(n, dtype=x.dtype, device=x.device)
         return value, grad, H - sa.unsqueeze(-1) * eye

@@ -132,7 +132,9 @@ class Controller(nn.Module):
             energy_grad = self.energy.grad(x)
         return (f + wv * energy_grad).reshape(shape)
 
-    def _grid_forward(self, x: torch.Tensor, energy_grad: torch.Tensor | None) -> torch.Tensor | None:
+    def _grid_forward(
+        self, x: torch.Tensor, energy_grad: torch.Tensor | None
+    ) -> torch.Tensor | None:
         """``f(x)`` from per-axis factors (:meth:`GaussianRBF.grid`, as
         :meth:`Energy._grid_derivatives`); ``None`` where that does not apply."""
         if _tracing() or (self.weights.requires_grad and torch.is_grad_enabled()):

@@ -26,6 +26,11 @@ def _tracing() -> bool:
     """Under ``torch.compile`` / ``torch.export``: the plain, cache-free paths."""
     return torch.compiler.is_compiling() or torch.compiler.is_exporting()
 
+
+#: A distance (in widths) beyond which every envelope below is 0 in float64 (``exp(-800)``
+#: underflows): taken as 0 there, so that a far state gives 0 rather than ``inf * 0``.
+_NEGLIGIBLE = 40.0
+
 #: ``G`` peaks at ``rho = sqrt(3)`` with ``2 exp(-3/2)``; ``exp(-rho^2 / 2)`` reaches that value here.
 _G_PEAK = 2 * math.exp(-1.5)
 _G_KNEE = math.sqrt(-2 * math.log(_G_PEAK))
@@ -40,7 +45,8 @@ def hessian_envelope(rho: torch.Tensor) -> torch.Tensor:
     ``(r^2 - 1) exp(-r^2/2)`` (at ``r = sqrt 3``), then that function itself.
     """
     near = torch.exp(-0.5 * rho * rho)
-    far = (rho * rho - 1) * near
+    # beyond _NEGLIGIBLE the envelope underflows to 0 anyway: 0 there, not inf * 0
+    far = torch.where(rho < _NEGLIGIBLE, (rho * rho - 1) * near, 0.0)
     mid = torch.full_like(rho, _G_PEAK)
     return torch.where(rho <= _G_KNEE, near, torch.where(rho <= math.sqrt(3.0), mid, far))
 
@@ -53,7 +59,7 @@ _G3_PEAK = (_G3_KNEE**3 + 3 * _G3_KNEE) * math.exp(-0.5 * _G3_KNEE**2)  # G_3(0)
 
 def _third_envelope(rho: torch.Tensor) -> torch.Tensor:
     """``G_3(rho) = sup_{r >= rho} (r^3 + 3 r) exp(-r^2 / 2)``, elementwise."""
-    far = (rho**3 + 3 * rho) * torch.exp(-0.5 * rho * rho)
+    far = torch.where(rho < _NEGLIGIBLE, (rho**3 + 3 * rho) * torch.exp(-0.5 * rho * rho), 0.0)
     return torch.where(rho <= _G3_KNEE, torch.full_like(rho, _G3_PEAK), far)
 
 
@@ -249,9 +255,7 @@ class Energy(nn.Module):
             H = H + 2.0 * w0.unsqueeze(-1) * eye if w.ndim > 1 else H + 2.0 * w0 * eye
         return value, grad, H
 
-    def _grid_derivatives(
-        self, x: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, None] | None:
+    def _grid_derivatives(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None] | None:
         """``V`` and ``grad V`` from per-axis factors (:meth:`GaussianRBF.grid`): ``n m``
         exponentials per state instead of ``K`` and no ``(..., K)`` temporary; ``None``
         when the bases are no grid, under tracing, or when the weights carry a gradient.
@@ -387,7 +391,9 @@ class Energy(nn.Module):
         looks it up.
         """
         w, rbf = self.weights, self.rbf
-        return cached(self, "curvature", (w, rbf.centers, rbf.inv_var), lambda: _curvature_table(self))
+        return cached(
+            self, "curvature", (w, rbf.centers, rbf.inv_var), lambda: _curvature_table(self)
+        )
 
     def curvature_bound(self, z: torch.Tensor) -> torch.Tensor:
         """An upper bound of ``||Hess V(z)||_F`` (hence of the spectral norm) from

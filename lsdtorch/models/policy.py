@@ -440,7 +440,9 @@ class StablePolicy(nn.Module):
                 if x.device.type == "meta"
                 else f"move it with x.to({str(origin.device)!r}) or the policy with policy.to(x.device)"
             )
-            raise DataError(f"x: expected a tensor on the policy's device {origin.device}, got {x.device} ({hint})")
+            raise DataError(
+                f"x: expected a tensor on the policy's device {origin.device}, got {x.device} ({hint})"
+            )
         out, work = x.dtype, self.energy_model.weights.dtype
         if work != out:
             x = x.to(work)
