@@ -10,21 +10,28 @@ Times, under ``torch.no_grad()``, for float64 and float32:
   around the 2-D stable policy (``position_dims=(0, 1)``; the LASA policy is re-goaled at the
   home tool position, so the numbers are kinematics + policy cost, not a meaningful motion);
 
+* ``MLP floor`` -- a bare 2-K-K-2 tanh MLP, K the energy's RBF count (the same width as the
+  policy: what any network of that size costs, no guarantee);
+
 for one state (latency: median of many calls) and batches of 1,000 and 100,000 states
-(throughput).  It prints a markdown table and, with ``--docs``, writes it into
+(throughput), and a rollout of the stable policy (``--rollout 10000x1000``: 10,000 starts,
+1,000 Euler steps at the policy's ``dt``, float64).  ``--json`` keeps the figures and
+``--baseline`` (an earlier ``--json``, e.g. of the code before a change, run with that
+code on ``PYTHONPATH``) adds them as "before" columns.  It prints a markdown table and, with ``--docs``, writes it into
 ``docs/benchmarks.md`` between ``<!-- latency:start -->`` and ``<!-- latency:end -->``
 (creating the file, or the section, if missing; the rest of the file is left untouched).
 
 Run::
 
     .venv/bin/python benchmarks/inference_latency.py            # fits LASA "Angle" first
-    .venv/bin/python benchmarks/inference_latency.py --policy outputs/Angle.pt --docs
+    .venv/bin/python benchmarks/inference_latency.py --policy outputs/Angle.lsd --docs
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import json
 import platform
 import re
 import statistics
@@ -77,6 +84,11 @@ def _models(policy: lsdtorch.StablePolicy, dtype: torch.dtype):
         torch.nn.Linear(64, 2),
     ).to(dtype)
     wrapped = lsdtorch.stabilize(mlp, p)
+    K = len(p.energy_model.rbf)
+    floor = torch.nn.Sequential(
+        torch.nn.Linear(2, K), torch.nn.Tanh(), torch.nn.Linear(K, K), torch.nn.Tanh(),
+        torch.nn.Linear(K, 2),
+    ).to(dtype)  # fmt: skip
     robot = load_panda(dtype=dtype)
     task = copy.deepcopy(p)
     home = robot.forward_kinematics(torch.tensor(PANDA_HOME, dtype=dtype))[0]
@@ -100,6 +112,7 @@ def _models(policy: lsdtorch.StablePolicy, dtype: torch.dtype):
         ("stable policy", p, states),
         ("stabilize(MLP)", wrapped, states),
         ("joint-space (Panda)", joint, joints),
+        (f"MLP floor (2-{K}-{K}-2)", floor, states),
     ]
 
 
@@ -107,10 +120,11 @@ def run(policy: lsdtorch.StablePolicy, budget_s: float) -> list[dict]:
     rows = []
     for dtype in (torch.float64, torch.float32):
         for name, fn, sample in _models(policy, dtype):
-            row = {"model": name, "dtype": str(dtype).removeprefix("torch.")}
+            row: dict = {"model": name, "dtype": str(dtype).removeprefix("torch.")}
             with torch.no_grad():
                 for b in BATCHES:
-                    row[b] = _time(fn, sample(b), budget_s if b > 1 else 2 * budget_s)
+                    x = sample(b)
+                    row[b] = _time(fn, x[0] if b == 1 else x, budget_s if b > 1 else 2 * budget_s)
             rows.append(row)
             print(
                 f"  {row['model']:<20} {row['dtype']:<8} "
@@ -120,22 +134,74 @@ def run(policy: lsdtorch.StablePolicy, budget_s: float) -> list[dict]:
     return rows
 
 
-def table(rows: list[dict], command: str, note: str) -> str:
-    lines = [
-        "| model | dtype | 1 state, median (µs) | 1 state, best (µs) | 1,000 states (ms) | 100,000 states (ms) | 100k throughput (M states/s) |",
-        "|---|---|---:|---:|---:|---:|---:|",
+def time_rollout(policy: lsdtorch.StablePolicy, starts: int, steps: int) -> float:
+    """Seconds for ``starts`` Euler rollouts of ``steps`` steps at the policy's ``dt`` (float64)."""
+    from lsdtorch.check import rollout
+
+    lo, hi = policy.workspace
+    g = torch.Generator().manual_seed(0)
+    x0 = lo + (hi - lo) * torch.rand(starts, policy.n, generator=g, dtype=torch.float64)
+    dt = policy.dt or 0.01
+    with torch.no_grad():
+        rollout(policy, x0[:10], dt, 10)  # warm the caches
+        t0 = time.perf_counter()
+        traj = rollout(policy, x0, dt, steps)
+        seconds = time.perf_counter() - t0
+    assert bool(torch.isfinite(traj).all())
+    return seconds
+
+
+def _key(row: dict) -> tuple[str, str]:
+    return row["model"], row["dtype"]
+
+
+def table(
+    rows: list[dict],
+    command: str,
+    note: str,
+    baseline: dict | None = None,
+    roll: dict | None = None,
+) -> str:
+    before = {_key(r): r for r in (baseline or {}).get("rows", [])}
+    cols = [
+        "1 state, median (µs)",
+        "1 state, best (µs)",
+        "1,000 states (ms)",
+        "100,000 states (ms)",
     ]
+    head = "| model | dtype | " + " | ".join(cols)
+    sep = "|---|---|" + "---:|" * len(cols)
+    if before:
+        head += " | before: 1 state, median (µs) | before: 1,000 (ms) | before: 100,000 (ms)"
+        sep += "---:|---:|---:|"
+    lines = [head + " |", sep]
     for r in rows:
-        lines.append(
-            f"| {r['model']} | {r['dtype']} | {r[1][0] * 1e6:.0f} | {r[1][1] * 1e6:.0f} | {r[1000][1] * 1e3:.2f} | "
-            f"{r[100_000][1] * 1e3:.1f} | {100_000 / r[100_000][1] / 1e6:.2f} |"
+        line = (
+            f"| {r['model']} | {r['dtype']} | {r['1'][0] * 1e6:.0f} | {r['1'][1] * 1e6:.0f} | "
+            f"{r['1000'][1] * 1e3:.2f} | {r['100000'][1] * 1e3:.1f} |"
         )
-    head = (
-        f"Wall time per call (batches: best of the repeats), `torch.no_grad()`, {torch.get_num_threads()} threads, torch {torch.__version__}, "
-        f"{platform.processor() or platform.machine()}; policy: {note}. Targets: 1 state ≤ 200 µs, "
-        f"100,000 states ≤ 50 ms.\n\nCommand: `{command}`\n"
+        if before:
+            b = before.get(_key(r))
+            line += (
+                f" {b['1'][0] * 1e6:.0f} | {b['1000'][1] * 1e3:.2f} | {b['100000'][1] * 1e3:.1f} |"
+                if b
+                else " – | – | – |"
+            )
+        lines.append(line)
+    text = (
+        f"Wall time per call (batches: best of the repeats; the median is in `--json`), "
+        f"`torch.no_grad()`, {torch.get_num_threads()} thread(s), torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}; policy: {note}. Targets (issue 30): 1 state "
+        f"≤ 100 µs, 100,000 states ≤ 50 ms (float32) / ≤ 100 ms (float64), 10,000 starts × "
+        f"1,000 steps ≤ 60 s.\n\nCommand: `{command}`\n\n" + "\n".join(lines) + "\n"
     )
-    return head + "\n" + "\n".join(lines) + "\n"
+    if roll:
+        text += f"\nRollout, stable policy (float64, Euler at its `dt`): {roll['starts']:,} starts × {roll['steps']:,} steps in **{roll['seconds']:.1f} s**"
+        b = (baseline or {}).get("rollout")
+        if b and (b["starts"], b["steps"]) == (roll["starts"], roll["steps"]):
+            text += f" (before: {b['seconds']:.1f} s)"
+        text += ".\n"
+    return text
 
 
 def write_docs(section_body: str, path: Path = DOCS) -> None:
@@ -154,18 +220,26 @@ def write_docs(section_body: str, path: Path = DOCS) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", help="a saved StablePolicy (.pt); default: fit LASA Angle")
+    ap.add_argument(
+        "--policy",
+        help="a saved StablePolicy (lsdtorch.save or torch.save); default: fit LASA Angle",
+    )
     ap.add_argument("--shape", default="Angle", help="LASA shape to fit when no --policy (Angle)")
     ap.add_argument(
         "--budget", type=float, default=0.5, help="seconds of repeats per measurement (0.5)"
     )
-    ap.add_argument("--threads", type=int, default=2, help="torch threads (2)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1)")
+    ap.add_argument(
+        "--rollout", default="10000x1000", help="STARTSxSTEPS of the rollout ('' skips)"
+    )
+    ap.add_argument("--json", help="write the figures to this JSON file")
+    ap.add_argument("--baseline", help="an earlier --json: its figures become 'before' columns")
     ap.add_argument("--docs", action="store_true", help="write the table into docs/benchmarks.md")
     ap.add_argument("--out", help="also write the table to this markdown file")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.policy:
-        policy = torch.load(args.policy, weights_only=False)
+        policy = lsdtorch.load(args.policy)
         note = f"`{args.policy}`"
     else:
         t0 = time.perf_counter()
@@ -173,14 +247,23 @@ def main(argv=None) -> None:
         print(f"fitted LASA {args.shape} in {time.perf_counter() - t0:.1f} s")
         note = f"LASA {args.shape} fitted with the default configuration"
     note += f" ({len(policy.energy_model.rbf)} energy RBFs, {len(policy.base.rbf)} controller RBFs, chunk_size={policy.chunk_size})"
-    rows = run(policy, args.budget)
-    cmd = (
-        "python benchmarks/inference_latency.py"
-        + (f" --policy {args.policy}" if args.policy else "")
-        + (" --docs" if args.docs else "")
+    rows = [
+        {k if isinstance(k, str) else str(k): v for k, v in r.items()}
+        for r in run(policy, args.budget)
+    ]
+    roll = None
+    if args.rollout:
+        starts, steps = (int(v) for v in args.rollout.lower().split("x"))
+        roll = {"starts": starts, "steps": steps, "seconds": time_rollout(policy, starts, steps)}
+        print(f"  rollout {starts} x {steps}: {roll['seconds']:.1f} s", flush=True)
+    baseline = json.loads(Path(args.baseline).read_text()) if args.baseline else None
+    cmd = "python benchmarks/inference_latency.py" + "".join(
+        f" {a}" for a in (argv if argv is not None else __import__("sys").argv[1:])
     )
-    md = table(rows, cmd, note)
+    md = table(rows, cmd, note, baseline, roll)
     print("\n" + md)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "rollout": roll}, indent=1))
     if args.out:
         Path(args.out).write_text(md)
     if args.docs:

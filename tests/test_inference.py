@@ -277,7 +277,7 @@ def test_low_precision_inputs_are_computed_in_the_policy_dtype(gen, dtype):
 
 def test_a_float64_state_into_a_float32_policy():
     policy = fitted("Worm").policy
-    p32 = stabilize(policy.base, policy).to(torch.float32)
+    p32 = copy.deepcopy(policy).to(torch.float32)  # (stabilize would share the base)
     x = policy.goal + torch.tensor([[3.0, -2.0], [1.0, 1.0]], dtype=F64)
     with torch.no_grad():
         v = p32(x)

@@ -35,15 +35,17 @@ class Grid(NamedTuple):
     """A basis whose centres are a full Cartesian grid with one width (:meth:`GaussianRBF.grid`).
 
     ``phi_i(x) = prod_j exp(-(x_j - a_{j, i_j})^2 / (2 s^2))``: ``n m`` exponentials per
-    state instead of ``K``.  ``knots (n, m)``: the axes' values (an axis with fewer than
-    ``m`` knots is padded by repeating its last, weighted 0); ``index (K,)``: each centre's
-    flat position in the padded ``m^n`` grid (``ij`` order); ``iv ()``: ``1 / s^2``.
+    state instead of ``K``.  ``knots (n m,)``: the axes' values, axis by axis (an axis with
+    fewer than ``m`` knots is padded by repeating its last, weighted 0); ``spread (n, n m)``:
+    ``x @ spread`` repeats each coordinate ``m`` times; ``index (K,)``: each centre's flat
+    position in the padded ``m^n`` grid (``ij`` order); ``iv``: ``1 / s^2``.
     """
 
     knots: torch.Tensor
+    spread: torch.Tensor
     index: torch.Tensor
     m: int
-    iv: torch.Tensor
+    iv: float
 
 
 #: Derived data of a module, rebuilt when the tensors it came from change (compared by
@@ -88,8 +90,11 @@ def _grid_of(centers: torch.Tensor, inv_var: torch.Tensor) -> Grid | None:
         index = index * m + p
     if torch.unique(index).numel() != K:
         return None
-    knots = torch.stack([torch.cat([a, a[-1:].expand(m - len(a))]) for a in axes])  # (n, m)
-    return Grid(knots, index, m, inv_var[0].clone())
+    knots = torch.cat([torch.cat([a, a[-1:].expand(m - len(a))]) for a in axes])  # (n m,)
+    spread = torch.zeros(n, n * m, dtype=centers.dtype, device=centers.device)
+    for j in range(n):
+        spread[j, j * m : (j + 1) * m] = 1.0
+    return Grid(knots, spread, index, m, float(inv_var[0]))
 
 
 def grid_factors(grid: Grid, x: torch.Tensor) -> torch.Tensor:
@@ -99,11 +104,18 @@ def grid_factors(grid: Grid, x: torch.Tensor) -> torch.Tensor:
     Far states are exact: ``d_j^2`` overflowing to ``inf`` gives ``E_j = 0`` and a zero
     derivative (not ``inf * 0``), so ``x`` may be any finite state.
     """
-    d = x.unsqueeze(-1) - grid.knots.to(x.dtype)  # (B, n, m)
-    iv = grid.iv.to(x.dtype)
-    E = torch.exp(d * d * (-0.5 * iv))
-    dE = E * d * (-iv)  # E * d first: 0 * (finite d), never 0 * inf
-    return torch.stack([E, dE])
+    B, n = x.shape
+    iv = grid.iv
+    # d = x_j - a_j as one (B, n m) product (a broadcast subtraction is several times slower)
+    d = torch.addmm(grid.knots.to(x.dtype), x, grid.spread.to(x.dtype), alpha=1, beta=-1)
+    if without_grad(x):  # in place, into one buffer
+        F = torch.empty((2, B, n * grid.m), dtype=x.dtype, device=x.device)
+        E = torch.mul(d, d, out=F[0]).mul_(-0.5 * iv).exp_()
+        torch.mul(E, d, out=F[1]).mul_(-iv)  # E * d first: 0 * (finite d), never 0 * inf
+    else:
+        E = torch.exp(d * d * (-0.5 * iv))
+        F = torch.stack([E, E * d * (-iv)])
+    return F.view(2, B, n, grid.m)
 
 
 def grid_contract(grid: Grid, F: torch.Tensor, Wt: torch.Tensor, M: int) -> torch.Tensor:

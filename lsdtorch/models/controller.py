@@ -153,7 +153,16 @@ class Controller(nn.Module):
         Wt = cached(self, "grid_weights", (w, rbf.centers, rbf.inv_var), make)
         flat = x.reshape(-1, n)
         M = n if self.structure == "diagonal" else n * n
-        out = grid_contract(grid, grid_factors(grid, flat), Wt.to(x.dtype), M)  # (B, M, n + 1)
+        F = grid_factors(grid, flat)  # (2, B, n, m)
+        if self.structure == "diagonal" and n == 2:  # only the two contractions f needs
+            T = (F[:, :, 1] @ Wt.to(x.dtype)).view(2, -1, 2, grid.m)  # [E_1 | dE_1] contracted
+            f = torch.stack(
+                [(T[0, :, 0] * F[1, :, 0]).sum(-1), (T[1, :, 1] * F[0, :, 0]).sum(-1)], -1
+            )
+            if energy_grad is None:
+                energy_grad = self.energy.grad(x)
+            return f.reshape(x.shape) + w[-1].to(x.dtype) * energy_grad
+        out = grid_contract(grid, F, Wt.to(x.dtype), M)  # (B, M, n + 1)
         if self.structure == "diagonal":  # f_j = sum_i W_ij d phi_i / d x_j
             f = out[:, :, 1:].diagonal(dim1=1, dim2=2)
         else:  # f_j = sum_il W_ijl d phi_i / d x_l

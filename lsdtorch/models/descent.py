@@ -30,7 +30,12 @@ Given a goal-relative (canonical) state ``z``, a base velocity ``u`` and the ene
    ``K dt |v|^2 / 2 < (1 - delta) |g . v|``; the part across ``g`` is shortened to make it
    so, then the part along ``-g`` (where even a pure descent step would overshoot).  The
    bound is local (the curvature at ``z``, not over a region), so it slows the flow only
-   where a step of ``dt`` really could climb.
+   where a step of ``dt`` really could climb.  In eager mode the Hessian is not formed
+   per call: a cell-wise bound of ``||Hess V||_F`` (:meth:`~lsdtorch.models.Energy.curvature_bound`,
+   a table built once per energy) and the global third-derivative bound give a smaller
+   speed limit first; only the rows where that limit could change the velocity (about 1%
+   of workspace states) get the exact Hessian and the local bound, so the velocity is the
+   local bound's everywhere (:meth:`_step_speed`).
 
 Every piece is closed form and branch-free but the escape (a ``torch.cond`` under
 ``torch.compile`` / ``torch.export``); the result is differentiable in ``z`` and ``u``.
@@ -375,10 +380,13 @@ class DescentLaw(nn.Module):
         min(a, S)``) against ``|w|^2`` (:meth:`_bounded`), so where a lower bound ``q_lo``
         already gives ``q_lo >= a'`` and ``a' (q_lo - a') >= |w|^2``, every ``q >= q_lo``
         gives the same velocity.  ``q_lo`` comes from the global third-derivative bound
-        (:meth:`~lsdtorch.models.Energy.third_derivative_sup`, no pass over the centres);
-        only the other rows pay for the local bound over their ball.  Same result, value and
-        gradient, as the local bound everywhere (which ``torch.compile`` / ``torch.export``
-        take, branch-free).  ``hessian``: ``Hess V(z)`` when known; ``p``: :meth:`_params`.
+        (:meth:`~lsdtorch.models.Energy.third_derivative_sup`, no pass over the centres) and,
+        when ``hessian`` is not given, the cell-wise bound of ``||Hess V||_F``
+        (:meth:`~lsdtorch.models.Energy.curvature_bound`: no Hessian); only the other rows
+        pay for the exact Hessian and the local bound over their ball.  Same result, value
+        and gradient, as the local bound everywhere (which ``torch.compile`` /
+        ``torch.export`` take, branch-free).  ``hessian``: ``Hess V(z)`` when known (then
+        read at every row, as the refinement passes it); ``p``: :meth:`_params`.
         """
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         huge = torch.finfo(z.dtype).max ** 0.25

@@ -48,6 +48,10 @@ BASE_FRAMES = ("goal", "data")
 #: ``fit`` sets to the median demonstration speed).
 AUTO_DESCENT_FRACTION = 0.1
 
+#: The most a chunk grows with per-axis Gaussians (:meth:`StablePolicy._chunk_factor`):
+#: 4 x 4096 states measured fastest for LASA's 12 x 12 energy on a 2-core CPU.
+_MAX_CHUNK_FACTOR = 4
+
 #: Default ``min_descent_radius``: this fraction of the largest side of the workspace.
 AUTO_DESCENT_RADIUS_FRACTION = 0.05
 
@@ -134,7 +138,10 @@ class StablePolicy(nn.Module):
         data-unit velocity.  A :class:`Controller` sees canonical states.
     chunk_size : int or None
         Evaluate batches of more than ``chunk_size`` states in chunks of that many (eager
-        mode only; cache-sized ``(chunk, K)`` temporaries are faster).  ``None``: one pass.
+        mode only; cache-sized ``(chunk, K)`` temporaries are faster; with per-axis
+        Gaussians, :meth:`~lsdtorch.models.GaussianRBF.grid`, whose temporaries are
+        ``(chunk, n m)``, chunks up to ``K / (n m)`` (at most 4) times as many).  ``None``:
+        one pass.
     frame : Frame, optional
         The canonical frame (``fit`` sets it from the demonstrations); give either it or ``goal``.
 
@@ -449,12 +456,31 @@ class StablePolicy(nn.Module):
         c = self.chunk_size
         if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
             raise ConfigError(f"chunk_size: expected a positive integer or None, got {c!r}")
+        if c is not None and not _tracing():
+            c *= self._chunk_factor()
         if c is not None and not _tracing() and x.numel() > c * self.n:
             flat = x.reshape(-1, self.n)
             v = torch.cat([self._forward(xc) for xc in flat.split(c)]).reshape(x.shape)
         else:
             v = self._forward(x)
         return v if work == out else v.to(out)
+
+    def _chunk_factor(self) -> int:
+        """How many times ``chunk_size`` states a chunk holds: ``K / (n m)`` (at most
+        :data:`_MAX_CHUNK_FACTOR`) where both the
+        energy and a Controller base take per-axis Gaussians (:meth:`GaussianRBF.grid`:
+        ``(chunk, n m)`` temporaries, not ``(chunk, K)``), else 1."""
+        bases = [self.energy_model.rbf]
+        if isinstance(self.base, Controller):
+            bases.append(self.base.rbf)
+        factor = None
+        for rbf in bases:
+            grid = rbf.grid()
+            if grid is None:
+                return 1
+            f = max(1, min(_MAX_CHUNK_FACTOR, len(rbf) // (rbf.n * grid.m)))
+            factor = f if factor is None else min(factor, f)
+        return factor or 1
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         z = self.frame.to_canonical(x)
