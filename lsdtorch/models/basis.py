@@ -27,8 +27,11 @@ from ..exceptions import ConfigError, ShapeError
 
 __all__ = ["GaussianRBF", "grid_centers", "quadratic_bowl"]
 
-#: The per-axis factorisation (:meth:`GaussianRBF.grid`) is used up to this dimension.
+#: The per-axis factorisation (:meth:`GaussianRBF.grid`) is used up to this dimension,
+#: and from this many states on (below, the ``(B, K)`` formulas take fewer operations: at
+#: one state a call is all per-operation overhead).
 GRID_MAX_DIM = 3
+GRID_MIN_STATES = 128
 
 
 class Grid(NamedTuple):
@@ -72,6 +75,11 @@ def cached(module: nn.Module, name: str, sources: tuple[torch.Tensor, ...], make
     value = make()
     slot[name] = (tuple(t.detach().clone() for t in sources), value)
     return value
+
+
+def _forget(module: nn.Module, name: str) -> None:
+    """Drop one :func:`cached` entry of ``module``."""
+    _DERIVED.get(module, {}).pop(name, None)
 
 
 def _grid_of(centers: torch.Tensor, inv_var: torch.Tensor) -> Grid | None:

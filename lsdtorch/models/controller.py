@@ -13,7 +13,15 @@ from torch import nn
 
 from .._validation import check_choice, check_last_dim
 from ..exceptions import ShapeError
-from .basis import GaussianRBF, cached, grid_contract, grid_factors, without_grad
+from .basis import (
+    GRID_MIN_STATES,
+    GaussianRBF,
+    _forget,
+    cached,
+    grid_contract,
+    grid_factors,
+    without_grad,
+)
 from .energy import Energy, _tracing
 
 __all__ = ["Controller"]
@@ -137,7 +145,11 @@ class Controller(nn.Module):
     ) -> torch.Tensor | None:
         """``f(x)`` from per-axis factors (:meth:`GaussianRBF.grid`, as
         :meth:`Energy._grid_derivatives`); ``None`` where that does not apply."""
-        if _tracing() or (self.weights.requires_grad and torch.is_grad_enabled()):
+        if (
+            x.numel() < GRID_MIN_STATES * self.n
+            or _tracing()
+            or (self.weights.requires_grad and torch.is_grad_enabled())
+        ):
             return None
         rbf = self.rbf
         grid = rbf.grid()
@@ -146,11 +158,14 @@ class Controller(nn.Module):
         n, k = self.n, len(rbf)
         w = self.weights
 
-        def make() -> torch.Tensor:
+        def make() -> tuple:
             W = w.detach()[:-1].reshape(k, n if self.structure == "diagonal" else n * n)
-            return rbf.grid_weights(grid, W)
+            return grid, rbf.grid_weights(grid, W), float(w[-1])
 
-        Wt = cached(self, "grid_weights", (w, rbf.centers, rbf.inv_var), make)
+        held, Wt, wv = cached(self, "grid_weights", (w,), make)
+        if held is not grid:  # the centres changed: a new grid
+            _forget(self, "grid_weights")
+            return self._grid_forward(x, energy_grad)
         flat = x.reshape(-1, n)
         M = n if self.structure == "diagonal" else n * n
         F = grid_factors(grid, flat)  # (2, B, n, m)
@@ -161,7 +176,7 @@ class Controller(nn.Module):
             )
             if energy_grad is None:
                 energy_grad = self.energy.grad(x)
-            return f.reshape(x.shape) + w[-1].to(x.dtype) * energy_grad
+            return f.reshape(x.shape) + wv * energy_grad
         out = grid_contract(grid, F, Wt.to(x.dtype), M)  # (B, M, n + 1)
         if self.structure == "diagonal":  # f_j = sum_i W_ij d phi_i / d x_j
             f = out[:, :, 1:].diagonal(dim1=1, dim2=2)
@@ -169,7 +184,7 @@ class Controller(nn.Module):
             f = out[:, :, 1:].reshape(-1, n, n, n).diagonal(dim1=2, dim2=3).sum(-1)
         if energy_grad is None:
             energy_grad = self.energy.grad(x)
-        return f.reshape(x.shape) + w[-1].to(x.dtype) * energy_grad
+        return f.reshape(x.shape) + wv * energy_grad
 
     def features(self, x: torch.Tensor, energy_grad: torch.Tensor | None = None) -> torch.Tensor:
         """``d f / d theta``: ``(..., n) -> (..., n, n_vars)``.

@@ -71,7 +71,7 @@ def _norm(x: torch.Tensor) -> torch.Tensor:
     """``|x|`` over the last axis, keepdim; in eager mode without overflow where ``x * x``
     would (far states): there the largest entry is factored out first."""
     r = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
-    if _tracing() or bool(torch.isfinite(r).all()):
+    if _tracing() or math.isfinite(r.sum().item()):  # (two operations; isfinite is four)
         return r
     m = x.abs().amax(-1, keepdim=True)
     scaled = m * torch.linalg.vector_norm(x / torch.where(m > 0, m, 1.0), dim=-1, keepdim=True)
@@ -305,7 +305,8 @@ class DescentLaw(nn.Module):
         if value is None or g is None:
             value, g, hessian = energy.derivatives(z, hessian=_tracing())
         p = self._params(z.dtype)
-        u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, 0.0)
+        if _tracing() or not math.isfinite(u.sum().item()):
+            u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, 0.0)
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         gn = _norm(g)  # (..., 1), no overflow at far states
         ghat = g / gn.clamp_min(tiny)

@@ -17,7 +17,16 @@ from torch import nn
 
 from .._validation import check_last_dim
 from ..exceptions import ShapeError
-from .basis import GaussianRBF, cached, grid_contract, grid_factors, quadratic_bowl, without_grad
+from .basis import (
+    GRID_MIN_STATES,
+    GaussianRBF,
+    _forget,
+    cached,
+    grid_contract,
+    grid_factors,
+    quadratic_bowl,
+    without_grad,
+)
 
 __all__ = ["CurvatureTable", "Energy", "frobenius_envelope", "hessian_envelope"]
 
@@ -88,11 +97,18 @@ def frobenius_envelope(rho: torch.Tensor, n: int) -> torch.Tensor:
     return torch.minimum(math.sqrt(n) * G, G + math.sqrt(n - 1) * torch.exp(-0.5 * rho * rho))
 
 
+@functools.cache
+def _frobenius_table(n: int) -> torch.Tensor:
+    """:func:`frobenius_envelope` at ``rho = k / _TABLE_STEPS`` (float64); 0 past ``_TABLE_RANGE``."""
+    rho = torch.arange(_TABLE_RANGE * _TABLE_STEPS + 1, dtype=torch.float64) / _TABLE_STEPS
+    return torch.cat([frobenius_envelope(rho, n), rho.new_zeros(1)])
+
+
 #: The curvature table (:meth:`Energy.curvature_bound`): about this many cells, a margin of
 #: this many widths round the centres (beyond it one bound holds), cells enlarged by this
 #: fraction against rounding at their faces, and bounds by this factor against the rounding
 #: of the Hessian they stand in for.
-_TABLE_CELLS = 16384
+_TABLE_CELLS = 4096
 _TABLE_MARGIN = 5.0
 _TABLE_FACE = 1e-2
 _TABLE_SAFETY = 1e-4
@@ -124,9 +140,17 @@ def _curvature_table(energy: Energy) -> CurvatureTable:
     axes = [lo[j] + (torch.arange(N, dtype=torch.float64) + 0.5) * h[j] for j in range(n)]
     centres = torch.stack([a.reshape(-1) for a in torch.meshgrid(*axes, indexing="ij")], -1)
     half = 0.5 * float(h.norm()) * (1 + _TABLE_FACE)  # a cell (a little enlarged) in this ball
+    # F tabulated at rho rounded down (it decreases, so this bounds it): a gather per entry
+    env = _frobenius_table(n)
     inner = torch.cat(
         [
-            frobenius_envelope((torch.cdist(p, c) - half).clamp_min(0) / s, n) @ coeff
+            env[
+                (torch.cdist(p, c).sub_(half).clamp_min_(0) / s)
+                .mul_(_TABLE_STEPS)
+                .clamp_max_(len(env) - 1)
+                .long()
+            ]
+            @ coeff
             for p in centres.split(4096)
         ]
     )
@@ -134,7 +158,9 @@ def _curvature_table(energy: Energy) -> CurvatureTable:
     far = float(frobenius_envelope((1 - _TABLE_FACE) * margin / s, n) @ coeff)
     table = torch.full((N + 2,) * n, far, dtype=torch.float64)
     table[(slice(1, N + 1),) * n] = inner.reshape((N,) * n)
-    bounds = (bowl + table.reshape(-1)) * (1 + _TABLE_SAFETY)
+    # what the tabulated envelope drops past _TABLE_RANGE widths (below 1e-28 per unit weight)
+    tail = float(frobenius_envelope(torch.tensor(float(_TABLE_RANGE), dtype=torch.float64), n))
+    bounds = (bowl + tail * float(coeff.sum()) + table.reshape(-1)) * (1 + _TABLE_SAFETY)
     strides = torch.tensor([(N + 2) ** (n - 1 - j) for j in range(n)], dtype=torch.float64)
     return CurvatureTable(1 - lo / h, 1 / h, float(N + 1), strides, bounds)
 
@@ -258,28 +284,35 @@ class Energy(nn.Module):
     def _grid_derivatives(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None] | None:
         """``V`` and ``grad V`` from per-axis factors (:meth:`GaussianRBF.grid`): ``n m``
         exponentials per state instead of ``K`` and no ``(..., K)`` temporary; ``None``
-        when the bases are no grid, under tracing, or when the weights carry a gradient.
+        when the bases are no grid, for fewer than ``GRID_MIN_STATES`` states, under tracing,
+        or when the weights carry a gradient.
 
         The same numbers as :meth:`GaussianRBF.weighted` up to rounding (each ``phi_i`` a
         product of exponentials rather than one), and finite at any finite ``x``.
         """
-        if _tracing() or (self.weights.requires_grad and torch.is_grad_enabled()):
+        if (
+            x.numel() < GRID_MIN_STATES * self.n
+            or _tracing()
+            or (self.weights.requires_grad and torch.is_grad_enabled())
+        ):
             return None
         rbf = self.rbf
         grid = rbf.grid()
         if grid is None:
             return None
         w = self.weights
-        Wt = cached(
+        held, Wt, w0 = cached(  # the grid (same object while the centres hold) and weights
             self,
             "grid_weights",
-            (w, rbf.centers, rbf.inv_var),
-            lambda: rbf.grid_weights(grid, w.detach()[1:, None]),
+            (w,),
+            lambda: (grid, rbf.grid_weights(grid, w.detach()[1:, None]), float(w[0])),
         )
+        if held is not grid:
+            _forget(self, "grid_weights")
+            return self._grid_derivatives(x)
         n = self.n
         flat = x.reshape(-1, n)
         out = grid_contract(grid, grid_factors(grid, flat), Wt.to(x.dtype), 1)  # (B, 1, n + 1)
-        w0 = w[0].to(x.dtype)
         value = w0 * (flat * flat).sum(-1) + out[:, 0, 0]
         grad = 2.0 * w0 * flat + out[:, 0, 1:]
         return value.reshape(x.shape[:-1]), grad.reshape(x.shape), None
@@ -379,10 +412,10 @@ class Energy(nn.Module):
 
     def curvature_table(self) -> CurvatureTable:
         """Cell-wise upper bounds of ``||Hess V||_F`` (float64), built once per energy (on
-        first use, about 20 ms; rebuilt when the weights, centres or widths change) and
+        first use, some 10 ms; rebuilt when the weights, centres or widths change) and
         kept outside the module, so checkpoints are unchanged.
 
-        The cells tile the centres' bounding box grown by five widths (about 16,384 of
+        The cells tile the centres' bounding box grown by five widths (about 4,096 of
         them); a cell's bound is ``2 |w_0| sqrt(n) + sum_i |w_i| F(rho_i) / s_i^2`` with the
         decreasing envelope :func:`frobenius_envelope` at the nearest distance
         ``rho_i = (|p - c_i| - r)_+ / s_i`` of the ball (centre ``p``, radius ``r`` a little

@@ -456,7 +456,7 @@ class StablePolicy(nn.Module):
         c = self.chunk_size
         if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
             raise ConfigError(f"chunk_size: expected a positive integer or None, got {c!r}")
-        if c is not None and not _tracing():
+        if c is not None and not _tracing() and x.numel() > c * self.n:
             c *= self._chunk_factor()
         if c is not None and not _tracing() and x.numel() > c * self.n:
             flat = x.reshape(-1, self.n)
