@@ -146,8 +146,8 @@ class Controller(nn.Module):
         """``f(x)`` from per-axis factors (:meth:`GaussianRBF.grid`, as
         :meth:`Energy._grid_derivatives`); ``None`` where that does not apply."""
         if (
-            x.numel() < GRID_MIN_STATES * self.n
-            or _tracing()
+            _tracing()  # first: no guard on a traced batch size
+            or x.numel() < GRID_MIN_STATES * self.n
             or (self.weights.requires_grad and torch.is_grad_enabled())
         ):
             return None

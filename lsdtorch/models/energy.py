@@ -291,8 +291,8 @@ class Energy(nn.Module):
         product of exponentials rather than one), and finite at any finite ``x``.
         """
         if (
-            x.numel() < GRID_MIN_STATES * self.n
-            or _tracing()
+            _tracing()  # first: no guard on a traced batch size
+            or x.numel() < GRID_MIN_STATES * self.n
             or (self.weights.requires_grad and torch.is_grad_enabled())
         ):
             return None
