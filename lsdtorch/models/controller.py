@@ -13,8 +13,16 @@ from torch import nn
 
 from .._validation import check_choice, check_last_dim
 from ..exceptions import ShapeError
-from .basis import GaussianRBF, without_grad
-from .energy import Energy
+from .basis import (
+    GRID_MIN_STATES,
+    GaussianRBF,
+    _forget,
+    cached,
+    grid_contract,
+    grid_factors,
+    without_grad,
+)
+from .energy import Energy, _tracing
 
 __all__ = ["Controller"]
 
@@ -105,6 +113,10 @@ class Controller(nn.Module):
         in them; differentiable); ``C`` of them need ``x`` of shape ``(C, ..., n)``.
         """
         check_last_dim(x, "x", self.n)
+        if weights is None:
+            fast = self._grid_forward(x, energy_grad)
+            if fast is not None:
+                return fast
         W, wv = self._matrices(x.dtype, weights)
         shape = x.shape
         if wv.ndim:  # C weight vectors: x as (C, P, n), one batch of states each
@@ -127,6 +139,52 @@ class Controller(nn.Module):
         if energy_grad is None:
             energy_grad = self.energy.grad(x)
         return (f + wv * energy_grad).reshape(shape)
+
+    def _grid_forward(
+        self, x: torch.Tensor, energy_grad: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """``f(x)`` from per-axis factors (:meth:`GaussianRBF.grid`, as
+        :meth:`Energy._grid_derivatives`); ``None`` where that does not apply."""
+        if (
+            _tracing()  # first: no guard on a traced batch size
+            or x.numel() < GRID_MIN_STATES * self.n
+            or (self.weights.requires_grad and torch.is_grad_enabled())
+        ):
+            return None
+        rbf = self.rbf
+        grid = rbf.grid()
+        if grid is None:
+            return None
+        n, k = self.n, len(rbf)
+        w = self.weights
+
+        def make() -> tuple:
+            W = w.detach()[:-1].reshape(k, n if self.structure == "diagonal" else n * n)
+            return grid, rbf.grid_weights(grid, W), float(w[-1])
+
+        held, Wt, wv = cached(self, "grid_weights", (w,), make)
+        if held is not grid:  # the centres changed: a new grid
+            _forget(self, "grid_weights")
+            return self._grid_forward(x, energy_grad)
+        flat = x.reshape(-1, n)
+        M = n if self.structure == "diagonal" else n * n
+        F = grid_factors(grid, flat)  # (2, B, n, m)
+        if self.structure == "diagonal" and n == 2:  # only the two contractions f needs
+            T = (F[:, :, 1] @ Wt.to(x.dtype)).view(2, -1, 2, grid.m)  # [E_1 | dE_1] contracted
+            f = torch.stack(
+                [(T[0, :, 0] * F[1, :, 0]).sum(-1), (T[1, :, 1] * F[0, :, 0]).sum(-1)], -1
+            )
+            if energy_grad is None:
+                energy_grad = self.energy.grad(x)
+            return f.reshape(x.shape) + wv * energy_grad
+        out = grid_contract(grid, F, Wt.to(x.dtype), M)  # (B, M, n + 1)
+        if self.structure == "diagonal":  # f_j = sum_i W_ij d phi_i / d x_j
+            f = out[:, :, 1:].diagonal(dim1=1, dim2=2)
+        else:  # f_j = sum_il W_ijl d phi_i / d x_l
+            f = out[:, :, 1:].reshape(-1, n, n, n).diagonal(dim1=2, dim2=3).sum(-1)
+        if energy_grad is None:
+            energy_grad = self.energy.grad(x)
+        return f.reshape(x.shape) + wv * energy_grad
 
     def features(self, x: torch.Tensor, energy_grad: torch.Tensor | None = None) -> torch.Tensor:
         """``d f / d theta``: ``(..., n) -> (..., n, n_vars)``.

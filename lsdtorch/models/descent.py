@@ -30,7 +30,12 @@ Given a goal-relative (canonical) state ``z``, a base velocity ``u`` and the ene
    ``K dt |v|^2 / 2 < (1 - delta) |g . v|``; the part across ``g`` is shortened to make it
    so, then the part along ``-g`` (where even a pure descent step would overshoot).  The
    bound is local (the curvature at ``z``, not over a region), so it slows the flow only
-   where a step of ``dt`` really could climb.
+   where a step of ``dt`` really could climb.  In eager mode the Hessian is not formed
+   per call: a cell-wise bound of ``||Hess V||_F`` (:meth:`~lsdtorch.models.Energy.curvature_bound`,
+   a table built once per energy) and the global third-derivative bound give a smaller
+   speed limit first; only the rows where that limit could change the velocity (about 1%
+   of workspace states) get the exact Hessian and the local bound, so the velocity is the
+   local bound's everywhere (:meth:`_step_speed`).
 
 Every piece is closed form and branch-free but the escape (a ``torch.cond`` under
 ``torch.compile`` / ``torch.export``); the result is differentiable in ``z`` and ``u``.
@@ -60,6 +65,17 @@ def _tracing() -> bool:
 
 def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
     return v.clone()
+
+
+def _norm(x: torch.Tensor) -> torch.Tensor:
+    """``|x|`` over the last axis, keepdim; in eager mode without overflow where ``x * x``
+    would (far states): there the largest entry is factored out first."""
+    r = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+    if _tracing() or math.isfinite(r.sum().item()):  # (two operations; isfinite is four)
+        return r
+    m = x.abs().amax(-1, keepdim=True)
+    scaled = m * torch.linalg.vector_norm(x / torch.where(m > 0, m, 1.0), dim=-1, keepdim=True)
+    return torch.where(torch.isinf(r) & torch.isfinite(m), scaled, r)
 
 
 def _off(value: float | None, off: float) -> float:
@@ -207,7 +223,14 @@ class DescentLaw(nn.Module):
     def values(self) -> dict[str, float]:
         """The hyperparameters (:data:`PARAMETERS`) as plain numbers, ``rate_speed``
         defaulting to ``max_speed`` (what the law reads; ``inf`` / ``0``: off)."""
-        q = {k: float(getattr(self, k)) for k in self.PARAMETERS}
+        # one stack and one transfer rather than a float() per buffer (a call's overhead)
+        q = dict(
+            zip(
+                self.PARAMETERS,
+                torch.stack([getattr(self, k) for k in self.PARAMETERS]).tolist(),
+                strict=True,
+            )
+        )
         if not math.isfinite(q["rate_speed"]):
             q["rate_speed"] = q["max_speed"]
         return q
@@ -242,8 +265,9 @@ class DescentLaw(nn.Module):
             floor = p["min_descent_speed"] * (zn / p["min_descent_radius"]).clamp_max(1.0)
             rho = torch.maximum(rho, floor)
         if value is not None and (tracing or p["rate"] > 0):
-            tiny = torch.finfo(gn.dtype).tiny ** 0.5
-            want = p["rate"] * value.clamp_min(0) / gn.clamp_min(tiny)
+            info = torch.finfo(gn.dtype)
+            # V clamped to the largest float: finite where V itself overflows (|z| ~ 1e154)
+            want = p["rate"] * value.clamp(0, info.max) / gn.clamp_min(info.tiny**0.5)
             rho = torch.maximum(rho, want.clamp_max(p["rate_speed"]))
         return rho
 
@@ -279,17 +303,18 @@ class DescentLaw(nn.Module):
         first (so ``v`` is pure descent there).
         """
         if value is None or g is None:
-            value, g, hessian = energy.derivatives(z, hessian=self.needs_hessian)
+            value, g, hessian = energy.derivatives(z, hessian=_tracing())
         p = self._params(z.dtype)
-        u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, 0.0)
+        if _tracing() or not math.isfinite(u.sum().item()):
+            u = torch.where(torch.isfinite(u).all(-1, keepdim=True), u, 0.0)
         tiny = torch.finfo(z.dtype).tiny ** 0.5
-        g2 = (g * g).sum(-1, keepdim=True)  # (..., 1)
-        gn = g2.sqrt()
-        zn = torch.linalg.vector_norm(z, dim=-1, keepdim=True)
-        margin = gn * self._rho(zn, gn, value.unsqueeze(-1), p)
-        excess = torch.relu((g * u).sum(-1, keepdim=True) + margin)
-        v = u - (excess / g2.clamp_min(tiny)) * g  # 1. projection
-        v = self._bounded(energy, z, v, g, gn, hessian, p)  # 3.-4.
+        gn = _norm(g)  # (..., 1), no overflow at far states
+        ghat = g / gn.clamp_min(tiny)
+        zn = _norm(z)
+        rho = self._rho(zn, gn, value.unsqueeze(-1), p)
+        # 1. projection, g . v <= -|g| rho, written with g / |g| (no |g|^2 to overflow)
+        v = u - torch.relu((ghat * u).sum(-1, keepdim=True) + rho) * ghat
+        v = self._bounded(energy, z, v, g, gn, hessian, p, ghat)  # 3.-4.
         stationary = gn < p["stationary_tol"]
         if not _tracing() and not bool(stationary.any()):
             return v
@@ -305,19 +330,21 @@ class DescentLaw(nn.Module):
         gn: torch.Tensor,
         hessian: torch.Tensor | None,
         p: dict[str, float | torch.Tensor],
+        ghat: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Steps 3-4: ``|v| <= max_speed`` and ``V(z + dt v) < V(z)``, keeping the descent
-        (``p``: :meth:`_params`).
+        (``p``: :meth:`_params`; ``ghat = g / |g|`` when known).
 
         "No bound" is a huge finite speed rather than ``inf``, so that no ``inf * 0`` turns
         a gradient into NaN.
         """
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         huge = torch.finfo(z.dtype).max ** 0.25
-        ghat = g / gn.clamp_min(tiny)
+        if ghat is None:
+            ghat = g / gn.clamp_min(tiny)
         a = -(ghat * v).sum(-1, keepdim=True)  # speed along -g (>= rho >= 0)
         w = v + a * ghat  # the part across g
-        wn = torch.linalg.vector_norm(w, dim=-1, keepdim=True)
+        wn = _norm(w)
         S = p["max_speed"]
         S = S.clamp_max(huge) if isinstance(S, torch.Tensor) else min(S, huge)
         # q: the largest speed along -g at which a step of dt still descends ("huge" without dt)
@@ -354,10 +381,13 @@ class DescentLaw(nn.Module):
         min(a, S)``) against ``|w|^2`` (:meth:`_bounded`), so where a lower bound ``q_lo``
         already gives ``q_lo >= a'`` and ``a' (q_lo - a') >= |w|^2``, every ``q >= q_lo``
         gives the same velocity.  ``q_lo`` comes from the global third-derivative bound
-        (:meth:`~lsdtorch.models.Energy.third_derivative_sup`, no pass over the centres);
-        only the other rows pay for the local bound over their ball.  Same result, value and
-        gradient, as the local bound everywhere (which ``torch.compile`` / ``torch.export``
-        take, branch-free).  ``hessian``: ``Hess V(z)`` when known; ``p``: :meth:`_params`.
+        (:meth:`~lsdtorch.models.Energy.third_derivative_sup`, no pass over the centres) and,
+        when ``hessian`` is not given, the cell-wise bound of ``||Hess V||_F``
+        (:meth:`~lsdtorch.models.Energy.curvature_bound`: no Hessian); only the other rows
+        pay for the exact Hessian and the local bound over their ball.  Same result, value
+        and gradient, as the local bound everywhere (which ``torch.compile`` /
+        ``torch.export`` take, branch-free).  ``hessian``: ``Hess V(z)`` when known (then
+        read at every row, as the refinement passes it); ``p``: :meth:`_params`.
         """
         tiny = torch.finfo(z.dtype).tiny ** 0.5
         huge = torch.finfo(z.dtype).max ** 0.25
@@ -373,20 +403,33 @@ class DescentLaw(nn.Module):
             return (scale / K.clamp_min(tiny)).clamp_max(huge)
         scale = 2 * (1 - STEP_SLACK) * gn / max(float(step), tiny)
         n = z.shape[-1]
-        H = energy.hessian(z) if hessian is None else hessian
-        Hn = torch.linalg.matrix_norm(H).unsqueeze(-1)  # Frobenius >= spectral
-        K = Hn + energy.third_derivative_sup().to(z.dtype) * reach.detach() / 3
-        q = (scale / K.clamp_min(tiny)).clamp_max(huge)
+        M3 = self._third_sup(energy, z.dtype)
         a0 = a.clamp_max(S)
+        if hessian is None:
+            # the cell-wise bound of ||Hess V||_F (no Hessian); the exact one on the other rows
+            Hn = energy.curvature_bound(z)
+        else:
+            Hn = torch.linalg.matrix_norm(hessian).unsqueeze(-1)  # Frobenius >= spectral
+        K = Hn + M3 * reach.detach() / 3
+        q = (scale / K.clamp_min(tiny)).clamp_max(huge)
         settled = (q >= a0) & (a0 * (q - a0) >= wn * wn)
         rows = ~settled.reshape(-1)
         if bool(rows.any()):  # the local bound where the global one may change the velocity
             flat_z, flat_r = z.reshape(-1, n)[rows], reach.reshape(-1)[rows].detach()
-            M3 = energy.third_derivative_bound(flat_z.detach(), flat_r)
-            K_local = Hn.reshape(-1)[rows] + M3 * flat_r / 3
+            if hessian is None:
+                Hn_rows = torch.linalg.matrix_norm(energy.hessian(flat_z))
+            else:
+                Hn_rows = Hn.reshape(-1)[rows]
+            M3_local = energy.third_derivative_bound(flat_z.detach(), flat_r)
+            K_local = Hn_rows + M3_local * flat_r / 3
             q_local = (scale.reshape(-1)[rows] / K_local.clamp_min(tiny)).clamp_max(huge)
             q = q.reshape(-1).index_put((rows.nonzero().squeeze(-1),), q_local).reshape(q.shape)
         return q
+
+    @staticmethod
+    def _third_sup(energy: Energy, dtype: torch.dtype) -> float:
+        """:meth:`Energy.third_derivative_sup` as a plain number."""
+        return float(energy.third_derivative_sup())
 
     def _escape(
         self, energy: Energy, z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor
