@@ -2,10 +2,12 @@
 
 import copy
 
+import pytest
 import torch
-from conftest import fitted
+from conftest import SMALL, fitted
+from problems import linear_system_demos
 
-from lsdtorch import Energy, GaussianRBF, StablePolicy, converge, verify_policy
+from lsdtorch import Energy, GaussianRBF, StablePolicy, converge, fit, verify_policy
 from lsdtorch.cli import EXIT_NOT_VERIFIED, main
 
 
@@ -117,3 +119,63 @@ def test_discrete_minima_without_a_minimum_of_v_are_counted_not_failed():
     assert report.grid_minima_confirmed >= 1 and not report.verified, report.summary()
     found = torch.tensor(report.spurious_minima)
     assert float((found - pit).norm(dim=-1).min()) < 0.05
+
+
+class _Flow(torch.nn.Module):
+    """Planted flows in the plane: ``"spiral"`` into the origin, ``"trap"`` (a second
+    attractor at (2, 0) holding the starts right of x = 1), ``"slow"`` (the spiral at a
+    thousandth of its speed) and ``"away"`` (out of the origin, capped at speed 1)."""
+
+    def __init__(self, kind: str):
+        super().__init__()
+        self.kind = kind
+
+    def forward(self, x):
+        A = torch.tensor([[-1.0, -2.0], [2.0, -1.0]], dtype=x.dtype)
+        v = x @ A.T
+        if self.kind == "trap":
+            v = torch.where((x[:, :1] > 1.0), -(x - torch.tensor([2.0, 0.0], dtype=x.dtype)), v)
+        elif self.kind == "slow":
+            v = 1e-3 * v
+        elif self.kind == "away":
+            v = -v / (1 + v.norm(dim=-1, keepdim=True))
+        return v
+
+
+@pytest.mark.parametrize("kind", ["spiral", "trap", "slow", "away"])
+def test_adaptive_rollouts_reach_the_verdicts_of_rk4_on_planted_flows(kind):
+    """The verification's default error-controlled rollouts and its RK4 at fixed steps
+    agree on which starts arrive, and when (to within a step of either), on a good flow
+    and three planted failures: a second attractor, a slow arrival, a flow that leaves."""
+    gen = torch.Generator().manual_seed(0)
+    x0 = 4 * torch.rand(64, 2, generator=gen, dtype=torch.float64) - 2
+    x0[0] = torch.tensor([1.5, 0.2], dtype=torch.float64)  # trapped in "trap"
+    goal = torch.zeros(2, dtype=torch.float64)
+    dt, max_time = 0.02, 40.0
+    runs = {
+        m: converge(_Flow(kind), x0, goal, dt=dt, max_time=max_time, tol=1e-3, method=m)
+        for m in ("dopri5", "rk4")
+    }
+    (_, a5, f5), (_, a4, f4) = runs["dopri5"], runs["rk4"]
+    torch.testing.assert_close(torch.isfinite(a5), torch.isfinite(a4), rtol=0, atol=0)
+    torch.testing.assert_close(f5, f4, rtol=0, atol=0)
+    arrived = torch.isfinite(a4)
+    # RK4 checks every 25 steps, dopri5 after steps of at most 16 dt: both within 25 dt
+    torch.testing.assert_close(a5[arrived], a4[arrived], rtol=0, atol=25 * dt)
+    expected = {"spiral": 64, "slow": 0, "away": 0}
+    if kind == "trap":
+        assert not bool(arrived[0]) and 0 < int(arrived.sum()) < 64
+    else:
+        assert int(arrived.sum()) == expected[kind]
+
+
+def test_verification_with_adaptive_rollouts_equals_rk4_on_a_fitted_policy():
+    policy = fit(linear_system_demos(), **SMALL).policy
+    reports = [
+        verify_policy(policy, eps=policy.grid_eps, n_starts=8, horizon=4.0, rollouts=m)
+        for m in ("dopri5", "rk4")
+    ]
+    assert reports[0].verified and reports[1].verified
+    for key in ("converged", "padded_converged", "far_converged"):
+        assert getattr(reports[0], key) == getattr(reports[1], key), key
+    assert reports[0].worst_arrival == pytest.approx(reports[1].worst_arrival, rel=0.05)

@@ -1,7 +1,8 @@
 """Batched integration of a policy ``xdot = f(x)``.
 
-Two schemes: explicit Euler (``x_{t+1} = x_t + dt_t f(x_t)``, the one the SEA metric
-uses) and classic fourth-order Runge-Kutta.
+Two fixed-step schemes: explicit Euler (``x_{t+1} = x_t + dt_t f(x_t)``, the one the SEA
+metric uses) and classic fourth-order Runge-Kutta; and for :func:`converge`, the
+Dormand-Prince 5(4) pair with a step per state under error control (``"dopri5"``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,36 @@ from ..exceptions import ConfigError, ShapeError
 __all__ = ["converge", "rollout"]
 
 METHODS = ("euler", "rk4")
+
+#: :func:`converge`'s methods: the fixed steps, and the adaptive Dormand-Prince pair.
+CONVERGE_METHODS = (*METHODS, "dopri5")
+
+# Dormand-Prince 5(4) tableau (the fifth-order solution is propagated; FSAL).
+_DP_C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
+_DP_A = (
+    (),
+    (1 / 5,),
+    (3 / 40, 9 / 40),
+    (44 / 45, -56 / 15, 32 / 9),
+    (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
+    (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
+    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
+)
+_DP_E = (  # fifth- minus fourth-order weights: the local error estimate
+    71 / 57600,
+    0.0,
+    -71 / 16695,
+    71 / 1920,
+    -17253 / 339200,
+    22 / 525,
+    -1 / 40,
+)
+
+#: ``"dopri5"``: the local error allowed per step, as a fraction of ``tol`` (absolute) and
+#: of the state's distance to the goal (relative); steps between ``dt / 64`` and ``16 dt``
+#: (arrival times to within one step: with the verification's ``dt`` of a two-hundredth
+#: of the horizon, an eighth of it at most, as fine as its RK4's checks every 25 steps).
+DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX = 1e-3, 1e-6, 1 / 64, 16.0
 
 
 def _step(policy: nn.Module, x: torch.Tensor, dt: torch.Tensor, method: str) -> torch.Tensor:
@@ -115,6 +146,13 @@ def converge(
     policy then sees batches of changing size); ``shrink=False`` integrates every row to
     the end.
 
+    ``method="dopri5"``: the Dormand-Prince 5(4) pair, each state with its own step under
+    error control (local error at most ``DOPRI_ATOL * tol + DOPRI_RTOL * |x - goal|``
+    per coordinate, steps from ``dt / 64`` to ``16 dt``, started at ``dt``), checked for
+    arrival after every accepted step (``check_every`` unused): the slow, smooth approach
+    to the goal takes long steps, a kink of the flow short ones.  Arrival times are those
+    of the first step end within ``tol`` (at most one step late).
+
     Parameters
     ----------
     policy : nn.Module
@@ -134,6 +172,8 @@ def converge(
         The trajectory stayed finite.
     """
     x, goal, dt, max_time, tol = _check_converge(x0, goal, dt, max_time, tol, check_every, method)
+    if method == "dopri5":
+        return _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink)
     arrival = torch.full((x.shape[0],), float("inf"), dtype=x.dtype)
     finite = torch.ones(x.shape[0], dtype=torch.bool)
     n_steps = int(max_time / dt + 0.5)
@@ -160,12 +200,57 @@ def converge(
     return x, arrival, finite
 
 
+def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink):
+    """:func:`converge` with ``method="dopri5"`` (its docstring)."""
+    B = x.shape[0]
+    arrival = torch.full((B,), float("inf"), dtype=x.dtype)
+    finite = torch.ones(B, dtype=torch.bool)
+    t = torch.zeros(B, dtype=x.dtype)
+    h = torch.full((B,), float(dt), dtype=x.dtype)
+    h_min, h_max = dt * DOPRI_MIN, dt * DOPRI_MAX
+    active = torch.arange(B)
+    xa, ka = x.clone(), policy(x)
+    for _ in range(MAX_STEPS):
+        if len(active) == 0:
+            break
+        hc = torch.minimum(h[active], max_time - t[active])[:, None]
+        ks = [ka]
+        for a in _DP_A[1:]:
+            ks.append(policy(xa + hc * sum(c * k for c, k in zip(a, ks, strict=False) if c)))
+        x5 = xa + hc * sum(c * k for c, k in zip(_DP_A[-1], ks, strict=False) if c)
+        err = hc * sum(c * k for c, k in zip(_DP_E, ks, strict=True) if c)
+        scale = DOPRI_ATOL * tol + DOPRI_RTOL * (xa - goal).norm(dim=-1, keepdim=True)
+        ratio = (err / scale).abs().amax(-1)  # <= 1: the step is kept
+        ok = torch.isfinite(x5).all(-1) & torch.isfinite(ratio)
+        accept = (ratio <= 1.0) | (hc[:, 0] <= h_min * (1 + 1e-12))
+        blown = ~ok & (hc[:, 0] <= h_min * (1 + 1e-12))  # not finite even at the least step
+        finite[active[blown]] = False
+        accept = accept & ok
+        factor = (0.9 * ratio.clamp_min(1e-10) ** -0.2).clamp(0.2, 5.0)
+        factor = torch.where(ok, factor, torch.full_like(factor, 0.2))
+        h[active] = (hc[:, 0] * factor).clamp(h_min, h_max)
+        t[active] = t[active] + torch.where(accept, hc[:, 0], torch.zeros_like(hc[:, 0]))
+        xa = torch.where(accept[:, None], x5, xa)
+        ka = torch.where(accept[:, None], ks[-1], ka)  # FSAL: the last stage is f(x5)
+        inside = accept & ((xa - goal).norm(dim=-1) < tol)
+        first = inside & torch.isinf(arrival[active])
+        arrival[active[first]] = t[active[first]]
+        x[active] = torch.where(blown[:, None], torch.full_like(xa, float("nan")), xa)
+        done = blown | (t[active] >= max_time * (1 - 1e-12))
+        done = done | (inside if shrink else torch.zeros_like(inside))
+        if not shrink and (~torch.isinf(arrival) | ~finite).all():
+            break
+        keep = ~done
+        active, xa, ka = active[keep], xa[keep], ka[keep]
+    return x, arrival, finite
+
+
 MAX_STEPS = 10**7
 
 
 def _check_converge(x0, goal, dt, max_time, tol, check_every, method):
     """:func:`converge`'s arguments, validated: ``(x0 clone, goal)`` as tensors."""
-    check_choice(method, "method", METHODS)
+    check_choice(method, "method", CONVERGE_METHODS)
     x = as_tensor(x0, "x0")
     check_last_dim(x, "x0", x.shape[-1] if x.ndim else 0, ndim=2)
     check_finite(x, "x0")

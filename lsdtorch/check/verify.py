@@ -309,6 +309,7 @@ def verify_policy(
     coarse: int = 2,
     samples: int = 100_000,
     certificate: str = "auto",
+    rollouts: str = "dopri5",
 ) -> VerificationReport:
     """Check a policy's certificate (see the module docstring).
 
@@ -353,6 +354,11 @@ def verify_policy(
         boxes far from the centres the bowl bound clears (to the same finest side).
         ``"auto"``: the policy's (``policy.certificate``, set by :func:`~lsdtorch.fit`),
         else ``"cells"``.  With obstacles always ``"cells"``.
+    rollouts : {"dopri5", "rk4"}
+        How the rollouts integrate (:func:`~lsdtorch.check.rollout.converge`): the
+        error-controlled Dormand-Prince pair (default; a third of the RK4 run's policy
+        calls on LASA, the same verdicts) or RK4 at a two-hundredth of the horizon.  With
+        obstacles always RK4 (the runtime barrier's guarantee is for its steps).
 
     Returns
     -------
@@ -362,6 +368,7 @@ def verify_policy(
         policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse, samples
     )
     check_choice(certificate, "certificate", ("auto", "cells", "near"))
+    check_choice(rollouts, "rollouts", ("dopri5", "rk4"))
     if certificate == "auto":
         certificate = getattr(policy, "certificate", "cells")
     t0 = time.perf_counter()
@@ -507,7 +514,9 @@ def verify_policy(
             dt=dt * T,
             max_time=20 * h * T,
             tol=rep.tol,
-            method="rk4",
+            # error-controlled steps, long on the smooth approach to the goal; with
+            # obstacles the barrier's guarantee is for RK4 steps of at most max_step
+            method=rollouts if obstacles is None else "rk4",
             shrink=obstacles is None,  # the no-entry watch follows the rows of the batch
         )
         ok = torch.isfinite(arrival) & finite

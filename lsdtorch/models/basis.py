@@ -40,13 +40,13 @@ class Grid(NamedTuple):
     ``phi_i(x) = prod_j exp(-(x_j - a_{j, i_j})^2 / (2 s^2))``: ``n m`` exponentials per
     state instead of ``K``.  ``knots (n m,)``: the axes' values, axis by axis (an axis with
     fewer than ``m`` knots is padded by repeating its last, weighted 0); ``spread (n, n m)``:
-    ``x @ spread`` repeats each coordinate ``m`` times; ``index (K,)``: each centre's flat
+    ``x @ spread`` repeats each coordinate ``m`` times; ``flat_index (K,)``: each centre's flat
     position in the padded ``m^n`` grid (``ij`` order); ``iv``: ``1 / s^2``.
     """
 
     knots: torch.Tensor
     spread: torch.Tensor
-    index: torch.Tensor
+    flat_index: torch.Tensor
     m: int
     iv: float
 
@@ -146,7 +146,7 @@ def grid_contract(grid: Grid, F: torch.Tensor, Wt: torch.Tensor, M: int) -> torc
             if ax < 0:
                 new.append(((t * dE).sum(-1), j))
         parts = new
-    out = [None] * (n + 1)
+    out: list[torch.Tensor | None] = [None] * (n + 1)
     for t, ax in parts:
         out[ax + 1] = t.reshape(B, M)
     return torch.stack(out, -1)  # type: ignore[arg-type]
@@ -285,7 +285,7 @@ class GaussianRBF(nn.Module):
         reads them: ``(m, M m^(n-1))``."""
         K, M = w.shape
         n, m = self.n, grid.m
-        pad = w.new_zeros(m**n, M).index_copy(0, grid.index.to(w.device), w)  # (m^n, M)
+        pad = w.new_zeros(m**n, M).index_copy(0, grid.flat_index.to(w.device), w)  # (m^n, M)
         return pad.reshape(m ** (n - 1), m, M).permute(1, 2, 0).reshape(m, M * m ** (n - 1))
 
     def _check(self, x: torch.Tensor) -> None:
