@@ -699,7 +699,7 @@ def _check_values(obj, p) -> None:
     every :class:`~lsdtorch.StablePolicy` called once on its goal and workspace corners."""
     from .models import Energy, GaussianRBF, StablePolicy
 
-    roots = obj.items() if isinstance(obj, dict) else [("", obj)]
+    roots = list(obj.items()) if isinstance(obj, dict) else [("", obj)]
     for root, top in roots:
         for sub, m in top.named_modules(prefix=root):
             where = _where(sub, _class_name(type(m)))
@@ -719,6 +719,9 @@ def _check_values(obj, p) -> None:
                     raise bad("inv_var > 0 (1 / width^2)", f"min {float(m.inv_var.min()):.3g}")
             if isinstance(m, Energy) and not torch.isfinite(m.weights).all():
                 raise bad("finite weights", "non-finite values")
+    for root, top in roots:  # then the calls, once every part's values are known good
+        for sub, m in top.named_modules(prefix=root):
+            where = _where(sub, _class_name(type(m)))
             if isinstance(m, StablePolicy):
                 try:
                     with torch.no_grad():
