@@ -202,6 +202,14 @@ class RefineReport:
             f"total {self.total_seconds:.2f} s"
         )
 
+    def _absorb(self, other: RefineReport) -> None:
+        """Count another refinement's rollouts and time as this one's (a held-out fold's)."""
+        self.rollouts += other.rollouts
+        self.rollout_seconds += other.rollout_seconds
+        self.qp_seconds += other.qp_seconds
+        self.search_seconds += other.search_seconds
+        self.stage_seconds += other.stage_seconds
+
     def _add(self, rep: StageReport) -> None:
         self.qp_seconds += rep.qp_seconds
         self.search_seconds += rep.search_seconds
@@ -629,11 +637,7 @@ def held_out_schedule(
             c.refine,
             trace,
         )
-        report.rollouts += fold_report.rollouts
-        report.rollout_seconds += fold_report.rollout_seconds
-        report.qp_seconds += fold_report.qp_seconds
-        report.search_seconds += fold_report.search_seconds
-        report.stage_seconds += fold_report.stage_seconds
+        report._absorb(fold_report)
         thetas = torch.stack(trace)
         after = _timed(report, lambda s=score, p=fold_policy, t=thetas: s.run(p, t).values)
         curve = [1.0] + [float(a) / max(before, 1e-300) for a in after]

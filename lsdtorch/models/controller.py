@@ -14,7 +14,6 @@ from torch import nn
 from .._validation import check_choice, check_last_dim
 from ..exceptions import ShapeError
 from .basis import (
-    GRID_MIN_STATES,
     GaussianRBF,
     _forget,
     cached,
@@ -22,7 +21,7 @@ from .basis import (
     grid_factors,
     without_grad,
 )
-from .energy import Energy, _tracing
+from .energy import Energy, grid_for
 
 __all__ = ["Controller"]
 
@@ -145,14 +144,8 @@ class Controller(nn.Module):
     ) -> torch.Tensor | None:
         """``f(x)`` from per-axis factors (:meth:`GaussianRBF.grid`, as
         :meth:`Energy._grid_derivatives`); ``None`` where that does not apply."""
-        if (
-            _tracing()  # first: no guard on a traced batch size
-            or x.numel() < GRID_MIN_STATES * self.n
-            or (self.weights.requires_grad and torch.is_grad_enabled())
-        ):
-            return None
         rbf = self.rbf
-        grid = rbf.grid()
+        grid = grid_for(rbf, self.weights, x)
         if grid is None:
             return None
         n, k = self.n, len(rbf)

@@ -31,6 +31,20 @@ from .basis import (
 __all__ = ["CurvatureTable", "Energy", "frobenius_envelope", "hessian_envelope"]
 
 
+def grid_for(rbf, weights: torch.Tensor, x: torch.Tensor):
+    """The per-axis factors of ``rbf`` (:meth:`GaussianRBF.grid`) for evaluating a batch
+    ``x``, or ``None``: under tracing (checked first: no guard on a traced batch size),
+    for fewer than ``GRID_MIN_STATES`` states, when ``weights`` carry a gradient, or
+    when the bases are no grid."""
+    if (
+        _tracing()
+        or x.numel() < GRID_MIN_STATES * rbf.n
+        or (weights.requires_grad and torch.is_grad_enabled())
+    ):
+        return None
+    return rbf.grid()
+
+
 def _tracing() -> bool:
     """Under ``torch.compile`` / ``torch.export``: the plain, cache-free paths."""
     return torch.compiler.is_compiling() or torch.compiler.is_exporting()
@@ -290,14 +304,8 @@ class Energy(nn.Module):
         The same numbers as :meth:`GaussianRBF.weighted` up to rounding (each ``phi_i`` a
         product of exponentials rather than one), and finite at any finite ``x``.
         """
-        if (
-            _tracing()  # first: no guard on a traced batch size
-            or x.numel() < GRID_MIN_STATES * self.n
-            or (self.weights.requires_grad and torch.is_grad_enabled())
-        ):
-            return None
         rbf = self.rbf
-        grid = rbf.grid()
+        grid = grid_for(rbf, self.weights, x)
         if grid is None:
             return None
         w = self.weights
