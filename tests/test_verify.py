@@ -169,6 +169,32 @@ def test_adaptive_rollouts_reach_the_verdicts_of_rk4_on_planted_flows(kind):
         assert int(arrived.sum()) == expected[kind]
 
 
+class _Decay(torch.nn.Module):
+    def forward(self, x):
+        return -0.5 * x
+
+
+def test_adaptive_rollouts_place_arrival_inside_the_step():
+    """On ``xdot = -x / 2`` a start at distance ``r`` enters the ball of radius ``tol`` at
+    ``2 ln(r / tol)`` exactly; the error-controlled steps are long there (several ``dt``),
+    and the Hermite interpolant of the arriving step places the time to a small fraction
+    of ``dt``, not a step late."""
+    gen = torch.Generator().manual_seed(1)
+    x0 = torch.randn(32, 3, generator=gen, dtype=torch.float64)
+    x0 = (
+        x0
+        / x0.norm(dim=-1, keepdim=True)
+        * torch.linspace(0.5, 20, 32, dtype=torch.float64)[:, None]
+    )
+    goal, tol, dt = torch.zeros(3, dtype=torch.float64), 1e-3, 0.05
+    _, arrival, finite = converge(
+        _Decay(), x0, goal, dt=dt, max_time=60.0, tol=tol, method="dopri5"
+    )
+    assert bool(finite.all())
+    exact = 2 * torch.log(x0.norm(dim=-1) / tol)
+    torch.testing.assert_close(arrival, exact, rtol=0, atol=0.05 * dt)
+
+
 def test_verification_with_adaptive_rollouts_equals_rk4_on_a_fitted_policy():
     policy = fit(linear_system_demos(), **SMALL).policy
     reports = [

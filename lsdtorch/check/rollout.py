@@ -45,10 +45,15 @@ _DP_E = (  # fifth- minus fourth-order weights: the local error estimate
 )
 
 #: ``"dopri5"``: the local error allowed per step, as a fraction of ``tol`` (absolute) and
-#: of the state's distance to the goal (relative); steps between ``dt / 64`` and ``16 dt``
-#: (arrival times to within one step: with the verification's ``dt`` of a two-hundredth
-#: of the horizon, an eighth of it at most, as fine as its RK4's checks every 25 steps).
-DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX = 1e-3, 1e-6, 1 / 64, 16.0
+#: of the state's distance to the goal (relative); steps between ``dt / 64`` and ``16 dt``.
+#: A hundredth of ``tol`` where the state arrives and a ten-thousandth of the distance on
+#: the way: the verdict (within ``tol`` or not) and the arrival time need no more, and
+#: each tenfold tightening costs about 1.6 times the steps (fifth order).
+DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX = 1e-2, 1e-4, 1 / 64, 16.0
+
+#: Points per step at which the cubic Hermite interpolant (the step's ends and slopes)
+#: brackets the first entry into ``tol``; the distance is interpolated linearly in between.
+ARRIVAL_POINTS = 64
 
 
 def _step(policy: nn.Module, x: torch.Tensor, dt: torch.Tensor, method: str) -> torch.Tensor:
@@ -150,8 +155,9 @@ def converge(
     error control (local error at most ``DOPRI_ATOL * tol + DOPRI_RTOL * |x - goal|``
     per coordinate, steps from ``dt / 64`` to ``16 dt``, started at ``dt``), checked for
     arrival after every accepted step (``check_every`` unused): the slow, smooth approach
-    to the goal takes long steps, a kink of the flow short ones.  Arrival times are those
-    of the first step end within ``tol`` (at most one step late).
+    to the goal takes long steps, a kink of the flow short ones.  Arrival times are placed
+    inside the step that first ends within ``tol``, by the step's cubic Hermite
+    interpolant.
 
     Parameters
     ----------
@@ -230,11 +236,14 @@ def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink):
         factor = torch.where(ok, factor, torch.full_like(factor, 0.2))
         h[active] = (hc[:, 0] * factor).clamp(h_min, h_max)
         t[active] = t[active] + torch.where(accept, hc[:, 0], torch.zeros_like(hc[:, 0]))
+        inside = accept & ((x5 - goal).norm(dim=-1) < tol)
+        first = inside & torch.isinf(arrival[active])
+        if bool(first.any()):
+            k5, hf = ks[-1][first], hc[first]
+            within = _first_entry(xa[first], ka[first], x5[first], k5, hf, goal, tol)
+            arrival[active[first]] = t[active[first]] - hf[:, 0] + within
         xa = torch.where(accept[:, None], x5, xa)
         ka = torch.where(accept[:, None], ks[-1], ka)  # FSAL: the last stage is f(x5)
-        inside = accept & ((xa - goal).norm(dim=-1) < tol)
-        first = inside & torch.isinf(arrival[active])
-        arrival[active[first]] = t[active[first]]
         x[active] = torch.where(blown[:, None], torch.full_like(xa, float("nan")), xa)
         done = blown | (t[active] >= max_time * (1 - 1e-12))
         done = done | (inside if shrink else torch.zeros_like(inside))
@@ -243,6 +252,29 @@ def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink):
         keep = ~done
         active, xa, ka = active[keep], xa[keep], ka[keep]
     return x, arrival, finite
+
+
+def _first_entry(x0, k0, x1, k1, h, goal, tol):
+    """When, after the step's start, the step ``x0 -> x1`` (slopes ``k0``, ``k1``, lengths
+    ``h`` ``(R, 1)``) first comes within ``tol`` of ``goal``: the cubic Hermite interpolant
+    at :data:`ARRIVAL_POINTS` points, the first inside (``x1`` is), ``(R,)``."""
+    s = torch.linspace(0, 1, ARRIVAL_POINTS + 1, dtype=x0.dtype)[:, None]  # (P + 1, 1)
+    h00, h10 = (1 + 2 * s) * (1 - s) ** 2, s * (1 - s) ** 2
+    h01, h11 = s * s * (3 - 2 * s), s * s * (s - 1)
+    d0, d1 = x0 - goal, x1 - goal
+    p = (
+        h00 * d0[:, None] + h10 * (h * k0)[:, None] + h01 * d1[:, None] + h11 * (h * k1)[:, None]
+    )  # (R, P + 1, n)
+    dist = p.norm(dim=-1)
+    inside = dist < tol
+    inside[:, -1] = True  # the step ends inside
+    k = inside.to(torch.int8).argmax(dim=-1, keepdim=True)  # the first point inside
+    before, after = dist.gather(-1, (k - 1).clamp_min(0))[:, 0], dist.gather(-1, k)[:, 0]
+    # linear between the last point outside and the first inside (0: a start inside)
+    part = ((before - tol) / (before - after).clamp_min(torch.finfo(dist.dtype).tiny)).clamp(0, 1)
+    return h[:, 0] * torch.where(
+        k[:, 0] > 0, s[(k[:, 0] - 1).clamp_min(0), 0] + part / ARRIVAL_POINTS, 0.0
+    )
 
 
 MAX_STEPS = 10**7
