@@ -167,3 +167,31 @@ def test_what_it_supports():
         policy.energy_model, Base(), goal=[0.0, 0.0], workspace=[[-1, -1], [1, 1]], sigma=0.2
     )
     assert not fused.supported(other)
+
+
+def test_import_lsdtorch_imports_no_numba_and_kernels_compile_without_a_cache(tmp_path):
+    """``import lsdtorch`` compiles nothing (numba is imported at the first refined fit);
+    where numba finds no cache locator (a read-only install, as numba reports it), the
+    kernels are compiled in memory with a warning instead of failing at import."""
+    import subprocess
+    import sys
+
+    script = """
+import sys, warnings
+import numpy as np
+import lsdtorch
+assert "numba" not in sys.modules, "import lsdtorch imported numba"
+import numba.core.caching as caching
+caching.CacheImpl._locator_classes = []  # numba then has no writable place for its cache
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    from lsdtorch.learn import fused
+assert [w for w in caught if "NUMBA_CACHE_DIR" in str(w.message)], [str(w.message) for w in caught]
+J = np.zeros((1, 1, 1, 2, 2)); r = np.ones((1, 2, 2)); dt = np.full((1, 1), 0.1)
+print(fused.adjoint(J, r, dt).shape)
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "(1, 1, 1, 2)"

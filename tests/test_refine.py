@@ -281,7 +281,9 @@ def test_adjoint_gradient_equals_autograd_through_the_rollout(fits, scheme, comp
     through every step, for any candidate of a batch, in the controller weights and in the
     energy weights."""
     if not compiled:
-        monkeypatch.setattr(refine_module.fused, "supported", lambda policy, dtype=None: False)
+        from lsdtorch.learn import fused
+
+        monkeypatch.setattr(fused, "supported", lambda policy, dtype=None: False)
     demos, plain, _ = fits
     loss = TrajectoryLoss(_problem(demos, plain).demos, stride=7, scheme=scheme)
     policy = plain.policy

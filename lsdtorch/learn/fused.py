@@ -28,6 +28,7 @@ The first use on a machine compiles (about 10 s; numba caches the result on disk
 from __future__ import annotations
 
 import math
+import warnings
 import weakref
 from typing import Any, cast
 
@@ -275,8 +276,34 @@ def _law_params(policy: StablePolicy) -> np.ndarray:
 
 def _jit(fn):
     """``numba.njit`` with the on-disk cache; the plain function without numba (never called:
-    :func:`supported` is then false)."""
-    return fn if numba is None else numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    :func:`supported` is then false).
+
+    Where numba finds no writable cache directory (a read-only install, no
+    ``NUMBA_CACHE_DIR``) the kernels are compiled in memory, once per process, with a
+    warning, rather than failing."""
+    if numba is None:
+        return fn
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    except RuntimeError as e:  # numba: "cannot cache function ...: no locator available"
+        _warn_no_cache(e)
+        return numba.njit(cache=False, nogil=True, error_model="numpy")(fn)
+
+
+_warned_no_cache = False
+
+
+def _warn_no_cache(error: Exception) -> None:
+    global _warned_no_cache
+    if not _warned_no_cache:
+        _warned_no_cache = True
+        warnings.warn(
+            f"lsdtorch.learn.fused: numba cannot cache the refinement's kernels here ({error}); "
+            "they are compiled in memory in each process (about 10 s at the first refined "
+            "fit). Set NUMBA_CACHE_DIR to a writable directory to keep them.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 @_jit

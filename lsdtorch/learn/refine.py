@@ -68,7 +68,6 @@ from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
 from ..models.policy import StablePolicy
-from . import fused
 from .controller_stage import ControllerSearch, controller_objective, fit_controller_stage
 from .energy_stage import EnergySearch, energy_objective, origin_constraints
 from .problem import Problem
@@ -360,6 +359,8 @@ class TrajectoryLoss:
         evaluated at).  Arguments as :meth:`rollout`; the weights always get the ``C`` axis."""
         theta, w = self._candidates(policy, theta, energy_weights)
         theta, w = theta.detach(), None if w is None else w.detach()
+        from . import fused  # numba, imported at the first refined fit
+
         if fused.supported(policy, theta.dtype):  # the same map, compiled (lsdtorch.learn.fused)
             weights = policy.energy_model.weights.expand(len(theta), -1) if w is None else w
             start = self.xi[:, 0].to(theta)
@@ -420,6 +421,8 @@ class Rollouts:
             traj = self.trajectory[k].clone().requires_grad_(True)
             (r,) = torch.autograd.grad(self.loss.areas(traj).mean(), traj)  # dL / dz_k direct
         dt = self.loss.dt.to(r)
+        from . import fused  # numba, imported at the first refined fit
+
         if wrt == "controller" and fused.supported(self.policy, states.dtype):
             w_k = self.policy.energy_model.weights if w is None else w[0]
             grad = fused.gradient(self.policy, states, r, dt, theta[0], w_k)  # all compiled
