@@ -4,7 +4,8 @@ Times, under ``torch.no_grad()``, for float64 and float32:
 
 * ``controller``  -- the fitted :class:`~lsdtorch.Controller` alone (``f(x)``, goal-relative);
 * ``stable``      -- the fitted :class:`~lsdtorch.StablePolicy` (controller + runtime projection
-  + escape: the wrapper around the controller);
+  + escape: the wrapper around the controller); in float64 also after
+  :meth:`~lsdtorch.StablePolicy.realtime` (one state and small batches compiled);
 * ``stabilize(MLP)`` -- :func:`lsdtorch.stabilize` around a 2-64-64-2 MLP (the drop-in case);
 * ``joint-space`` -- :class:`lsdtorch.robot.JointSpacePolicy` on the Panda (``load_panda()``)
   around the 2-D stable policy (``position_dims=(0, 1)``; the LASA policy is re-goaled at the
@@ -107,9 +108,12 @@ def _models(policy: lsdtorch.StablePolicy, dtype: torch.dtype):
         g = torch.Generator().manual_seed(b)
         return q_home + 0.3 * (torch.rand(b, 7, generator=g, dtype=dtype) - 0.5)
 
+    # float64 on the CPU: one state and small batches through the compiled map
+    realtime = [("stable policy, realtime()", copy.deepcopy(p).realtime(), states)]
     return [
         ("controller", controller, states),
         ("stable policy", p, states),
+        *(realtime if dtype == torch.float64 else []),
         ("stabilize(MLP)", wrapped, states),
         ("joint-space (Panda)", joint, joints),
         (f"MLP floor (2-{K}-{K}-2)", floor, states),

@@ -572,7 +572,7 @@ def _worker_init(threads: int) -> None:
 def _warm_up() -> None:
     """The refinement's compiled kernels, compiled (first use on a machine) or loaded from
     numba's cache before any timing: a one-time cost, not the fit's."""
-    from .learn import fused
+    from .models import fused
 
     fused.warm_up()
 

@@ -1,14 +1,15 @@
-"""The compiled rollout (lsdtorch.learn.fused) is the modules' map, branch by branch."""
+"""The compiled rollout (lsdtorch.models.fused) is the modules' map, branch by branch."""
 
 from __future__ import annotations
+
+import copy
 
 import pytest
 import torch
 
 from lsdtorch.datasets import Demonstrations
-from lsdtorch.learn import fused
 from lsdtorch.learn.refine import TrajectoryLoss, velocity
-from lsdtorch.models import Controller, Energy, GaussianRBF, StablePolicy
+from lsdtorch.models import Controller, Energy, GaussianRBF, StablePolicy, fused
 
 F64 = torch.float64
 pytestmark = pytest.mark.skipif(fused.numba is None, reason="numba is not installed")
@@ -185,7 +186,7 @@ import numba.core.caching as caching
 caching.CacheImpl._locator_classes = []  # numba then has no writable place for its cache
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
-    from lsdtorch.learn import fused
+    from lsdtorch.models import fused
 assert [w for w in caught if "NUMBA_CACHE_DIR" in str(w.message)], [str(w.message) for w in caught]
 J = np.zeros((1, 1, 1, 2, 2)); r = np.ones((1, 2, 2)); dt = np.full((1, 1), 0.1)
 print(fused.adjoint(J, r, dt).shape)
@@ -195,3 +196,87 @@ print(fused.adjoint(J, r, dt).shape)
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "(1, 1, 1, 2)"
+
+
+def _states(n: int, count: int, seed: int = 7) -> torch.Tensor:
+    """States over the box, near the goal and far out (the bounds and the escape act)."""
+    g = torch.Generator().manual_seed(seed)
+    z = (torch.rand(count, n, generator=g, dtype=F64) * 2 - 1) * 1.8
+    z[: count // 8] *= 1e-4  # at the goal
+    z[count // 8 : count // 4] *= 1e3  # far
+    return z
+
+
+@pytest.mark.parametrize("law", sorted(LAWS))
+@pytest.mark.parametrize("n, structure", [(2, "diagonal"), (3, "full")])
+def test_realtime_path_equals_the_modules(law, n, structure):
+    """``policy.realtime()``: one state, (n,) and small batches through the compiled map
+    give the modules' velocities (every law feature, a goal and a rotated, scaled frame)
+    to 1e-12 relative; a batch beyond FAST_STATES and a gradient keep the modules."""
+    from lsdtorch.models import fast
+    from lsdtorch.models.frame import Frame
+
+    policy = _policy(n, structure, **LAWS[law])
+    angle = torch.tensor(0.7, dtype=F64)
+    R = torch.eye(n, dtype=F64)
+    R[:2, :2] = torch.stack(
+        [torch.stack([angle.cos(), -angle.sin()]), torch.stack([angle.sin(), angle.cos()])]
+    )
+    policy.frame = Frame(torch.arange(1.0, n + 1, dtype=F64), R, length=3.0, time=0.5)
+    x = policy.frame.to_data(_states(n, 64))
+    with torch.no_grad():
+        expected = policy(x)  # one pass of the modules (not realtime yet)
+    assert policy.realtime() is policy
+    scale = float(expected.abs().max())
+    with torch.no_grad():
+        one = torch.stack([policy(xi) for xi in x])  # (n,) inputs
+        rows = torch.cat([policy(xi[None]) for xi in x])  # (1, n)
+        small = torch.cat([policy(xc) for xc in x.split(fast.FAST_STATES)])
+    for got in (one, rows, small):
+        torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12 * scale)
+    assert fast.usable(policy, x[:1]) and not fast.usable(policy, x[:1].requires_grad_(True))
+    xg = x[:3].clone().requires_grad_(True)
+    policy(xg).sum().backward()  # the modules' path: differentiable
+    assert xg.grad is not None and bool(torch.isfinite(xg.grad).all())
+    policy.realtime(False)
+    assert not fast.usable(policy, x[:1])
+
+
+def test_realtime_path_follows_changed_weights_and_goal():
+    """The compiled path's snapshot of the policy is read again when a weight changes in
+    place, a goal is set, or a part is replaced."""
+    policy = _policy(2, sigma=0.2, dt=0.05).realtime()
+    x = torch.tensor([[0.7, -0.4]], dtype=F64)
+
+    def modules():
+        policy.realtime(False)
+        with torch.no_grad():
+            v = policy(x)
+        policy.realtime()
+        return v
+
+    with torch.no_grad():
+        for change, moves in (
+            (lambda: policy.energy_model.weights.mul_(1.3), True),
+            (lambda: policy.base.weights.mul_(0.7), True),
+            (lambda: setattr(policy, "goal", torch.tensor([0.2, 0.1], dtype=F64)), True),
+            (lambda: setattr(policy, "law", copy.deepcopy(policy.law)), False),
+        ):
+            before = policy(x)
+            change()
+            after = policy(x)
+            torch.testing.assert_close(after, modules(), rtol=1e-12, atol=1e-14)
+            assert torch.equal(before, after) is not moves
+
+
+def test_realtime_needs_numba(monkeypatch):
+    import importlib.util
+
+    from lsdtorch.exceptions import ConfigError
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda n, *a: None if n == "numba" else real(n, *a)
+    )
+    with pytest.raises(ConfigError, match="realtime: the compiled path needs numba"):
+        _policy(2, sigma=0.2).realtime()

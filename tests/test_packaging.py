@@ -37,7 +37,7 @@ OPTIONAL = {_name(dist) for dist, _ in EXTRAS.values()}
 # -- pyproject ---------------------------------------------------------------------------------
 def test_core_dependencies_are_lean():
     core = {_name(r) for r in PYPROJECT["project"]["dependencies"]}
-    # numba: the refinement's compiled rollouts (lsdtorch.learn.fused), part of the core fit
+    # numba: the refinement's compiled rollouts (lsdtorch.models.fused), part of the core fit
     assert core == {"torch", "numpy", "scipy", "qpsolvers", "piqp", "tqdm", "safetensors", "numba"}
     assert not core & OPTIONAL
 

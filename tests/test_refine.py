@@ -281,7 +281,7 @@ def test_adjoint_gradient_equals_autograd_through_the_rollout(fits, scheme, comp
     through every step, for any candidate of a batch, in the controller weights and in the
     energy weights."""
     if not compiled:
-        from lsdtorch.learn import fused
+        from lsdtorch.models import fused
 
         monkeypatch.setattr(fused, "supported", lambda policy, dtype=None: False)
     demos, plain, _ = fits

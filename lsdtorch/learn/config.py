@@ -229,7 +229,7 @@ class FitConfig:
         rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off (the plain fit).
         ``20`` with ``refine_energy=1``: LASA mean SEA 121.9 -> 76.7 mm², 1.6 s of
         learning a motion on one core (the rollouts and gradients compiled,
-        :mod:`lsdtorch.learn.fused`); ``30``: 75.4 mm², 2.4 s (the path moves with
+        :mod:`lsdtorch.models.fused`); ``30``: 75.4 mm², 2.4 s (the path moves with
         rounding from version to version; ``docs/benchmarks.md``).  A refined policy
         that fails the verification gives way to the plain fit when that one passes.
     refine_energy : int

@@ -44,7 +44,7 @@ states it evaluated the velocity at; the adjoint of the Heun steps then needs th
 velocity's Jacobians there, and one vector-Jacobian product for the weights -- the gradient
 of backpropagating through every step, without a backward pass through hundreds of small
 steps, and only for the candidate the line search takes.  The runs and the controller's
-Jacobians come from the compiled map of :mod:`lsdtorch.learn.fused` (the same numbers up
+Jacobians come from the compiled map of :mod:`lsdtorch.models.fused` (the same numbers up
 to rounding, an order of magnitude faster); the energy's gradient, and any policy it does
 not support, from the modules under autograd (one batched evaluation at all the states).
 """
@@ -359,9 +359,9 @@ class TrajectoryLoss:
         evaluated at).  Arguments as :meth:`rollout`; the weights always get the ``C`` axis."""
         theta, w = self._candidates(policy, theta, energy_weights)
         theta, w = theta.detach(), None if w is None else w.detach()
-        from . import fused  # numba, imported at the first refined fit
+        from ..models import fused  # numba, imported at the first refined fit
 
-        if fused.supported(policy, theta.dtype):  # the same map, compiled (lsdtorch.learn.fused)
+        if fused.supported(policy, theta.dtype):  # the same map, compiled (lsdtorch.models.fused)
             weights = policy.energy_model.weights.expand(len(theta), -1) if w is None else w
             start = self.xi[:, 0].to(theta)
             dt = self.dt.to(theta)
@@ -386,7 +386,7 @@ class Rollouts:
     controller's rows along ``(dv/du)^T`` times the adjoint's weight), with
     ``h/2 t`` at ``z_k`` and ``h/2 mu_{k+1}`` at ``zh`` (Euler steps, ``z_{k+1} = z_k + h a``:
     ``mu_k = dL / dz_k + mu_{k+1} + h J_a^T mu_{k+1}``, and ``h mu_{k+1}`` at ``z_k``).  The
-    Jacobians come from the compiled tangents (:func:`lsdtorch.learn.fused.jacobians`) or
+    Jacobians come from the compiled tangents (:func:`lsdtorch.models.fused.jacobians`) or
     one batched evaluation of the modules at all the states (a backward pass per
     dimension) instead of a backward pass through the rollout's hundreds of small steps:
     the same gradient, up to rounding.
@@ -421,7 +421,7 @@ class Rollouts:
             traj = self.trajectory[k].clone().requires_grad_(True)
             (r,) = torch.autograd.grad(self.loss.areas(traj).mean(), traj)  # dL / dz_k direct
         dt = self.loss.dt.to(r)
-        from . import fused  # numba, imported at the first refined fit
+        from ..models import fused  # numba, imported at the first refined fit
 
         if wrt == "controller" and fused.supported(self.policy, states.dtype):
             w_k = self.policy.energy_model.weights if w is None else w[0]

@@ -35,6 +35,7 @@ from .._validation import (
     check_state,
 )
 from ..exceptions import ConfigError, DataError, ShapeError
+from . import fast
 from .controller import Controller
 from .descent import DescentLaw, _tracing
 from .energy import Energy
@@ -453,6 +454,9 @@ class StablePolicy(nn.Module):
         out, work = x.dtype, self.energy_model.weights.dtype
         if work != out:
             x = x.to(work)
+        if x.numel() <= fast.FAST_STATES * x.shape[-1] and fast.usable(self, x):
+            v = fast.velocity(self, x)  # one state, a few: the compiled map (models.fast)
+            return v if work == out else v.to(out)
         c = self.chunk_size
         if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
             raise ConfigError(f"chunk_size: expected a positive integer or None, got {c!r}")
@@ -464,6 +468,35 @@ class StablePolicy(nn.Module):
         else:
             v = self._forward(x)
         return v if work == out else v.to(out)
+
+    def realtime(self, enable: bool = True) -> StablePolicy:
+        """Take the compiled path for one state and small batches (``enable``); ``self``.
+
+        For control loops: afterwards ``policy(x)`` on at most
+        :data:`~lsdtorch.models.fast.FAST_STATES` states runs the policy's map compiled
+        (:mod:`lsdtorch.models.fast`: some tens of microseconds per call instead of about
+        a millisecond), with the same velocities to rounding.  The first call on a machine
+        compiles the kernels (some 15 to 30 s; later processes load them from numba's disk
+        cache in well under a second); nothing compiles inside the loop.  Batches that need
+        an autograd graph, other dtypes or devices, a network base or an obstacle barrier
+        keep the modules' path.  Not saved with the policy.  A
+        :class:`~lsdtorch.exceptions.ConfigError` where numba is not installed.
+
+        Example
+        -------
+        >>> import torch, lsdtorch
+        >>> policy = lsdtorch.fit(lsdtorch.load_lasa("Angle"), eps=8.0).policy.realtime()
+        >>> with torch.no_grad():
+        ...     v = policy(torch.tensor([-20.0, 10.0], dtype=torch.float64))
+        >>> v.shape
+        torch.Size([2])
+        """
+        if not fast.enable(self, bool(enable)):
+            raise ConfigError(
+                "realtime: the compiled path needs numba, which is not installed "
+                "(pip install numba); the policy keeps the modules' path"
+            )
+        return self
 
     def _chunk_factor(self) -> int:
         """How many times ``chunk_size`` states a chunk holds: ``K / (n m)`` (at most

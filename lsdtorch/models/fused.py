@@ -35,11 +35,11 @@ from typing import Any, cast
 import numpy as np
 import torch
 
-from ..models.basis import GaussianRBF
-from ..models.controller import Controller
-from ..models.descent import STEP_SLACK, DescentLaw
-from ..models.energy import _G3_KNEE, _G3_PEAK, Energy
-from ..models.policy import StablePolicy
+from .basis import GaussianRBF
+from .controller import Controller
+from .descent import STEP_SLACK, DescentLaw
+from .energy import _G3_KNEE, _G3_PEAK, Energy
+from .policy import StablePolicy
 
 numba: Any
 try:  # a core dependency; the refinement falls back to the modules without it
@@ -47,7 +47,15 @@ try:  # a core dependency; the refinement falls back to the modules without it
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
 
-__all__ = ["adjoint", "gradient", "jacobians", "rollout", "supported", "warm_up"]
+__all__ = [
+    "adjoint",
+    "gradient",
+    "jacobians",
+    "rollout",
+    "supported",
+    "warm_up",
+    "warm_up_velocity",
+]
 
 _TINY = float(np.finfo(np.float64).tiny) ** 0.5
 _HUGE = float(np.finfo(np.float64).max) ** 0.25
@@ -166,6 +174,28 @@ def adjoint(J: np.ndarray, r: np.ndarray, dt: np.ndarray) -> np.ndarray:
     return _adjoint(np.ascontiguousarray(J), np.ascontiguousarray(r), np.ascontiguousarray(dt))
 
 
+def warm_up_velocity() -> None:
+    """Compile (or load) :func:`_velocities`, the kernel of :mod:`lsdtorch.models.fast`."""
+    if numba is None:
+        return
+    z = np.array([[0.3, 0.2]])
+    energy = Energy(GaussianRBF(torch.tensor([[0.5, 0.0]], dtype=torch.float64), 1.0))
+    policy = StablePolicy(
+        energy,
+        Controller(energy.rbf, energy),
+        goal=[0.0, 0.0],
+        workspace=[[-1.0, -1.0], [1.0, 1.0]],
+        sigma=0.1,
+        dt=0.01,
+    )
+    model = _model(policy)
+    theta = _np(cast(Controller, policy.base).weights)
+    _velocities(
+        z, np.zeros(2), np.eye(2), 1.0, 1.0, theta, model[0], model,
+        _scratch(2, model), np.empty(2), np.empty_like(z),
+    )  # fmt: skip
+
+
 def warm_up() -> None:
     """Compile the kernels now (or load them from numba's on-disk cache: a fraction of a
     second), so that no later timing sees it: the first use on a machine compiles for about
@@ -187,6 +217,7 @@ def warm_up() -> None:
     for heun in (True, False):
         rollout(policy, z, torch.full((1, 2), 0.1, dtype=torch.float64), theta[None], w[None], heun)
     jacobians(policy, z, theta, w)
+    warm_up_velocity()
     states = z.reshape(1, 1, 1, 2).expand(1, 2, 1, 2).contiguous()
     gradient(
         policy,
@@ -298,7 +329,7 @@ def _warn_no_cache(error: Exception) -> None:
     if not _warned_no_cache:
         _warned_no_cache = True
         warnings.warn(
-            f"lsdtorch.learn.fused: numba cannot cache the refinement's kernels here ({error}); "
+            f"lsdtorch.models.fused: numba cannot cache the refinement's kernels here ({error}); "
             "they are compiled in memory in each process (about 10 s at the first refined "
             "fit). Set NUMBA_CACHE_DIR to a writable directory to keep them.",
             RuntimeWarning,
@@ -703,6 +734,26 @@ def _velocity_at(z, theta, w, model, W, v):
         _law_at(z, u, value, g, H, model, W, v, False, dz, du, dval, dg, dHn, dv, T)
     else:
         v[:] = u
+
+
+@_jit
+def _velocities(x, origin, rotation, length, speed, theta, w, model, W, v, out):
+    """The policy's data-coordinate velocities at the rows of ``x`` into ``out`` (both
+    ``(B, n)``): ``z = R^T (x - x*) / L``, :func:`_velocity_at`, ``R v L / T``."""
+    n = x.shape[1]
+    z = np.empty(n)
+    for b in range(x.shape[0]):
+        for j in range(n):
+            acc = 0.0
+            for i in range(n):
+                acc += (x[b, i] - origin[i]) * rotation[i, j]
+            z[j] = acc / length
+        _velocity_at(z, theta, w, model, W, v)
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += rotation[i, j] * v[j]
+            out[b, i] = acc * speed
 
 
 @_jit

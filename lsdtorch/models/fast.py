@@ -1,0 +1,146 @@
+"""One state and small batches through the compiled map: a control loop's fast path.
+
+A :class:`~lsdtorch.models.StablePolicy` call on a few states is almost all Python and
+dispatch overhead in eager torch (some 300 tensor operations of a few microseconds each,
+about 0.8 ms per call whatever the batch).  After :meth:`StablePolicy.realtime()
+<lsdtorch.models.StablePolicy.realtime>` a policy runs batches of at most
+:data:`FAST_STATES` states through its map compiled (:mod:`lsdtorch.models.fused`,
+numba: frame, energy, controller and every step of the descent law, state by state, the
+same formula the trajectory refinement runs), some tens of microseconds per call.  The
+velocities equal the modules' to rounding (``tests/test_inference.py`` holds them to
+``1e-12`` relative).
+
+It is opt-in because the kernels are compiled once per machine (some 15 to 30 s the
+first time; numba keeps them on disk, and later processes load them in well under a
+second): :meth:`~lsdtorch.models.StablePolicy.realtime` does that up front, so nothing
+compiles inside a control loop, and no other call ever does.
+
+It is taken only where nothing is lost: a float64 policy on the CPU with a learned
+:class:`~lsdtorch.models.Controller` base and no obstacle barrier, a float64 CPU tensor
+as input that needs no autograd graph (no ``requires_grad`` input or weight while grad
+mode is on), no ``torch.func`` transform, no tracing.  Everything else takes the
+modules' path.  The policy's weights and buffers are read once and kept while none
+changes (each tensor's identity and version are compared per call).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import weakref
+
+import numpy as np
+import torch
+
+from .controller import Controller
+from .descent import _tracing
+
+__all__ = ["FAST_STATES", "enable", "usable", "velocity"]
+
+#: The largest batch (number of states) that takes the compiled path (up to about this
+#: many states it is faster than one pass of the modules on a CPU).
+FAST_STATES = 32
+
+#: The policies whose small batches take the compiled path (:func:`enable`).
+_ENABLED: weakref.WeakSet = weakref.WeakSet()
+
+
+def enable(policy, on: bool = True) -> bool:
+    """Route ``policy``'s small batches through the compiled map (``on``), compiling the
+    kernels first if this process has not; ``False`` (and nothing changed) where numba is
+    not installed.  ``on=False`` routes them back."""
+    if not on:
+        _ENABLED.discard(policy)
+        return True
+    if importlib.util.find_spec("numba") is None:
+        return False
+    from . import fused
+
+    fused.warm_up_velocity()
+    _ENABLED.add(policy)
+    return True
+
+
+def usable(policy, x: torch.Tensor) -> bool:
+    """Whether ``policy(x)`` takes the compiled path (:func:`enable`, and the module
+    docstring's conditions; ``x`` already validated and in the policy's dtype)."""
+    if policy not in _ENABLED or x.dtype != torch.float64 or x.device.type != "cpu":
+        return False
+    if policy.barrier is not None or not isinstance(policy.base, Controller):
+        return False
+    if _tracing() or torch._C._functorch.is_functorch_wrapped_tensor(x):
+        return False
+    return not (torch.is_grad_enabled() and (x.requires_grad or _wants_grad(policy)))
+
+
+def _wants_grad(policy) -> bool:
+    return policy.energy_model.weights.requires_grad or policy.base.weights.requires_grad
+
+
+def velocity(policy, x: torch.Tensor) -> torch.Tensor:
+    """``policy(x)`` through the compiled map (:func:`usable` holds): ``(..., n) -> (..., n)``."""
+    snap = _snapshot(policy)
+    flat = x.detach().reshape(-1, x.shape[-1]).numpy()
+    out = np.empty_like(flat)
+    snap.kernel(
+        flat, snap.origin, snap.rotation, snap.length, snap.speed,
+        snap.theta, snap.model[0], snap.model, snap.W, snap.v, out,
+    )  # fmt: skip
+    return torch.from_numpy(out).reshape(x.shape)
+
+
+class _Snapshot:
+    """What the kernel reads of one policy, as arrays, and the key they were read under."""
+
+    def __init__(self, policy, key: tuple):
+        from . import fused
+
+        self.key = key
+        self.model = fused._model(policy)
+        self.theta = fused._np(policy.base.weights)
+        self.W = fused._scratch(policy.n, self.model)
+        frame = policy.frame
+        self.origin = fused._np(frame.origin)
+        self.rotation = fused._np(frame.rotation)
+        self.length = float(frame.length)
+        self.speed = float(frame.length) / float(frame.time)
+        self.kernel = fused._velocities
+        self.v = np.empty(policy.n)
+        self.tensors: list = []
+
+
+def _tensors(policy) -> list[tuple[dict, str]]:
+    """The parameter and buffer slots the kernel reads (energy, controller, law, frame; read
+    per call by name, so a replaced tensor is seen as well as one changed in place)."""
+    modules = (
+        policy.energy_model,
+        policy.energy_model.rbf,
+        policy.base,
+        policy.base.rbf,
+        policy.law,
+        policy.frame,
+    )
+    slots = []
+    for module in modules:
+        slots += [(module._parameters, k) for k in module._parameters]
+        slots += [(module._buffers, k) for k in module._buffers]
+    return slots
+
+
+#: Per policy: the identities of its parts, its tensor slots and the last snapshot.
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _snapshot(policy) -> _Snapshot:
+    parts = tuple(map(id, (policy.energy_model, policy.base, policy.law, policy.frame)))
+    parts += (policy.project,)
+    cache = _CACHE.get(policy)
+    if cache is None or cache["parts"] != parts:
+        cache = _CACHE[policy] = {"parts": parts, "slots": _tensors(policy), "snapshot": None}
+    tensors = [d[k] for d, k in cache["slots"]]
+    # the snapshot holds the tensors it was read from, so no other tensor can take an id
+    key = tuple((id(t), t._version) for t in tensors if t is not None)
+    snap = cache["snapshot"]
+    if snap is None or snap.key != key:
+        snap = cache["snapshot"] = _Snapshot(policy, key)
+        snap.tensors = tensors
+    return snap
