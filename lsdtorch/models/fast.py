@@ -63,11 +63,13 @@ def enable(policy, on: bool = True) -> bool:
 def usable(policy, x: torch.Tensor) -> bool:
     """Whether ``policy(x)`` takes the compiled path (:func:`enable`, and the module
     docstring's conditions; ``x`` already validated and in the policy's dtype)."""
-    if policy not in _ENABLED or x.dtype != torch.float64 or x.device.type != "cpu":
+    if policy not in _ENABLED or _tracing():  # no shape is read under tracing
+        return False
+    if x.dtype != torch.float64 or x.device.type != "cpu" or x.numel() > FAST_STATES * x.shape[-1]:
         return False
     if policy.barrier is not None or not isinstance(policy.base, Controller):
         return False
-    if _tracing() or torch._C._functorch.is_functorch_wrapped_tensor(x):
+    if torch._C._functorch.is_functorch_wrapped_tensor(x):
         return False
     return not (torch.is_grad_enabled() and (x.requires_grad or _wants_grad(policy)))
 

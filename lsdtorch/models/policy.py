@@ -454,7 +454,7 @@ class StablePolicy(nn.Module):
         out, work = x.dtype, self.energy_model.weights.dtype
         if work != out:
             x = x.to(work)
-        if x.numel() <= fast.FAST_STATES * x.shape[-1] and fast.usable(self, x):
+        if fast.usable(self, x):
             v = fast.velocity(self, x)  # one state, a few: the compiled map (models.fast)
             return v if work == out else v.to(out)
         c = self.chunk_size
