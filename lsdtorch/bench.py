@@ -649,7 +649,7 @@ def bench(
         "dtw": dtw,
         "overwrite": overwrite,
     }
-    from .learn.qp import progress
+    from ._progress import progress
 
     bar = progress(len(names), f"bench {method}", verbose, unit="motion", leave=True)
     rows: dict[str, ShapeResult] = {}

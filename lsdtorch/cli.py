@@ -346,6 +346,7 @@ def _verify(args) -> int:
         seed=args.seed,
         search=search,
         samples=args.samples,
+        verbose=not args.quiet,
     )
     print(f"policy: {path} (n={policy.n}, goal={[round(v, 6) for v in policy.goal.tolist()]})")
     print(report.summary())
@@ -465,6 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=100_000,
         help="adaptive search: random states where descent is checked (default 100000)",
     )
+    verify.add_argument("--quiet", action="store_true", help="no progress bar")
     verify.set_defaults(func=_verify)
     return parser
 

@@ -205,3 +205,41 @@ def test_verification_with_adaptive_rollouts_equals_rk4_on_a_fitted_policy():
     for key in ("converged", "padded_converged", "far_converged"):
         assert getattr(reports[0], key) == getattr(reports[1], key), key
     assert reports[0].worst_arrival == pytest.approx(reports[1].worst_arrival, rel=0.05)
+
+
+def test_converge_reports_each_finished_row_once():
+    """``on_done`` (a progress bar's update) is told of every row that arrives, once."""
+    gen = torch.Generator().manual_seed(2)
+    x0 = torch.randn(40, 2, generator=gen, dtype=torch.float64)
+    x0[0] = torch.tensor([1.5, 0.2], dtype=torch.float64)  # trapped: never arrives
+    for method in ("dopri5", "rk4"):
+        seen: list[int] = []
+        _, arrival, _ = converge(
+            _Flow("trap"), x0, torch.zeros(2, dtype=torch.float64), dt=0.02, max_time=20.0,
+            tol=1e-3, method=method, on_done=seen.append,
+        )  # fmt: skip
+        assert all(k > 0 for k in seen)
+        assert sum(seen) == int(torch.isfinite(arrival).sum()) < 40
+
+
+def test_verification_progress_bar_counts_checks_and_rollouts(monkeypatch):
+    """``verbose=True``: one bar over the two certificate checks and every rollout."""
+    import io
+
+    from tqdm import tqdm
+
+    import lsdtorch.check.verify as verify_module
+
+    bars = []
+
+    def spy(total, desc, verbose, unit="QP", leave=False):
+        bar = tqdm(total=total, desc=desc, unit=unit, file=io.StringIO())  # counts, off-screen
+        bars.append((bar, verbose))
+        return bar
+
+    monkeypatch.setattr(verify_module, "progress", spy)
+    policy = fit(linear_system_demos(), **SMALL).policy
+    rep = verify_policy(policy, eps=policy.grid_eps, n_starts=8, horizon=4.0, verbose=True)
+    bar, verbose = bars[-1]  # the fit verified too, without a bar
+    assert verbose and not bars[0][1] and rep.verified
+    assert bar.total == 2 + 8 + 2 * 2 and bar.n == bar.total

@@ -7,6 +7,7 @@ Dormand-Prince 5(4) pair with a step per state under error control (``"dopri5"``
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import cast
 
 import numpy as np
@@ -143,6 +144,7 @@ def converge(
     method: str = "rk4",
     check_every: int = 25,
     shrink: bool = True,
+    on_done: Callable[[int], object] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Integrate until every state is within ``tol`` of ``goal`` or ``max_time`` passes.
 
@@ -167,6 +169,9 @@ def converge(
     goal : torch.Tensor, shape (n,)
     dt, max_time, tol : float
         Positive, finite; at most ``MAX_STEPS`` steps (``max_time / dt``).
+    on_done : callable, optional
+        Called with the number of rows that finished (arrived, or stopped being finite)
+        since its last call, as the integration goes (a progress bar's ``update``).
 
     Returns
     -------
@@ -178,8 +183,9 @@ def converge(
         The trajectory stayed finite.
     """
     x, goal, dt, max_time, tol = _check_converge(x0, goal, dt, max_time, tol, check_every, method)
+    done = _Done(on_done)
     if method == "dopri5":
-        return _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink)
+        return _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done)
     arrival = torch.full((x.shape[0],), float("inf"), dtype=x.dtype)
     finite = torch.ones(x.shape[0], dtype=torch.bool)
     n_steps = int(max_time / dt + 0.5)
@@ -194,6 +200,7 @@ def converge(
             x[active] = torch.where(ok[:, None], xa, torch.full_like(xa, float("nan")))
             inside = ok & ((xa - goal).norm(dim=-1) < tol)
             arrival[active[inside & torch.isinf(arrival[active])]] = k * dt
+            done.count(~torch.isinf(arrival) | ~finite)
             if shrink:
                 keep = ok & ~inside
                 active, xa = active[keep], xa[keep]
@@ -206,7 +213,7 @@ def converge(
     return x, arrival, finite
 
 
-def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink):
+def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done):
     """:func:`converge` with ``method="dopri5"`` (its docstring)."""
     B = x.shape[0]
     arrival = torch.full((B,), float("inf"), dtype=x.dtype)
@@ -245,11 +252,12 @@ def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink):
         xa = torch.where(accept[:, None], x5, xa)
         ka = torch.where(accept[:, None], ks[-1], ka)  # FSAL: the last stage is f(x5)
         x[active] = torch.where(blown[:, None], torch.full_like(xa, float("nan")), xa)
-        done = blown | (t[active] >= max_time * (1 - 1e-12))
-        done = done | (inside if shrink else torch.zeros_like(inside))
+        done.count(~torch.isinf(arrival) | ~finite)
+        over = blown | (t[active] >= max_time * (1 - 1e-12))
+        over = over | (inside if shrink else torch.zeros_like(inside))
         if not shrink and (~torch.isinf(arrival) | ~finite).all():
             break
-        keep = ~done
+        keep = ~over
         active, xa, ka = active[keep], xa[keep], ka[keep]
     return x, arrival, finite
 
@@ -278,6 +286,20 @@ def _first_entry(x0, k0, x1, k1, h, goal, tol):
 
 
 MAX_STEPS = 10**7
+
+
+class _Done:
+    """:func:`converge`'s ``on_done``: called with how many more rows have finished."""
+
+    def __init__(self, callback: Callable[[int], object] | None):
+        self.callback, self.seen = callback, 0
+
+    def count(self, finished: torch.Tensor) -> None:
+        if self.callback is not None:
+            now = int(finished.sum())
+            if now > self.seen:
+                self.callback(now - self.seen)
+                self.seen = now
 
 
 def _check_converge(x0, goal, dt, max_time, tol, check_every, method):

@@ -61,6 +61,7 @@ from typing import Any, cast
 import torch
 from torch import nn
 
+from .._progress import progress
 from .._validation import check_choice
 from ..exceptions import ConfigError
 from ..models.policy import StablePolicy
@@ -310,6 +311,7 @@ def verify_policy(
     samples: int = 100_000,
     certificate: str = "auto",
     rollouts: str = "dopri5",
+    verbose: bool = False,
 ) -> VerificationReport:
     """Check a policy's certificate (see the module docstring).
 
@@ -359,6 +361,9 @@ def verify_policy(
         error-controlled Dormand-Prince pair (default; a third of the RK4 run's policy
         calls on LASA, the same verdicts) or RK4 at a two-hundredth of the horizon.  With
         obstacles always RK4 (the runtime barrier's guarantee is for its steps).
+    verbose : bool
+        A progress bar on stderr (on a terminal): the minima, the descent, then each
+        rollout as it arrives.
 
     Returns
     -------
@@ -373,6 +378,19 @@ def verify_policy(
         certificate = getattr(policy, "certificate", "cells")
     t0 = time.perf_counter()
     rep = VerificationReport()
+    bar = progress(2 + n_starts, "verification", verbose, "check")  # + rollouts, once drawn
+    with bar:
+        _verify(rep, bar, policy, eps, refine, n_starts, seed, horizon, tol, region, search,
+                coarse, samples, certificate, rollouts)  # fmt: skip
+    rep.seconds = time.perf_counter() - t0
+    return rep
+
+
+def _verify(
+    rep, bar, policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse,
+    samples, certificate, rollouts,
+) -> None:  # fmt: skip
+    """:func:`verify_policy`'s checks, filling ``rep``; ``bar`` counts them."""
     frame = policy.frame
     L, T = float(frame.length), float(frame.time)
     if eps is None:
@@ -448,6 +466,7 @@ def verify_policy(
         spurious = spurious[obstacles.feasible_mask(spurious)]
     rep.spurious_minima = frame.to_data(spurious).tolist()
     rep.goal_min_eigenvalue = float(torch.linalg.eigvalsh(energy.hessian(zero))[0])
+    bar.update(1)
 
     g = torch.cat([energy.grad(c) for c in z.split(16384)])
     gn = g.norm(dim=-1)
@@ -476,6 +495,7 @@ def verify_policy(
             ]
         )
         rep.discrete_descent_violations = int(((drop >= 0) & moving).sum())
+    bar.update(1)
     watch: nn.Module = policy
     if obstacles is not None:
         _check_obstacles(
@@ -507,6 +527,8 @@ def verify_policy(
         rep.horizon = h * T
         dt = h / 200 if obstacles is None else min(h / 200, barrier.max_step)
         z0 = torch.cat(list(starts.values()))  # one batch: the sets share every step
+        bar.total = 2 + len(z0)
+        bar.refresh()
         final, arrival, finite = converge(
             watch,
             frame.to_data(z0),
@@ -518,6 +540,7 @@ def verify_policy(
             # obstacles the barrier's guarantee is for RK4 steps of at most max_step
             method=rollouts if obstacles is None else "rk4",
             shrink=obstacles is None,  # the no-entry watch follows the rows of the batch
+            on_done=bar.update,
         )
         ok = torch.isfinite(arrival) & finite
         if ok.any():
@@ -540,8 +563,6 @@ def verify_policy(
             else:
                 setattr(rep, f"{kind}_rollouts", len(zk))
                 setattr(rep, f"{kind}_converged", int(ok[part].sum()))
-    rep.seconds = time.perf_counter() - t0
-    return rep
 
 
 def _near_samples(energy, count: int, gen: torch.Generator) -> torch.Tensor:

@@ -256,6 +256,7 @@ def fit(
             horizon=float(max(t[-1] for t in demos.times)),
             search=problem.search if config.verify_search == "auto" else config.verify_search,
             coarse=config.coarse,
+            verbose=config.verbose,
         )
 
     verification = verify(policy)

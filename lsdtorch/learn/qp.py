@@ -13,7 +13,6 @@ until the search finds none.  This is the only module that imports qpsolvers.
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -21,8 +20,8 @@ from typing import Any
 
 import numpy as np
 import qpsolvers
-from tqdm.auto import tqdm
 
+from .._progress import progress
 from ..exceptions import QPSolveError
 
 __all__ = [
@@ -258,14 +257,6 @@ def evaluation_count(stats: dict) -> int:
     """The evaluations of a search's ``stats``: its integer counts (nodes, cells, Newton
     steps), not its measures (``bowl_volume``, a float)."""
     return int(sum(v for v in stats.values() if isinstance(v, int) and not isinstance(v, bool)))
-
-
-def progress(total: int | None, desc: str, verbose: bool, unit: str = "QP", leave: bool = False):
-    """A tqdm bar on stderr: shown when ``verbose`` and stderr is a terminal (or in a
-    notebook); a log that is not one gets no ``\\r`` frames (tqdm's ``disable=None``)."""
-    notebook = "notebook" in getattr(tqdm, "__module__", "")  # a widget: no frames to leak
-    off = True if not verbose else (False if notebook else None)
-    return tqdm(total=total, desc=desc, leave=leave, disable=off, unit=unit, file=sys.stderr)
 
 
 def constraint_generation(

@@ -60,6 +60,7 @@ from typing import cast
 import numpy as np
 import torch
 
+from .._progress import progress
 from .._validation import check_choice, check_positive
 from ..check.metrics import quad_areas
 from ..datasets import Demonstrations
@@ -71,7 +72,7 @@ from ..models.policy import StablePolicy
 from .controller_stage import ControllerSearch, controller_objective, fit_controller_stage
 from .energy_stage import EnergySearch, energy_objective, origin_constraints
 from .problem import Problem
-from .qp import Cuts, StageReport, constraint_generation, progress
+from .qp import Cuts, StageReport, constraint_generation
 
 __all__ = [
     "RefineReport",
