@@ -6,34 +6,15 @@ import copy
 
 import pytest
 import torch
+from problems import LAWS
+from problems import random_policy as _policy
 
 from lsdtorch.datasets import Demonstrations
 from lsdtorch.learn.refine import TrajectoryLoss, velocity
-from lsdtorch.models import Controller, Energy, GaussianRBF, StablePolicy, fused
+from lsdtorch.models import StablePolicy, fused
 
 F64 = torch.float64
 pytestmark = pytest.mark.skipif(fused.numba is None, reason="numba is not installed")
-
-
-def _policy(
-    n: int = 2, structure: str = "diagonal", seed: int = 0, gain: float = 3.0, **law
-) -> StablePolicy:
-    """A policy on random bases: a bowl with bumps (saddles and maxima), a controller that
-    climbs it in places, so that every part of the law acts somewhere."""
-    g = torch.Generator().manual_seed(seed)
-    e_rbf = GaussianRBF(
-        torch.rand(9, n, generator=g, dtype=F64) * 2 - 1,
-        0.3 + 0.2 * torch.rand(9, generator=g, dtype=F64),
-    )
-    w = torch.cat([torch.tensor([1.0], dtype=F64), 0.6 * torch.randn(9, generator=g, dtype=F64)])
-    energy = Energy(e_rbf, w)
-    c_rbf = GaussianRBF(torch.rand(7, n, generator=g, dtype=F64) * 2 - 1, 0.4)
-    ctrl = Controller(c_rbf, energy, structure)
-    with torch.no_grad():
-        ctrl.weights.copy_(gain * torch.randn(ctrl.n_vars, generator=g, dtype=F64))
-        ctrl.weights[-1] = -0.5
-    box = [[-1.5] * n, [1.5] * n]
-    return StablePolicy(energy, ctrl, goal=[0.0] * n, workspace=box, **law)
 
 
 def _loss(n: int = 2, scheme: str = "heun", seed: int = 1) -> TrajectoryLoss:
@@ -83,19 +64,6 @@ def _compare_rollout(policy: StablePolicy, loss: TrajectoryLoss) -> None:
         torch.testing.assert_close(run.states[:, :, 1], z + h * v, rtol=1e-10, atol=1e-12 * scale)
     else:
         assert run.states.shape[2] == 1
-
-
-LAWS = {
-    "margin only": dict(sigma=0.2),
-    "cap, floor and rate": dict(
-        sigma=0.2, descent_cap=0.5, min_descent_speed=0.3, min_descent_radius=0.2, rate=0.8
-    ),
-    "speed bound": dict(sigma=0.2, max_speed=0.4, rate=2.0, rate_speed=0.3),
-    "control period": dict(sigma=0.2, dt=0.05, max_speed=3.0, rate=0.5),
-    "long control period": dict(sigma=0.2, dt=0.4, min_descent_speed=0.2, min_descent_radius=0.1),
-    "escape everywhere": dict(sigma=0.2, stationary_tol=1e3, escape_speed=0.7),
-    "unprojected": dict(sigma=0.2, project=False),
-}
 
 
 @pytest.mark.parametrize("law", sorted(LAWS))

@@ -3,7 +3,7 @@ import copy
 import pytest
 import torch
 from conftest import fitted
-from problems import random_rbf
+from problems import LAWS, random_policy, random_rbf
 
 from lsdtorch import Energy, StablePolicy, rollout
 from lsdtorch.exceptions import ConfigError, ShapeError
@@ -195,3 +195,24 @@ def test_bad_input():
         StablePolicy(V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[0, 1], sigma=1.0)
     with pytest.raises(Exception, match="sigma: expected a positive number"):
         StablePolicy(V, torch.nn.Identity(), goal=[0.0, 0.0], workspace=[[0, 0], [1, 1]], sigma=0.0)
+
+
+@pytest.mark.parametrize("law", sorted(LAWS))
+def test_vmap_and_vmap_jacrev_equal_eager(law):
+    """``torch.func.vmap(policy)`` and ``vmap(jacrev(policy))`` (the branch-free path, the
+    escape at every row) equal eager calls and autograd's Jacobian per state to 1e-12
+    relative, with every part of the law acting (escape, bounds, control period)."""
+    policy = random_policy(2, **LAWS[law])
+    g = torch.Generator().manual_seed(3)
+    x = (torch.rand(48, 2, generator=g, dtype=torch.float64) * 2 - 1) * 1.8
+    x[:4] *= 1e-5  # at the goal
+    with torch.no_grad():
+        eager = policy(x)
+        batched = torch.func.vmap(policy)(x)
+    scale = float(eager.abs().max())
+    torch.testing.assert_close(batched, eager, rtol=1e-12, atol=1e-12 * scale)
+    J = torch.func.vmap(torch.func.jacrev(policy))(x)
+    expected = torch.stack([torch.autograd.functional.jacobian(policy, xi) for xi in x])
+    assert bool(torch.isfinite(J).all())
+    jscale = float(expected.abs().max())
+    torch.testing.assert_close(J, expected, rtol=1e-12, atol=1e-12 * jscale)

@@ -206,7 +206,7 @@ def test_to_float32_and_back_and_device(gen, device):
     back = p64(x)
     assert back.dtype == torch.float64
     torch.testing.assert_close(back, ref, rtol=1e-5, atol=1e-5)
-    assert float(_descent_gap(p64, x).max()) <= 1e-12
+    assert float(_descent_gap(p64, x).detach().max()) <= 1e-12
 
 
 def test_torch_save_of_the_whole_wrapped_policy(tmp_path, gen):

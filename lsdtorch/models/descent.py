@@ -50,17 +50,12 @@ import torch
 from torch import nn
 
 from .._validation import check_positive
-from .energy import Energy
+from .energy import Energy, _compiling, _tracing
 
 __all__ = ["DescentLaw"]
 
 #: ``V(z + dt v) <= V(z) - delta dt |g . v|`` is what the step bound keeps (a slack below 1).
 STEP_SLACK = 0.1
-
-
-def _tracing() -> bool:
-    """True under ``torch.compile`` / ``torch.export``: take the branch-free path."""
-    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
 
 
 def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
@@ -439,8 +434,13 @@ class DescentLaw(nn.Module):
         def dense(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
             return torch.where(stationary, self._escape_direction(z, energy.hessian(z)), v)
 
-        if _tracing():
+        if _compiling():
             return torch.cond(stationary.any(), dense, _keep, (z, v, stationary))
+        if _tracing():  # a torch.func transform: every row, the others' Hessian made harmless
+            H = energy.hessian(z)
+            calm = torch.diag_embed(torch.arange(1, z.shape[-1] + 1, dtype=z.dtype))  # distinct
+            H = torch.where(stationary[..., None], H, calm)  # no 0 / 0 in eigh's derivative
+            return torch.where(stationary, self._escape_direction(z, H), v)
         if not bool(stationary.any()):
             return v
         mask = stationary.squeeze(-1)

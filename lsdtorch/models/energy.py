@@ -45,9 +45,16 @@ def grid_for(rbf, weights: torch.Tensor, x: torch.Tensor):
     return rbf.grid()
 
 
-def _tracing() -> bool:
-    """Under ``torch.compile`` / ``torch.export``: the plain, cache-free paths."""
+def _compiling() -> bool:
+    """Under ``torch.compile`` / ``torch.export``."""
     return torch.compiler.is_compiling() or torch.compiler.is_exporting()
+
+
+def _tracing() -> bool:
+    """Under ``torch.compile`` / ``torch.export`` or inside a ``torch.func`` transform
+    (``vmap``, ``jacrev``, ``grad``, ...): the plain, branch-free, cache-free paths (no
+    ``.item()``, no branch on a tensor's values)."""
+    return _compiling() or torch._C._functorch.peek_interpreter_stack() is not None
 
 
 #: A distance (in widths) beyond which every envelope below is 0 in float64 (``exp(-800)``
