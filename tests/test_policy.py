@@ -216,3 +216,13 @@ def test_vmap_and_vmap_jacrev_equal_eager(law):
     assert bool(torch.isfinite(J).all())
     jscale = float(expected.abs().max())
     torch.testing.assert_close(J, expected, rtol=1e-12, atol=1e-12 * jscale)
+
+
+@pytest.mark.parametrize("law", ["control period", "escape everywhere", "speed bound"])
+def test_a_policy_on_the_meta_device_gives_shapes(law):
+    """``policy.to("meta")``: meta states give meta velocities of the right shape (the
+    branch-free path, no value read), for (n,) and batched inputs."""
+    policy = random_policy(3, **LAWS[law]).to("meta")
+    for shape in [(3,), (5, 3), (2, 4, 3)]:
+        v = policy(torch.empty(shape, dtype=torch.float64, device="meta"))
+        assert v.device.type == "meta" and v.shape == shape and v.dtype == torch.float64

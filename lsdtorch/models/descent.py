@@ -436,9 +436,9 @@ class DescentLaw(nn.Module):
 
         if _compiling():
             return torch.cond(stationary.any(), dense, _keep, (z, v, stationary))
-        if _tracing():  # a torch.func transform: every row, the others' Hessian made harmless
+        if _tracing():  # torch.func, meta: every row; elsewhere a Hessian of distinct eigenvalues
             H = energy.hessian(z)
-            calm = torch.diag_embed(torch.arange(1, z.shape[-1] + 1, dtype=z.dtype))  # distinct
+            calm = torch.diag(torch.arange(1, z.shape[-1] + 1, dtype=z.dtype, device=z.device))
             H = torch.where(stationary[..., None], H, calm)  # no 0 / 0 in eigh's derivative
             return torch.where(stationary, self._escape_direction(z, H), v)
         if not bool(stationary.any()):

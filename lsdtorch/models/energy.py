@@ -8,6 +8,7 @@ allowed.
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import math
 from typing import NamedTuple
@@ -50,11 +51,19 @@ def _compiling() -> bool:
     return torch.compiler.is_compiling() or torch.compiler.is_exporting()
 
 
+#: Set while a policy evaluates meta-device states (shapes only: no value to branch on).
+BRANCH_FREE: contextvars.ContextVar[bool] = contextvars.ContextVar("branch_free", default=False)
+
+
 def _tracing() -> bool:
-    """Under ``torch.compile`` / ``torch.export`` or inside a ``torch.func`` transform
-    (``vmap``, ``jacrev``, ``grad``, ...): the plain, branch-free, cache-free paths (no
-    ``.item()``, no branch on a tensor's values)."""
-    return _compiling() or torch._C._functorch.peek_interpreter_stack() is not None
+    """Under ``torch.compile`` / ``torch.export``, inside a ``torch.func`` transform
+    (``vmap``, ``jacrev``, ``grad``, ...) or on the meta device (:data:`BRANCH_FREE`): the
+    plain, branch-free, cache-free paths (no ``.item()``, no branch on a tensor's values)."""
+    return (
+        _compiling()
+        or BRANCH_FREE.get()
+        or torch._C._functorch.peek_interpreter_stack() is not None
+    )
 
 
 #: A distance (in widths) beyond which every envelope below is 0 in float64 (``exp(-800)``

@@ -38,7 +38,7 @@ from ..exceptions import ConfigError, DataError, ShapeError
 from . import fast
 from .controller import Controller
 from .descent import DescentLaw, _tracing
-from .energy import Energy
+from .energy import BRANCH_FREE, Energy
 from .frame import Frame
 
 __all__ = ["StablePolicy"]
@@ -456,6 +456,13 @@ class StablePolicy(nn.Module):
             x = x.to(work)
         if fast.usable(self, x):
             v = fast.velocity(self, x)  # one state, a few: the compiled map (models.fast)
+            return v if work == out else v.to(out)
+        if x.device.type == "meta":  # shapes only: the branch-free path, no values read
+            token = BRANCH_FREE.set(True)
+            try:
+                v = self._forward(x)
+            finally:
+                BRANCH_FREE.reset(token)
             return v if work == out else v.to(out)
         c = self.chunk_size
         if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
