@@ -226,3 +226,18 @@ def test_a_policy_on_the_meta_device_gives_shapes(law):
     for shape in [(3,), (5, 3), (2, 4, 3)]:
         v = policy(torch.empty(shape, dtype=torch.float64, device="meta"))
         assert v.device.type == "meta" and v.shape == shape and v.dtype == torch.float64
+
+
+def test_torch_compile_fullgraph_equals_eager_in_float64():
+    """``torch.compile(policy, fullgraph=True)`` (inductor: no graph break, the
+    branch-free path) gives eager's velocities to 1e-12 relative in float64, over the
+    workspace grown threefold (the bounds act at its far states)."""
+    policy = fitted("Angle").policy
+    g = torch.Generator().manual_seed(0)
+    lo, hi = policy.workspace
+    x = (torch.rand(512, 2, generator=g, dtype=torch.float64) - 0.5) * 3 * (hi - lo) + policy.goal
+    compiled = torch.compile(policy, fullgraph=True, dynamic=False)
+    with torch.no_grad():
+        eager, got = policy(x), compiled(x)
+    scale = eager.norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(got / scale, eager / scale, rtol=0, atol=1e-12)
