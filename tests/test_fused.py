@@ -248,3 +248,21 @@ def test_realtime_needs_numba(monkeypatch):
     )
     with pytest.raises(ConfigError, match="realtime: the compiled path needs numba"):
         _policy(2, sigma=0.2).realtime()
+
+
+def test_realtime_path_from_threads_and_strided_inputs():
+    """Threads calling one realtime policy get each state's own velocity (work arrays per
+    thread), and a strided view gives what its copy gives."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    policy = _policy(2, sigma=0.2, dt=0.05)
+    x = _states(2, 64)
+    with torch.no_grad():
+        expected = policy(x)
+        policy.realtime()
+        with ThreadPoolExecutor(4) as pool:
+            got = torch.stack(list(pool.map(lambda xi: policy(xi), x)))
+        strided = policy(x.T.contiguous().T[:8])
+    scale = float(expected.abs().max())
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12 * scale)
+    torch.testing.assert_close(strided, expected[:8], rtol=1e-12, atol=1e-12 * scale)

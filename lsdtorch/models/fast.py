@@ -26,6 +26,7 @@ changes (each tensor's identity and version are compared per call).
 from __future__ import annotations
 
 import importlib.util
+import threading
 import weakref
 
 import numpy as np
@@ -81,11 +82,12 @@ def _wants_grad(policy) -> bool:
 def velocity(policy, x: torch.Tensor) -> torch.Tensor:
     """``policy(x)`` through the compiled map (:func:`usable` holds): ``(..., n) -> (..., n)``."""
     snap = _snapshot(policy)
-    flat = x.detach().reshape(-1, x.shape[-1]).numpy()
+    flat = x.detach().reshape(-1, x.shape[-1]).contiguous().numpy()  # one array layout
     out = np.empty_like(flat)
+    W, v = snap.scratch()
     snap.kernel(
         flat, snap.origin, snap.rotation, snap.length, snap.speed,
-        snap.theta, snap.model[0], snap.model, snap.W, snap.v, out,
+        snap.theta, snap.model[0], snap.model, W, v, out,
     )  # fmt: skip
     return torch.from_numpy(out).reshape(x.shape)
 
@@ -99,15 +101,24 @@ class _Snapshot:
         self.key = key
         self.model = fused._model(policy)
         self.theta = fused._np(policy.base.weights)
-        self.W = fused._scratch(policy.n, self.model)
+        self.n = policy.n
+        self.local = threading.local()  # the kernel's work arrays, one set per thread
         frame = policy.frame
         self.origin = fused._np(frame.origin)
         self.rotation = fused._np(frame.rotation)
         self.length = float(frame.length)
         self.speed = float(frame.length) / float(frame.time)
         self.kernel = fused._velocities
-        self.v = np.empty(policy.n)
         self.tensors: list = []
+
+    def scratch(self) -> tuple:
+        """This thread's work arrays (the kernel runs without the GIL)."""
+        local = self.local
+        if not hasattr(local, "W"):
+            from . import fused
+
+            local.W, local.v = fused._scratch(self.n, self.model), np.empty(self.n)
+        return local.W, local.v
 
 
 def _tensors(policy) -> list[tuple[dict, str]]:
