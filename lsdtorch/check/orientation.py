@@ -1,0 +1,365 @@
+"""The certificate of a policy on ``SO(3)`` or ``S^m``: the angle within which every start reaches the goal.
+
+A manifold policy (:class:`~lsdtorch.models.orientation.OrientationPolicy`,
+:class:`~lsdtorch.models.orientation.SpherePolicy`) runs a tangent :class:`StablePolicy`
+``u̇ = f(u)`` at the goal.  :func:`~lsdtorch.verify_policy` certifies that flow on all of
+``R^n``; on the manifold it is the motion only while ``|u| < π`` (beyond, the log map of
+the state is another tangent point: the cut locus ``|u| = π`` is where it jumps).  No
+continuous field on a compact manifold attracts every state to one goal, so what is
+certified is a ball of angles:
+
+:func:`certify_angle` bounds ``c = min_{|u| = π} V`` from below and ``V`` on balls
+``|u| <= θ`` from above, on a grid of cells over ``[-π, π]^n`` (each cell's value and
+gradient at its centre and a bound of ``|Hess V|`` over it,
+:meth:`~lsdtorch.models.Energy.hessian_bound`: ``V(c) ± |grad V(c)| d + |Hess V| d² / 2``
+with ``d`` the half diagonal), and returns the largest ``θ_c`` whose open ball lies in
+``{V < c}``.  That ball is connected and holds the goal, so it lies in the sublevel set's
+component round the goal, which excludes the sphere ``|u| = π``; ``V`` decreases along
+the flow, so no trajectory from it reaches the cut locus, and every one converges (the
+tangent certificate).  Every orientation within ``θ_c`` of the goal reaches the goal.
+
+:func:`verify_orientation` adds independent rollouts *on the manifold*: random starts
+uniform on ``SO(3)`` (unit quaternions) or ``S^m`` within the stated angle, integrated
+from the policy's output alone (``q̇ = ½ (0, ω) ⊗ q`` for the angular velocity ``ω``, or
+``ṗ``; RK4 in the ambient space, renormalised every step), arrival within ``tol``
+(default 1°).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .._validation import check_positive
+from ..exceptions import ConfigError
+from ..models.orientation import OrientationPolicy, SpherePolicy
+from ..models.rotations import quaternion_multiply
+from .verify import VerificationReport, verify_policy
+
+__all__ = [
+    "CutCertificate",
+    "OrientationReport",
+    "certify_angle",
+    "random_starts",
+    "sphere_converge",
+    "verify_orientation",
+]
+
+#: Cells per axis of :func:`certify_angle`'s grid over ``[-π, π]^n`` (by dimension).
+CELLS_PER_AXIS = {1: 4096, 2: 512, 3: 96}
+
+#: The default arrival tolerance of :func:`verify_orientation`: one degree.
+ONE_DEGREE = math.pi / 180
+
+
+@dataclass
+class CutCertificate:
+    """What :func:`certify_angle` proved.
+
+    Attributes
+    ----------
+    angle : float
+        ``θ_c`` (radians): every state within this angle of the goal lies in the sublevel
+        set ``{V < level}``, which excludes the cut locus; 0 when nothing is certified.
+    level : float
+        A lower bound of ``min V`` over the cut locus ``|u| = π``.
+    cells : int
+        Cells evaluated.
+    seconds : float
+    """
+
+    angle: float
+    level: float
+    cells: int
+    seconds: float
+
+    @property
+    def degrees(self) -> float:
+        return math.degrees(self.angle)
+
+
+def _tangent(policy):
+    if isinstance(policy, OrientationPolicy | SpherePolicy):
+        return policy.tangent
+    raise ConfigError(
+        f"policy: expected an OrientationPolicy or SpherePolicy, got {type(policy).__name__}"
+    )
+
+
+@torch.no_grad()
+def certify_angle(policy, cells_per_axis: int | None = None, chunk: int = 8192) -> CutCertificate:
+    """The certified angle ``θ_c`` of a manifold policy (module docstring).
+
+    Parameters
+    ----------
+    policy : OrientationPolicy or SpherePolicy
+    cells_per_axis : int, optional
+        Default :data:`CELLS_PER_AXIS` for the tangent dimension (finer: a tighter bound,
+        ``cells_per_axis ** n`` cells).
+    chunk : int
+        States per energy evaluation.
+    """
+    t0 = time.perf_counter()
+    tangent = _tangent(policy)
+    n = tangent.n
+    m = cells_per_axis or CELLS_PER_AXIS.get(n, 32)
+    check_positive(m, "cells_per_axis", integer=True)
+    frame, energy = tangent.frame, tangent.energy_model
+    dtype = torch.float64
+    h = 2 * math.pi / m
+    axis = -math.pi + h * (torch.arange(m, dtype=dtype) + 0.5)
+    centres = torch.cartesian_prod(*([axis] * n)).reshape(-1, n)  # (m^n, n)
+    d = 0.5 * h * math.sqrt(n)  # half diagonal, radians
+    L = float(frame.length)
+    radius = centres.norm(dim=-1)
+    lower_bounds, upper_bounds = [], []
+    for c in centres.split(chunk):
+        z = frame.to_canonical(c.to(frame.origin))
+        value, grad, _ = energy.derivatives(z)
+        H = energy.hessian_bound(z.to(dtype), d / L)  # over the cell's ball, canonical
+        g = grad.to(dtype).norm(dim=-1) / L  # |grad_u V|, per radian
+        curv = 0.5 * H / L**2 * d * d
+        lower_bounds.append(value.to(dtype) - g * d - curv)
+        upper_bounds.append(value.to(dtype) + g * d + curv)
+    lb, ub = torch.cat(lower_bounds), torch.cat(upper_bounds)
+    shell = (radius - math.pi).abs() <= d
+    level = float(lb[shell].min())
+    inner = (radius - d).clamp_min(0)  # the nearest radius of each cell
+    bad = ub >= level
+    angle = float(inner[bad].min()) if bad.any() else math.pi
+    angle = min(angle, math.pi)
+    return CutCertificate(angle, level, int(centres.shape[0]), time.perf_counter() - t0)
+
+
+def random_starts(policy, count: int, max_angle: float, seed: int = 0) -> torch.Tensor:
+    """``count`` states uniform on ``SO(3)`` (unit quaternions, w-first) or ``S^m``, within
+    ``max_angle`` (radians) of the policy's goal (rejection sampling): ``(count, dim)``."""
+    _tangent(policy)
+    check_positive(count, "count", integer=True)
+    if not 0 < max_angle <= math.pi:
+        raise ConfigError(f"max_angle: expected an angle in (0, π], got {max_angle!r}")
+    gen = torch.Generator().manual_seed(seed)
+    dim = policy.dim
+    out, have = [], 0
+    while have < count:
+        x = torch.randn(4 * count + 64, dim, generator=gen, dtype=torch.float64)
+        x = x / x.norm(dim=-1, keepdim=True)
+        if isinstance(policy, OrientationPolicy):  # uniform unit quaternions: uniform on SO(3)
+            x = quaternion_multiply(x, policy.goal.to(x))
+        keep = x[policy.angle(x) <= max_angle]
+        out.append(keep)
+        have += len(keep)
+    return torch.cat(out)[:count].to(policy.goal)
+
+
+def _ambient_velocity(policy, x: torch.Tensor) -> torch.Tensor:
+    v = policy(x)
+    if isinstance(policy, OrientationPolicy):  # q̇ = ½ (0, ω) ⊗ q, ω world frame
+        return 0.5 * quaternion_multiply(torch.cat([torch.zeros_like(v[..., :1]), v], -1), x)
+    return v
+
+
+@torch.no_grad()
+def sphere_converge(
+    policy, x0: torch.Tensor, *, dt: float, max_time: float, tol: float = ONE_DEGREE
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rollouts on the manifold from the policy's output alone, until within ``tol``.
+
+    RK4 in the ambient space (quaternions: ``q̇ = ½ (0, ω) ⊗ q``), renormalised after every
+    step, each state checked every step and stopped on arrival.
+
+    Returns
+    -------
+    final_angle : torch.Tensor, shape (B,)
+        Angle to the goal at arrival or at ``max_time`` (radians).
+    arrival : torch.Tensor, shape (B,)
+        Arrival time (``inf``: never).
+    """
+    _tangent(policy)
+    x = x0 / x0.norm(dim=-1, keepdim=True)
+    final = policy.angle(x).clone()
+    arrival = torch.full((x.shape[0],), math.inf, dtype=torch.float64)
+    arrival[final < tol] = 0.0
+    active = torch.nonzero(final >= tol)[:, 0]
+    xa = x[active]
+    steps = int(math.ceil(max_time / dt))
+    for k in range(1, steps + 1):
+        if len(active) == 0:
+            break
+        k1 = _ambient_velocity(policy, xa)
+        k2 = _ambient_velocity(policy, xa + 0.5 * dt * k1)
+        k3 = _ambient_velocity(policy, xa + 0.5 * dt * k2)
+        k4 = _ambient_velocity(policy, xa + dt * k3)
+        xa = xa + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xa = xa / xa.norm(dim=-1, keepdim=True)
+        ang = policy.angle(xa)
+        final[active] = ang.to(final)
+        done = (ang < tol) | ~torch.isfinite(ang)
+        arrival[active[done & (ang < tol)]] = k * dt
+        active, xa = active[~done], xa[~done]
+    return final, arrival
+
+
+@dataclass
+class OrientationReport:
+    """What :func:`verify_orientation` found.
+
+    Attributes
+    ----------
+    certificate : CutCertificate
+        The certified angle ``θ_c``.
+    max_angle : float
+        The stated angle (radians) of the claim "every start within it reaches the goal".
+    tangent : VerificationReport or None
+        The tangent policy's verification (``None`` when not run here).
+    starts, converged : int
+        Random starts on the manifold within ``max_angle`` and how many came within ``tol``.
+    tol : float
+        Arrival angle (radians).
+    worst_arrival, median_arrival : float
+        Over the converged starts (data time).
+    horizon : float
+        The duration the arrival is measured in (the longest demonstration), or 0.
+    worst_final_angle : float
+        Largest angle to the goal at the end (radians).
+    seconds : float
+    """
+
+    certificate: CutCertificate
+    max_angle: float
+    tangent: VerificationReport | None
+    starts: int
+    converged: int
+    tol: float
+    worst_arrival: float
+    median_arrival: float
+    horizon: float
+    worst_final_angle: float
+    seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def verified(self) -> bool:
+        """The stated angle is certified, the tangent policy verified (when checked here),
+        and every random start arrived."""
+        return (
+            self.certificate.angle >= self.max_angle
+            and (self.tangent is None or self.tangent.verified)
+            and self.converged == self.starts
+        )
+
+    def summary(self) -> str:
+        lines = []
+        if self.tangent is not None:
+            lines.append(self.tangent.summary())
+        lines.append(
+            f"cut locus: V >= {self.certificate.level:.4g} on |u| = π; certified angle "
+            f"{self.certificate.degrees:.2f}° ({self.certificate.cells} cells, "
+            f"{self.certificate.seconds:.2f} s); stated {math.degrees(self.max_angle):.2f}°"
+        )
+        ratio = (
+            f" = {self.worst_arrival / self.horizon:.2f}× the longest demonstration"
+            if self.horizon
+            else ""
+        )
+        lines.append(
+            f"manifold rollouts: {self.converged}/{self.starts} within {math.degrees(self.tol):.2f}° "
+            f"(uniform starts within {math.degrees(self.max_angle):.2f}°); arrival median "
+            f"{self.median_arrival:.3g}, worst {self.worst_arrival:.3g}{ratio}; worst final angle "
+            f"{math.degrees(self.worst_final_angle):.3g}°"
+        )
+        lines.extend(self.notes)
+        return "\n".join(lines)
+
+
+def verify_orientation(
+    policy,
+    *,
+    max_angle: float | None = None,
+    n_starts: int = 2000,
+    seed: int = 0,
+    tol: float = ONE_DEGREE,
+    horizon: float | None = None,
+    max_time: float | None = None,
+    dt: float | None = None,
+    tangent: bool | VerificationReport = True,
+    cells_per_axis: int | None = None,
+    **verify_kwargs,
+) -> OrientationReport:
+    """The certificate of a manifold policy, with independent rollouts on the manifold.
+
+    Parameters
+    ----------
+    policy : OrientationPolicy or SpherePolicy
+    max_angle : float, optional
+        The stated angle (radians, ``<= π``).  Default: the certified angle.
+    n_starts : int
+        Random starts, uniform on the manifold within ``max_angle``.
+    tol : float
+        Arrival angle, radians (default 1°).
+    horizon : float, optional
+        The longest demonstration's duration; rollouts run ``max_time`` (default
+        ``3 * horizon``; without a horizon: ``20 / `` the tangent policy's escape speed ...
+        an explicit ``max_time`` is then required).
+    dt : float, optional
+        The rollouts' step, default the policy's ``dt``.
+    tangent : bool or VerificationReport
+        Run :func:`~lsdtorch.verify_policy` on the tangent policy (``True``, its
+        ``verify_kwargs`` passed on), skip it (``False``), or a report already made (e.g.
+        the fit's).
+    """
+    t0 = time.perf_counter()
+    tp = _tangent(policy)
+    cert = certify_angle(policy, cells_per_axis)
+    stated = cert.angle if max_angle is None else float(max_angle)
+    if not 0 < stated <= math.pi:
+        raise ConfigError(
+            f"max_angle: expected an angle in (0, π] (the certified angle is {cert.angle:.4g}), got {stated!r}"
+        )
+    if max_time is None:
+        if horizon is None:
+            raise ConfigError(
+                "max_time: expected max_time or horizon (the longest demonstration), got neither"
+            )
+        max_time = 3 * float(horizon)
+    step = dt or tp.dt
+    if step is None:
+        raise ConfigError("dt: the policy states no control period; pass dt")
+    if isinstance(tangent, VerificationReport):
+        tangent_report = tangent
+    elif tangent:
+        eps = getattr(tp, "grid_eps", None)
+        if eps is None:
+            eps = float((tp.workspace[1] - tp.workspace[0]).max()) / 30
+        verify_kwargs.setdefault("search", getattr(tp, "search", "auto"))
+        if horizon is not None:
+            verify_kwargs.setdefault("horizon", float(horizon))
+        tangent_report = verify_policy(tp, eps=eps, seed=seed, **verify_kwargs)
+    else:
+        tangent_report = None
+    x0 = random_starts(policy, n_starts, stated, seed)
+    final, arrival = sphere_converge(policy, x0, dt=step, max_time=max_time, tol=tol)
+    ok = torch.isfinite(arrival)
+    notes = []
+    if cert.angle < stated:
+        notes.append(
+            f"the stated angle {math.degrees(stated):.2f}° exceeds the certified "
+            f"{cert.degrees:.2f}°: starts beyond it are not covered by the certificate"
+        )
+    return OrientationReport(
+        certificate=cert,
+        max_angle=stated,
+        tangent=tangent_report,
+        starts=n_starts,
+        converged=int(ok.sum()),
+        tol=tol,
+        worst_arrival=float(arrival[ok].max()) if ok.any() else math.inf,
+        median_arrival=float(arrival[ok].median()) if ok.any() else math.inf,
+        horizon=float(horizon or 0.0),
+        worst_final_angle=float(final.max()),
+        seconds=time.perf_counter() - t0,
+        notes=notes,
+    )
