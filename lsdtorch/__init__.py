@@ -49,6 +49,7 @@ try:  # torch and the solvers take a second or two to import
         converge,
         rollout,
         score,
+        verify_orientation,
         verify_policy,
     )
     from .checkpoint import load, register_safe_classes, save
@@ -73,8 +74,27 @@ try:  # torch and the solvers take a second or two to import
         ShapeError,
     )
     from .export import export_policy, load_exported
-    from .learn import FitConfig, FitResult, StageReport, fit, fit_controller, fit_energy
-    from .models import Controller, Energy, GaussianRBF, StablePolicy, stabilize
+    from .learn import (
+        FitConfig,
+        FitResult,
+        StageReport,
+        fit,
+        fit_controller,
+        fit_energy,
+        fit_orientation,
+        fit_pose,
+        fit_sphere,
+    )
+    from .models import (
+        Controller,
+        Energy,
+        GaussianRBF,
+        OrientationPolicy,
+        PosePolicy,
+        SpherePolicy,
+        StablePolicy,
+        stabilize,
+    )
 except KeyboardInterrupt:
     # Ctrl-C while the `lsdtorch` command (or `python -m lsdtorch`) is still importing: the
     # command's own message and status, not a traceback; any other importer gets the error.
@@ -103,10 +123,13 @@ __all__ = [
     "LSDError",
     "MissingDependencyError",
     "NotVerifiedWarning",
+    "OrientationPolicy",
     "OutputError",
+    "PosePolicy",
     "QPSolveError",
     "Scores",
     "ShapeError",
+    "SpherePolicy",
     "StablePolicy",
     "StageReport",
     "VerificationReport",
@@ -117,6 +140,9 @@ __all__ = [
     "fit",
     "fit_controller",
     "fit_energy",
+    "fit_orientation",
+    "fit_pose",
+    "fit_sphere",
     "load",
     "load_exported",
     "load_lasa",
@@ -127,5 +153,6 @@ __all__ = [
     "save_npz",
     "score",
     "stabilize",
+    "verify_orientation",
     "verify_policy",
 ]

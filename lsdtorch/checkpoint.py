@@ -92,6 +92,9 @@ _SAFE_NAMES = (
     "lsdtorch.models.descent:DescentLaw",
     "lsdtorch.models.energy:Energy",
     "lsdtorch.models.frame:Frame",
+    "lsdtorch.models.orientation:OrientationPolicy",
+    "lsdtorch.models.orientation:PosePolicy",
+    "lsdtorch.models.orientation:SpherePolicy",
     "lsdtorch.models.policy:StablePolicy",
     "lsdtorch.obstacles.barrier:ObstacleBarrier",
     "lsdtorch.obstacles.collection:Obstacles",
@@ -551,9 +554,13 @@ def _lookup(name: str, allowed: dict[str, type]) -> type:
 def _slots() -> dict[type, dict[str, tuple]]:
     """The classes lsdtorch's modules need in their child slots (``None``: may be empty)."""
     from .models import Controller, DescentLaw, Energy, Frame, GaussianRBF, StablePolicy
+    from .models.orientation import OrientationPolicy, PosePolicy, SpherePolicy
 
     slots: dict[type, dict[str, tuple]] = {
         StablePolicy: {"energy_model": (Energy,), "frame": (Frame,), "law": (DescentLaw,)},
+        OrientationPolicy: {"tangent": (StablePolicy,)},
+        SpherePolicy: {"tangent": (StablePolicy,)},
+        PosePolicy: {"position": (StablePolicy,), "orientation": (OrientationPolicy,)},
         Controller: {"rbf": (GaussianRBF,), "energy": (Energy, None)},
         Energy: {"rbf": (GaussianRBF,)},
     }
@@ -719,6 +726,7 @@ def _check_values(obj, p) -> None:
                     raise bad("inv_var > 0 (1 / width^2)", f"min {float(m.inv_var.min()):.3g}")
             if isinstance(m, Energy) and not torch.isfinite(m.weights).all():
                 raise bad("finite weights", "non-finite values")
+            _check_manifold(m, bad)
     for root, top in roots:  # then the calls, once every part's values are known good
         for sub, m in top.named_modules(prefix=root):
             where = _where(sub, _class_name(type(m)))
@@ -740,6 +748,59 @@ def _check_values(obj, p) -> None:
                         f"{p}: {where}: its URDF does not build a chain "
                         f"({type(e).__name__}: {str(e)[:200]})"
                     ) from e
+
+
+def _check_manifold(m, bad) -> None:
+    """An orientation, sphere or pose policy's own values (its tangent policies are
+    checked as StablePolicies): a unit goal, an orthonormal tangent basis, a positive
+    certified angle and time scaling."""
+    from .models.orientation import OrientationPolicy, PosePolicy, SpherePolicy
+
+    if isinstance(m, OrientationPolicy | SpherePolicy):
+        g = m._buffers.get("_goal")
+        dim = 4 if isinstance(m, OrientationPolicy) else m.tangent.n + 1
+        if g is None or tuple(g.shape) != (dim,) or not torch.isfinite(g).all():
+            raise bad(f"a finite goal of shape ({dim},)", "none" if g is None else tuple(g.shape))
+        if abs(float(g.norm()) - 1) > 1e-9:
+            raise bad("a unit goal", f"norm {float(g.norm()):.6g}")
+        angle = getattr(m, "certified_angle", None)
+        if angle is not None and (
+            isinstance(angle, bool)
+            or not isinstance(angle, int | float)
+            or not 0 <= angle <= math.pi
+        ):
+            raise bad("certified_angle None or an angle in [0, π]", repr(angle))
+        horizon = getattr(m, "horizon", None)
+        if horizon is not None and (
+            isinstance(horizon, bool)
+            or not isinstance(horizon, int | float)
+            or not (0 < horizon < math.inf)
+        ):
+            raise bad("horizon None or a positive duration", repr(horizon))
+        if getattr(m.tangent, "n", None) != dim - 1:
+            raise bad(f"a tangent policy of dimension {dim - 1}", getattr(m.tangent, "n", None))
+        if float(m.tangent.goal.abs().max()) != 0:
+            raise bad("the tangent policy's goal at the origin", m.tangent.goal.tolist())
+    if isinstance(m, SpherePolicy):
+        E, g = m._buffers.get("_basis"), m._buffers["_goal"]
+        n = m.tangent.n
+        if E is None or tuple(E.shape) != (n + 1, n) or not torch.isfinite(E).all():
+            raise bad(
+                f"a finite tangent basis of shape ({n + 1}, {n})",
+                "none" if E is None else tuple(E.shape),
+            )
+        err = float((E.T @ E - torch.eye(n, dtype=E.dtype)).abs().max()) + float(
+            (E.T @ g).abs().max()
+        )
+        if err > 1e-9:
+            raise bad("an orthonormal basis of the tangent plane at the goal", f"off by {err:.3g}")
+    if isinstance(m, PosePolicy):
+        s = m._buffers.get("_scale")
+        if s is None or s.numel() != 1 or not (float(s) > 0 and math.isfinite(float(s))):
+            raise bad(
+                "a positive, finite orientation_scale",
+                None if s is None else float(s.reshape(-1)[0]),
+            )
 
 
 def _from_config(config: dict, tensors, classes: Iterable[type]):

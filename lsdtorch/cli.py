@@ -330,9 +330,14 @@ def _verify(args) -> int:
             f"policy: expected a file saved with lsdtorch.save or torch.save, {str(path)!r} "
             f"does not load ({type(e).__name__}: {e})"
         ) from e
+    from .models.orientation import OrientationPolicy, SpherePolicy
+
+    if isinstance(policy, OrientationPolicy | SpherePolicy):
+        return _verify_manifold(args, path, policy)
     if not isinstance(policy, StablePolicy):
         raise DataError(
-            f"policy: expected a saved lsdtorch StablePolicy, got {type(policy).__name__}"
+            f"policy: expected a saved lsdtorch StablePolicy, OrientationPolicy or SpherePolicy, "
+            f"got {type(policy).__name__}"
         )
     eps = getattr(policy, "grid_eps", None)
     if eps is None:
@@ -349,6 +354,40 @@ def _verify(args) -> int:
         verbose=not args.quiet,
     )
     print(f"policy: {path} (n={policy.n}, goal={[round(v, 6) for v in policy.goal.tolist()]})")
+    print(report.summary())
+    print(f"verified: {'yes' if report.verified else 'NO'}")
+    return EXIT_OK if report.verified else EXIT_NOT_VERIFIED
+
+
+def _verify_manifold(args, path, policy) -> int:
+    """``lsdtorch verify`` of an orientation or sphere policy: the tangent policy's
+    certificate, the certified angle (stated: the one it was saved with) and rollouts on
+    the manifold from ``--starts`` uniform starts within it."""
+    import math
+
+    from .check.orientation import verify_orientation
+
+    tp = policy.tangent
+    # the longest demonstration, as fitted (else the canonical time unit: about a demonstration)
+    horizon = getattr(policy, "horizon", None) or float(tp.frame.time)
+    report = verify_orientation(
+        policy,
+        max_angle=policy.certified_angle,
+        n_starts=args.starts,
+        seed=args.seed,
+        horizon=horizon,
+        refine=args.resolution,
+        search=args.search or getattr(tp, "search", "auto"),
+        samples=args.samples,
+    )
+    stated = (
+        "none saved"
+        if policy.certified_angle is None
+        else f"{math.degrees(policy.certified_angle):.2f}°"
+    )
+    print(
+        f"policy: {path} ({type(policy).__name__}, goal={[round(v, 6) for v in policy.goal.tolist()]}, certified angle {stated})"
+    )
     print(report.summary())
     print(f"verified: {'yes' if report.verified else 'NO'}")
     return EXIT_OK if report.verified else EXIT_NOT_VERIFIED

@@ -8,21 +8,27 @@
   bound cannot clear, so its cost follows the RBF centres;
 - :mod:`~lsdtorch.check.rollout` -- batched integration;
 - :mod:`~lsdtorch.check.metrics` -- SEA, DTWD, velocity RMSE;
-- :mod:`~lsdtorch.check.verify` -- :func:`verify_policy`.
+- :mod:`~lsdtorch.check.verify` -- :func:`verify_policy`;
+- :mod:`~lsdtorch.check.orientation` -- :func:`certify_angle`, :func:`verify_orientation`:
+  the angle round the goal within which a policy on ``SO(3)`` / ``S^m`` is certified.
 """
 
 from .metrics import Scores, score
+from .orientation import OrientationReport, certify_angle, verify_orientation
 from .rollout import converge, rollout
 from .verify import VerificationReport, verify_policy
 from .workspace import Grid, Workspace
 
 __all__ = [
     "Grid",
+    "OrientationReport",
     "Scores",
     "VerificationReport",
     "Workspace",
+    "certify_angle",
     "converge",
     "rollout",
     "score",
+    "verify_orientation",
     "verify_policy",
 ]

@@ -54,6 +54,12 @@ CELLS_PER_AXIS = {1: 4096, 2: 512, 3: 96}
 #: The default arrival tolerance of :func:`verify_orientation`: one degree.
 ONE_DEGREE = math.pi / 180
 
+#: :func:`verify_orientation`'s rollouts run this many times the longest demonstration
+#: (as :func:`~lsdtorch.verify_policy`'s); arrivals within :data:`BUDGET` times it are
+#: counted apart (the benchmark's target).
+MAX_TIME_FACTOR = 20
+BUDGET = 3
+
 
 @dataclass
 class CutCertificate:
@@ -221,6 +227,9 @@ class OrientationReport:
         Arrival angle (radians).
     worst_arrival, median_arrival : float
         Over the converged starts (data time).
+    within_budget : int
+        Starts that arrived within :data:`BUDGET` times ``horizon`` (all converged ones
+        without a horizon).
     horizon : float
         The duration the arrival is measured in (the longest demonstration), or 0.
     worst_final_angle : float
@@ -238,6 +247,7 @@ class OrientationReport:
     median_arrival: float
     horizon: float
     worst_final_angle: float
+    within_budget: int = 0
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)
 
@@ -268,8 +278,9 @@ class OrientationReport:
         lines.append(
             f"manifold rollouts: {self.converged}/{self.starts} within {math.degrees(self.tol):.2f}° "
             f"(uniform starts within {math.degrees(self.max_angle):.2f}°); arrival median "
-            f"{self.median_arrival:.3g}, worst {self.worst_arrival:.3g}{ratio}; worst final angle "
-            f"{math.degrees(self.worst_final_angle):.3g}°"
+            f"{self.median_arrival:.3g}, worst {self.worst_arrival:.3g}{ratio}"
+            + (f"; {self.within_budget} within {BUDGET}× it" if self.horizon else "")
+            + f"; worst final angle {math.degrees(self.worst_final_angle):.3g}°"
         )
         lines.extend(self.notes)
         return "\n".join(lines)
@@ -302,8 +313,7 @@ def verify_orientation(
         Arrival angle, radians (default 1°).
     horizon : float, optional
         The longest demonstration's duration; rollouts run ``max_time`` (default
-        ``3 * horizon``; without a horizon: ``20 / `` the tangent policy's escape speed ...
-        an explicit ``max_time`` is then required).
+        :data:`MAX_TIME_FACTOR` ``* horizon``; give one of the two).
     dt : float, optional
         The rollouts' step, default the policy's ``dt``.
     tangent : bool or VerificationReport
@@ -324,7 +334,7 @@ def verify_orientation(
             raise ConfigError(
                 "max_time: expected max_time or horizon (the longest demonstration), got neither"
             )
-        max_time = 3 * float(horizon)
+        max_time = MAX_TIME_FACTOR * float(horizon)
     step = dt or tp.dt
     if step is None:
         raise ConfigError("dt: the policy states no control period; pass dt")
@@ -360,6 +370,7 @@ def verify_orientation(
         median_arrival=float(arrival[ok].median()) if ok.any() else math.inf,
         horizon=float(horizon or 0.0),
         worst_final_angle=float(final.max()),
+        within_budget=int((arrival <= BUDGET * horizon).sum()) if horizon else int(ok.sum()),
         seconds=time.perf_counter() - t0,
         notes=notes,
     )

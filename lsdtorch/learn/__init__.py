@@ -7,22 +7,42 @@
 - :mod:`~lsdtorch.learn.controller_stage` -- stage 2, ``f`` (§III-C, Algorithm 3);
 - :mod:`~lsdtorch.learn.cuts` -- the rows a search hands back to the QP;
 - :mod:`~lsdtorch.learn.qp` -- Algorithm 1 on PIQP (the only module that imports qpsolvers);
-- :mod:`~lsdtorch.learn.fit` -- :func:`fit`, both stages and the verification.
+- :mod:`~lsdtorch.learn.fit` -- :func:`fit`, both stages and the verification;
+- :mod:`~lsdtorch.learn.orientation` -- :func:`fit_orientation`, :func:`fit_sphere`,
+  :func:`fit_pose`: the same fit in the tangent space at the goal.
 """
 
 from .config import FitConfig, centers_per_axis
 from .fit import FitResult, fit, fit_controller, fit_energy
+from .orientation import (
+    OrientationData,
+    OrientationFit,
+    PoseFit,
+    fit_orientation,
+    fit_pose,
+    fit_sphere,
+    orientation_demonstrations,
+    sphere_demonstrations,
+)
 from .qp import Cuts, StageReport, constraint_generation, solve_qp
 
 __all__ = [
     "Cuts",
     "FitConfig",
     "FitResult",
+    "OrientationData",
+    "OrientationFit",
+    "PoseFit",
     "StageReport",
     "centers_per_axis",
     "constraint_generation",
     "fit",
     "fit_controller",
     "fit_energy",
+    "fit_orientation",
+    "fit_pose",
+    "fit_sphere",
+    "orientation_demonstrations",
     "solve_qp",
+    "sphere_demonstrations",
 ]

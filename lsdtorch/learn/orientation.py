@@ -308,6 +308,7 @@ def fit_orientation(
     policy = OrientationPolicy(result.policy, data.goal, order="wxyz")
     cert = certify_angle(policy)
     policy.certified_angle = cert.angle
+    policy.horizon = data.horizon
     seconds = time.perf_counter() - t0 - result.verify_seconds
     return OrientationFit(policy, result, cert, data, seconds)
 
@@ -333,6 +334,7 @@ def fit_sphere(
     policy = SpherePolicy(result.policy, data.goal, data.basis)
     cert = certify_angle(policy)
     policy.certified_angle = cert.angle
+    policy.horizon = data.horizon
     seconds = time.perf_counter() - t0 - result.verify_seconds
     return OrientationFit(policy, result, cert, data, seconds)
 

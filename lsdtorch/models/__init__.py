@@ -10,7 +10,11 @@ and the stable policy that descends ``V`` at every state.
 - :mod:`~lsdtorch.models.descent` -- :class:`DescentLaw`, the runtime projection, rate,
   speed and step bounds, and the Lemma 3.2 escape;
 - :mod:`~lsdtorch.models.policy` -- :class:`StablePolicy`, ``x -> xdot``: frame, base, law;
-- :mod:`~lsdtorch.models.stabilize` -- :func:`stabilize`, any base policy wrapped with an energy.
+- :mod:`~lsdtorch.models.stabilize` -- :func:`stabilize`, any base policy wrapped with an energy;
+- :mod:`~lsdtorch.models.rotations` -- unit quaternions, rotation vectors, the sphere's maps;
+- :mod:`~lsdtorch.models.orientation` -- :class:`OrientationPolicy` (``SO(3)``),
+  :class:`SpherePolicy` (``S^m``), :class:`PosePolicy` (``R^3 × S^3``): a tangent policy
+  at the goal, executed on the manifold.
 """
 
 from .basis import GaussianRBF, grid_centers, quadratic_bowl
@@ -18,6 +22,7 @@ from .controller import Controller
 from .descent import DescentLaw
 from .energy import Energy
 from .frame import Frame
+from .orientation import OrientationPolicy, PosePolicy, SpherePolicy
 from .policy import StablePolicy
 from .stabilize import stabilize
 
@@ -27,6 +32,9 @@ __all__ = [
     "Energy",
     "Frame",
     "GaussianRBF",
+    "OrientationPolicy",
+    "PosePolicy",
+    "SpherePolicy",
     "StablePolicy",
     "grid_centers",
     "quadratic_bowl",

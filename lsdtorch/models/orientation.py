@@ -95,6 +95,7 @@ class _TangentPolicy(nn.Module):
 
     tangent: StablePolicy
     certified_angle: float | None
+    horizon: float | None
     dim: int  # the ambient dimension of a state
 
     def tangent_state(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
@@ -191,6 +192,7 @@ class OrientationPolicy(_TangentPolicy):
         self.tangent = tangent
         self.register_buffer("_goal", g.clone())
         self.certified_angle = None if certified_angle is None else float(certified_angle)
+        self.horizon = None  # the longest demonstration's duration (set by the fit)
 
     @property
     def goal(self) -> torch.Tensor:
@@ -312,6 +314,7 @@ class SpherePolicy(_TangentPolicy):
         self.register_buffer("_goal", g.clone())
         self.register_buffer("_basis", E.clone())
         self.certified_angle = None if certified_angle is None else float(certified_angle)
+        self.horizon = None  # the longest demonstration's duration (set by the fit)
 
     @property
     def dim(self) -> int:  # type: ignore[override]

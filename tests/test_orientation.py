@@ -1,0 +1,395 @@
+"""Orientation (SO(3)), sphere (S^m) and pose policies: maps, intake, fits, certificate, files.
+
+Tolerances: closed forms and scipy agree to 1e-12 (float64 round-off of a few operations);
+finite differences to 1e-6 (central differences, step 1e-6).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+from conftest import SMALL
+from scipy.spatial.transform import Rotation
+
+import lsdtorch
+from lsdtorch.check.orientation import certify_angle, random_starts, verify_orientation
+from lsdtorch.exceptions import CheckpointError, ConfigError, DataError, ShapeError
+from lsdtorch.learn.orientation import (
+    fit_orientation,
+    fit_pose,
+    fit_sphere,
+    orientation_demonstrations,
+)
+from lsdtorch.models import Energy, GaussianRBF, StablePolicy
+from lsdtorch.models.orientation import OrientationPolicy, PosePolicy, SpherePolicy
+from lsdtorch.models.rotations import (
+    as_quaternions,
+    continuous_quaternions,
+    matrix_to_quaternion,
+    quaternion_angle,
+    quaternion_conjugate,
+    quaternion_exp,
+    quaternion_log,
+    quaternion_multiply,
+    quaternion_to_matrix,
+    so3_left_jacobian,
+    so3_left_jacobian_inverse,
+    sphere_exp,
+    sphere_log,
+    sphere_velocity,
+    tangent_basis,
+)
+
+D = torch.float64
+EXACT = dict(rtol=0.0, atol=1e-12)
+FD = dict(rtol=0.0, atol=1e-6)
+
+
+def _scipy(n, seed):
+    R = Rotation.random(n, random_state=seed)
+    return R, torch.from_numpy(R.as_quat())  # x-first
+
+
+# -- the maps -------------------------------------------------------------------------------
+def test_log_exp_against_scipy_and_closed_forms():
+    R, qx = _scipy(500, 1)
+    q = as_quaternions(qx, order="xyzw")
+    r = quaternion_log(q)
+    torch.testing.assert_close(r, torch.from_numpy(R.as_rotvec()), **EXACT)
+    torch.testing.assert_close(quaternion_log(-q), r, **EXACT)  # q and -q: one rotation
+    back = quaternion_exp(torch.from_numpy(R.as_rotvec()))
+    torch.testing.assert_close(quaternion_angle(back, q), torch.zeros(500, dtype=D), **EXACT)
+    torch.testing.assert_close(quaternion_to_matrix(q), torch.from_numpy(R.as_matrix()), **EXACT)
+    # 90° about z: q = (cos 45°, 0, 0, sin 45°), r = (0, 0, π/2)
+    c = math.sqrt(0.5)
+    q90 = torch.tensor([c, 0, 0, c], dtype=D)
+    torch.testing.assert_close(
+        quaternion_log(q90), torch.tensor([0, 0, math.pi / 2], dtype=D), **EXACT
+    )
+    # a half-turn has angle π; small angles use the series without loss
+    assert float(quaternion_log(torch.tensor([0.0, 1, 0, 0], dtype=D)).norm()) == pytest.approx(
+        math.pi
+    )
+    tiny = torch.tensor([1e-9, -2e-9, 3e-10], dtype=D)
+    torch.testing.assert_close(quaternion_log(quaternion_exp(tiny)), tiny, rtol=1e-12, atol=0.0)
+
+
+def test_matrix_and_product():
+    R, qx = _scipy(300, 2)
+    q = as_quaternions(qx, order="xyzw")
+    M = torch.from_numpy(R.as_matrix())
+    torch.testing.assert_close(
+        quaternion_angle(matrix_to_quaternion(M), q), torch.zeros(300, dtype=D), **EXACT
+    )
+    half = torch.from_numpy(Rotation.from_rotvec([[math.pi, 0, 0], [0, 0, -math.pi]]).as_matrix())
+    torch.testing.assert_close(
+        quaternion_log(matrix_to_quaternion(half)).norm(dim=-1),
+        torch.full((2,), math.pi, dtype=D),
+        **EXACT,
+    )
+    a, b = q[:150], q[150:]
+    torch.testing.assert_close(
+        quaternion_to_matrix(quaternion_multiply(a, b)),
+        quaternion_to_matrix(a) @ quaternion_to_matrix(b),
+        **EXACT,
+    )
+    ident = quaternion_multiply(a, quaternion_conjugate(a))
+    torch.testing.assert_close(ident, torch.tensor([1.0, 0, 0, 0], dtype=D).expand(150, 4), **EXACT)
+
+
+def test_left_jacobian_is_the_angular_velocity():
+    g = torch.Generator().manual_seed(0)
+    r = torch.randn(20, 3, generator=g, dtype=D)
+    r = r / r.norm(dim=-1, keepdim=True) * torch.rand(20, 1, generator=g, dtype=D) * 3.0
+    rd = torch.randn(20, 3, generator=g, dtype=D)
+    h = 1e-6
+    M = lambda v: quaternion_to_matrix(quaternion_exp(v))  # noqa: E731
+    W = (M(r + h * rd) - M(r - h * rd)) / (2 * h) @ M(r).transpose(-1, -2)  # [ω]_×
+    w = torch.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1)
+    torch.testing.assert_close((so3_left_jacobian(r) @ rd[..., None])[..., 0], w, **FD)
+    eye = torch.eye(3, dtype=D).expand(20, 3, 3)
+    torch.testing.assert_close(so3_left_jacobian_inverse(r) @ so3_left_jacobian(r), eye, **EXACT)
+    torch.testing.assert_close(
+        so3_left_jacobian(torch.zeros(3, dtype=D)), torch.eye(3, dtype=D), **EXACT
+    )
+
+
+def test_sphere_maps():
+    g = torch.Generator().manual_seed(1)
+    b = torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=D), dim=0)
+    E = tangent_basis(b)
+    torch.testing.assert_close(E.T @ E, torch.eye(2, dtype=D), **EXACT)
+    torch.testing.assert_close(E.T @ b, torch.zeros(2, dtype=D), **EXACT)
+    north = torch.tensor([0.0, 0, 1], dtype=D)
+    torch.testing.assert_close(tangent_basis(north), torch.eye(3, dtype=D)[:, :2], **EXACT)
+    u = torch.randn(50, 2, generator=g, dtype=D)
+    u = u / u.norm(dim=-1, keepdim=True) * torch.rand(50, 1, generator=g, dtype=D) * 3.0  # |u| < π
+    p = sphere_exp(b, u @ E.T)
+    torch.testing.assert_close(p.norm(dim=-1), torch.ones(50, dtype=D), **EXACT)
+    torch.testing.assert_close(sphere_log(b, p) @ E, u, rtol=0, atol=1e-11)
+    torch.testing.assert_close(
+        torch.arccos((p @ b).clamp(-1, 1)), u.norm(dim=-1), rtol=0, atol=1e-7
+    )
+    vd = torch.randn(50, 2, generator=g, dtype=D) @ E.T
+    h = 1e-6
+    fd = (sphere_exp(b, u @ E.T + h * vd) - sphere_exp(b, u @ E.T - h * vd)) / (2 * h)
+    torch.testing.assert_close(sphere_velocity(b, u @ E.T, vd), fd, **FD)
+    # 90° from the north pole along x
+    torch.testing.assert_close(
+        sphere_exp(north, torch.tensor([math.pi / 2, 0, 0], dtype=D)),
+        torch.tensor([1.0, 0, 0], dtype=D),
+        **EXACT,
+    )
+
+
+# -- intake -----------------------------------------------------------------------------------
+def test_sign_flips_repaired():
+    _, qx = _scipy(1, 3)
+    q0 = as_quaternions(qx, order="xyzw")[0]
+    steps = quaternion_exp(
+        torch.linspace(0, 1, 40, dtype=D)[:, None] * torch.tensor([0.3, -0.2, 0.5], dtype=D)
+    )
+    rec = quaternion_multiply(steps, q0)
+    flipped = rec.clone()
+    flipped[7:19] *= -1
+    flipped[25] *= -1
+    torch.testing.assert_close(continuous_quaternions(flipped), rec, **EXACT)
+    data = orientation_demonstrations([flipped], form="wxyz", dt=0.1)
+    assert data.flips == 4
+    torch.testing.assert_close(data.states[0], rec, **EXACT)
+
+
+def test_orders_and_forms_agree():
+    R, qx = _scipy(30, 4)
+    w_first = qx[:, [3, 0, 1, 2]]
+    torch.testing.assert_close(
+        as_quaternions(qx, order="xyzw"), as_quaternions(w_first, order="wxyz"), **EXACT
+    )
+    steps = torch.linspace(1, 0, 30, dtype=D)[:, None] * torch.tensor([0.4, 0.1, -0.6], dtype=D)
+    from_rv = orientation_demonstrations(
+        [steps], form="rotvec", dt=0.1, goal=torch.zeros(3, dtype=D)
+    )
+    mats = quaternion_to_matrix(quaternion_exp(steps))
+    from_m = orientation_demonstrations([mats], form="matrix", dt=0.1, goal=torch.eye(3, dtype=D))
+    torch.testing.assert_close(from_rv.demos.positions[0], steps, **EXACT)
+    torch.testing.assert_close(from_m.demos.positions[0], steps, **EXACT)
+
+
+def test_bad_inputs_named():
+    q = torch.tensor([[1.0, 0, 0, 0], [1.02, 0, 0, 0]], dtype=D)
+    with pytest.raises(
+        DataError, match=r"orientations\[0\]: expected unit vectors .* norm 1\.02 at index \(1,\)"
+    ):
+        orientation_demonstrations([q], form="wxyz", dt=0.1)
+    nan = torch.tensor([[1.0, 0, 0, 0], [math.nan, 0, 0, 0]], dtype=D)
+    with pytest.raises(DataError, match=r"orientations\[0\]: expected finite values"):
+        orientation_demonstrations([nan], form="wxyz", dt=0.1)
+    with pytest.raises(
+        ShapeError,
+        match=r"orientations\[0\]: expected quaternions of shape \(\.\.\., 4\) \(xyzw\), got shape \(5, 3\)",
+    ):
+        orientation_demonstrations([torch.zeros(5, 3, dtype=D)], form="xyzw", dt=0.1)
+    with pytest.raises(ConfigError, match=r"form: expected one of"):
+        orientation_demonstrations([q], form="quat", dt=0.1)
+    with pytest.raises(ConfigError, match=r"order: expected one of \['wxyz', 'xyzw'\], got 'wzyx'"):
+        as_quaternions(q, order="wzyx")
+    reflection = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=D))
+    with pytest.raises(DataError, match=r"R: expected rotation matrices .* det -1"):
+        matrix_to_quaternion(reflection)
+    # a recording through the cut locus: tangent coordinates would jump
+    through = torch.linspace(0, math.pi, 20, dtype=D)[:, None] * torch.tensor([1.0, 0, 0], dtype=D)
+    with pytest.raises(
+        DataError, match=r"orientations\[0\]: expected every recorded state within π"
+    ):
+        orientation_demonstrations(
+            [quaternion_exp(through)], form="wxyz", dt=0.1, goal=torch.tensor([1.0, 0, 0, 0])
+        )
+
+
+# -- fitted policies -------------------------------------------------------------------------
+def _recordings(n_demos=3, n_steps=120):
+    """Smooth rotation-vector paths ending at the goal (up to 110°), as w-first quaternions
+    about a goal orientation."""
+    s = torch.linspace(0, 1, n_steps, dtype=D)[:, None]
+    starts = torch.tensor([[1.6, -0.6, 0.4], [1.2, 0.8, -0.5], [0.5, 1.4, 0.9]], dtype=D)[:n_demos]
+    bend = torch.tensor([0.0, 0.5, -0.4], dtype=D)
+    goal = quaternion_exp(torch.tensor([0.3, -1.0, 2.0], dtype=D))
+    recs = []
+    for r0 in starts:
+        r = (1 - s) ** 2 * r0 + s * (1 - s) ** 2 * bend
+        recs.append(quaternion_multiply(quaternion_exp(r), goal))
+    return recs, goal, 0.02
+
+
+_CACHE: dict[str, object] = {}
+
+
+def _fitted():
+    if "ori" not in _CACHE:
+        recs, goal, dt = _recordings()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", category=UserWarning)
+            _CACHE["ori"] = fit_orientation(recs, form="wxyz", dt=dt, goal=goal, **SMALL)
+    return _CACHE["ori"]
+
+
+def test_fitted_orientation_policy_reaches_goal_within_certified_angle():
+    res = _fitted()
+    assert res.verified
+    assert res.certificate.angle > res.data.max_angle  # the demonstrations are covered
+    rep = verify_orientation(
+        res.policy, tangent=res.fit.verification, horizon=res.data.horizon, n_starts=300
+    )
+    assert rep.verified, rep.summary()
+    assert rep.converged == 300 and rep.worst_final_angle < math.pi / 180
+
+
+def test_q_and_minus_q_one_motion():
+    policy = _fitted().policy
+    q = random_starts(policy, 50, policy.certified_angle, seed=5)
+    torch.testing.assert_close(policy(-q), policy(q), **EXACT)
+    torch.testing.assert_close(policy.energy(-q), policy.energy(q), **EXACT)
+    a, b = policy.step(q, 0.02), policy.step(-q, 0.02)
+    torch.testing.assert_close(quaternion_angle(a, b), torch.zeros(50, dtype=D), rtol=0, atol=1e-7)
+
+
+def test_angular_velocity_is_the_tangent_flow():
+    """ω from forward() equals the rotation rate of q(t) = exp(r + t f(r)) ⊗ goal at t = 0."""
+    policy = _fitted().policy
+    q = random_starts(policy, 40, 2.5, seed=6)
+    r = policy.tangent_state(q)
+    f = policy.tangent(r)
+    h = 1e-6
+    M = lambda v: quaternion_to_matrix(policy.from_tangent(v))  # noqa: E731
+    W = (M(r + h * f) - M(r - h * f)) / (2 * h) @ M(r).transpose(-1, -2)
+    w = torch.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1)
+    torch.testing.assert_close(policy(q), w, **FD)
+    body = policy.body_velocity(q)
+    torch.testing.assert_close((quaternion_to_matrix(q) @ body[..., None])[..., 0], w, **FD)
+
+
+def test_sign_flipped_recordings_give_the_same_policy():
+    recs, goal, dt = _recordings()
+    flipped = [r.clone() for r in recs]
+    flipped[0][30:70] *= -1
+    flipped[2][::3] *= -1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", category=UserWarning)
+        other = fit_orientation(flipped, form="wxyz", dt=dt, goal=-goal, **SMALL)
+    assert other.data.flips > 0
+    policy = _fitted().policy
+    q = random_starts(policy, 64, 2.5, seed=7)
+    torch.testing.assert_close(other.policy(q), policy(q), **EXACT)
+
+
+def test_certified_angle_of_the_bowl_and_a_planted_minimum():
+    """V = |u|^2: nearly all of [0, π) certified.  A planted spurious minimum on S^2 is
+    found by the tangent verification (and the rollouts from it fail)."""
+
+    class Decay(torch.nn.Module):
+        def forward(self, u):
+            return -u
+
+    bowl = Energy(GaussianRBF(torch.zeros(1, 2, dtype=D), 1.0), torch.tensor([1.0, 0.0], dtype=D))
+    box = [[-4.0, -4.0], [4.0, 4.0]]
+    tangent = StablePolicy(bowl, Decay(), goal=[0.0, 0.0], workspace=box, sigma=0.1, dt=0.01)
+    sphere = SpherePolicy(tangent, [0.0, 0.0, 1.0])
+    cert = certify_angle(sphere)
+    assert 0.97 * math.pi < cert.angle <= math.pi
+    # a deep well 1.5 rad from the goal: a second minimum of V
+    well = Energy(
+        GaussianRBF(torch.tensor([[1.5, 0.0]], dtype=D), 0.3), torch.tensor([1.0, -4.0], dtype=D)
+    )
+    bad = SpherePolicy(
+        StablePolicy(well, Decay(), goal=[0.0, 0.0], workspace=box, sigma=0.1, dt=0.05),
+        [0.0, 0.0, 1.0],
+    )
+    from lsdtorch.check import verify_policy
+
+    report = verify_policy(bad.tangent, eps=0.2, refine=1, n_starts=16, horizon=0.5)
+    assert not report.verified and report.spurious_minima
+    found = torch.tensor(report.spurious_minima, dtype=D)
+    assert float((found - torch.tensor([1.5, 0.0], dtype=D)).norm(dim=-1).min()) < 0.2
+    m = verify_orientation(bad, max_angle=2.0, horizon=0.5, n_starts=100, tangent=report)
+    assert not m.verified and m.converged < m.starts
+
+
+def test_sphere_policy_fit():
+    t = torch.linspace(0, 1, 100, dtype=D)[:, None]
+    north = torch.tensor([0.0, 0.0, 1.0], dtype=D)
+    paths = [
+        (1 - t) ** 2 * torch.tensor(a, dtype=D) + t * (1 - t) * torch.tensor(b, dtype=D)
+        for a, b in (([1.2, 0.3], [0.3, -0.4]), ([0.9, -0.6], [-0.2, 0.2]))
+    ]
+    pts = [sphere_exp(north, torch.cat([p, torch.zeros(100, 1, dtype=D)], -1)) for p in paths]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", category=UserWarning)
+        res = fit_sphere(pts, dt=0.01, goal=north, **SMALL)
+    assert res.verified and res.certificate.angle > res.data.max_angle
+    torch.testing.assert_close(res.data.demos.positions[0], paths[0], rtol=0, atol=1e-12)
+    rep = verify_orientation(
+        res.policy, tangent=res.fit.verification, horizon=res.data.horizon, n_starts=300
+    )
+    assert rep.verified, rep.summary()
+    v = res.policy(pts[0])
+    torch.testing.assert_close((v * pts[0]).sum(-1), torch.zeros(100, dtype=D), **EXACT)  # tangent
+
+
+# -- files --------------------------------------------------------------------------------------
+def test_save_load_round_trip(tmp_path):
+    policy = _fitted().policy
+    q = random_starts(policy, 32, 2.5, seed=8)
+    lsdtorch.save(policy, tmp_path / "ori.lsd")
+    again = lsdtorch.load(tmp_path / "ori.lsd")
+    assert isinstance(again, OrientationPolicy) and again.certified_angle == policy.certified_angle
+    torch.testing.assert_close(again(q), policy(q), rtol=0, atol=0)
+    torch.save(policy, tmp_path / "ori.pt")
+    plain = torch.load(tmp_path / "ori.pt")  # weights_only=True, lsdtorch imported
+    torch.testing.assert_close(plain(q), policy(q), rtol=0, atol=0)
+    pose = PosePolicy(_fitted().fit.policy, policy, orientation_scale=1.5)  # any 3-D policy
+    lsdtorch.save(pose, tmp_path / "pose.lsd")
+    x = torch.cat([torch.zeros(32, 3, dtype=D) + 0.1, q], -1)
+    torch.testing.assert_close(lsdtorch.load(tmp_path / "pose.lsd")(x), pose(x), rtol=0, atol=0)
+    # a tampered goal is refused on load
+    policy._goal.mul_(2.0)
+    try:
+        lsdtorch.save(policy, tmp_path / "bad.lsd")
+    finally:
+        policy._goal.div_(2.0)
+    with pytest.raises(CheckpointError, match="a unit goal"):
+        lsdtorch.load(tmp_path / "bad.lsd")
+
+
+def test_cli_verify_orientation(tmp_path, capsys):
+    from lsdtorch.cli import main
+
+    lsdtorch.save(_fitted().policy, tmp_path / "ori.lsd")
+    status = main(["verify", str(tmp_path / "ori.lsd"), "--starts", "100", "--resolution", "1"])
+    out = capsys.readouterr().out
+    assert status == 0, out
+    assert "certified angle" in out and "manifold rollouts: 100/100" in out
+
+
+def test_pose_fit_arrival_scaling():
+    recs, goal, dt = _recordings()
+    s = torch.linspace(0, 1, 120, dtype=D)[:, None]
+    positions = [
+        (1 - s) ** 2 * torch.tensor(p, dtype=D)
+        for p in ([0.3, 0.1, 0.2], [0.2, -0.3, 0.1], [-0.1, 0.3, 0.25])
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", category=UserWarning)
+        res = fit_pose(positions, recs, form="wxyz", dt=dt, **SMALL)
+    assert res.verified
+    assert 0.25 <= res.orientation_scale <= 4
+    x0 = torch.cat([positions[0][0], recs[0][0]])[None]
+    v = res.policy(x0)
+    assert v.shape == (1, 6)
+    torch.testing.assert_close(
+        v[:, 3:], res.orientation_scale * res.orientation.policy(recs[0][:1]), **EXACT
+    )
+    # the scaling shrinks the largest arrival lag
+    assert max(map(abs, res.lag())) <= max(map(abs, res.lag(scaled=False))) + 1e-12
