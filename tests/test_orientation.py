@@ -73,6 +73,8 @@ def test_log_exp_against_scipy_and_closed_forms():
     assert float(quaternion_log(torch.tensor([0.0, 1, 0, 0], dtype=D)).norm()) == pytest.approx(
         math.pi
     )
+    halves = torch.tensor([[0.0, -1, 0, 0], [0.0, 0, 0.6, -0.8], [0.0, 0, 0, -1]], dtype=D)
+    torch.testing.assert_close(quaternion_log(halves), quaternion_log(-halves), **EXACT)  # cut locus
     tiny = torch.tensor([1e-9, -2e-9, 3e-10], dtype=D)
     torch.testing.assert_close(quaternion_log(quaternion_exp(tiny)), tiny, rtol=1e-12, atol=0.0)
 
@@ -393,3 +395,13 @@ def test_pose_fit_arrival_scaling():
     )
     # the scaling shrinks the largest arrival lag
     assert max(map(abs, res.lag())) <= max(map(abs, res.lag(scaled=False))) + 1e-12
+
+
+def test_docstring_examples():
+    import doctest
+
+    from lsdtorch.models import orientation, rotations
+
+    for module in (orientation, rotations):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert result.failed == 0 and (module is rotations or result.attempted > 0)

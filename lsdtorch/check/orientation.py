@@ -315,7 +315,8 @@ def verify_orientation(
         The longest demonstration's duration; rollouts run ``max_time`` (default
         :data:`MAX_TIME_FACTOR` ``* horizon``; give one of the two).
     dt : float, optional
-        The rollouts' step, default the policy's ``dt``.
+        The rollouts' RK4 step; default a two-hundredth of ``horizon`` (as
+        :func:`~lsdtorch.verify_policy`'s rollouts), else the policy's ``dt``.
     tangent : bool or VerificationReport
         Run :func:`~lsdtorch.verify_policy` on the tangent policy (``True``, its
         ``verify_kwargs`` passed on), skip it (``False``), or a report already made (e.g.
@@ -335,9 +336,11 @@ def verify_orientation(
                 "max_time: expected max_time or horizon (the longest demonstration), got neither"
             )
         max_time = MAX_TIME_FACTOR * float(horizon)
-    step = dt or tp.dt
+    step = dt or (float(horizon) / 200 if horizon else tp.dt)
     if step is None:
-        raise ConfigError("dt: the policy states no control period; pass dt")
+        raise ConfigError(
+            "dt: expected dt or horizon (the policy states no control period), got neither"
+        )
     if isinstance(tangent, VerificationReport):
         tangent_report = tangent
     elif tangent:

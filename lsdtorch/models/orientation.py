@@ -169,9 +169,9 @@ class OrientationPolicy(_TangentPolicy):
     >>> box = [[-4.0] * 3, [4.0] * 3]
     >>> tangent = StablePolicy(V, Decay(), goal=[0.0] * 3, workspace=box, sigma=0.1)
     >>> policy = OrientationPolicy(tangent, goal=[1.0, 0.0, 0.0, 0.0], order="wxyz")
-    >>> q = torch.tensor([[0.0, 1.0, 0.0, 0.0]], dtype=torch.float64)  # a half-turn about x
-    >>> policy(q).shape, torch.equal(policy(q), policy(-q))
-    (torch.Size([1, 3]), True)
+    >>> q = torch.tensor([[0.5**0.5, 0.5**0.5, 0.0, 0.0]], dtype=torch.float64)  # 90° about x
+    >>> [round(v, 6) for v in policy(q)[0].tolist()], torch.equal(policy(q), policy(-q))
+    ([-1.570796, 0.0, 0.0], True)
     """
 
     dim = 4
@@ -266,6 +266,8 @@ class SpherePolicy(_TangentPolicy):
     certified_angle : float, optional
         ``θ_c`` (module docstring).
 
+    Notes
+    -----
     The goal is fixed (moving it would need a transport of ``E`` with it).
 
     Examples
@@ -279,8 +281,8 @@ class SpherePolicy(_TangentPolicy):
     >>> tangent = StablePolicy(V, Decay(), goal=[0.0, 0.0], workspace=[[-4.0, -4.0], [4.0, 4.0]], sigma=0.1)
     >>> policy = SpherePolicy(tangent, goal=[0.0, 0.0, 1.0])
     >>> p = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
-    >>> [round(v, 6) for v in policy(p)[0].tolist()]   # towards the north pole
-    [-0.0, 0.0, 1.0]
+    >>> [round(v, 6) for v in policy(p)[0].tolist()]   # towards the north pole, π/2 from it
+    [-0.0, 0.0, 1.570796]
     """
 
     _goal: torch.Tensor

@@ -142,10 +142,15 @@ def quaternion_log(q: torch.Tensor) -> torch.Tensor:
     """The rotation vector ``r = θ a`` of unit quaternions, ``(..., 4) -> (..., 3)``, ``|r| = θ ∈ [0, π]``.
 
     ``q`` and ``-q`` give the same ``r`` (the hemisphere ``w >= 0`` is taken); at ``w = 0``
-    (a half-turn, the cut locus) the sign of ``q`` as given decides between ``±π a``.
+    (a half-turn, the cut locus, where ``±π a`` are one rotation) the representative whose
+    first non-zero vector entry is positive, so ``q`` and ``-q`` agree there too.
     """
     w, v = q[..., :1], q[..., 1:]
-    sign = torch.where(w < 0, -1.0, 1.0).to(q.dtype)
+    # w = 0 (a half-turn): the representative whose first non-zero vector entry is positive
+    lead = torch.where(
+        v[..., :1] != 0, v[..., :1], torch.where(v[..., 1:2] != 0, v[..., 1:2], v[..., 2:])
+    )
+    sign = torch.where((w < 0) | ((w == 0) & (lead < 0)), -1.0, 1.0).to(q.dtype)
     w, v = w * sign, v * sign  # w >= 0
     s = v.norm(dim=-1, keepdim=True)
     small = s < _SMALL
