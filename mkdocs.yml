@@ -31,6 +31,7 @@ nav:
       - Drop-in stabilizer: stabilizer.md
       - Obstacles: obstacles.md
       - Robots: robot.md
+      - Orientation: orientation.md
       - Checkpoints: checkpoints.md
       - Bad input and budgets: robustness.md
       - Benchmarks: benchmarks.md

@@ -32,7 +32,7 @@ scaling), the orientation's geodesic error along the demonstrations (°) and at 
 θ_c and 2,000 random orientation starts within it.  Against **dependent dimensions**
 (the paper's eq. 20, :func:`lsdtorch.robot.dependent.fit_dependent`, ``inputs="offset"``):
 the rotation vector regressed on the goal-relative position (50 RBFs), tracked by
-``ω = k Log(q_d(p) ⊗ q^{-1})`` with ``q_d = exp(h(p)) ⊗ q*`` and ``k = 10 /`` the longest
+``ω = k Log(q_d(p) ⊗ q^{-1})`` with ``q_d = exp(h(p)) ⊗ q*`` and ``k = 40 /`` the longest
 demonstration, along the same position rollouts: the same geodesic errors, and from the
 2,000 random orientation starts (positions from the demonstrations' starts) the final
 angle after 3× the longest demonstration (no certificate: the regression's ``h(0)`` need
@@ -161,7 +161,7 @@ def pose_row(pair: str, n_starts: int) -> dict:
         inputs="offset",
     )
     dep_s = time.perf_counter() - t1
-    gain = 10.0 / horizon
+    gain = 40.0 / horizon
     zero = torch.zeros(3, dtype=D)
 
     def desired(p):

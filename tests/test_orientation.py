@@ -74,7 +74,9 @@ def test_log_exp_against_scipy_and_closed_forms():
         math.pi
     )
     halves = torch.tensor([[0.0, -1, 0, 0], [0.0, 0, 0.6, -0.8], [0.0, 0, 0, -1]], dtype=D)
-    torch.testing.assert_close(quaternion_log(halves), quaternion_log(-halves), **EXACT)  # cut locus
+    torch.testing.assert_close(
+        quaternion_log(halves), quaternion_log(-halves), **EXACT
+    )  # cut locus
     tiny = torch.tensor([1e-9, -2e-9, 3e-10], dtype=D)
     torch.testing.assert_close(quaternion_log(quaternion_exp(tiny)), tiny, rtol=1e-12, atol=0.0)
 
@@ -405,3 +407,18 @@ def test_docstring_examples():
     for module in (orientation, rotations):
         result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
         assert result.failed == 0 and (module is rotations or result.attempted > 0)
+
+
+def test_docs_example_runs(tmp_path, monkeypatch, capsys):
+    """The example of docs/orientation.md, as written."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "orientation.md").read_text()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", category=UserWarning)
+        exec(compile(code, "docs/orientation.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert "certified angle" in out and "500/500 within 1.00°" in out
+    assert (tmp_path / "orientation.lsd").is_file()
