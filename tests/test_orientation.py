@@ -422,3 +422,33 @@ def test_docs_example_runs(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "certified angle" in out and "500/500 within 1.00°" in out
     assert (tmp_path / "orientation.lsd").is_file()
+
+
+def test_export_orientation_policy(tmp_path):
+    """torch.export: the program gives the eager outputs, for q and -q."""
+    policy = _fitted().policy
+    q = random_starts(policy, 16, 2.5, seed=9)
+    lsdtorch.export_policy(policy, tmp_path / "ori.pt2", example_batch=q)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # torch's own note on loading weights
+        program = torch.export.load(tmp_path / "ori.pt2").module()
+    other = random_starts(policy, 37, 2.5, seed=10)
+    torch.testing.assert_close(program(other), policy(other), rtol=0, atol=1e-12)
+    torch.testing.assert_close(program(-other), policy(other), rtol=0, atol=1e-12)
+
+
+def test_goal_can_move():
+    """A new goal keeps the motion's world-frame rotation vectors relative to it."""
+    policy = _fitted().policy
+    old = policy.goal.clone()
+    q = random_starts(policy, 20, 2.5, seed=11)
+    r = policy.tangent_state(q)
+    w = policy(q)
+    new = quaternion_exp(torch.tensor([-1.0, 0.2, 0.4], dtype=D))
+    try:
+        policy.goal = new
+        torch.testing.assert_close(policy(policy.from_tangent(r)), w, rtol=0, atol=1e-12)
+        with pytest.raises(DataError, match="goal: expected unit vectors"):
+            policy.goal = 2 * new
+    finally:
+        policy.goal = old
