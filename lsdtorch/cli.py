@@ -379,6 +379,7 @@ def _verify_manifold(args, path, policy) -> int:
         refine=args.resolution,
         search=args.search or getattr(tp, "search", "auto"),
         samples=args.samples,
+        verbose=not args.quiet,
     )
     stated = (
         "none saved"
