@@ -428,9 +428,9 @@ def test_export_orientation_policy(tmp_path):
     """torch.export: the program gives the eager outputs, for q and -q."""
     policy = _fitted().policy
     q = random_starts(policy, 16, 2.5, seed=9)
-    lsdtorch.export_policy(policy, tmp_path / "ori.pt2", example_batch=q)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # torch's own note on loading weights
+    with warnings.catch_warnings():  # torch's own note on shared weights in the archive
+        warnings.filterwarnings("ignore", "No complete tensor found", UserWarning)
+        lsdtorch.export_policy(policy, tmp_path / "ori.pt2", example_batch=q)
         program = torch.export.load(tmp_path / "ori.pt2").module()
     other = random_starts(policy, 37, 2.5, seed=10)
     torch.testing.assert_close(program(other), policy(other), rtol=0, atol=1e-12)
