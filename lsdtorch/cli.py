@@ -308,7 +308,6 @@ def _seds_fields() -> set[str]:
 def _verify(args) -> int:
     import warnings
 
-    from .check import verify_policy
     from .checkpoint import load
     from .exceptions import CheckpointError, DataError
     from .models import StablePolicy
@@ -330,15 +329,29 @@ def _verify(args) -> int:
             f"policy: expected a file saved with lsdtorch.save or torch.save, {str(path)!r} "
             f"does not load ({type(e).__name__}: {e})"
         ) from e
-    from .models.orientation import OrientationPolicy, SpherePolicy
+    from .models.orientation import OrientationPolicy, PosePolicy, SpherePolicy
 
     if isinstance(policy, OrientationPolicy | SpherePolicy):
         return _verify_manifold(args, path, policy)
+    if isinstance(policy, PosePolicy):  # the position part here, then the orientation
+        print(f"pose policy: {path} (position and orientation, product form)")
+        position = _verify_stable(args, path, policy.position)
+        orientation = _verify_manifold(args, path, policy.orientation)
+        verified = position == EXIT_OK and orientation == EXIT_OK
+        print(f"pose verified: {'yes' if verified else 'NO'}")
+        return EXIT_OK if verified else EXIT_NOT_VERIFIED
     if not isinstance(policy, StablePolicy):
         raise DataError(
-            f"policy: expected a saved lsdtorch StablePolicy, OrientationPolicy or SpherePolicy, "
-            f"got {type(policy).__name__}"
+            "policy: expected a saved lsdtorch StablePolicy, OrientationPolicy, SpherePolicy "
+            f"or PosePolicy, got {type(policy).__name__}"
         )
+    return _verify_stable(args, path, policy)
+
+
+def _verify_stable(args, path, policy) -> int:
+    """``lsdtorch verify`` of a :class:`StablePolicy`: its certificate, printed."""
+    from .check import verify_policy
+
     eps = getattr(policy, "grid_eps", None)
     if eps is None:
         eps = float((policy.workspace[1] - policy.workspace[0]).max()) / 30

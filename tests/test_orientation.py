@@ -377,7 +377,7 @@ def test_cli_verify_orientation(tmp_path, capsys):
     assert "certified angle" in out and "manifold rollouts: 100/100" in out
 
 
-def test_pose_fit_arrival_scaling():
+def test_pose_fit_arrival_scaling(tmp_path, capsys):
     recs, goal, dt = _recordings()
     s = torch.linspace(0, 1, 120, dtype=D)[:, None]
     positions = [
@@ -397,6 +397,18 @@ def test_pose_fit_arrival_scaling():
     )
     # the scaling shrinks the largest arrival lag
     assert max(map(abs, res.lag())) <= max(map(abs, res.lag(scaled=False))) + 1e-12
+    # saved, loaded, verified by the command line (position, then orientation)
+    from lsdtorch.cli import main
+
+    lsdtorch.save(res.policy, tmp_path / "pose.lsd")
+    again = lsdtorch.load(tmp_path / "pose.lsd")
+    torch.testing.assert_close(again(x0), v, rtol=0, atol=0)
+    status = main(
+        ["verify", str(tmp_path / "pose.lsd"), "--starts", "50", "--resolution", "1", "--quiet"]
+    )
+    out = capsys.readouterr().out
+    assert status == 0, out
+    assert "pose verified: yes" in out
 
 
 def test_docstring_examples():
