@@ -119,6 +119,7 @@ def sphere_row(name: str, max_angle: float, n_starts: int) -> dict:
         "worst_arrival_x": rep.worst_arrival / rep.horizon,
         "verified": bool(res.fit.verified and rep.verified),
         "learn_s": res.seconds,
+        "certify_s": res.certificate.seconds,
         "verify_s": res.fit.verify_seconds + rep.seconds,
         "planar_learn_s": planar.seconds,
     }
@@ -259,7 +260,8 @@ def main() -> None:
             f"{r['tangent_verified']}, certified {r['certified_deg']:.1f}° (demos to "
             f"{r['demo_max_deg']:.1f}°); {r['arrived_1deg']}/{r['starts']} within 1°, "
             f"{r['within_3x']} within 3×, worst {r['worst_arrival_x']:.2f}×; verified {r['verified']}; "
-            f"learning {r['learn_s']:.2f} s (planar {r['planar_learn_s']:.2f} s), verification "
+            f"learning {r['learn_s']:.2f} s (certified angle {r['certify_s']:.2f} s; planar "
+            f"{r['planar_learn_s']:.2f} s), verification "
             f"{r['verify_s']:.2f} s",
             flush=True,
         )
