@@ -11,10 +11,12 @@ one measurably ended:
    changes less than ``settle_width`` over 0.12 s) or ``close_time`` passes;
 3. ``lift``: straight up by ``lift_height`` at ``lift_speed`` (a speed-capped linear
    attractor in task space through the same :class:`~lsdtorch.robot.JointSpacePolicy`);
-4. ``place``: the learned place policy to the place goal, gripper closed (its height model
-   carries the cube over and lowers it to the set-down height);
-5. ``open``: the arm held, the gripper opened, until the fingers settle;
-6. ``retreat``: straight up by ``retreat_height``, gripper open.
+4. ``place``: the learned place policy to the place goal, gripper closed; its height model
+   floored at ``carry_height`` (the TCP never asked below it, so the hanging cube clears
+   the table wherever the learned height dips), so it ends above the set-down point;
+5. ``lower``: straight down to the set-down height at ``lower_speed``;
+6. ``open``: the arm held, the gripper opened, until the fingers settle;
+7. ``retreat``: straight up by ``retreat_height``, gripper open.
 
 Nothing moves the cube but the contacts: it starts standing on the table at ``cube_start``
 and is never attached to the hand.
@@ -50,9 +52,21 @@ from ._mujoco import (
 __all__ = ["PICK_PLACE_PHASES", "PickPlaceResult", "run_pick_place"]
 
 #: The segments of :func:`run_pick_place`, in order.
-PICK_PLACE_PHASES = ("reach", "close", "lift", "place", "open", "retreat")
-_CARRY = ("lift", "place")  # the cube should be held by both pads throughout
+PICK_PLACE_PHASES = ("reach", "close", "lift", "place", "lower", "open", "retreat")
+_CARRY = ("lift", "place", "lower")  # the cube should be held by both pads throughout
 _CONTACT_FORCE = 0.5  # N: a pad touches the cube when its normal force exceeds this
+
+
+class _Floor(nn.Module):
+    """A dependent height model ``h(x, g)`` floored at ``z_min``."""
+
+    def __init__(self, model, z_min: float):
+        super().__init__()
+        self.model = model
+        self.z_min = float(z_min)
+
+    def forward(self, x, goal):
+        return torch.clamp(self.model(x, goal), min=self.z_min)
 
 
 class _Line(nn.Module):
@@ -238,6 +252,12 @@ class PickPlaceResult:
         }
 
 
+def _travel(a, b, speed: float) -> float:
+    """Time (s) for a speed-capped straight move from ``a`` to ``b``: at the cap, then 1 s of
+    the exponential tail (gain 4 /s)."""
+    return float(np.linalg.norm(np.asarray(b) - np.asarray(a))) / speed + 1.0
+
+
 def _cube_point(value, name: str, default) -> np.ndarray:
     if value is None:
         return np.asarray(default, dtype=float)
@@ -268,6 +288,8 @@ def run_pick_place(
     settle_width: float = 1e-4,
     lift_height: float = 0.2,
     lift_speed: float = 0.1,
+    carry_height: float | None = 0.07,
+    lower_speed: float = 0.05,
     retreat_height: float = 0.1,
     cube_start=None,
     place_target=None,
@@ -308,7 +330,16 @@ def run_pick_place(
     settle_width : float, optional
         The fingers have settled when their distance changes less than this (m) over 0.12 s.
     lift_height, lift_speed : float, optional
-        The lift: height (m) and the speed cap of the straight line (m/s).
+        The lift: height (m) and the speed cap of the straight line (m/s); the retreat
+        moves at ``lift_speed`` too.
+    carry_height : float or None, optional
+        Lowest TCP height (m) the place policy may ask for (its dependent height model
+        floored there; the cube hangs 2.5 cm below the TCP); the ``lower`` segment then
+        goes straight down to the set-down height. None runs the place policy as it is
+        (it then lowers the cube itself). Needs a place policy whose height is a dependent
+        dimension (``position_model``).
+    lower_speed : float, optional
+        Speed cap (m/s) of the straight descent.
     retreat_height : float, optional
         Height (m) of the straight retreat after the release.
     cube_start : array-like, shape (2,) or (3,), optional
@@ -340,13 +371,9 @@ def run_pick_place(
 
     for name, policy in (("pick", pick), ("place", place)):
         if not isinstance(policy, JointSpacePolicy):
-            raise ConfigError(
-                f"{name}: expected a JointSpacePolicy, got {type(policy).__name__}"
-            )
+            raise ConfigError(f"{name}: expected a JointSpacePolicy, got {type(policy).__name__}")
     robot = pick.robot
-    if place.robot is not robot and (
-        tuple(place.robot.joint_names) != tuple(robot.joint_names)
-    ):
+    if place.robot is not robot and (tuple(place.robot.joint_names) != tuple(robot.joint_names)):
         raise ConfigError(
             f"place: expected a policy on the pick's robot (joints {robot.joint_names}), got "
             f"joints {place.robot.joint_names}"
@@ -361,10 +388,18 @@ def run_pick_place(
         ("settle_width", settle_width),
         ("lift_height", lift_height),
         ("lift_speed", lift_speed),
+        ("lower_speed", lower_speed),
         ("retreat_height", retreat_height),
         ("tolerance", tolerance),
     ):
         check_positive(value, name)
+    if carry_height is not None:
+        check_positive(carry_height, "carry_height")
+        if place.position_model is None or 2 in place.position_dims:
+            raise ConfigError(
+                "carry_height: expected a place policy whose height is a dependent dimension "
+                "(position_model, z not in position_dims); pass carry_height=None"
+            )
     width = gripper_command(grip, "grip")
     if width >= 2 * _BLOCK_HALF:
         raise ConfigError(
@@ -443,8 +478,8 @@ def run_pick_place(
             and abs(widths[-1] - widths[-1 - lag]) < settle_width
         )
 
-    def line(goal, yaw):
-        task = _Line(goal, gain=4.0, speed=lift_speed)
+    def line(goal, yaw, speed=lift_speed):
+        task = _Line(goal, gain=4.0, speed=speed)
         return JointSpacePolicy(task, robot, yaw=float(yaw))
 
     segments: dict[str, SimResult] = {}
@@ -474,8 +509,25 @@ def run_pick_place(
     here = r.position[-1]
     r = segment("close", line(here, r.yaw[-1]), here, close_time, width, stop=settled)
     up = r.position[-1] + (0.0, 0.0, lift_height)
-    r = segment("lift", line(up, r.yaw[-1]), up, lift_height / lift_speed + 1.0, width, up)
-    r = segment("place", place, place_goal_t, place_time, width, target=target)
+    r = segment("lift", line(up, r.yaw[-1]), up, _travel(r.position[-1], up, lift_speed), width, up)
+    if carry_height is None:
+        r = segment("place", place, place_goal_t, place_time, width, target=target)
+    else:
+        height = place.position_model
+        place.position_model = _Floor(height, float(carry_height))
+        try:
+            r = segment("place", place, place_goal_t, place_time, width)
+        finally:
+            place.position_model = height
+    down = np.r_[r.position[-1, :2], target[2]]
+    r = segment(
+        "lower",
+        line(down, r.yaw[-1], lower_speed),
+        down,
+        _travel(r.position[-1], down, lower_speed),
+        width,
+        target,
+    )
     here = r.position[-1]
     r = segment("open", line(here, r.yaw[-1]), here, open_time, open_width, stop=settled)
     up = r.position[-1] + (0.0, 0.0, retreat_height)
