@@ -222,3 +222,12 @@ def test_learned_pick_and_place_centre_cell(mujoco, robot):
     assert r.place_error < 0.01, r.summary()
     assert r.released and r.standing and r.unwanted_contact_steps == 0
     assert r.success
+
+
+def test_docstring_examples(mujoco):
+    import doctest
+    import importlib
+
+    module = importlib.import_module("lsdtorch.sim._grasp")
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 8 and result.failed == 0

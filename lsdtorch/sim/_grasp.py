@@ -297,10 +297,31 @@ def run_pick_place(
 ) -> PickPlaceResult:
     """Pick a cube up with the learned pick policy and set it down with the place policy.
 
-    The six segments of the module docstring (reach, close, lift, place, open, retreat) run
-    on one MuJoCo simulation; each is :func:`run_episode`'s control loop from the state
-    the previous one left, and its :class:`SimResult` is kept in
+    The seven segments of the module docstring (reach, close, lift, place, lower, open,
+    retreat) run on one MuJoCo simulation; each is :func:`run_episode`'s control loop from
+    the state the previous one left, and its :class:`SimResult` is kept in
     :attr:`PickPlaceResult.segments`.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from torch import nn
+    >>> from lsdtorch.robot import JointSpacePolicy, load_panda
+    >>> from lsdtorch.sim import load_panda_mujoco, run_pick_place
+    >>> class Line(nn.Module):  # x_dot = -2 (x - goal), straight to the goal
+    ...     def __init__(self, goal):
+    ...         super().__init__()
+    ...         self.register_buffer("goal", torch.tensor(goal, dtype=torch.float64))
+    ...     def forward(self, x):
+    ...         return -2.0 * (x - self.goal)
+    >>> robot = load_panda()
+    >>> pick = JointSpacePolicy(Line([0.45, 0.0, 0.025]), robot)
+    >>> place = JointSpacePolicy(Line([0.40, -0.2, 0.025]), robot)
+    >>> model = load_panda_mujoco(robot, cubes=[(0.45, 0.0)])
+    >>> r = run_pick_place(pick, place, [0.45, 0.0, 0.025], [0.40, -0.2, 0.025], model=model,
+    ...                    reach_time=4.0, place_time=4.0, lift_height=0.1, carry_height=None)
+    >>> r.lifted, r.place_error < 0.01, r.success
+    (True, True, True)
 
     Parameters
     ----------
