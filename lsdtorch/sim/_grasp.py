@@ -345,9 +345,10 @@ def run_pick_place(
         Longest time (s) the gripper may take to close or open (the segment ends when the
         finger distance settles, after at least 0.2 s).
     grip : {"closed"} or float, optional
-        Gripper command while holding (:func:`gripper_command`): "closed" squeezes the cube
-        with the hand's full force at that opening (15 N); a finger distance narrower
-        than the cube squeezes with ``600 N/m`` times the difference.
+        Gripper command while holding (:func:`gripper_command`): the hand's servo pulls
+        the fingers together with ``300 N/m`` times (cube width - commanded distance), so
+        "closed" squeezes the 5 cm cube with 15 N (7.3 N measured on each pad); a wider
+        command squeezes less. It must be narrower than the cube.
     settle_width : float, optional
         The fingers have settled when their distance changes less than this (m) over 0.12 s.
     lift_height, lift_speed : float, optional
