@@ -4,14 +4,19 @@ Fits each LASA motion with the defaults, draws the verification's 384 starts (25
 constraint region, 64 in the training box padded by half, 64 at up to ten times it) and
 runs :func:`lsdtorch.check.rollout.converge` with both methods at the verification's
 settings (``dt`` a two-hundredth of the longest demonstration, up to 20 times it, the
-verification's tolerance): seconds, worst arrival, arrivals.
+verification's tolerance): seconds, policy calls, worst arrival, arrivals.
+``--tolerances`` adds Dormand-Prince runs at other error controls (``ATOL:RTOL`` pairs of
+:data:`lsdtorch.check.rollout.DOPRI_ATOL` / ``DOPRI_RTOL``), each against the tightest.
 
     PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/verify_rollouts.py --shapes Angle,Worm
+    PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/verify_rollouts.py --shapes Snake,Angle,Worm \
+        --tolerances 1e-4:1e-8,1e-3:1e-6,1e-2:1e-4
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import time
 
 import torch
@@ -20,12 +25,29 @@ from lsdtorch import fit, load_lasa
 from lsdtorch.check import Workspace
 from lsdtorch.check.rollout import converge
 
+ROLLOUT = importlib.import_module("lsdtorch.check.rollout")  # the module (check exports a function)
+
+
+class _Counted(torch.nn.Module):
+    """The policy, counting its calls."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy, self.calls = policy, 0
+
+    def forward(self, x):
+        self.calls += 1
+        return self.policy(x)
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--shapes", default="Angle,Worm")
+    ap.add_argument("--tolerances", default="", help="ATOL:RTOL pairs for dopri5, comma-separated")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    default = (ROLLOUT.DOPRI_ATOL, ROLLOUT.DOPRI_RTOL)
+    pairs = [tuple(float(v) for v in p.split(":")) for p in args.tolerances.split(",") if p]
     for name in args.shapes.split(","):
         demos = load_lasa(name)
         result = fit(demos)
@@ -42,10 +64,15 @@ def main() -> None:
         )
         horizon = float(max(t[-1] for t in demos.times))
         runs = {}
-        for method in ("dopri5", "rk4"):
+        for label, method, control in [
+            *((f"dopri5 {a:g}:{r:g}", "dopri5", (a, r)) for a, r in pairs or [default]),
+            ("rk4", "rk4", default),
+        ]:
+            ROLLOUT.DOPRI_ATOL, ROLLOUT.DOPRI_RTOL = control
+            counted = _Counted(policy)
             t0 = time.perf_counter()
             _, arrival, _ = converge(
-                policy,
+                counted,
                 starts,
                 policy.goal,
                 dt=horizon / 200,
@@ -53,13 +80,18 @@ def main() -> None:
                 tol=rep.tol,
                 method=method,
             )
-            runs[method] = (time.perf_counter() - t0, arrival)
-        (s5, a5), (s4, a4) = runs["dopri5"], runs["rk4"]
-        print(
-            f"{name}: dopri5 {s5:.2f} s, rk4 {s4:.2f} s; worst arrival {float(a5.max()):.3f} / "
-            f"{float(a4.max()):.3f} s; arrived {int(torch.isfinite(a5).sum())} / "
-            f"{int(torch.isfinite(a4).sum())} of {len(starts)}"
-        )
+            runs[label] = (time.perf_counter() - t0, counted.calls, arrival)
+        ROLLOUT.DOPRI_ATOL, ROLLOUT.DOPRI_RTOL = default
+        tightest = min(pairs or [default], key=lambda p: p[0])
+        ref = runs[f"dopri5 {tightest[0]:g}:{tightest[1]:g}"][2]
+        for label, (seconds, calls, arrival) in runs.items():
+            both = torch.isfinite(arrival) & torch.isfinite(ref)
+            diff = float((arrival - ref)[both].abs().max()) if both.any() else float("nan")
+            print(
+                f"{name} {label}: {seconds:.2f} s, {calls} calls, worst arrival "
+                f"{float(arrival.max()):.3f} s, arrived {int(torch.isfinite(arrival).sum())}/"
+                f"{len(starts)}, |arrival - tightest| <= {diff:.4f} s"
+            )
 
 
 if __name__ == "__main__":
