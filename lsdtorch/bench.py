@@ -563,12 +563,6 @@ def _check_overrides(method: str, overrides: dict | None) -> dict:
     return overrides
 
 
-def _worker_init(threads: int) -> None:
-    torch.set_num_threads(threads)
-    warnings.simplefilter("ignore")
-    _warm_up()
-
-
 def _warm_up() -> None:
     """The refinement's compiled kernels, compiled (first use on a machine) or loaded from
     numba's cache before any timing: a one-time cost, not the fit's."""
@@ -579,7 +573,9 @@ def _warm_up() -> None:
 
 def _worker(args: tuple) -> ShapeResult:
     shape, method, kwargs = args
-    return bench_shape(shape, method, **kwargs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the row records the verdict and what failed
+        return bench_shape(shape, method, **kwargs)
 
 
 def bench(
@@ -587,6 +583,7 @@ def bench(
     method: str = "lsd-iqp",
     *,
     jobs: int = 1,
+    backend: str = "process",
     seed: int = 0,
     overrides: dict | None = None,
     save_dir: str | Path | None = None,
@@ -605,9 +602,14 @@ def bench(
         Motion names (or one comma-separated string); default all 30.
     method : {"lsd-iqp", "unconstrained", "seds", "clf-dm"}
     jobs : int
-        Motions trained in parallel processes (``spawn``).  Each process gets
-        ``threads`` torch threads, by default ``max(1, cpu_count // jobs)``, so ``jobs``
-        processes do not oversubscribe the cores.
+        Motions trained at the same time (``spawn`` processes, or Ray tasks in flight).
+        Each job gets ``threads`` torch threads, by default ``max(1, cpu_count // jobs)``,
+        so ``jobs`` processes do not oversubscribe the cores.
+    backend : {"process", "ray"}
+        Where the motions are trained (:func:`lsdtorch._jobs.map_jobs`): local processes
+        (``jobs=1``: this process), or Ray tasks (the optional ``ray`` extra; an
+        initialised Ray is used as it is, else ``RAY_ADDRESS``'s cluster or a local
+        instance).  The rows are the same either way; only the times differ.
     seed : int
     overrides : dict, optional
         Configuration overrides (see :func:`bench_shape`); the same for every motion.
@@ -636,9 +638,10 @@ def bench(
     """
     overrides = _check_overrides(method, overrides)
     names = _check_shapes(shapes)
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise ConfigError(f"jobs: expected a positive integer, got {jobs!r}")
-    jobs = min(jobs, len(names))
+    from ._jobs import check_backend, check_jobs, map_jobs
+
+    check_backend(backend)
+    jobs = min(check_jobs(jobs), len(names))
     if threads is None:
         threads = torch.get_num_threads() if jobs == 1 else max(1, (os.cpu_count() or 1) // jobs)
     kwargs: dict[str, Any] = {
@@ -656,6 +659,7 @@ def bench(
     settings = {
         "seed": seed,
         "jobs": jobs,
+        "backend": backend,
         "threads_per_job": threads,
         "overrides": dict(overrides or {}),
         "latency": latency,
@@ -684,28 +688,11 @@ def bench(
             )
 
     try:
-        if jobs == 1:
-            _warm_up()
-            previous = torch.get_num_threads()
-            torch.set_num_threads(threads)
-            try:
-                for name in names:
-                    done(bench_shape(name, method, **kwargs))
-            finally:
-                torch.set_num_threads(previous)
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            with ProcessPoolExecutor(
-                jobs,
-                mp_context=mp.get_context("spawn"),
-                initializer=_worker_init,
-                initargs=(threads,),
-            ) as pool:
-                futures = [pool.submit(_worker, (name, method, kwargs)) for name in names]
-                for fut in as_completed(futures):
-                    done(fut.result())
+        work = [(name, method, kwargs) for name in names]
+        for _, row in map_jobs(
+            _worker, work, backend=backend, jobs=jobs, threads=threads, setup=_warm_up
+        ):
+            done(row)
     finally:
         bar.close()
     wall = time.perf_counter() - t0

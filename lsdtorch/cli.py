@@ -13,7 +13,7 @@
     Exit status 0 when verified, 3 when the policy failed verification (it is still
     saved, and the report says what failed).  ``--obstacles FILE.json`` adds polygonal
     obstacles (``docs/obstacles.md``).
-``lsdtorch bench lasa [--shapes A,B,...] [--json results.json] [--save-dir DIR] [--jobs N] [--method lsd-iqp|unconstrained|seds|clf-dm]``
+``lsdtorch bench lasa [--shapes A,B,...] [--json results.json] [--save-dir DIR] [--jobs N] [--backend process|ray] [--method lsd-iqp|unconstrained|seds|clf-dm]``
     Train, time and score a method on every LASA motion (see :mod:`lsdtorch.bench`),
     print the table and write the JSON.
 
@@ -228,6 +228,7 @@ def _bench_command(args) -> str:
         args.method,
         "--jobs",
         str(args.jobs),
+        *(["--backend", args.backend] if args.backend != "process" else []),
         "--seed",
         str(args.seed),
     ]
@@ -281,6 +282,7 @@ def _bench(args) -> int:
         args.shapes,
         args.method,
         jobs=args.jobs,
+        backend=args.backend,
         seed=args.seed,
         overrides=overrides,
         save_dir=args.save_dir,
@@ -464,7 +466,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", help="write the per-shape results, means and totals as JSON")
     bench.add_argument("--save-dir", help="save each policy as DIR/<Shape>.pt")
     bench.add_argument(
-        "--jobs", type=int, default=1, help="motions trained in parallel processes (default 1)"
+        "--jobs", type=int, default=1, help="motions trained at the same time (default 1)"
+    )
+    bench.add_argument(
+        "--backend",
+        default="process",
+        choices=["process", "ray"],
+        help="where the jobs run: local processes (default) or Ray (the 'ray' extra; "
+        "RAY_ADDRESS's cluster, else a local instance)",
     )
     bench.add_argument("--seed", type=int, default=0, help="seed of every fit (default 0)")
     bench.add_argument(
