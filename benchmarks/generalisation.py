@@ -35,7 +35,6 @@ Files of the single-method format (``{"method", "config", "rows"}``) still print
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import math
 import os
@@ -90,9 +89,8 @@ def _noise_key(sigma: float, smooth) -> str:
     return f"sea_noise_{sigma:g}" + suffix
 
 
-@functools.lru_cache(maxsize=4)
 def _load(name: str, npz: bool) -> Demonstrations:
-    return load_npz(name) if npz else load_lasa(name)
+    return load_npz(name) if npz else load_lasa(name)  # a few ms: read again in every job
 
 
 # -- one job: one fit of one method, scored ------------------------------------------------------
@@ -106,16 +104,15 @@ def run_job(job: dict) -> dict:
     """
     demos = _load(job["name"], job["npz"])
     task = job["task"]
-    if task[0] == "clean":
-        train = demos
-    elif task[0] == "loo":
-        k = task[1]
-        keep = [j for j in range(demos.n_demos) if j != k]
-        train = _subset(demos, keep)
-    else:
-        train = noisy(demos, task[1], 0, task[2])
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+        warnings.simplefilter("ignore")  # the noise detection's note, a fit's verdict
+        if task[0] == "clean":
+            train = demos
+        elif task[0] == "loo":
+            k = task[1]
+            train = _subset(demos, [j for j in range(demos.n_demos) if j != k])
+        else:
+            train = noisy(demos, task[1], 0, task[2])
         policy, row = train_method(job["method"], train, overrides=job["overrides"])
         out = dict(
             verified=bool(row.verified),
@@ -192,6 +189,7 @@ def assemble(jobs: list[dict], results: dict[int, dict]) -> dict[str, list[dict]
                 row[key_] = r["sea"]
             row[key_.replace("sea_", "verified_")] = r["verified"]
             row[key_.replace("sea_", "seconds_")] = r["seconds"]
+            row[key_.replace("sea_", "verify_seconds_")] = r["verify_seconds"]
     out: dict[str, list[dict]] = {}
     for key, row in rows.items():
         done = row.pop("_done", 0)
@@ -259,7 +257,12 @@ def summary(rows: list[dict]) -> dict:
         s["learning_seconds"]
         + s["verification_seconds"]
         + sum(f["seconds"] + f["verify_seconds"] for f in loo)
-        + sum(v for r in rows for k, v in r.items() if k.startswith("seconds_noise_"))
+        + sum(
+            v
+            for r in rows
+            for k, v in r.items()
+            if k.startswith(("seconds_noise_", "verify_seconds_noise_"))
+        )
     )
     s["errors"] = sum(len(r.get("errors", [])) for r in rows)
     return s
