@@ -13,8 +13,10 @@ mean the same in both:
     ``ray`` extra: ``pip install "lsdtorch[ray]"``).  An already initialised Ray
     (``ray.init(...)`` by the caller) is used as it is; otherwise Ray connects to the
     cluster at ``RAY_ADDRESS`` when that is set, or starts a local instance of ``jobs *
-    threads`` CPUs, and shuts down what it started at the end.  On a cluster every node
-    needs lsdtorch (and the data) installed; the function and jobs travel pickled.
+    threads`` CPUs, its workers at normal priority (Ray's default niceness of 15 starves
+    them on a busy machine and skews their times against local processes), and shuts
+    down what it started at the end.  On a cluster every node needs lsdtorch (and the
+    data) installed; the function and the jobs travel pickled.
 
 Every job runs with ``threads`` torch threads (the caller's setting where ``None``), and
 ``setup`` (a picklable function without arguments, e.g. compiling kernels before any
@@ -175,8 +177,13 @@ def _map_ray(fn, items, jobs, threads, setup):
     if not ray.is_initialized():
         if os.environ.get("RAY_ADDRESS"):
             ray.init(log_to_driver=False)
-        else:
-            ray.init(num_cpus=jobs * (threads or 1), include_dashboard=False, log_to_driver=False)
+        else:  # workers at normal priority (Ray's default niceness is 15): timed like processes
+            ray.init(
+                num_cpus=jobs * (threads or 1),
+                include_dashboard=False,
+                log_to_driver=False,
+                _system_config={"worker_niceness": 0},
+            )
         started = True
     try:
         task = ray.remote(num_cpus=threads or 1)(_run_one)

@@ -199,7 +199,13 @@ def local_ray():
     ray = pytest.importorskip(
         "ray", reason='ray is not installed (the optional extra: pip install "lsdtorch[ray]")'
     )
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    # normal priority (Ray's workers are niced to 15: starved on a busy machine)
+    ray.init(
+        num_cpus=1,
+        include_dashboard=False,
+        log_to_driver=False,
+        _system_config={"worker_niceness": 0},
+    )
     yield ray
     ray.shutdown()
 
@@ -219,7 +225,9 @@ def test_ray_gives_the_results_of_local_processes(local_ray):
 
 def test_ray_runs_the_generalisation_jobs_as_processes_do(local_ray):
     g = _generalisation()
+    # one held-out fold: the fit, its held-out and in-sample scores
     jobs = g.jobs_for(["lsd-iqp"], ["Line"], {"lsd-iqp": SMALL}, folds=1, levels=[], smooths=[])
+    jobs = [j for j in jobs if j["task"] == ["loo", 0]]
     on_ray = dict(map_jobs(g.run_job, jobs, backend="ray", jobs=2, threads=1))
     here = dict(map_jobs(g.run_job, jobs, threads=1))
     strip = {"seconds", "verify_seconds"}
@@ -227,4 +235,5 @@ def test_ray_runs_the_generalisation_jobs_as_processes_do(local_ray):
         assert {k: v for k, v in on_ray[i].items() if k not in strip} == {
             k: v for k, v in here[i].items() if k not in strip
         }
-    assert on_ray[1]["sea_held_out"] > 0 and on_ray[0]["verified"]
+    assert on_ray[0]["error"] is None and on_ray[0]["verified"]
+    assert on_ray[0]["sea_held_out"] > 0 and on_ray[0]["path_in_sample"] > 0
