@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator, Sequence
+from types import ModuleType
 from typing import Any
 
 import torch
@@ -79,7 +80,7 @@ def _run_one(
     return fn(job)
 
 
-def _ray():
+def _ray() -> ModuleType:
     from ._optional import require
 
     return require("ray", "backend='ray' (--backend ray)")
@@ -140,7 +141,12 @@ def map_jobs(
         yield from _map_processes(fn, items, jobs, threads, setup)
 
 
-def _map_here(fn, items, threads, setup):
+def _map_here(
+    fn: Callable[[Any], Any],
+    items: list[Any],
+    threads: int | None,
+    setup: Callable[[], None] | None,
+) -> Iterator[tuple[int, Any]]:
     _setup_once(setup)
     previous = torch.get_num_threads()
     if threads is not None:
@@ -152,7 +158,13 @@ def _map_here(fn, items, threads, setup):
         torch.set_num_threads(previous)
 
 
-def _map_processes(fn, items, jobs, threads, setup):
+def _map_processes(
+    fn: Callable[[Any], Any],
+    items: list[Any],
+    jobs: int,
+    threads: int | None,
+    setup: Callable[[], None] | None,
+) -> Iterator[tuple[int, Any]]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -171,7 +183,13 @@ def _map_processes(fn, items, jobs, threads, setup):
                 fut.cancel()
 
 
-def _map_ray(fn, items, jobs, threads, setup):
+def _map_ray(
+    fn: Callable[[Any], Any],
+    items: list[Any],
+    jobs: int,
+    threads: int | None,
+    setup: Callable[[], None] | None,
+) -> Iterator[tuple[int, Any]]:
     ray = _ray()
     started = False
     if not ray.is_initialized():
