@@ -376,6 +376,24 @@ def summary_table(data: dict) -> str:
     return "\n".join(lines)
 
 
+def compare_table(data: dict, keys: list[str]) -> str:
+    """Per motion, ``keys`` (row fields, e.g. ``sea_held_out``) of every method side by side."""
+    data = normalise(data)
+    methods = list(data["results"])
+    by = {m: {r["shape"]: r for r in data["results"][m]["rows"]} for m in methods}
+    shapes = list(dict.fromkeys(s for m in methods for s in by[m]))
+    head = ["motion"] + [f"{k}: {m}" for k in keys for m in methods]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for shape in shapes:
+        cells = [shape]
+        for k in keys:
+            for m in methods:
+                v = by[m].get(shape, {}).get(k)
+                cells.append("–" if v is None else f"{v:.1f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def markdown(data: dict) -> str:
     """The tables of a ``--json`` file: the summary per method, then each method per motion."""
     data = normalise(data)
@@ -446,9 +464,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--markdown", default=None, help="print the tables of this --json file and exit"
     )
+    ap.add_argument(
+        "--compare",
+        default=None,
+        help="with --markdown: per motion, these row fields (e.g. sea_held_out) per method",
+    )
     args = ap.parse_args(argv)
     if args.markdown:
-        print(markdown(json.loads(Path(args.markdown).read_text())))
+        data = json.loads(Path(args.markdown).read_text())
+        print(compare_table(data, args.compare.split(",")) if args.compare else markdown(data))
         return
     methods = (args.methods or args.method or "lsd-iqp").split(",")
     bad = [m for m in methods if m not in METHODS]

@@ -169,6 +169,8 @@ def test_generalisation_rows_and_summaries_per_method():
     table = g.markdown(doc)
     assert "| lsd-iqp | 2 | 10.5 |" in table and "| seds | 2 | 100.5 |" in table
     assert "2/2 / 4/4 / 4/4" in table
+    side = g.compare_table(doc, ["sea_held_out", "sea_noise_2_auto"])
+    assert "| Line | 20.5 | 200.5 | 12.0 | 120.0 |" in side and "| Angle | 22.5 |" in side
 
 
 def test_generalisation_reads_the_single_method_format():
