@@ -74,7 +74,7 @@ def test_processes_give_every_result_once():
 def test_a_failing_job_ends_the_run_with_its_error():
     seen = []
     with pytest.raises(ConfigError, match="planted failure of job 2"):
-        for i, r in map_jobs(_fail, [0, 1, 2, 3]):
+        for _, r in map_jobs(_fail, [0, 1, 2, 3]):
             seen.append(r)
     assert seen == [0, 1]
 
