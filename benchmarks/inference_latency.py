@@ -15,7 +15,7 @@ Times, under ``torch.no_grad()``, for float64 and float32:
   policy: what any network of that size costs, no guarantee);
 
 for one state (latency: median of many calls) and batches of 1,000 and 100,000 states
-(throughput), and a rollout of the stable policy (``--rollout 10000x1000``: 10,000 starts,
+(throughput), with ``--million`` 1,000,000 states of the stable policy, and a rollout of the stable policy (``--rollout 10000x1000``: 10,000 starts,
 1,000 Euler steps at the policy's ``dt``, float64).  ``--json`` keeps the figures and
 ``--baseline`` (an earlier ``--json``, e.g. of the code before a change, run with that
 code on ``PYTHONPATH``) adds them as "before" columns.  It prints a markdown table and, with ``--docs``, writes it into
@@ -138,6 +138,26 @@ def run(policy: lsdtorch.StablePolicy, budget_s: float) -> list[dict]:
     return rows
 
 
+def time_million(policy: lsdtorch.StablePolicy) -> dict[str, float]:
+    """Seconds (best of 3) for 1,000,000 states of the workspace, float32 and float64."""
+    out = {}
+    for dtype in (torch.float32, torch.float64):
+        p = copy.deepcopy(policy).to(dtype)
+        lo, hi = p.workspace
+        g = torch.Generator().manual_seed(0)
+        x = lo + (hi - lo) * torch.rand(1_000_000, p.n, generator=g, dtype=dtype)
+        with torch.no_grad():
+            p(x[:1000])
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                p(x)
+                times.append(time.perf_counter() - t0)
+        out[str(dtype).removeprefix("torch.")] = min(times)
+        print(f"  1,000,000 states {out[str(dtype).removeprefix('torch.')]:.3f} s ({dtype})")
+    return out
+
+
 def time_rollout(policy: lsdtorch.StablePolicy, starts: int, steps: int) -> float:
     """Seconds for ``starts`` Euler rollouts of ``steps`` steps at the policy's ``dt`` (float64)."""
     from lsdtorch.check import rollout
@@ -236,6 +256,11 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--rollout", default="10000x1000", help="STARTSxSTEPS of the rollout ('' skips)"
     )
+    ap.add_argument(
+        "--million",
+        action="store_true",
+        help="also time 1,000,000 states of the stable policy (float32, float64: best of 3)",
+    )
     ap.add_argument("--json", help="write the figures to this JSON file")
     ap.add_argument("--baseline", help="an earlier --json: its figures become 'before' columns")
     ap.add_argument("--docs", action="store_true", help="write the table into docs/benchmarks.md")
@@ -260,14 +285,23 @@ def main(argv=None) -> None:
         starts, steps = (int(v) for v in args.rollout.lower().split("x"))
         roll = {"starts": starts, "steps": steps, "seconds": time_rollout(policy, starts, steps)}
         print(f"  rollout {starts} x {steps}: {roll['seconds']:.1f} s", flush=True)
+    million = time_million(policy) if args.million else None
     baseline = json.loads(Path(args.baseline).read_text()) if args.baseline else None
     cmd = "python benchmarks/inference_latency.py" + "".join(
         f" {a}" for a in (argv if argv is not None else __import__("sys").argv[1:])
     )
     md = table(rows, cmd, note, baseline, roll)
+    if million:
+        md += (
+            "\n1,000,000 states, stable policy (best of 3): "
+            + ", ".join(f"{k} {v:.3f} s" for k, v in million.items())
+            + ".\n"
+        )
     print("\n" + md)
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "rollout": roll}, indent=1))
+        Path(args.json).write_text(
+            json.dumps({"rows": rows, "rollout": roll, "million": million}, indent=1)
+        )
     if args.out:
         Path(args.out).write_text(md)
     if args.docs:
