@@ -57,7 +57,7 @@ import textwrap
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -782,7 +782,7 @@ def _check_manifold(m, bad) -> None:
         if float(m.tangent.goal.abs().max()) != 0:
             raise bad("the tangent policy's goal at the origin", m.tangent.goal.tolist())
     if isinstance(m, SpherePolicy):
-        E, g = m._buffers.get("_basis"), m._buffers["_goal"]
+        E, g = m._buffers.get("_basis"), cast(torch.Tensor, m._buffers["_goal"])
         n = m.tangent.n
         if E is None or tuple(E.shape) != (n + 1, n) or not torch.isfinite(E).all():
             raise bad(

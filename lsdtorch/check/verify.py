@@ -553,7 +553,7 @@ def _verify(
             part = slice(at, at + len(zk))
             at += len(zk)
             if kind == "region":
-                rep.arrival_times = arrival[part]  # type: ignore[attr-defined]  # not a field; read nowhere
+                rep.arrival_times = arrival[part]  # not a field; read nowhere
                 rep.rollouts = len(zk)
                 rep.non_finite = int((~finite[part]).sum())
                 rep.converged = int(ok[part].sum())

@@ -438,6 +438,7 @@ def fit_pose(
     horizon = float(max(float(t[-1]) for t in demos.times))
     max_steps = int(math.ceil(5 * horizon / step))
     pp, op = pos.policy, ori.policy
+    assert isinstance(op, OrientationPolicy)  # fit_orientation's
     tp, to = [], []
     for k in range(demos.n_demos):
         p0 = demos.demonstration(k)[0]

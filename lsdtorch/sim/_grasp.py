@@ -138,7 +138,7 @@ class PickPlaceResult:
     def held(self) -> float:
         """Fraction of the carry (lift and place) with both pads pressing on the cube."""
         carry = np.isin(self.phase, [PICK_PLACE_PHASES.index(p) for p in _CARRY])
-        both = (self.pad_force > _CONTACT_FORCE).all(-1)
+        both = np.asarray((self.pad_force > _CONTACT_FORCE).all(-1))
         return float(both[carry].mean())
 
     @property
@@ -171,6 +171,7 @@ class PickPlaceResult:
         """How far the cube moved relative to the TCP from the end of the close to the end of
         the place (m): the grasp's slip while carried."""
         a, b = self.segments["close"], self.segments["place"]
+        assert a.cube_pose is not None and b.cube_pose is not None  # a scene with a cube
         rel_a = a.cube_pose[-1, 0, :3] - a.position[-1]
         rel_b = b.cube_pose[-1, 0, :3] - b.position[-1]
         return float(np.linalg.norm(rel_b - rel_a))

@@ -1012,11 +1012,11 @@ def render_frames(
     try:
         for k in ks:
             data.qpos[idx.qpos] = result.q[k]
-            width = 2 * _FINGER_OPEN
+            fingers = 2 * _FINGER_OPEN
             if result.finger_width is not None and np.isfinite(result.finger_width[k]):
-                width = float(result.finger_width[k])
+                fingers = float(result.finger_width[k])
             for f in idx.fingers:
-                data.qpos[f] = 0.5 * width
+                data.qpos[f] = 0.5 * fingers
             if result.cube_pose is not None and result.cube_pose.shape[1] == len(idx.cubes):
                 for c, a in enumerate(idx.cubes):
                     data.qpos[a : a + 7] = result.cube_pose[k, c]
