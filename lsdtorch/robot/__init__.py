@@ -5,6 +5,7 @@
 - :mod:`~lsdtorch.robot.formats` -- MJCF to URDF, model files inside installed wheels;
 - :mod:`~lsdtorch.robot.resolve` -- the resolved-rate law (damped pseudo-inverse, limits);
 - :mod:`~lsdtorch.robot.joint_policy` -- :class:`JointSpacePolicy`, ``q -> q_dot``;
+- :mod:`~lsdtorch.robot.pose_joint` -- :class:`PoseJointPolicy`, a pose policy through the 6-D Jacobian;
 - :mod:`~lsdtorch.robot.ik` -- :func:`solve_ik`;
 - :mod:`~lsdtorch.robot.dependent` -- dependent dimensions ``y = h(x, g)`` (paper eq. 20).
 """
@@ -14,9 +15,12 @@ from .formats import installed_model, mjcf_to_urdf
 from .ik import IKResult, solve_ik
 from .joint_policy import JointRollout, JointSpacePolicy
 from .model import PANDA_HOME, SerialRobot, load_panda, load_robot, panda_urdf_path, yaw_of
+from .pose_joint import PoseJointPolicy, PoseRollout
 
 __all__ = [
     "PANDA_HOME",
+    "PoseJointPolicy",
+    "PoseRollout",
     "DependentModel",
     "IKResult",
     "JointRollout",
