@@ -101,6 +101,7 @@ _SAFE_NAMES = (
     "lsdtorch.robot.dependent:DependentModel",
     "lsdtorch.robot.joint_policy:JointSpacePolicy",
     "lsdtorch.robot.model:SerialRobot",
+    "lsdtorch.robot.pose_joint:PoseJointPolicy",
     "lsdtorch.baselines._seds:SEDS",
 )
 

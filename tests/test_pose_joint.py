@@ -141,6 +141,20 @@ def test_bad_input_names_the_argument():
         policy.rollout(_home(), dt=0.0, n_steps=2)
 
 
+def test_save_load_round_trip(tmp_path):
+    """``lsdtorch.save/load`` and plain ``torch.load`` (weights only) give the same policy."""
+    import lsdtorch
+
+    _, policy = _fitted()
+    q = _starts(2, seed=4)
+    lsdtorch.save(policy, tmp_path / "pose_joint.lsd")
+    again = lsdtorch.load(tmp_path / "pose_joint.lsd")
+    assert isinstance(again, PoseJointPolicy)
+    torch.testing.assert_close(again(q), policy(q), rtol=0, atol=0)
+    torch.save(policy, tmp_path / "pose_joint.pt")
+    torch.testing.assert_close(torch.load(tmp_path / "pose_joint.pt")(q), policy(q), rtol=0, atol=0)
+
+
 def test_docstring_examples():
     import lsdtorch.robot.pose_joint as mod
 
