@@ -11,7 +11,7 @@ import importlib.metadata
 import numpy as np
 import pytest
 import torch
-from torch import nn
+from test_sim import LinearTask, one_thread  # noqa: F401  (one_thread: autouse fixture)
 
 import lsdtorch.sim as sim
 from lsdtorch.exceptions import ConfigError, ShapeError
@@ -19,26 +19,6 @@ from lsdtorch.robot import PANDA_HOME, JointSpacePolicy, load_panda
 
 CUBE = (0.45, 0.0)  # m, on the table (centre at z = 0.025)
 PLACE = (0.40, -0.20)
-
-
-class LinearTask(nn.Module):
-    """``x_dot = -gain (x - goal)`` in (x, y, z): a straight line to the goal."""
-
-    def __init__(self, goal, gain: float = 2.0):
-        super().__init__()
-        self.register_buffer("goal", torch.as_tensor(goal, dtype=torch.float64))
-        self.gain = gain
-
-    def forward(self, x):
-        return -self.gain * (x - self.goal)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from .._steps import METHODS, step
 from .._validation import as_tensor, check_choice, check_finite, check_last_dim, check_positive
 from ..exceptions import ConfigError, ShapeError
 
 __all__ = ["converge", "rollout"]
 
-METHODS = ("euler", "rk4")
 
 #: :func:`converge`'s methods: the fixed steps, and the adaptive Dormand-Prince pair.
 CONVERGE_METHODS = (*METHODS, "dopri5")
@@ -55,16 +55,6 @@ DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX = 1e-2, 1e-4, 1 / 64, 16.0
 #: Points per step at which the cubic Hermite interpolant (the step's ends and slopes)
 #: brackets the first entry into ``tol``; the distance is interpolated linearly in between.
 ARRIVAL_POINTS = 64
-
-
-def _step(policy: nn.Module, x: torch.Tensor, dt: torch.Tensor, method: str) -> torch.Tensor:
-    if method == "euler":
-        return x + dt * policy(x)
-    k1 = policy(x)
-    k2 = policy(x + 0.5 * dt * k1)
-    k3 = policy(x + 0.5 * dt * k2)
-    k4 = policy(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 @torch.no_grad()
@@ -126,7 +116,7 @@ def rollout(
         raise ValueError("dt: expected positive time steps")
     out = [x]
     for h in steps:
-        x = _step(policy, x, h, method)
+        x = step(policy, x, h, method)
         out.append(x)
     traj = torch.stack(out, dim=1)
     return traj[0] if unbatched else traj
@@ -193,7 +183,7 @@ def converge(
     active = torch.arange(x.shape[0])  # rows still on their way (arrived ones stay put)
     xa = x
     for k in range(1, n_steps + 1):
-        xa = _step(policy, xa, h, method)
+        xa = step(policy, xa, h, method)
         if k % check_every == 0 or k == n_steps:
             ok = torch.isfinite(xa).all(-1)
             finite[active[~ok]] = False

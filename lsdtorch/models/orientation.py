@@ -44,6 +44,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .. import _steps
 from .._validation import as_tensor, check_choice, check_positive, check_state
 from ..exceptions import ConfigError, DataError, ShapeError
 from .policy import StablePolicy
@@ -64,18 +65,6 @@ from .rotations import (
 )
 
 __all__ = ["OrientationPolicy", "PosePolicy", "SpherePolicy"]
-
-METHODS = ("euler", "rk4")
-
-
-def _tangent_step(policy: StablePolicy, u: torch.Tensor, dt, method: str) -> torch.Tensor:
-    if method == "euler":
-        return u + dt * policy(u)
-    k1 = policy(u)
-    k2 = policy(u + 0.5 * dt * k1)
-    k3 = policy(u + 0.5 * dt * k2)
-    k4 = policy(u + dt * k3)
-    return u + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def _check_tangent(tangent, n: int, name: str = "tangent") -> None:
@@ -119,9 +108,9 @@ class _TangentPolicy(nn.Module):
     def step(self, x: torch.Tensor, dt: float, method: str = "rk4") -> torch.Tensor:
         """One step of length ``dt`` on the manifold, ``(..., dim) -> (..., dim)``: the
         tangent flow integrated from the state's tangent coordinate, mapped by ``exp``."""
-        check_choice(method, "method", METHODS)
+        check_choice(method, "method", _steps.METHODS)
         check_positive(float(dt), "dt")
-        u = _tangent_step(self.tangent, self.tangent_state(x), dt, method)
+        u = _steps.step(self.tangent, self.tangent_state(x), dt, method)
         return self.from_tangent(u)
 
     @torch.no_grad()
@@ -437,8 +426,8 @@ class PosePolicy(nn.Module):
     def step(self, x: torch.Tensor, dt: float, method: str = "rk4") -> torch.Tensor:
         """One step of both (:meth:`OrientationPolicy.step` with ``orientation_scale * dt``)."""
         check_state(x, "x", 7)
-        check_choice(method, "method", METHODS)
-        p = _tangent_step(self.position, x[..., :3], dt, method)
+        check_choice(method, "method", _steps.METHODS)
+        p = _steps.step(self.position, x[..., :3], dt, method)
         q = self.orientation.step(x[..., 3:], float(self._scale) * dt, method)
         return torch.cat([p, q], -1)
 
