@@ -17,6 +17,11 @@
     Train, time and score a method on every LASA motion (see :mod:`lsdtorch.bench`),
     print the table and write the JSON.
 
+``lsdtorch warm-up``
+    Compile lsdtorch's numba kernels now, once per machine (some 20 to 40 s; numba keeps
+    them on disk): afterwards the verification's rollouts, ``policy.realtime()`` and the
+    trajectory refinement run compiled from their first call.  ``make setup`` does it.
+
 Exit status (every command): ``0`` done (verified), ``2`` usage or input error (a bad
 argument, file or configuration: one line on stderr, no traceback), ``3`` trained or
 checked but not verified, ``1`` an internal error (a bug: the traceback is printed).
@@ -530,7 +535,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     verify.add_argument("--quiet", action="store_true", help="no progress bar")
     verify.set_defaults(func=_verify)
+
+    warm = sub.add_parser(
+        "warm-up", help="compile the numba kernels once (faster verification and realtime)"
+    )
+    warm.set_defaults(func=_warm_up)
     return parser
+
+
+def _warm_up(args) -> int:
+    import time
+
+    from .models import fused
+
+    if fused.numba is None:
+        raise UsageError("warm-up: numba is not installed (pip install numba)")
+    start = time.perf_counter()
+    fused.warm_up()
+    print(f"kernels ready ({time.perf_counter() - start:.1f} s; cached on disk by numba)")
+    return EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -75,3 +75,23 @@ def test_console_script_runs():
     )
     assert r.stdout.startswith("lsdtorch ")
     assert EXIT_NOT_VERIFIED == 3
+
+
+def test_warm_up_compiles_the_kernels_for_the_verification(capsys):
+    """``lsdtorch warm-up`` readies the kernels, after which a verification's rollouts
+    run compiled (the report says so)."""
+    from lsdtorch import fit
+    from lsdtorch.models import fused
+
+    if fused.numba is None:
+        import pytest
+
+        pytest.skip("numba is not installed")
+    assert main(["warm-up"]) == 0
+    assert "kernels ready" in capsys.readouterr().out
+    assert fused.velocity_ready()
+    from conftest import SMALL
+    from problems import linear_system_demos
+
+    report = fit(linear_system_demos(), **SMALL).verification
+    assert report.compiled_rollouts and report.verified, report.summary()

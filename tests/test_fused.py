@@ -266,3 +266,58 @@ def test_realtime_path_from_threads_and_strided_inputs():
     scale = float(expected.abs().max())
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12 * scale)
     torch.testing.assert_close(strided, expected[:8], rtol=1e-12, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("law", sorted(LAWS))
+def test_rollout_map_equals_the_modules(law):
+    """``fast.rollout_map``: batches up to ROLLOUT_STATES through the compiled map, larger
+    ones through the modules, the modules' velocities to 1e-12 relative either way."""
+    from lsdtorch.models import fast
+
+    fused.warm_up_velocity()
+    policy = _policy(2, **LAWS[law])
+    rollout_map = fast.rollout_map(policy)
+    assert rollout_map is not None
+    x = _states(2, fast.ROLLOUT_STATES + 40)
+    with torch.no_grad():
+        expected = policy(x)
+        got = [rollout_map(xc) for xc in (x[:1], x[:100], x[: fast.ROLLOUT_STATES], x)]
+    scale = float(expected.abs().max())
+    for v in got:
+        torch.testing.assert_close(v, expected[: len(v)], rtol=1e-12, atol=1e-12 * scale)
+
+
+def test_rollout_map_compiles_nothing_and_keeps_what_it_does_not_cover(monkeypatch):
+    """No rollout map where the kernel is not compiled (it never compiles one), for a float32
+    policy or one of a structure the kernel was not compiled for (no such policy here: the
+    signature check is exercised through a kernel with no signatures)."""
+    from lsdtorch.models import fast
+
+    fused.warm_up_velocity()
+    policy = _policy(2, sigma=0.2, dt=0.05)
+    assert fast.rollout_map(policy) is not None
+    assert fast.rollout_map(copy.deepcopy(policy).float()) is None
+    monkeypatch.setattr(fused, "velocity_ready", lambda: False)
+    assert fast.rollout_map(copy.deepcopy(policy)) is None
+
+
+def test_velocity_ready_reads_the_disk_cache_without_compiling(tmp_path):
+    """A fresh process finds the kernel this one compiled in numba's on-disk cache; with an
+    empty cache ``velocity_ready()`` is False and compiles nothing."""
+    import os
+    import subprocess
+    import sys
+
+    fused.warm_up_velocity()  # compiled or loaded here, so on disk
+    probe = (
+        "from lsdtorch.models import fused; r = fused.velocity_ready(); "
+        "print(r, len(fused._velocities.signatures))"
+    )
+    for cache, expected in ((None, ["True", "1"]), (tmp_path, ["False", "0"])):
+        env = dict(os.environ)
+        if cache is not None:
+            env["NUMBA_CACHE_DIR"] = str(cache)
+        run = subprocess.run(
+            [sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=300
+        )
+        assert run.stdout.split() == expected, run.stderr

@@ -243,3 +243,51 @@ def test_verification_progress_bar_counts_checks_and_rollouts(monkeypatch):
     bar, verbose = bars[-1]  # the fit verified too, without a bar
     assert verbose and not bars[0][1] and rep.verified
     assert bar.total == 2 + 8 + 2 * 2 and bar.n == bar.total
+
+
+@pytest.mark.parametrize("failure", ["none", "spurious minimum", "slow arrival", "no descent"])
+def test_compiled_rollouts_reach_the_verdicts_of_the_modules(monkeypatch, failure):
+    """The verification's rollouts through the compiled map (``fast.rollout_map``) and
+    through the policy's modules give the same report on a trained policy and on planted
+    failures: a spurious minimum, an arrival too slow for the budget (a horizon a
+    hundredth of the motion's) and a policy that does not descend (unprojected, its base
+    reversed).  Arrival times agree to 1e-5 relative: the velocities differ by rounding
+    (1e-15), which the step-size control carries on (1e-8 seen here), and a step accepted
+    on one path and rejected on the other would move an arrival by the integration's own
+    error."""
+    from lsdtorch.models import fast, fused
+
+    if fused.numba is None:
+        pytest.skip("numba is not installed")
+    fused.warm_up_velocity()
+    p = fitted("Multi_Models_1").policy
+    kwargs: dict = dict(eps=p.grid_eps, n_starts=48)
+    if failure == "spurious minimum":
+        p = _planted(p, torch.tensor([-10.0, 5.0], dtype=torch.float64))
+    elif failure == "slow arrival":
+        kwargs["horizon"] = 0.01 * float(p.frame.time)
+    elif failure == "no descent":
+        p = copy.deepcopy(p)
+        p.project = False
+        with torch.no_grad():
+            p.base.weights.neg_()
+    compiled = verify_policy(p, **kwargs)
+    assert compiled.compiled_rollouts
+    monkeypatch.setattr(fast, "rollout_map", lambda policy: None)
+    modules = verify_policy(p, **kwargs)
+    assert not modules.compiled_rollouts
+    assert compiled.verified == modules.verified == (failure == "none")
+    assert compiled.failures() == modules.failures()
+    for name in ("converged", "padded_converged", "far_converged", "non_finite"):
+        assert getattr(compiled, name) == getattr(modules, name), name
+    ok = torch.isfinite(modules.arrival_times)
+    torch.testing.assert_close(torch.isfinite(compiled.arrival_times), ok, rtol=0, atol=0)
+    torch.testing.assert_close(
+        compiled.arrival_times[ok], modules.arrival_times[ok], rtol=1e-5, atol=1e-8
+    )
+    torch.testing.assert_close(
+        torch.tensor(compiled.max_final_distance),
+        torch.tensor(modules.max_final_distance),
+        rtol=1e-6,
+        atol=1e-9,
+    )

@@ -64,6 +64,7 @@ from torch import nn
 from .._progress import progress
 from .._validation import check_choice
 from ..exceptions import ConfigError
+from ..models import fast
 from ..models.policy import StablePolicy
 from ..obstacles import ObstacleBarrier, Obstacles
 from ..obstacles.boundary import sample_boundary
@@ -149,6 +150,11 @@ class VerificationReport:
     certificate_error : str
         ``"near"``: why the certificate could not finish within the work or memory
         budget (empty when it did); a policy with one is not verified.
+    compiled_rollouts : bool
+        The rollouts' batches of up to :data:`~lsdtorch.models.fast.ROLLOUT_STATES`
+        states ran through the compiled map (:func:`~lsdtorch.models.fast.rollout_map`:
+        the same velocities to rounding, taken where the kernel is already compiled on
+        the machine), the others through the policy's modules.
     """
 
     search: str = "grid"
@@ -187,6 +193,7 @@ class VerificationReport:
     certificate_error: str = ""
     certified_volume: float = 0.0
     bowl_volume_fraction: float | None = None
+    compiled_rollouts: bool = False
 
     @property
     def verified(self) -> bool:
@@ -496,7 +503,10 @@ def _verify(
         )
         rep.discrete_descent_violations = int(((drop >= 0) & moving).sum())
     bar.update(1)
-    watch: nn.Module = policy
+    # the rollouts' many small batches through the compiled map where it is compiled (the
+    # same velocities to rounding; models.fast.rollout_map), else the modules
+    watch: nn.Module = (None if obstacles is not None else fast.rollout_map(policy)) or policy
+    rep.compiled_rollouts = watch is not policy
     if obstacles is not None:
         _check_obstacles(
             rep, policy, barrier, z[moving], g[moving], v[moving], eps_c / (2 * refine), ws

@@ -31,15 +31,21 @@ import weakref
 
 import numpy as np
 import torch
+from torch import nn
 
 from .controller import Controller
 from .descent import _tracing
 
-__all__ = ["FAST_STATES", "enable", "usable", "velocity"]
+__all__ = ["FAST_STATES", "ROLLOUT_STATES", "enable", "rollout_map", "usable", "velocity"]
 
 #: The largest batch (number of states) that takes the compiled path (up to about this
 #: many states it is faster than one pass of the modules on a CPU).
 FAST_STATES = 32
+
+#: The largest batch :func:`rollout_map` sends through the compiled map: about 4 us a state
+#: there against eager torch's 0.85 ms a call plus about 1 us a state (LASA Angle, one
+#: thread), so the compiled map is the faster below some 300 states.
+ROLLOUT_STATES = 256
 
 #: The policies whose small batches take the compiled path (:func:`enable`).
 _ENABLED: weakref.WeakSet = weakref.WeakSet()
@@ -64,10 +70,15 @@ def enable(policy, on: bool = True) -> bool:
 def usable(policy, x: torch.Tensor) -> bool:
     """Whether ``policy(x)`` takes the compiled path (:func:`enable`, and the module
     docstring's conditions; ``x`` already validated and in the policy's dtype)."""
-    if policy not in _ENABLED or _tracing():  # no shape is read under tracing
+    if policy not in _ENABLED or x.numel() > FAST_STATES * x.shape[-1]:
         return False
-    if x.dtype != torch.float64 or x.device.type != "cpu" or x.numel() > FAST_STATES * x.shape[-1]:
-        return False
+    return _eligible(policy, x)
+
+
+def _eligible(policy, x: torch.Tensor) -> bool:
+    """The module docstring's conditions on ``policy`` and ``x`` (any batch size)."""
+    if _tracing() or x.dtype != torch.float64 or x.device.type != "cpu":
+        return False  # no shape is read under tracing
     if policy.barrier is not None or not isinstance(policy.base, Controller):
         return False
     if torch._C._functorch.is_functorch_wrapped_tensor(x):
@@ -92,6 +103,40 @@ def velocity(policy, x: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(out).reshape(x.shape)
 
 
+def rollout_map(policy) -> nn.Module | None:
+    """``policy`` for many calls on changing batches (a verification's rollouts): a module
+    whose batches of at most :data:`ROLLOUT_STATES` states run through the compiled map and
+    the others through ``policy``, the same velocities to rounding; ``None`` where the
+    compiled map cannot run *without compiling* (numba missing, the kernel neither
+    compiled in this process nor in numba's on-disk cache, a policy of another structure
+    than the compiled one) or does not apply (a float32 policy, an obstacle barrier, a
+    network base).  Nothing is compiled here: :meth:`StablePolicy.realtime()
+    <lsdtorch.models.StablePolicy.realtime>` or ``lsdtorch warm-up`` compile once per
+    machine."""
+    probe = torch.zeros(1, policy.n, dtype=policy.energy_model.weights.dtype)
+    if policy.frame.origin.device.type != "cpu" or not _eligible(policy, probe):
+        return None
+    if importlib.util.find_spec("numba") is None:
+        return None
+    from . import fused
+
+    if not fused.velocity_ready() or not _snapshot(policy).compiled():
+        return None
+    return _RolloutMap(policy)
+
+
+class _RolloutMap(nn.Module):
+    """:func:`rollout_map`'s module."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        small = x.ndim == 2 and len(x) <= ROLLOUT_STATES and _eligible(self.policy, x)
+        return velocity(self.policy, x) if small else self.policy(x)
+
+
 class _Snapshot:
     """What the kernel reads of one policy, as arrays, and the key they were read under."""
 
@@ -110,6 +155,22 @@ class _Snapshot:
         self.speed = float(frame.length) / float(frame.time)
         self.kernel = fused._velocities
         self.tensors: list = []
+        self._compiled: bool | None = None
+
+    def compiled(self) -> bool:
+        """Whether the kernel is compiled for this policy's argument types (so a call
+        compiles nothing); read once per snapshot."""
+        if self._compiled is None:
+            import numba
+
+            W, v = self.scratch()
+            x = np.zeros((1, self.n))
+            args = (
+                x, self.origin, self.rotation, self.length, self.speed, self.theta,
+                self.model[0], self.model, W, v, x,
+            )  # fmt: skip
+            self._compiled = tuple(numba.typeof(a) for a in args) in self.kernel.signatures
+        return self._compiled
 
     def scratch(self) -> tuple:
         """This thread's work arrays (the kernel runs without the GIL)."""
@@ -117,7 +178,7 @@ class _Snapshot:
         if not hasattr(local, "W"):
             from . import fused
 
-            local.W, local.v = fused._scratch(self.n, self.model), np.empty(self.n)
+            local.W, local.v = fused.scratch(self.n, self.model), np.empty(self.n)
         return local.W, local.v
 
 

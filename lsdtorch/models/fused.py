@@ -54,6 +54,7 @@ __all__ = [
     "rollout",
     "supported",
     "warm_up",
+    "velocity_ready",
     "warm_up_velocity",
 ]
 
@@ -178,6 +179,30 @@ def warm_up_velocity() -> None:
     """Compile (or load) :func:`_velocities`, the kernel of :mod:`lsdtorch.models.fast`."""
     if numba is None:
         return
+    _velocities(*_warm_up_arguments())
+
+
+def velocity_ready() -> bool:
+    """Whether :func:`_velocities` runs without compiling: compiled or loaded in this
+    process, or found in numba's on-disk cache (then loaded now, a few hundredths of a
+    second).  ``False`` without numba; never compiles."""
+    if numba is None:
+        return False
+    if _velocities.signatures:
+        return True
+    try:  # numba's own first step of a compile: the on-disk cache, for the warm-up's types
+        signature = tuple(numba.typeof(a) for a in _warm_up_arguments())
+        cache = _velocities._cache  # NullCache (never a hit) where nothing is cached
+        hit = cache.load_overload(signature, _velocities.targetctx) is not None
+    except Exception:  # a numba without this internal API: treat as not compiled
+        return False
+    if hit:
+        warm_up_velocity()  # loads what the probe found (no compile)
+    return hit
+
+
+def _warm_up_arguments() -> tuple:
+    """:func:`_velocities`' arguments for a small policy of the usual structure."""
     z = np.array([[0.3, 0.2]])
     energy = Energy(GaussianRBF(torch.tensor([[0.5, 0.0]], dtype=torch.float64), 1.0))
     policy = StablePolicy(
@@ -190,9 +215,9 @@ def warm_up_velocity() -> None:
     )
     model = _model(policy)
     theta = _np(cast(Controller, policy.base).weights)
-    _velocities(
+    return (
         z, np.zeros(2), np.eye(2), 1.0, 1.0, theta, model[0], model,
-        _scratch(2, model), np.empty(2), np.empty_like(z),
+        scratch(2, model), np.empty(2), np.empty_like(z),
     )  # fmt: skip
 
 
@@ -721,6 +746,12 @@ def _scratch(n, model):
         dz, np.empty((n, m)), np.empty(m), np.empty((n, m)), np.empty(m), np.empty((n, m)),
         np.empty((17, m)),
     )  # fmt: skip
+
+
+def scratch(n: int, model: tuple) -> tuple:
+    """:func:`_scratch` run by Python (numpy allocations: nothing to compile), for callers
+    outside the kernels."""
+    return cast(Any, getattr(_scratch, "py_func", _scratch))(n, model)
 
 
 @_jit
