@@ -321,6 +321,47 @@ def test_certified_angle_of_the_bowl_and_a_planted_minimum():
     assert not m.verified and m.converged < m.starts
 
 
+@pytest.mark.parametrize("manifold", ["S2", "SO3"])
+def test_manifold_rollouts_error_controlled_agree_with_rk4(manifold):
+    """``sphere_converge``: the default error-controlled steps (renormalised every step)
+    and RK4 at a fixed step reach the same verdicts, at the same times to within two of
+    RK4's steps, on a fitted policy and on the planted well of the test above (starts
+    round it stay there); the states stay on the sphere."""
+    from lsdtorch.check.orientation import sphere_converge
+
+    class Decay(torch.nn.Module):
+        def forward(self, u):
+            return -u
+
+    if manifold == "SO3":
+        policy, horizon = _fitted().policy, _fitted().data.horizon
+        angle = policy.certified_angle
+    else:
+        well = Energy(
+            GaussianRBF(torch.tensor([[1.5, 0.0]], dtype=D), 0.3),
+            torch.tensor([1.0, -4.0], dtype=D),
+        )
+        box = [[-4.0, -4.0], [4.0, 4.0]]
+        tangent = StablePolicy(well, Decay(), goal=[0.0, 0.0], workspace=box, sigma=0.1, dt=0.05)
+        policy, horizon, angle = SpherePolicy(tangent, [0.0, 0.0, 1.0]), 0.5, 2.0
+    x0 = random_starts(policy, 128, angle, seed=3)
+    dt = horizon / 200
+    runs = {
+        m: sphere_converge(policy, x0, dt=dt, max_time=20 * horizon, method=m)
+        for m in ("dopri5", "rk4")
+    }
+    (f5, a5), (f4, a4) = runs["dopri5"], runs["rk4"]
+    arrived = torch.isfinite(a4)
+    torch.testing.assert_close(torch.isfinite(a5), arrived, rtol=0, atol=0)
+    torch.testing.assert_close(a5[arrived], a4[arrived], rtol=0, atol=2 * dt)
+    assert bool((f5[arrived] < math.pi / 180).all())
+    if manifold == "S2":  # the well holds the starts round it
+        assert 0 < int(arrived.sum()) < 128
+        torch.testing.assert_close(f5[~arrived], f4[~arrived], rtol=0, atol=1e-3)
+    else:
+        assert bool(arrived.all())
+
+
 def test_sphere_policy_fit():
     t = torch.linspace(0, 1, 100, dtype=D)[:, None]
     north = torch.tensor([0.0, 0.0, 1.0], dtype=D)

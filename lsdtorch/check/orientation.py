@@ -21,8 +21,8 @@ tangent certificate).  Every orientation within ``θ_c`` of the goal reaches the
 :func:`verify_orientation` adds independent rollouts *on the manifold*: random starts
 uniform on ``SO(3)`` (unit quaternions) or ``S^m`` within the stated angle, integrated
 from the policy's output alone (``q̇ = ½ (0, ω) ⊗ q`` for the angular velocity ``ω``, or
-``ṗ``; RK4 in the ambient space, renormalised every step), arrival within ``tol``
-(default 1°).
+``ṗ``; error-controlled Dormand-Prince steps in the ambient space, as
+:func:`~lsdtorch.verify_policy`'s rollouts), arrival within ``tol`` (default 1°).
 """
 
 from __future__ import annotations
@@ -32,11 +32,13 @@ import time
 from dataclasses import dataclass, field
 
 import torch
+from torch import nn
 
-from .._validation import check_positive
+from .._validation import check_choice, check_positive
 from ..exceptions import ConfigError
 from ..models.orientation import OrientationPolicy, SpherePolicy
 from ..models.rotations import quaternion_multiply
+from .rollout import converge
 from .verify import VerificationReport, verify_policy
 
 __all__ = [
@@ -162,30 +164,86 @@ def random_starts(policy, count: int, max_angle: float, seed: int = 0) -> torch.
 
 
 def _ambient_velocity(policy, x: torch.Tensor) -> torch.Tensor:
+    """``ṗ``, or ``q̇ = ½ (0, ω) ⊗ q / |q|`` (``ω`` world frame): a function of the
+    direction of ``x`` alone, tangent to the sphere through ``x``."""
     v = policy(x)
-    if isinstance(policy, OrientationPolicy):  # q̇ = ½ (0, ω) ⊗ q, ω world frame
-        return 0.5 * quaternion_multiply(torch.cat([torch.zeros_like(v[..., :1]), v], -1), x)
+    if isinstance(policy, OrientationPolicy):
+        unit = x / x.norm(dim=-1, keepdim=True)
+        return 0.5 * quaternion_multiply(torch.cat([torch.zeros_like(v[..., :1]), v], -1), unit)
     return v
+
+
+def _unit(x: torch.Tensor) -> torch.Tensor:
+    return x / x.norm(dim=-1, keepdim=True)
+
+
+class _Ambient(nn.Module):
+    """A manifold policy's velocity in the ambient space (:func:`_ambient_velocity`)."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _ambient_velocity(self.policy, x)
+
+
+#: :func:`sphere_converge`'s integrators.
+SPHERE_METHODS = ("dopri5", "rk4")
 
 
 @torch.no_grad()
 def sphere_converge(
-    policy, x0: torch.Tensor, *, dt: float, max_time: float, tol: float = ONE_DEGREE
+    policy,
+    x0: torch.Tensor,
+    *,
+    dt: float,
+    max_time: float,
+    tol: float = ONE_DEGREE,
+    method: str = "dopri5",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Rollouts on the manifold from the policy's output alone, until within ``tol``.
 
-    RK4 in the ambient space (quaternions: ``q̇ = ½ (0, ω) ⊗ q``), renormalised after every
-    step, each state checked every step and stopped on arrival.
+    Integrated in the ambient space (quaternions: ``q̇ = ½ (0, ω) ⊗ q``, which keeps
+    ``|q|``, as ``ṗ`` tangent to the sphere keeps ``|p|``), each state stopped on arrival:
+
+    - ``"dopri5"`` (default): :func:`~lsdtorch.check.converge`'s error-controlled
+      Dormand-Prince steps (from ``dt``, between ``dt / 64`` and ``16 dt``), arrival when
+      the chord to the goal is below the chord of ``tol`` (``|q - q*| = 2 sin(θ / 4)`` for
+      a rotation by ``θ``, starts taken in the goal's hemisphere; ``|p - p*| = 2 sin(θ /
+      2)`` on ``S^m``), placed inside the arriving step; renormalised after every step;
+    - ``"rk4"``: RK4 at the fixed step ``dt``, renormalised after every step, checked
+      every step.
 
     Returns
     -------
     final_angle : torch.Tensor, shape (B,)
-        Angle to the goal at arrival or at ``max_time`` (radians).
+        Angle to the goal at arrival or at ``max_time`` (radians; NaN where the rollout
+        stopped being finite).
     arrival : torch.Tensor, shape (B,)
         Arrival time (``inf``: never).
     """
+    check_choice(method, "method", SPHERE_METHODS)
     _tangent(policy)
     x = x0 / x0.norm(dim=-1, keepdim=True)
+    if method == "dopri5":
+        quaternions = isinstance(policy, OrientationPolicy)
+        goal = policy.goal.to(x)
+        if quaternions:  # q and -q are one rotation: the copy on the goal's side
+            x = torch.where((x @ goal)[:, None] < 0, -x, x)
+        chord = 2 * math.sin(tol / 4 if quaternions else tol / 2)
+        final, arrival, finite = converge(
+            _Ambient(policy),
+            x,
+            goal,
+            dt=dt,
+            max_time=max_time,
+            tol=chord,
+            method="dopri5",
+            project=_unit,  # renormalised after every step
+        )
+        angle = policy.angle(final)
+        return torch.where(finite, angle, torch.full_like(angle, math.nan)), arrival
     final = policy.angle(x).clone()
     arrival = torch.full((x.shape[0],), math.inf, dtype=torch.float64)
     arrival[final < tol] = 0.0
@@ -315,8 +373,9 @@ def verify_orientation(
         The longest demonstration's duration; rollouts run ``max_time`` (default
         :data:`MAX_TIME_FACTOR` ``* horizon``; give one of the two).
     dt : float, optional
-        The rollouts' RK4 step; default a two-hundredth of ``horizon`` (as
-        :func:`~lsdtorch.verify_policy`'s rollouts), else the policy's ``dt``.
+        The rollouts' first step (:func:`sphere_converge`); default a two-hundredth of
+        ``horizon`` (as :func:`~lsdtorch.verify_policy`'s rollouts), else the policy's
+        ``dt``.
     tangent : bool or VerificationReport
         Run :func:`~lsdtorch.verify_policy` on the tangent policy (``True``, its
         ``verify_kwargs`` passed on), skip it (``False``), or a report already made (e.g.

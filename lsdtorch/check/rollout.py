@@ -138,6 +138,7 @@ def converge(
     check_every: int = 25,
     shrink: bool = True,
     on_done: Callable[[int], object] | None = None,
+    project: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Integrate until every state is within ``tol`` of ``goal`` or ``max_time`` passes.
 
@@ -165,6 +166,12 @@ def converge(
     on_done : callable, optional
         Called with the number of rows that finished (arrived, or stopped being finite)
         since its last call, as the integration goes (a progress bar's ``update``).
+    project : callable, optional
+        ``(R, n) -> (R, n)``, applied to every state after each step: a manifold's
+        retraction (renormalisation onto a sphere), so that the drift of the steps off it
+        does not accumulate.  The policy's velocity must not change under it
+        (``policy(project(x)) == policy(x)``: the last stage of a ``"dopri5"`` step is
+        reused as the next one's first).
 
     Returns
     -------
@@ -178,7 +185,7 @@ def converge(
     x, goal, dt, max_time, tol = _check_converge(x0, goal, dt, max_time, tol, check_every, method)
     done = _Done(on_done)
     if method == "dopri5":
-        return _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done)
+        return _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done, project)
     arrival = torch.full((x.shape[0],), float("inf"), dtype=x.dtype)
     finite = torch.ones(x.shape[0], dtype=torch.bool)
     n_steps = int(max_time / dt + 0.5)
@@ -187,6 +194,8 @@ def converge(
     xa = x
     for k in range(1, n_steps + 1):
         xa = step(policy, xa, h, method)
+        if project is not None:
+            xa = project(xa)
         if k % check_every == 0 or k == n_steps:
             ok = torch.isfinite(xa).all(-1)
             finite[active[~ok]] = False
@@ -206,7 +215,7 @@ def converge(
     return x, arrival, finite
 
 
-def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done):
+def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done, project):
     """:func:`converge` with ``method="dopri5"`` (its docstring)."""
     B = x.shape[0]
     arrival = torch.full((B,), float("inf"), dtype=x.dtype)
@@ -225,6 +234,8 @@ def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done):
             ks.append(policy(xa + hc * sum(c * k for c, k in zip(a, ks, strict=False) if c)))
         x5 = xa + hc * sum(c * k for c, k in zip(_DP_A[-1], ks, strict=False) if c)
         err = hc * sum(c * k for c, k in zip(_DP_E, ks, strict=True) if c)
+        if project is not None:
+            x5 = project(x5)
         scale = DOPRI_ATOL * tol + DOPRI_RTOL * (xa - goal).norm(dim=-1, keepdim=True)
         ratio = (err / scale).abs().amax(-1)  # <= 1: the step is kept
         ok = torch.isfinite(x5).all(-1) & torch.isfinite(ratio)
