@@ -55,8 +55,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 import torch
 from torch import nn
@@ -155,6 +156,8 @@ class VerificationReport:
         states ran through the compiled map (:func:`~lsdtorch.models.fast.rollout_map`:
         the same velocities to rounding, taken where the kernel is already compiled on
         the machine), the others through the policy's modules.
+    arrival_times : torch.Tensor or None
+        ``(rollouts,)``: each region start's arrival time (data time, ``inf``: never).
     """
 
     search: str = "grid"
@@ -194,6 +197,7 @@ class VerificationReport:
     certified_volume: float = 0.0
     bowl_volume_fraction: float | None = None
     compiled_rollouts: bool = False
+    arrival_times: torch.Tensor | None = field(default=None, repr=False)
 
     @property
     def verified(self) -> bool:
@@ -384,20 +388,54 @@ def verify_policy(
     if certificate == "auto":
         certificate = getattr(policy, "certificate", "cells")
     t0 = time.perf_counter()
-    rep = VerificationReport()
     bar = progress(2 + n_starts, "verification", verbose, "check")  # + rollouts, once drawn
     with bar:
-        _verify(rep, bar, policy, eps, refine, n_starts, seed, horizon, tol, region, search,
-                coarse, samples, certificate, rollouts)  # fmt: skip
-    rep.seconds = time.perf_counter() - t0
-    return rep
+        setting = _setting(policy, eps, refine, region, search, certificate, seed, coarse, samples)
+        minima = _minima_check(setting)
+        bar.update(1)
+        descent, fld = _descent_check(setting)
+        bar.update(1)
+        parts: list[Any] = [minima, descent]
+        if setting.obstacles is not None:
+            parts.append(_obstacle_check(setting, fld))
+        if n_starts:
+            parts.append(_rollout_check(setting, n_starts, seed, horizon, tol, rollouts, bar))
+    checks = {k: v for part in parts for k, v in vars(part).items()}
+    return VerificationReport(**checks, seconds=time.perf_counter() - t0)
 
 
-def _verify(
-    rep, bar, policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse,
-    samples, certificate, rollouts,
-) -> None:  # fmt: skip
-    """:func:`verify_policy`'s checks, filling ``rep``; ``bar`` counts them."""
+def _chunked(fn: Callable[..., torch.Tensor], *tensors: torch.Tensor) -> torch.Tensor:
+    """``fn`` over the rows of ``tensors`` in chunks of :data:`CHUNK` (one pass's memory)."""
+    return torch.cat([fn(*chunk) for chunk in zip(*(t.split(CHUNK) for t in tensors), strict=True)])
+
+
+#: Rows per chunk of the checks' batched passes.
+CHUNK = 16384
+
+
+@dataclass(frozen=True)
+class _Setting:
+    """What the checks share: the policy, its canonical frame's units, the checked box and
+    states (grid nodes or random samples), the obstacles."""
+
+    policy: StablePolicy
+    L: float  # the frame's length and time units
+    T: float
+    eps_c: float  # the training grid spacing, canonical
+    refine: int
+    ws: Workspace  # the checked region, canonical
+    obstacles: Obstacles | None
+    barrier: Any
+    search: str
+    certificate: str
+    z: torch.Tensor  # the check states, canonical
+    feasible: torch.Tensor | None  # outside every obstacle
+    grid: Any  # the check grid (search "grid"), else None
+    size: float  # the certificate's first cells
+    depth: int  # and how often they are halved
+
+
+def _setting(policy, eps, refine, region, search, certificate, seed, coarse, samples) -> _Setting:
     frame = policy.frame
     L, T = float(frame.length), float(frame.time)
     if eps is None:
@@ -408,171 +446,283 @@ def _verify(
     eps_c = eps / L
     box = policy._region if region is None else frame.box_to_canonical(region.to(torch.float64))
     ws = Workspace(box[0].to(torch.float64), box[1].to(torch.float64))
-    zero = torch.zeros(policy.n, dtype=torch.float64)
-    side = float((policy._box[1] - policy._box[0]).max())
-    energy = policy.energy_model
-
     barrier: Any = getattr(policy, "barrier", None)
     obstacles = None if barrier is None else barrier.obstacles
     if not isinstance(obstacles, Obstacles) or obstacles.n_polygons == 0:
         obstacles = None
-    rep.search = resolve_search(search, policy.n, obstacles is not None)
-    rep.certificate = certificate if obstacles is None else "cells"
+    search = resolve_search(search, policy.n, obstacles is not None)
+    certificate = certificate if obstacles is None else "cells"
     depth = 4 + max(refine - 1, 0).bit_length()
-    if rep.search == "grid":
-        grid = ws.grid(zero, eps_c / refine, unit=L)
-        z = grid.points
-        feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
-        values = torch.cat([energy(c) for c in z.split(16384)])
-        rep.grid_eps, rep.grid_nodes = grid.eps * L, len(grid)
-        nodes = grid_local_minima(values, grid, feasible)
-        rep.grid_minima = int(nodes.sum())
-        size = eps_c
+    grid = None
+    if search == "grid":
+        grid = ws.grid(torch.zeros(policy.n, dtype=torch.float64), eps_c / refine, unit=L)
+        z, size = grid.points, eps_c
     else:  # the certificate covers the discrete check; descent at random states
         gen = torch.Generator().manual_seed(seed + 1)
         z = ws.sample(samples, gen)
         if certificate == "near" and obstacles is None:  # half of them round the centres
-            z = torch.cat([z[: samples - samples // 2], _near_samples(energy, samples // 2, gen)])
-        feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
-        rep.grid_nodes = len(z)
+            z = torch.cat(
+                [z[: samples - samples // 2], _near_samples(policy.energy_model, samples // 2, gen)]
+            )
         size, depth = eps_c * 2**coarse, depth + coarse
+    feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
+    return _Setting(
+        policy, L, T, eps_c, refine, ws, obstacles, barrier, search, certificate, z, feasible,
+        grid, size, depth,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _Minima:
+    """Checks 1-3: the critical points of ``V`` (:class:`VerificationReport`'s fields)."""
+
+    search: str
+    certificate: str
+    grid_eps: float
+    grid_nodes: int
+    grid_minima: int
+    grid_minima_confirmed: int
+    cells_tested: int
+    spurious_minima: list
+    goal_min_eigenvalue: float
+    certified_radius: float
+    bowl_cleared: int
+    certified_volume: float
+    bowl_volume_fraction: float | None
+    certificate_error: str
+
+
+def _minima_check(s: _Setting) -> _Minima:
+    energy, ws, obstacles, frame = s.policy.energy_model, s.ws, s.obstacles, s.policy.frame
+    grid_minima = confirmed = 0
+    nodes = None
+    if s.grid is not None:
+        values = _chunked(energy, s.z)
+        nodes = grid_local_minima(values, s.grid, s.feasible)
+        grid_minima = int(nodes.sum())
     radius = energy.bowl_radius()
-    rep.certified_radius = radius * L
     stats: dict[str, int] = {}
-    if certificate == "near" and obstacles is None:  # bisection near the centres
+    error, volume, fraction = "", 0.0, None
+    if s.certificate == "near" and obstacles is None:  # bisection near the centres
         lo = torch.minimum(ws.lower, torch.full_like(ws.lower, -radius))
         hi = torch.maximum(ws.upper, torch.full_like(ws.upper, radius))
         try:
             spurious = near_defects(
-                energy, lo, hi, size / 2**depth, goal_radius=eps_c / 4, stats=stats
+                energy, lo, hi, s.size / 2**s.depth, goal_radius=s.eps_c / 4, stats=stats
             )[0]
         except ConfigError as e:  # over the work or memory budget: reported, not verified
-            rep.certificate_error = str(e)
-            spurious = torch.zeros(0, policy.n, dtype=torch.float64)
-        rep.bowl_cleared = stats.get("bowl_cleared", 0)
-        rep.certified_volume = float((hi - lo).prod())
-        rep.bowl_volume_fraction = stats.get("bowl_volume", 0.0) / rep.certified_volume
+            error = str(e)
+            spurious = torch.zeros(0, s.policy.n, dtype=torch.float64)
+        volume = float((hi - lo).prod())
+        fraction = stats.get("bowl_volume", 0.0) / volume
     else:
-        cells, size, extra = covering_cells(ws.lower, ws.upper, radius, size)
+        cells, size, extra = covering_cells(ws.lower, ws.upper, radius, s.size)
         if obstacles is not None:  # cells wholly inside an obstacle cannot hold a feasible minimum
             cells = cells[obstacles.signed_distance(cells) > -0.75 * size]
         spurious = spurious_minima(
-            energy, cells, size, depth=depth + extra, goal_radius=eps_c / 4, stats=stats
+            energy, cells, size, depth=s.depth + extra, goal_radius=s.eps_c / 4, stats=stats
         )
-    rep.cells_tested = stats.get("cells", 0)
-    if rep.grid_minima:
-        pts, lam = local_minima(energy, z[nodes], step=grid.eps / 2, grad_tol=1e-9)
-        pts = pts[(pts.norm(dim=-1) > eps_c / 4) & (lam > 0)]
+    if grid_minima:
+        step = s.grid.eps / 2
+        pts, lam = local_minima(energy, s.z[nodes], step=step, grad_tol=1e-9)
+        pts = pts[(pts.norm(dim=-1) > s.eps_c / 4) & (lam > 0)]
         if obstacles is not None and len(pts):
             pts = pts[obstacles.feasible_mask(pts)]
-        rep.grid_minima_confirmed = len(pts)
+        confirmed = len(pts)
         if len(pts):
             spurious = torch.cat([spurious, pts])
-            spurious = spurious[first_of_each(torch.round(spurious / (grid.eps / 10)))]
+            spurious = spurious[first_of_each(torch.round(spurious / (s.grid.eps / 10)))]
     if obstacles is not None and len(spurious):
         spurious = spurious[obstacles.feasible_mask(spurious)]
-    rep.spurious_minima = frame.to_data(spurious).tolist()
-    rep.goal_min_eigenvalue = float(torch.linalg.eigvalsh(energy.hessian(zero))[0])
-    bar.update(1)
+    zero = torch.zeros(s.policy.n, dtype=torch.float64)
+    return _Minima(
+        search=s.search,
+        certificate=s.certificate,
+        grid_eps=s.grid.eps * s.L if s.grid is not None else 0.0,
+        grid_nodes=len(s.z),
+        grid_minima=grid_minima,
+        grid_minima_confirmed=confirmed,
+        cells_tested=stats.get("cells", 0),
+        spurious_minima=frame.to_data(spurious).tolist(),
+        goal_min_eigenvalue=float(torch.linalg.eigvalsh(energy.hessian(zero))[0]),
+        certified_radius=radius * s.L,
+        bowl_cleared=stats.get("bowl_cleared", 0),
+        certified_volume=volume,
+        bowl_volume_fraction=fraction,
+        certificate_error=error,
+    )
 
-    g = torch.cat([energy.grad(c) for c in z.split(16384)])
+
+@dataclass(frozen=True)
+class _Descent:
+    """Check 4: ``grad V . f < 0`` at the check states, and one step of ``dt``."""
+
+    base_descent_violations: int
+    policy_descent_violations: int
+    dt: float | None
+    discrete_descent_violations: int
+
+
+class _Field(NamedTuple):
+    """The energy's gradient and the policy's velocity at the check states that move."""
+
+    z: torch.Tensor
+    g: torch.Tensor
+    v: torch.Tensor
+
+
+def _descent_check(s: _Setting) -> tuple[_Descent, _Field]:
+    policy, z, energy = s.policy, s.z, s.policy.energy_model
+    g = _chunked(energy.grad, z)
     gn = g.norm(dim=-1)
     moving = gn > 1e-6 * float(gn.median())
-    if feasible is not None:
-        moving &= feasible
-    x = frame.to_data(z)
-    u = torch.cat(
-        [
-            policy.base_velocity(xc, zc, gc)
-            for xc, zc, gc in zip(x.split(16384), z.split(16384), g.split(16384), strict=True)
-        ]
-    )
-    rep.base_descent_violations = int((((g * u).sum(-1) >= 0) & moving).sum())
-    v = torch.cat(
-        [policy.stabilize(zc, uc) for zc, uc in zip(z.split(16384), u.split(16384), strict=True)]
-    )
-    rep.policy_descent_violations = int((((g * v).sum(-1) >= 0) & moving).sum())
+    if s.feasible is not None:
+        moving &= s.feasible
+    u = _chunked(policy.base_velocity, policy.frame.to_data(z), z, g)
+    v = _chunked(policy.stabilize, z, u)
+    discrete = 0
     if policy.dt is not None:
-        rep.dt = policy.dt
         step = float(policy.law.dt)
-        drop = torch.cat(
-            [
-                energy(zc + step * vc) - energy(zc)
-                for zc, vc in zip(z.split(16384), v.split(16384), strict=True)
-            ]
-        )
-        rep.discrete_descent_violations = int(((drop >= 0) & moving).sum())
-    bar.update(1)
-    # the rollouts' many small batches through the compiled map where it is compiled (the
-    # same velocities to rounding; models.fast.rollout_map), else the modules
-    watch: nn.Module = (None if obstacles is not None else fast.rollout_map(policy)) or policy
-    rep.compiled_rollouts = watch is not policy
-    if obstacles is not None:
-        _check_obstacles(
-            rep, policy, barrier, z[moving], g[moving], v[moving], eps_c / (2 * refine), ws
-        )
-        watch = _NoEntryWatch(policy, obstacles)
+        drop = _chunked(lambda zc, vc: energy(zc + step * vc) - energy(zc), z, v)
+        discrete = int(((drop >= 0) & moving).sum())
+    report = _Descent(
+        base_descent_violations=int((((g * u).sum(-1) >= 0) & moving).sum()),
+        policy_descent_violations=int((((g * v).sum(-1) >= 0) & moving).sum()),
+        dt=policy.dt,
+        discrete_descent_violations=discrete,
+    )
+    return report, _Field(z[moving], g[moving], v[moving])
 
-    if n_starts:
-        gen = torch.Generator().manual_seed(seed)
-        training = Workspace(policy._box[0].double(), policy._box[1].double())
-        sets = {
-            "region": ws,
-            "padded": training.padded(0.5),
-            "far": training.padded(4.5),  # ten times the training box
-        }
-        counts = {"region": n_starts, "padded": max(n_starts // 4, 1), "far": max(n_starts // 4, 1)}
-        if obstacles is not None:
-            sets = {"region": ws}
-        starts = {
-            k: (
-                b.sample(counts[k], gen)
-                if obstacles is None
-                else _feasible_starts(b, barrier, counts[k], gen)
-            )
-            for k, b in sets.items()
-        }
-        rep.tol = tol if tol is not None else 1e-3 * side * L
-        h = (horizon / T) if horizon is not None else 1000 * (float(policy.law.dt) or 1e-3)
-        rep.horizon = h * T
-        dt = h / 200 if obstacles is None else min(h / 200, barrier.max_step)
-        z0 = torch.cat(list(starts.values()))  # one batch: the sets share every step
-        bar.total = 2 + len(z0)
-        bar.refresh()
-        final, arrival, finite = converge(
-            watch,
-            frame.to_data(z0),
-            policy.goal,
-            dt=dt * T,
-            max_time=20 * h * T,
-            tol=rep.tol,
-            # error-controlled steps, long on the smooth approach to the goal; with
-            # obstacles the barrier's guarantee is for RK4 steps of at most max_step
-            method=rollouts if obstacles is None else "rk4",
-            shrink=obstacles is None,  # the no-entry watch follows the rows of the batch
-            on_done=bar.update,
+
+@dataclass(frozen=True)
+class _ObstacleChecks:
+    """Checks 6 and 8: eqs. (6)-(7) at boundary samples, the barrier's effect on descent."""
+
+    boundary_samples: int
+    energy_boundary_violations: int
+    controller_boundary_violations: int
+    barrier_active_nodes: int
+    barrier_descent_violations: int
+
+
+def _obstacle_check(s: _Setting, fld: _Field) -> _ObstacleChecks:
+    policy, barrier, ws = s.policy, s.barrier, s.ws
+    pts, nrm = sample_boundary(barrier.obstacles, s.eps_c / (2 * s.refine))
+    keep = ws.contains(pts.to(ws.lower))
+    pts, nrm = pts[keep].to(ws.lower), nrm[keep].to(ws.lower)
+    grad = policy.energy_model.grad(pts)
+    u = policy.base_velocity(policy.frame.to_data(pts), pts, grad)
+    w = _chunked(barrier.filter, fld.z, fld.v)
+    return _ObstacleChecks(
+        boundary_samples=len(pts),
+        energy_boundary_violations=int(((grad * nrm).sum(-1) >= 0).sum()),
+        controller_boundary_violations=int(((u * nrm).sum(-1) <= 0).sum()),
+        barrier_active_nodes=int(
+            ((w - fld.v).norm(dim=-1) > 1e-12 * fld.v.norm(dim=-1).clamp_min(1e-300)).sum()
+        ),
+        barrier_descent_violations=int(((fld.g * w).sum(-1) >= 0).sum()),
+    )
+
+
+@dataclass(frozen=True)
+class _Rollouts:
+    """Checks 5 and 7: rollouts from random starts in three boxes."""
+
+    tol: float
+    horizon: float
+    rollouts: int
+    converged: int
+    non_finite: int
+    max_final_distance: float
+    padded_rollouts: int
+    padded_converged: int
+    far_rollouts: int
+    far_converged: int
+    worst_arrival: float
+    rollouts_entered: int
+    compiled_rollouts: bool
+    arrival_times: torch.Tensor
+
+
+def _rollout_check(s: _Setting, n_starts, seed, horizon, tol, rollouts, bar) -> _Rollouts:
+    policy, frame, obstacles, barrier = s.policy, s.policy.frame, s.obstacles, s.barrier
+    gen = torch.Generator().manual_seed(seed)
+    training = Workspace(policy._box[0].double(), policy._box[1].double())
+    side = float((policy._box[1] - policy._box[0]).max())
+    sets = {"region": s.ws, "padded": training.padded(0.5), "far": training.padded(4.5)}
+    counts = {"region": n_starts, "padded": max(n_starts // 4, 1), "far": max(n_starts // 4, 1)}
+    if obstacles is not None:
+        sets = {"region": s.ws}
+    starts = {
+        k: (
+            b.sample(counts[k], gen)
+            if obstacles is None
+            else _feasible_starts(b, barrier, counts[k], gen)
         )
-        ok = torch.isfinite(arrival) & finite
-        if ok.any():
-            rep.worst_arrival = float(arrival[ok].max())
-        if obstacles is not None:
-            watch(final)  # the last states too
-            rep.rollouts_entered = int(cast(torch.Tensor, watch.entered).sum())
-        at = 0
-        for kind, zk in starts.items():
-            part = slice(at, at + len(zk))
-            at += len(zk)
-            if kind == "region":
-                rep.arrival_times = arrival[part]  # not a field; read nowhere
-                rep.rollouts = len(zk)
-                rep.non_finite = int((~finite[part]).sum())
-                rep.converged = int(ok[part].sum())
-                d = (final[part] - policy.goal).norm(dim=-1)
-                fin = finite[part]
-                rep.max_final_distance = float(d[fin].max()) if fin.any() else float("inf")
-            else:
-                setattr(rep, f"{kind}_rollouts", len(zk))
-                setattr(rep, f"{kind}_converged", int(ok[part].sum()))
+        for k, b in sets.items()
+    }
+    tol = tol if tol is not None else 1e-3 * side * s.L
+    h = (horizon / s.T) if horizon is not None else 1000 * (float(policy.law.dt) or 1e-3)
+    dt = h / 200 if obstacles is None else min(h / 200, barrier.max_step)
+    # the rollouts' many small batches through the compiled map where it is compiled (the
+    # same velocities to rounding; models.fast.rollout_map), else the modules; with
+    # obstacles a watch of every evaluated state
+    watch: nn.Module = (
+        _NoEntryWatch(policy, obstacles)
+        if obstacles is not None
+        else fast.rollout_map(policy) or policy
+    )
+    z0 = torch.cat(list(starts.values()))  # one batch: the sets share every step
+    bar.total = 2 + len(z0)
+    bar.refresh()
+    final, arrival, finite = converge(
+        watch,
+        frame.to_data(z0),
+        policy.goal,
+        dt=dt * s.T,
+        max_time=20 * h * s.T,
+        tol=tol,
+        # error-controlled steps, long on the smooth approach to the goal; with
+        # obstacles the barrier's guarantee is for RK4 steps of at most max_step
+        method=rollouts if obstacles is None else "rk4",
+        shrink=obstacles is None,  # the no-entry watch follows the rows of the batch
+        on_done=bar.update,
+    )
+    ok = torch.isfinite(arrival) & finite
+    entered = 0
+    if obstacles is not None:
+        watch(final)  # the last states too
+        entered = int(cast(torch.Tensor, cast(_NoEntryWatch, watch).entered).sum())
+    parts, at = {}, 0
+    for kind, zk in starts.items():
+        parts[kind] = slice(at, at + len(zk))
+        at += len(zk)
+    region = parts["region"]
+    fin = finite[region]
+    d = (final[region] - policy.goal).norm(dim=-1)
+
+    def count(kind: str) -> tuple[int, int]:
+        if kind not in parts:
+            return 0, 0
+        return len(starts[kind]), int(ok[parts[kind]].sum())
+
+    (padded, padded_ok), (far, far_ok) = count("padded"), count("far")
+    return _Rollouts(
+        tol=tol,
+        horizon=h * s.T,
+        rollouts=len(starts["region"]),
+        converged=int(ok[region].sum()),
+        non_finite=int((~fin).sum()),
+        max_final_distance=float(d[fin].max()) if fin.any() else float("inf"),
+        padded_rollouts=padded,
+        padded_converged=padded_ok,
+        far_rollouts=far,
+        far_converged=far_ok,
+        worst_arrival=float(arrival[ok].max()) if ok.any() else 0.0,
+        rollouts_entered=entered,
+        compiled_rollouts=watch is not policy and obstacles is None,
+        arrival_times=arrival[region],
+    )
 
 
 def _near_samples(energy, count: int, gen: torch.Generator) -> torch.Tensor:
@@ -582,24 +732,6 @@ def _near_samples(energy, count: int, gen: torch.Generator) -> torch.Tensor:
     pick = torch.randint(len(c), (count,), generator=gen)
     noise = torch.randn(count, c.shape[1], generator=gen, dtype=torch.float64)
     return c[pick] + s[pick, None] * noise
-
-
-def _check_obstacles(rep, policy, barrier, z, g, v, spacing, ws) -> None:
-    """Eqs. (6)-(7) at boundary samples and the barrier's effect on descent at feasible nodes ``z``."""
-    pts, nrm = sample_boundary(barrier.obstacles, spacing)
-    keep = ws.contains(pts.to(ws.lower))
-    pts, nrm = pts[keep].to(ws.lower), nrm[keep].to(ws.lower)
-    rep.boundary_samples = len(pts)
-    rep.energy_boundary_violations = int(((policy.energy_model.grad(pts) * nrm).sum(-1) >= 0).sum())
-    u = policy.base_velocity(policy.frame.to_data(pts), pts, policy.energy_model.grad(pts))
-    rep.controller_boundary_violations = int(((u * nrm).sum(-1) <= 0).sum())
-    w = torch.cat(
-        [barrier.filter(zc, vc) for zc, vc in zip(z.split(16384), v.split(16384), strict=True)]
-    )
-    rep.barrier_active_nodes = int(
-        ((w - v).norm(dim=-1) > 1e-12 * v.norm(dim=-1).clamp_min(1e-300)).sum()
-    )
-    rep.barrier_descent_violations = int(((g * w).sum(-1) >= 0).sum())
 
 
 def _feasible_starts(
