@@ -47,13 +47,12 @@ _DP_E = (  # fifth- minus fourth-order weights: the local error estimate
 
 #: ``"dopri5"``: the local error allowed per step, as a fraction of ``tol`` (absolute) and
 #: of the state's distance to the goal (relative); steps between ``dt / 64`` and ``16 dt``.
-#: A tenth of ``tol`` where the state arrives and a thousandth of the distance on the way:
-#: the verdict (within ``tol`` before the budget of 20 horizons, or not) needs no more; the
-#: arrival times stay within 2% of those at 1e-3 / 1e-6 and the latest arrival within
-#: 0.1% (``benchmarks/verify_rollouts.py --tolerances``: LASA Snake, Angle, Worm), at 0.35
-#: to 0.5 times the policy calls.  Each tenfold tightening costs about 1.6 times the steps
-#: (fifth order).
-DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX = 1e-1, 1e-3, 1 / 64, 16.0
+#: A hundredth of ``tol`` where the state arrives and a ten-thousandth of the distance on
+#: the way: the verdict (within ``tol`` or not) and the arrival time need no more, and
+#: each tenfold tightening costs about 1.6 times the steps (fifth order).  Ten times
+#: looser takes 0.6 to 0.8 times the calls but moves the arrival of a start that passes
+#: near a saddle by up to a horizon (LASA CShape on S²: 2.74 against 2.31 horizons).
+DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX = 1e-2, 1e-4, 1 / 64, 16.0
 
 #: Points per step at which the cubic Hermite interpolant (the step's ends and slopes)
 #: brackets the first entry into ``tol``; the distance is interpolated linearly in between.
