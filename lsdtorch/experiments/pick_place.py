@@ -51,7 +51,9 @@ __all__ = [
     "demo_path",
     "dependent_training_set",
     "evaluate",
+    "down_quaternion",
     "expected_mode",
+    "fit_hand_orientation",
     "fit_pick_place",
     "load_pick_place",
     "mode_direction",
@@ -276,6 +278,84 @@ def fit_pick_place(
         )
         fits[phase], deps[phase] = result, {"height": h_z, "yaw": h_yaw}
     return PickPlaceModel(policies, fits, deps, seconds)
+
+
+# -- the hand's orientation ------------------------------------------------------------------------
+#: Synthetic roll and pitch (rad) added to the demonstrated yaw turns, one pair per turn, by
+#: :func:`fit_hand_orientation` (decaying as ``(1 - s)^2`` over each recording).
+HAND_TILTS = ((0.2, 0.1), (-0.15, 0.2), (0.1, -0.2), (-0.2, -0.15))
+
+
+def down_quaternion(yaw, dtype=torch.float64) -> torch.Tensor:
+    """The quaternion (w-first) of the tool pointing down with ``yaw`` about the world z axis.
+
+    ``R = Rz(yaw) diag(1, -1, -1)`` (the home tool orientation turned by ``yaw``; its yaw
+    :func:`~lsdtorch.robot.yaw_of` is ``yaw``): ``(..., ) -> (..., 4)``.
+    """
+    y = torch.as_tensor(yaw, dtype=dtype)
+    z = torch.zeros_like(y)
+    # Rz(y) diag(1, -1, -1) is the rotation by pi about the axis (cos y/2, sin y/2, 0)
+    return torch.stack([z, torch.cos(0.5 * y), torch.sin(0.5 * y), z], dim=-1)
+
+
+def fit_hand_orientation(
+    demos: list[PickPlaceDemo] | None = None,
+    *,
+    config: FitConfig | None = None,
+    **overrides,
+):
+    """A certified orientation policy for the hand, learned from the demonstrated yaw turns.
+
+    The recordings are the demonstrations whose yaw turns (by 90 degrees: the side picks,
+    the front place from the side and the side place from the front; the 180-degree turn
+    reaches the cut locus and the others do not turn), each in the tangent space of its own
+    end orientation: ``r(t) = (a (1 - s)^2, b (1 - s)^2, yaw(t) - yaw(T))`` with ``s = t / T``,
+    the recorded yaw profile about the world ``z`` axis plus a **synthetic** roll and pitch
+    decay ``(a, b)`` from :data:`HAND_TILTS` (the demonstrations hold the hand pointing down
+    throughout: their tangent set is a flat line, which a 3-D fit cannot take; the tilts give
+    it the two other directions). :func:`~lsdtorch.learn.orientation.fit_orientation` fits it
+    at the pointing-down goal of yaw 0 (:func:`down_quaternion`) and certifies its angle;
+    re-target it per episode by setting ``policy.goal`` (e.g. a grasp orientation), which
+    keeps the motion's world-frame rotation vectors relative to the goal.
+
+    Parameters
+    ----------
+    demos : list of PickPlaceDemo, optional
+        :func:`load_pick_place` by default.
+    config : FitConfig, optional
+        The tangent fit; :data:`FAST_CONFIG` then ``overrides`` by default.
+
+    Returns
+    -------
+    OrientationFit
+        ``.policy`` the :class:`~lsdtorch.models.orientation.OrientationPolicy`,
+        ``.certificate.degrees`` its certified angle.
+    """
+    from ..learn.orientation import fit_orientation
+    from ..models.rotations import quaternion_exp, quaternion_multiply
+
+    demos = load_pick_place() if demos is None else demos
+    if config is None:
+        config = FitConfig(**{**FAST_CONFIG, **overrides})
+    elif overrides:
+        config = FitConfig(**{**config.to_dict(), **overrides})
+    goal = down_quaternion(0.0)
+    recordings, times = [], []
+    for d in demos:
+        turn = np.asarray(d.yaw - d.yaw[-1], dtype=float)
+        if not 1e-3 < float(np.abs(turn).max()) < math.pi - 0.1:
+            continue
+        a, b = HAND_TILTS[len(recordings) % len(HAND_TILTS)]
+        t = torch.as_tensor(d.times - d.times[0], dtype=torch.float64)
+        decay = ((1.0 - t / t[-1]) ** 2)[:, None]
+        r = torch.cat(
+            [decay * torch.tensor([a, b], dtype=torch.float64), torch.as_tensor(turn)[:, None]], -1
+        )
+        recordings.append(quaternion_multiply(quaternion_exp(r), goal))
+        times.append(t)
+    if not recordings:
+        raise DataError("demos: expected demonstrations whose yaw turns (by less than 180 deg)")
+    return fit_orientation(recordings, form="wxyz", times=times, goal=goal, config=config)
 
 
 # -- scoring -----------------------------------------------------------------------------------

@@ -11,7 +11,9 @@ Cartesian velocities to joint velocities with the pseudo-inverse of the Jacobian
    ``position_dims``; the other position coordinates are held by proportional control),
    ``w`` a proportional law that keeps the tool pointing down (roll, pitch) and tracks a
    desired yaw about the world ``z`` axis, given by a dependent model ``h(x, g)`` (eq. 20) or
-   a constant;
+   a constant -- or, with an ``orientation_policy``, that certified orientation policy's
+   world-frame angular velocity at the tool's quaternion (its goal the tool orientation to
+   reach, e.g. a grasp orientation set per episode);
 3. ``q_dot = J^# [v; w] + (I - J^# J) q_dot_0``, where ``J^#`` is a damped least-squares
    pseudo-inverse and ``q_dot_0`` pushes the joints toward the middle of their range;
 4. joint-velocity limits (a uniform scaling, so the direction is kept) and a brake that
@@ -31,6 +33,8 @@ from torch import nn
 
 from .._validation import as_tensor, check_finite, check_last_dim, check_positive
 from ..exceptions import ConfigError, ShapeError
+from ..models.orientation import OrientationPolicy
+from ..models.rotations import matrix_to_quaternion
 from .model import PANDA_HOME, SerialRobot, yaw_of
 from .resolve import Resolver, check_gains, orientation_velocity
 
@@ -49,7 +53,10 @@ class JointSpacePolicy(Resolver):
       dependent dimension, eq. 20), else ``hold_position``, by ``gain_hold (target - p)``;
     - ``w`` (angular velocity): roll and pitch brought to "tool pointing down" with gain
       ``gain_tilt``; yaw brought to ``yaw_model(x, goal)`` (or the constant ``yaw``) with
-      gain ``gain_yaw`` (paper eq. 20 with proportional tracking);
+      gain ``gain_yaw`` (paper eq. 20 with proportional tracking); or, if
+      ``orientation_policy`` is given, ``w = orientation_policy(quat(R))`` (world frame),
+      which brings every tool orientation within its ``certified_angle`` of its goal to the
+      goal (:class:`~lsdtorch.models.orientation.OrientationPolicy`);
     - ``J^#``: damped least squares, ``J^T (J J^T + lambda^2 I)^-1`` with
       ``lambda^2 = damping^2 (1 - (s_min / singular_threshold)^2)`` when the smallest
       singular value ``s_min < singular_threshold``, else 0: exact away from singularities,
@@ -102,6 +109,12 @@ class JointSpacePolicy(Resolver):
     workspace : array-like, shape (2, n), optional
         Lower and upper corners of the region where goals make sense; by default
         ``task_policy.workspace`` if it exists. Setting a goal outside it warns.
+    orientation_policy : OrientationPolicy, optional
+        A stable orientation policy ``quaternion (B, 4) -> ω (B, 3)`` (world frame, rad/s;
+        e.g. :func:`~lsdtorch.learn.orientation.fit_orientation`'s) whose goal is the tool
+        orientation to reach (set ``orientation_policy.goal`` to re-target it). It replaces
+        the roll/pitch/yaw law, so ``yaw_model`` must be None (``yaw``, ``gain_yaw`` and
+        ``gain_tilt`` are then unused).
 
     Examples
     --------
@@ -122,6 +135,7 @@ class JointSpacePolicy(Resolver):
 
     task_policy: nn.Module
     yaw_model: nn.Module | None
+    orientation_policy: OrientationPolicy | None
     position_model: nn.Module | None
     yaw: torch.Tensor
     hold_position: torch.Tensor
@@ -146,9 +160,21 @@ class JointSpacePolicy(Resolver):
         limit_margin: float = 0.1,
         velocity_scale: float = 1.0,
         workspace=None,
+        orientation_policy: OrientationPolicy | None = None,
     ):
         super().__init__()
         _check_parts(task_policy, robot, yaw_model, position_model)
+        if orientation_policy is not None:
+            if not isinstance(orientation_policy, OrientationPolicy):
+                raise ConfigError(
+                    "orientation_policy: expected an OrientationPolicy (quaternion -> world-frame "
+                    f"angular velocity) or None, got {type(orientation_policy).__name__}"
+                )
+            if yaw_model is not None:
+                raise ConfigError(
+                    "orientation_policy: expected yaw_model=None with an orientation policy "
+                    "(it sets the whole tool orientation), got both"
+                )
         dims = _position_dims(position_dims)
         check_gains(
             damping=damping,
@@ -165,6 +191,7 @@ class JointSpacePolicy(Resolver):
         self.task_policy = task_policy
         self.robot = robot
         self.yaw_model = yaw_model
+        self.orientation_policy = orientation_policy
         self.position_dims = dims
         self.position_model = position_model
         self.damping = float(damping)
@@ -284,7 +311,11 @@ class JointSpacePolicy(Resolver):
         qb = q.reshape(-1, self.robot.n_dof)  # (B, n_dof)
         p, R, J = self.robot.kinematics(qb)
         v, x = self._task_velocity(p)
-        w = orientation_velocity(R, self._desired_yaw(x), self.gain_yaw, self.gain_tilt)  # (B, 3)
+        if self.orientation_policy is not None:
+            quat = matrix_to_quaternion(R.to(torch.float64), "R")  # (B, 4) w-first
+            w = self.orientation_policy(quat).to(p)  # (B, 3), world frame
+        else:
+            w = orientation_velocity(R, self._desired_yaw(x), self.gain_yaw, self.gain_tilt)
         qdot = self._joint_velocity(qb, torch.cat([v, w], dim=-1), J)
         return qdot.reshape(*lead, self.robot.n_dof)
 
