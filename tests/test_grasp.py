@@ -124,7 +124,7 @@ def test_run_episode_drives_the_fingers(mujoco, robot):
 # -- a pick and place --------------------------------------------------------------------------
 def test_the_closed_gripper_lifts_the_cube(episode):
     r = episode
-    assert list(r.segments) == list(sim.PICK_PLACE_PHASES)
+    assert list(r.segments) == [p for p in sim.PICK_PLACE_PHASES if p != "descend"]
     reach = r.phase == sim.PICK_PLACE_PHASES.index("reach")
     # the open hand straddles the cube without pushing it
     assert np.abs(r.cube_position[reach] - r.cube_start).max() < 1e-3

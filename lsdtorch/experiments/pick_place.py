@@ -35,6 +35,7 @@ from ..robot import (
     JointRollout,
     JointSpacePolicy,
     SerialRobot,
+    down_quaternion,
     fit_dependent,
     load_panda,
     solve_ik,
@@ -51,7 +52,6 @@ __all__ = [
     "demo_path",
     "dependent_training_set",
     "evaluate",
-    "down_quaternion",
     "expected_mode",
     "fit_hand_orientation",
     "fit_pick_place",
@@ -284,18 +284,6 @@ def fit_pick_place(
 #: Synthetic roll and pitch (rad) added to the demonstrated yaw turns, one pair per turn, by
 #: :func:`fit_hand_orientation` (decaying as ``(1 - s)^2`` over each recording).
 HAND_TILTS = ((0.2, 0.1), (-0.15, 0.2), (0.1, -0.2), (-0.2, -0.15))
-
-
-def down_quaternion(yaw, dtype=torch.float64) -> torch.Tensor:
-    """The quaternion (w-first) of the tool pointing down with ``yaw`` about the world z axis.
-
-    ``R = Rz(yaw) diag(1, -1, -1)`` (the home tool orientation turned by ``yaw``; its yaw
-    :func:`~lsdtorch.robot.yaw_of` is ``yaw``): ``(..., ) -> (..., 4)``.
-    """
-    y = torch.as_tensor(yaw, dtype=dtype)
-    z = torch.zeros_like(y)
-    # Rz(y) diag(1, -1, -1) is the rotation by pi about the axis (cos y/2, sin y/2, 0)
-    return torch.stack([z, torch.cos(0.5 * y), torch.sin(0.5 * y), z], dim=-1)
 
 
 def fit_hand_orientation(

@@ -14,7 +14,15 @@ from .dependent import DependentModel, fit_dependent
 from .formats import installed_model, mjcf_to_urdf
 from .ik import IKResult, solve_ik
 from .joint_policy import JointRollout, JointSpacePolicy
-from .model import PANDA_HOME, SerialRobot, load_panda, load_robot, panda_urdf_path, yaw_of
+from .model import (
+    PANDA_HOME,
+    SerialRobot,
+    down_quaternion,
+    load_panda,
+    load_robot,
+    panda_urdf_path,
+    yaw_of,
+)
 from .pose_joint import PoseJointPolicy, PoseRollout
 
 __all__ = [
@@ -26,6 +34,7 @@ __all__ = [
     "JointRollout",
     "JointSpacePolicy",
     "SerialRobot",
+    "down_quaternion",
     "fit_dependent",
     "installed_model",
     "load_panda",

@@ -27,7 +27,15 @@ from .._optional import require
 from .._validation import as_tensor, check_finite
 from ..exceptions import ConfigError, ShapeError
 
-__all__ = ["PANDA_HOME", "SerialRobot", "load_panda", "load_robot", "panda_urdf_path", "yaw_of"]
+__all__ = [
+    "PANDA_HOME",
+    "SerialRobot",
+    "down_quaternion",
+    "load_panda",
+    "load_robot",
+    "panda_urdf_path",
+    "yaw_of",
+]
 
 #: The Panda's usual home configuration ``[0, -pi/4, 0, -3pi/4, 0, pi/2, pi/4]`` (radians):
 #: tool pointing down, yaw 0, at about ``(0.307, 0, 0.487)`` m.
@@ -423,6 +431,18 @@ def load_panda(
     robot : SerialRobot
     """
     return SerialRobot(panda_urdf_path(), end_link, dtype=dtype)
+
+
+def down_quaternion(yaw, dtype=torch.float64) -> torch.Tensor:
+    """The quaternion (w-first) of the tool pointing down with ``yaw`` about the world z axis.
+
+    ``R = Rz(yaw) diag(1, -1, -1)`` (the home tool orientation turned by ``yaw``; its yaw
+    :func:`yaw_of` is ``yaw``): ``(..., ) -> (..., 4)``.
+    """
+    y = torch.as_tensor(yaw, dtype=dtype)
+    z = torch.zeros_like(y)
+    # Rz(y) diag(1, -1, -1) is the rotation by pi about the axis (cos y/2, sin y/2, 0)
+    return torch.stack([z, torch.cos(0.5 * y), torch.sin(0.5 * y), z], dim=-1)
 
 
 def yaw_of(rotation: torch.Tensor) -> torch.Tensor:

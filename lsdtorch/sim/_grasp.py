@@ -6,7 +6,9 @@ gripper command changing between them, each segment's goal handed on from where 
 one measurably ended:
 
 1. ``reach``: the learned pick policy to the pick goal, gripper open (the fingers straddle
-   the cube, the TCP at its centre);
+   the cube, the TCP at its centre); with ``approach_height`` it ends that high above the
+   cube instead (the pick's height floored there), and
+1b. ``descend``: straight down onto the cube (at ``lower_speed``);
 2. ``close``: the arm held, the gripper closed, until the finger distance settles (it
    changes less than ``settle_width`` over 0.12 s) or ``close_time`` passes;
 3. ``lift``: straight up by ``lift_height`` at ``lift_speed`` (a speed-capped linear
@@ -19,11 +21,29 @@ one measurably ended:
 7. ``retreat``: straight up by ``retreat_height``, gripper open.
 
 Nothing moves the cube but the contacts: it starts standing on the table at ``cube_start``
-and is never attached to the hand.
+(turned by ``cube_yaw`` about the vertical) and is never attached to the hand.
+
+**Rotated cubes** (``orientation=``, a certified
+:class:`~lsdtorch.models.orientation.OrientationPolicy`): every segment's arm policy then
+turns the hand with that policy, re-targeted per skill (its ``goal`` set to the tool
+pointing down at a yaw, :func:`~lsdtorch.robot.down_quaternion`), instead of the policies'
+own yaw laws:
+
+- reach, descend, close, lift: the **grasp orientation**, yaw ``cube_yaw + k 90°`` (a cube
+  looks the same turned by 90 degrees, and the parallel gripper by 180), the ``k`` that
+  puts it nearest the hand's yaw at the start;
+- place, lower, open, retreat: the hand's yaw that sets the cube down at ``place_yaw``:
+  ``place_yaw - delta + k 90°``, with ``delta`` the cube's yaw in the hand measured at the
+  end of the lift, the ``k`` nearest the hand's yaw then.
+
+:class:`PickPlaceResult` reports the hand's position and angular error at the grasp pose
+(the angle between the hand's rotation and the grasp goal's, whole rotation, not only the
+yaw) and the cube's final yaw error against ``place_yaw`` (modulo 90 degrees).
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -49,10 +69,12 @@ from ._mujoco import (
     load_panda_mujoco,
 )
 
-__all__ = ["PICK_PLACE_PHASES", "PickPlaceResult", "run_pick_place"]
+__all__ = ["CUBE_SYMMETRY", "PICK_PLACE_PHASES", "PickPlaceResult", "nearest_yaw", "run_pick_place"]
 
-#: The segments of :func:`run_pick_place`, in order.
-PICK_PLACE_PHASES = ("reach", "close", "lift", "place", "lower", "open", "retreat")
+#: The segments of :func:`run_pick_place`, in order (``descend`` only with ``approach_height``).
+PICK_PLACE_PHASES = ("reach", "descend", "close", "lift", "place", "lower", "open", "retreat")
+#: A cube looks the same turned by this angle about the vertical (rad).
+CUBE_SYMMETRY = math.pi / 2
 _CARRY = ("lift", "place", "lower")  # the cube should be held by both pads throughout
 _CONTACT_FORCE = 0.5  # N: a pad touches the cube when its normal force exceeds this
 
@@ -123,6 +145,23 @@ class PickPlaceResult:
     """The commanded lift (m)."""
     tolerance: float
     """Largest place error of a success (m)."""
+    cube_yaw: float = 0.0
+    """The cube's yaw at the start (rad)."""
+    place_yaw: float = 0.0
+    """The cube's target yaw at the place (rad; modulo :data:`CUBE_SYMMETRY`)."""
+    grasp_yaw: float = 0.0
+    """The hand's yaw goal at the grasp (rad): ``cube_yaw`` modulo 90 degrees, nearest the
+    hand's yaw at the start."""
+    hand_place_yaw: float = 0.0
+    """The hand's yaw goal while placing (rad): sets the cube down at ``place_yaw``."""
+    grasp_position_error: float = math.nan
+    """Distance of the TCP to the cube's start centre when the hand arrived at the grasp
+    pose (end of ``descend``, or of ``reach`` without one), before the close (m)."""
+    grasp_angle_error: float = math.nan
+    """Angle between the hand's rotation and the grasp orientation (pointing down, yaw
+    ``grasp_yaw``) at that instant (deg)."""
+    reach_angle_error: float = math.nan
+    """The same angle at the end of the reach (deg)."""
 
     # -- summary figures ---------------------------------------------------------------------
     def _at_end(self, phase: str) -> int:
@@ -200,6 +239,17 @@ class PickPlaceResult:
         return math.degrees(math.acos(float(np.clip(np.abs(up).max(), -1.0, 1.0))))
 
     @property
+    def final_cube_yaw(self) -> float:
+        """The cube's final yaw about the vertical (rad), in ``(-pi, pi]``."""
+        w, x, y, z = self.cube_quat[-1]
+        return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+    @property
+    def place_yaw_error(self) -> float:
+        """The cube's final yaw minus ``place_yaw``, modulo 90 degrees, in ``[-45, 45)`` (deg)."""
+        return math.degrees(_symmetric(self.final_cube_yaw - self.place_yaw))
+
+    @property
     def released(self) -> bool:
         """No pad touches the cube during the retreat's second half."""
         steps = np.nonzero(self.phase == PICK_PLACE_PHASES.index("retreat"))[0]
@@ -233,7 +283,7 @@ class PickPlaceResult:
         )
 
     def summary(self) -> dict[str, float]:
-        """The summary figures as a dict (m, N, deg, fractions)."""
+        """The summary figures as a dict (m, N, deg, fractions; yaws in deg)."""
         return {
             "success": self.success,
             "lifted": self.lifted,
@@ -250,6 +300,13 @@ class PickPlaceResult:
             "released": self.released,
             "standing": self.standing,
             "unwanted_contact_steps": self.unwanted_contact_steps,
+            "cube_yaw": math.degrees(self.cube_yaw),
+            "place_yaw": math.degrees(self.place_yaw),
+            "grasp_yaw": math.degrees(self.grasp_yaw),
+            "grasp_position_error": self.grasp_position_error,
+            "grasp_angle_error": self.grasp_angle_error,
+            "reach_angle_error": self.reach_angle_error,
+            "place_yaw_error": self.place_yaw_error,
         }
 
 
@@ -257,6 +314,55 @@ def _travel(a, b, speed: float) -> float:
     """Time (s) for a speed-capped straight move from ``a`` to ``b``: at the cap, then 1 s of
     the exponential tail (gain 4 /s)."""
     return float(np.linalg.norm(np.asarray(b) - np.asarray(a))) / speed + 1.0
+
+
+def _symmetric(angle: float, period: float = CUBE_SYMMETRY) -> float:
+    """``angle`` wrapped to ``[-period / 2, period / 2)``."""
+    return (angle + 0.5 * period) % period - 0.5 * period
+
+
+def nearest_yaw(yaw: float, near: float, period: float = CUBE_SYMMETRY) -> float:
+    """``yaw + k period`` (integer ``k``) nearest ``near`` (rad): e.g. the hand's grasp yaw
+    for a cube at ``yaw``, as close as the cube's symmetry allows to the hand's yaw ``near``.
+
+    >>> import math
+    >>> round(math.degrees(nearest_yaw(math.radians(80.0), 0.0)), 6)
+    -10.0
+    """
+    return float(yaw) + period * round((float(near) - float(yaw)) / period)
+
+
+def _yaw_argument(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{name}: expected a finite angle (radians), got {value!r}")
+    return float(value)
+
+
+def _variant(policy, *, position_model=None, orientation=None):
+    """A :class:`JointSpacePolicy` like ``policy`` (same task policy, models, gains), with its
+    height model replaced by ``position_model`` if given and its orientation law by the
+    orientation policy ``orientation`` if given."""
+    from ..robot import JointSpacePolicy
+
+    return JointSpacePolicy(
+        policy.task_policy,
+        policy.robot,
+        yaw_model=None if orientation is not None else policy.yaw_model,
+        position_dims=policy.position_dims,
+        position_model=policy.position_model if position_model is None else position_model,
+        yaw=float(policy.yaw),
+        hold_position=policy.hold_position,
+        damping=policy.damping,
+        singular_threshold=policy.singular_threshold,
+        gain_yaw=policy.gain_yaw,
+        gain_tilt=policy.gain_tilt,
+        gain_hold=policy.gain_hold,
+        null_gain=policy.null_gain,
+        limit_margin=policy.limit_margin,
+        velocity_scale=policy.velocity_scale,
+        workspace=policy.workspace,
+        orientation_policy=policy.orientation_policy if orientation is None else orientation,
+    )
 
 
 def _cube_point(value, name: str, default) -> np.ndarray:
@@ -295,6 +401,10 @@ def run_pick_place(
     cube_start=None,
     place_target=None,
     tolerance: float = 0.01,
+    cube_yaw: float = 0.0,
+    place_yaw: float | None = None,
+    orientation=None,
+    approach_height: float | None = None,
 ) -> PickPlaceResult:
     """Pick a cube up with the learned pick policy and set it down with the place policy.
 
@@ -373,6 +483,23 @@ def run_pick_place(
         default.
     tolerance : float, optional
         Largest place error (m) of a success (1 cm).
+    cube_yaw : float, optional
+        The cube's yaw about the vertical at the start (rad).
+    place_yaw : float, optional
+        The cube's target yaw at the place (rad, modulo 90 degrees); ``cube_yaw`` by default.
+    orientation : OrientationPolicy, optional
+        A certified orientation policy (e.g.
+        :func:`lsdtorch.experiments.pick_place.fit_hand_orientation`'s) that turns the hand
+        in every segment, re-targeted to the grasp orientation and then to the place
+        orientation (module docstring); a copy is re-targeted, the argument is left as it
+        is. None: the policies' own yaw laws, as without rotated cubes (the grasp goal is
+        then only reported).
+    approach_height : float, optional
+        TCP height (m) at which the reach ends above the cube (the pick's dependent height
+        model floored there, or a 3-D pick goal's height raised to it), followed by the
+        straight ``descend`` onto the cube at ``lower_speed``: the fingers come down around
+        a turned cube instead of sliding onto it from the side. None: no descent, the pick
+        policy goes to the grasp point itself.
 
     Returns
     -------
@@ -390,7 +517,9 @@ def run_pick_place(
         For goals, ``q0``, ``cube_start`` or ``place_target`` of the wrong shape.
     """
     mujoco = _import_mujoco()
-    from ..robot import PANDA_HOME, JointSpacePolicy
+    from ..models.orientation import OrientationPolicy
+    from ..models.rotations import matrix_to_quaternion, quaternion_angle
+    from ..robot import PANDA_HOME, JointSpacePolicy, down_quaternion, yaw_of
 
     for name, policy in (("pick", pick), ("place", place)):
         if not isinstance(policy, JointSpacePolicy):
@@ -416,6 +545,22 @@ def run_pick_place(
         ("tolerance", tolerance),
     ):
         check_positive(value, name)
+    cube_yaw = _yaw_argument(cube_yaw, "cube_yaw")
+    place_yaw = cube_yaw if place_yaw is None else _yaw_argument(place_yaw, "place_yaw")
+    if orientation is not None and not isinstance(orientation, OrientationPolicy):
+        raise ConfigError(
+            "orientation: expected an OrientationPolicy (e.g. fit_hand_orientation's) or None, "
+            f"got {type(orientation).__name__}"
+        )
+    if approach_height is not None:
+        check_positive(approach_height, "approach_height")
+        if 2 not in pick.position_dims and (
+            pick.position_model is None or 2 in pick.position_dims
+        ):
+            raise ConfigError(
+                "approach_height: expected a pick policy whose height is a dependent dimension "
+                "(position_model) or part of its task (position_dims with 2)"
+            )
     if carry_height is not None:
         check_positive(carry_height, "carry_height")
         if place.position_model is None or 2 in place.position_dims:
@@ -457,7 +602,7 @@ def run_pick_place(
     data = _start(mujoco, model, idx, robot, q0_t, open_width)
     adr = idx.cubes[0]
     data.qpos[adr : adr + 3] = start
-    data.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)
+    data.qpos[adr + 3 : adr + 7] = (math.cos(0.5 * cube_yaw), 0.0, 0.0, math.sin(0.5 * cube_yaw))
     dof = model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, _CUBE.format(0))]
     data.qvel[dof : dof + 6] = 0.0
     mujoco.mj_forward(model, data)
@@ -501,9 +646,26 @@ def run_pick_place(
             and abs(widths[-1] - widths[-1 - lag]) < settle_width
         )
 
-    def line(goal, yaw, speed=lift_speed):
+    hand_yaw0 = float(yaw_of(robot.forward_kinematics(q0_t)[1]))
+    grasp_yaw = nearest_yaw(cube_yaw, hand_yaw0)
+
+    def aim(yaw: float) -> OrientationPolicy | None:
+        """A copy of ``orientation`` re-targeted to the hand pointing down at ``yaw``."""
+        if orientation is None:
+            return None
+        o = copy.deepcopy(orientation)
+        o.goal = down_quaternion(float(yaw), dtype=o.goal.dtype)
+        return o
+
+    def angle_to(q, yaw: float) -> float:
+        """Angle (deg) between the hand at joints ``q`` and pointing down at ``yaw``."""
+        R = robot.forward_kinematics(torch.as_tensor(q, dtype=dtype))[1]
+        quat = matrix_to_quaternion(R.to(torch.float64), "R")
+        return math.degrees(float(quaternion_angle(quat, down_quaternion(float(yaw)))))
+
+    def line(goal, yaw, speed=lift_speed, turn=None):
         task = _Line(goal, gain=4.0, speed=speed)
-        return JointSpacePolicy(task, robot, yaw=float(yaw))
+        return JointSpacePolicy(task, robot, yaw=float(yaw), orientation_policy=turn)
 
     segments: dict[str, SimResult] = {}
 
@@ -528,33 +690,75 @@ def run_pick_place(
         segments[phase] = r
         return r
 
-    r = segment("reach", pick, pick_goal_t, reach_time, open_width, target=start)
+    grasp = aim(grasp_yaw)
+    reach, reach_goal = _variant(pick, orientation=grasp), pick_goal_t
+    if approach_height is not None:
+        if 2 in pick.position_dims:
+            reach_goal = pick_goal_t.clone()
+            k = pick.position_dims.index(2)
+            reach_goal[k] = max(float(reach_goal[k]), float(approach_height))
+        else:
+            floor = _Floor(pick.position_model, float(approach_height))
+            reach = _variant(pick, position_model=floor, orientation=grasp)
+    r = segment("reach", reach, reach_goal, reach_time, open_width, target=start)
+    reach_angle = angle_to(r.q[-1], grasp_yaw)
+    if approach_height is not None:
+        down = np.r_[r.position[-1, :2], start[2]]
+        r = segment(
+            "descend",
+            line(down, r.yaw[-1], lower_speed, grasp),
+            down,
+            _travel(r.position[-1], down, lower_speed),
+            open_width,
+            start,
+        )
+    grasp_position_error = float(np.linalg.norm(r.position[-1] - start))
+    grasp_angle = angle_to(r.q[-1], grasp_yaw)
     here = r.position[-1]
-    r = segment("close", line(here, r.yaw[-1]), here, close_time, width, stop=settled)
+    r = segment("close", line(here, r.yaw[-1], turn=grasp), here, close_time, width, stop=settled)
     up = r.position[-1] + (0.0, 0.0, lift_height)
-    r = segment("lift", line(up, r.yaw[-1]), up, _travel(r.position[-1], up, lift_speed), width, up)
-    if carry_height is None:
-        r = segment("place", place, place_goal_t, place_time, width, target=target)
-    else:
-        height = place.position_model
-        place.position_model = _Floor(height, float(carry_height))
-        try:
-            r = segment("place", place, place_goal_t, place_time, width)
-        finally:
-            place.position_model = height
+    r = segment(
+        "lift",
+        line(up, r.yaw[-1], turn=grasp),
+        up,
+        _travel(r.position[-1], up, lift_speed),
+        width,
+        up,
+    )
+    # the cube's yaw in the hand, measured: the hand's place yaw sets it down at place_yaw
+    assert r.cube_pose is not None  # a scene with a cube
+    w, x, y, z = r.cube_pose[-1, 0, 3:]
+    held_yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    delta = _symmetric(held_yaw - float(r.yaw[-1]))
+    hand_place_yaw = nearest_yaw(place_yaw - delta, float(r.yaw[-1]))
+    placing = aim(hand_place_yaw)
+    floored = None if carry_height is None else _Floor(place.position_model, float(carry_height))
+    carry = _variant(place, position_model=floored, orientation=placing)
+    r = segment(
+        "place", carry, place_goal_t, place_time, width, target=target if floored is None else None
+    )
     down = np.r_[r.position[-1, :2], target[2]]
     r = segment(
         "lower",
-        line(down, r.yaw[-1], lower_speed),
+        line(down, r.yaw[-1], lower_speed, placing),
         down,
         _travel(r.position[-1], down, lower_speed),
         width,
         target,
     )
     here = r.position[-1]
-    r = segment("open", line(here, r.yaw[-1]), here, open_time, open_width, stop=settled)
+    r = segment(
+        "open", line(here, r.yaw[-1], turn=placing), here, open_time, open_width, stop=settled
+    )
     up = r.position[-1] + (0.0, 0.0, retreat_height)
-    segment("retreat", line(up, r.yaw[-1]), up, retreat_height / lift_speed + 1.0, open_width, up)
+    segment(
+        "retreat",
+        line(up, r.yaw[-1], turn=placing),
+        up,
+        retreat_height / lift_speed + 1.0,
+        open_width,
+        up,
+    )
 
     cube = np.asarray(rec["cube"])
     timestep = float(model.opt.timestep)
@@ -573,4 +777,11 @@ def run_pick_place(
         place_target=target,
         lift_height_command=float(lift_height),
         tolerance=float(tolerance),
+        cube_yaw=cube_yaw,
+        place_yaw=place_yaw,
+        grasp_yaw=grasp_yaw,
+        hand_place_yaw=hand_place_yaw,
+        grasp_position_error=grasp_position_error,
+        grasp_angle_error=grasp_angle,
+        reach_angle_error=reach_angle,
     )
