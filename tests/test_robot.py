@@ -18,6 +18,7 @@ from lsdtorch.experiments.pick_place import demo_path as pick_place_demo_path
 from lsdtorch.robot import (
     PANDA_HOME,
     JointSpacePolicy,
+    down_quaternion,
     load_panda,
     load_robot,
     panda_urdf_path,
@@ -310,6 +311,81 @@ def test_save_load_round_trip(panda, home):
     fresh.load_state_dict(policy.state_dict())
     assert torch.equal(fresh(q), expected)
     assert "robot._extra_state" in policy.state_dict()
+
+
+class Decay(nn.Module):
+    """Stand-in tangent controller: ``r_dot = -r``."""
+
+    def forward(self, r):
+        return -r
+
+
+def _turn(goal_yaw: float):
+    """An orientation policy with the tangent flow ``r_dot = -r`` on the rotation vector from
+    the goal (the tool pointing down at ``goal_yaw``)."""
+    from lsdtorch.models import Energy, GaussianRBF, StablePolicy
+    from lsdtorch.models.orientation import OrientationPolicy
+
+    V = Energy(GaussianRBF(torch.zeros(1, 3, dtype=F64), 1.0))
+    box = [[-4.0] * 3, [4.0] * 3]
+    tangent = StablePolicy(V, Decay(), goal=[0.0] * 3, workspace=box, sigma=0.1)
+    return OrientationPolicy(tangent, goal=down_quaternion(goal_yaw), order="wxyz")
+
+
+def test_down_quaternion_points_down_at_the_yaw():
+    from lsdtorch.models.rotations import quaternion_to_matrix
+
+    yaws = torch.tensor([-2.0, -0.7, 0.0, 0.4, 1.5], dtype=F64)
+    R = quaternion_to_matrix(down_quaternion(yaws))
+    torch.testing.assert_close(yaw_of(R), yaws, atol=1e-12, rtol=0)
+    down = torch.tensor([0.0, 0.0, -1.0], dtype=F64).expand(5, 3)
+    torch.testing.assert_close(R[..., :, 2], down, atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        R[2], torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=F64)), atol=1e-12, rtol=0
+    )
+
+
+def test_orientation_policy_turns_the_tool(panda, home):
+    """With ``orientation_policy`` the tool's angular velocity is that policy's ω at the tool
+    quaternion (J θ̇ = (v, ω) away from limits and the speed cap), and the tool arrives at its
+    goal orientation, re-targeted by setting its goal."""
+    from lsdtorch.models.rotations import matrix_to_quaternion, quaternion_angle
+
+    turn = _turn(0.3)
+    policy = JointSpacePolicy(Attractor([0.45, 0.05, 0.2]), panda, orientation_policy=turn)
+    q = home + 0.02
+    p, R, J = panda.kinematics(q[None])
+    twist = (J @ policy(q)[None, :, None])[0, :, 0]
+    w = turn(matrix_to_quaternion(R, "R"))[0]
+    torch.testing.assert_close(twist[3:], w, atol=1e-9, rtol=0)
+    torch.testing.assert_close(twist[:3], -2.0 * (p[0] - policy.goal), atol=1e-9, rtol=0)
+    for yaw in (0.3, -0.6):
+        turn.goal = down_quaternion(yaw)
+        out = policy.rollout(home, dt=0.02, n_steps=400)
+        R_end = panda.forward_kinematics(out.q[-1])[1]
+        angle = quaternion_angle(matrix_to_quaternion(R_end, "R"), down_quaternion(yaw))
+        # r_dot = -r for 8 s from 0.3 or 0.6 rad: e^-8 of it, 1e-4 and 2e-4 rad
+        assert float(angle) < math.radians(0.05)
+        assert float((out.position[-1] - policy.goal).norm()) < 1e-4
+        assert float(out.yaw[-1]) == pytest.approx(yaw, abs=1e-3)
+    with pytest.raises(ConfigError, match="orientation_policy: expected yaw_model=None"):
+        JointSpacePolicy(
+            Attractor([0.5, 0.0, 0.1]), panda, yaw_model=RadialYaw(), orientation_policy=turn
+        )
+    with pytest.raises(ConfigError, match="orientation_policy: expected an OrientationPolicy"):
+        JointSpacePolicy(Attractor([0.5, 0.0, 0.1]), panda, orientation_policy=nn.Linear(4, 3))
+
+
+def test_orientation_policy_saves_and_loads(panda, home, tmp_path):
+    import lsdtorch
+
+    policy = JointSpacePolicy(Attractor([0.45, 0.05, 0.2]), panda, orientation_policy=_turn(0.3))
+    q = torch.stack([home, home + 0.1])
+    path = tmp_path / "turn.lsd"
+    lsdtorch.save(policy, path)
+    loaded = lsdtorch.load(path, classes=[Attractor, Decay])
+    assert torch.equal(loaded(q), policy(q))
+    torch.testing.assert_close(loaded.orientation_policy.goal, down_quaternion(0.3))
 
 
 def test_to_float32(panda, home):
