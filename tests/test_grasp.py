@@ -180,6 +180,94 @@ def test_run_pick_place_argument_errors(mujoco, robot, model, policies):
         sim.run_pick_place(*args, model=bare, carry_height=None)
 
 
+# -- rotated cubes -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def hand_turn():
+    """The certified orientation policy of the hand (fit_hand_orientation, 2 s)."""
+    from lsdtorch.experiments import pick_place as pp
+
+    fitted = pp.fit_hand_orientation()
+    assert fitted.verified and fitted.certificate.degrees > 90.0  # measured 166.8
+    return fitted.policy
+
+
+@pytest.fixture(scope="module")
+def rotated(model, policies, hand_turn):
+    """Straight-line pick and place of cubes turned by 34 and -40 deg, set down at -29 and
+    +23 deg, the hand turned by the orientation policy; the first descends from 9 cm."""
+    pick, place = policies
+    runs = []
+    for cube_yaw, place_yaw, approach in ((0.6, -0.5, 0.09), (-0.7, 0.4, None)):
+        runs.append(
+            sim.run_pick_place(
+                pick,
+                place,
+                [*CUBE, 0.025],
+                [*PLACE, 0.025],
+                model=model,
+                reach_time=4.0,
+                place_time=4.0,
+                lift_height=0.1,
+                retreat_height=0.05,
+                carry_height=None,
+                cube_yaw=cube_yaw,
+                place_yaw=place_yaw,
+                orientation=hand_turn,
+                approach_height=approach,
+            )
+        )
+    return runs
+
+
+def test_nearest_yaw_uses_the_cubes_symmetry():
+    assert sim.CUBE_SYMMETRY == pytest.approx(np.pi / 2)
+    for yaw, near, expected in ((80.0, 0.0, -10.0), (-50.0, 0.0, 40.0), (30.0, 100.0, 120.0)):
+        got = np.degrees(sim.nearest_yaw(np.radians(yaw), np.radians(near)))
+        assert got == pytest.approx(expected, abs=1e-9)
+
+
+def test_rotated_cubes_grasped_at_their_orientation(rotated, hand_turn):
+    """The hand arrives at the grasp orientation (pointing down at the cube's yaw) within
+    1 deg (measured 0.06 and 0.14 deg), the TCP within 2 mm of the cube's centre (0.4 mm),
+    and the grasp holds: both pads on the cube through the carry, no other contact."""
+    for r, cube_yaw in zip(rotated, (0.6, -0.7), strict=True):
+        assert r.cube_yaw == cube_yaw and r.grasp_yaw == pytest.approx(cube_yaw)  # from yaw 0
+        assert r.grasp_angle_error < 1.0, r.summary()
+        assert r.grasp_position_error < 2e-3, r.summary()
+        reach = r.phase == sim.PICK_PLACE_PHASES.index("reach")
+        assert np.abs(r.cube_position[reach] - r.cube_start).max() < 1e-3  # not pushed
+        assert r.lifted and r.held > 0.99
+        assert r.unwanted_contact_steps == 0 and r.unwanted_pairs == ()
+    np.testing.assert_allclose(hand_turn.goal, [0.0, 1.0, 0.0, 0.0])  # the argument's goal kept
+    assert list(rotated[0].segments) == list(sim.PICK_PLACE_PHASES)  # with the descent
+    assert "descend" not in rotated[1].segments
+    assert rotated[0].segments["reach"].position[-1, 2] == pytest.approx(0.09, abs=2e-3)
+
+
+def test_rotated_cubes_set_down_at_the_place_yaw(rotated):
+    """Set down within 1 cm (measured 1.4 mm) and 2 deg of the place yaw (0.2 deg), standing."""
+    for r, place_yaw in zip(rotated, (-0.5, 0.4), strict=True):
+        assert r.place_yaw == place_yaw
+        assert r.place_error < 0.01 and abs(r.place_yaw_error) < 2.0, r.summary()
+        assert r.released and r.standing and r.success
+        summary = r.summary()
+        assert summary["cube_yaw"] == pytest.approx(np.degrees(r.cube_yaw))
+        assert summary["place_yaw_error"] == r.place_yaw_error
+
+
+def test_rotated_argument_errors(model, policies):
+    pick, place = policies
+    args = (pick, place, [*CUBE, 0.025], [*PLACE, 0.025])
+    with pytest.raises(ConfigError, match="orientation: expected an OrientationPolicy"):
+        sim.run_pick_place(*args, model=model, carry_height=None, orientation=pick)
+    with pytest.raises(ConfigError, match="cube_yaw: expected a finite angle"):
+        sim.run_pick_place(*args, model=model, carry_height=None, cube_yaw=float("nan"))
+    with pytest.raises(ConfigError, match="place_yaw: expected a finite angle"):
+        sim.run_pick_place(*args, model=model, carry_height=None, place_yaw="left")
+    with pytest.raises(ValueError, match="approach_height"):
+        sim.run_pick_place(*args, model=model, carry_height=None, approach_height=-0.1)
+
+
 # -- the learned policies ----------------------------------------------------------------------
 def test_learned_pick_and_place_centre_cell(mujoco, robot):
     """The centre novel goals of the example's grids, short segments (5 s reach, 5 s place):

@@ -386,6 +386,11 @@ def test_orientation_policy_saves_and_loads(panda, home, tmp_path):
     loaded = lsdtorch.load(path, classes=[Attractor, Decay])
     assert torch.equal(loaded(q), policy(q))
     torch.testing.assert_close(loaded.orientation_policy.goal, down_quaternion(0.3))
+    # a policy saved before the attribute existed has none: the yaw law, as before
+    plain = JointSpacePolicy(Attractor([0.45, 0.05, 0.2]), panda)
+    expected = plain(q)
+    del plain.orientation_policy
+    assert torch.equal(plain(q), expected)
 
 
 def test_to_float32(panda, home):

@@ -311,9 +311,10 @@ class JointSpacePolicy(Resolver):
         qb = q.reshape(-1, self.robot.n_dof)  # (B, n_dof)
         p, R, J = self.robot.kinematics(qb)
         v, x = self._task_velocity(p)
-        if self.orientation_policy is not None:
+        turn = getattr(self, "orientation_policy", None)  # none in files saved before it
+        if turn is not None:
             quat = matrix_to_quaternion(R.to(torch.float64), "R")  # (B, 4) w-first
-            w = self.orientation_policy(quat).to(p)  # (B, 3), world frame
+            w = turn(quat).to(p)  # (B, 3), world frame
         else:
             w = orientation_velocity(R, self._desired_yaw(x), self.gain_yaw, self.gain_tilt)
         qdot = self._joint_velocity(qb, torch.cat([v, w], dim=-1), J)
