@@ -228,7 +228,7 @@ def test_nearest_yaw_uses_the_cubes_symmetry():
 
 def test_rotated_cubes_grasped_at_their_orientation(rotated, hand_turn):
     """The hand arrives at the grasp orientation (pointing down at the cube's yaw) within
-    1 deg (measured 0.06 and 0.14 deg), the TCP within 2 mm of the cube's centre (0.4 mm),
+    1 deg (measured 0.06 and 0.09 deg), the TCP within 2 mm of the cube's centre (0.4 mm),
     and the grasp holds: both pads on the cube through the carry, no other contact."""
     for r, cube_yaw in zip(rotated, (0.6, -0.7), strict=True):
         assert r.cube_yaw == cube_yaw and r.grasp_yaw == pytest.approx(cube_yaw)  # from yaw 0
@@ -245,7 +245,8 @@ def test_rotated_cubes_grasped_at_their_orientation(rotated, hand_turn):
 
 
 def test_rotated_cubes_set_down_at_the_place_yaw(rotated):
-    """Set down within 1 cm (measured 1.4 mm) and 2 deg of the place yaw (0.2 deg), standing."""
+    """Set down within 1 cm (measured 1.4 and 0.7 mm) and 2 deg of the place yaw (0.22 and
+    0.09 deg), standing."""
     for r, place_yaw in zip(rotated, (-0.5, 0.4), strict=True):
         assert r.place_yaw == place_yaw
         assert r.place_error < 0.01 and abs(r.place_yaw_error) < 2.0, r.summary()
