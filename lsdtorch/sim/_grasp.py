@@ -554,9 +554,7 @@ def run_pick_place(
         )
     if approach_height is not None:
         check_positive(approach_height, "approach_height")
-        if 2 not in pick.position_dims and (
-            pick.position_model is None or 2 in pick.position_dims
-        ):
+        if 2 not in pick.position_dims and (pick.position_model is None or 2 in pick.position_dims):
             raise ConfigError(
                 "approach_height: expected a pick policy whose height is a dependent dimension "
                 "(position_model) or part of its task (position_dims with 2)"
