@@ -328,7 +328,8 @@ def fit_hand_orientation(
     elif overrides:
         config = FitConfig(**{**config.to_dict(), **overrides})
     goal = down_quaternion(0.0)
-    recordings, times = [], []
+    recordings: list[torch.Tensor] = []
+    times: list[torch.Tensor] = []
     for d in demos:
         turn = np.asarray(d.yaw - d.yaw[-1], dtype=float)
         if not 1e-3 < float(np.abs(turn).max()) < math.pi - 0.1:
