@@ -368,7 +368,7 @@ def rotated_main(args, backend) -> None:
                 f"{'yes' if turn.verified else 'NO'}), re-targeted to the grasp and the place "
                 "orientation. "
             )
-            + "Reach 8 s ending {100 * APPROACH_HEIGHT:.0f} cm up, descent at "
+            + f"Reach 8 s ending {100 * APPROACH_HEIGHT:.0f} cm up, descent at "
             "<= 5 cm/s, close, lift 20 cm, place 10 s (height floored at 7 cm), lower, open, "
             f"retreat. Training {train_seconds:.1f} s; {len(results)} episodes in "
             f"{seconds:.0f} s.",
