@@ -7,8 +7,8 @@ one measurably ended:
 
 1. ``reach``: the learned pick policy to the pick goal, gripper open (the fingers straddle
    the cube, the TCP at its centre); with ``approach_height`` it ends that high above the
-   cube instead (the pick's height floored there), and
-1b. ``descend``: straight down onto the cube (at ``lower_speed``);
+   cube instead (the pick's height floored there), followed by ``descend``: straight
+   down onto the cube at ``lower_speed``;
 2. ``close``: the arm held, the gripper closed, until the finger distance settles (it
    changes less than ``settle_width`` over 0.12 s) or ``close_time`` passes;
 3. ``lift``: straight up by ``lift_height`` at ``lift_speed`` (a speed-capped linear
@@ -153,7 +153,9 @@ class PickPlaceResult:
     """The hand's yaw goal at the grasp (rad): ``cube_yaw`` modulo 90 degrees, nearest the
     hand's yaw at the start."""
     hand_place_yaw: float = 0.0
-    """The hand's yaw goal while placing (rad): sets the cube down at ``place_yaw``."""
+    """The hand's yaw goal while placing (rad): sets the cube down at ``place_yaw`` (the
+    orientation policy's goal; without one only reported, the place policy's yaw law
+    turns the hand)."""
     grasp_position_error: float = math.nan
     """Distance of the TCP to the cube's start centre when the hand arrived at the grasp
     pose (end of ``descend``, or of ``reach`` without one), before the close (m)."""
