@@ -101,7 +101,11 @@ def sphere_row(name: str, max_angle: float, n_starts: int) -> dict:
         geo.append(geodesic_distance(roll, pts))
     geo_deg = math.degrees(float(torch.cat(geo).mean()))
     rep = verify_orientation(
-        res.policy, tangent=res.fit.verification, horizon=res.data.horizon, n_starts=n_starts
+        res.policy,
+        tangent=res.fit.verification,
+        certificate=res.certificate,
+        horizon=res.data.horizon,
+        n_starts=n_starts,
     )
     return {
         "motion": name,
@@ -151,7 +155,11 @@ def pose_row(pair: str, n_starts: int) -> dict:
     pose = res.policy
     ori = pose.orientation
     rep = verify_orientation(
-        ori, tangent=res.orientation.fit.verification, horizon=horizon, n_starts=n_starts
+        ori,
+        tangent=res.orientation.fit.verification,
+        certificate=res.orientation.certificate,
+        horizon=horizon,
+        n_starts=n_starts,
     )
     # eq. 20: the rotation vector regressed on the goal-relative position
     t1 = time.perf_counter()

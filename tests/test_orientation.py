@@ -505,3 +505,17 @@ def test_goal_can_move():
             policy.goal = 2 * new
     finally:
         policy.goal = old
+
+
+def test_verify_orientation_takes_the_fits_certificate():
+    """The fit's certified angle is reused (not proved again) and gives the report a
+    fresh proof gives; anything else is a clear error."""
+    res = _fitted()
+    kwargs = dict(tangent=res.fit.verification, horizon=res.data.horizon, n_starts=50)
+    again = verify_orientation(res.policy, **kwargs)
+    reused = verify_orientation(res.policy, certificate=res.certificate, **kwargs)
+    assert reused.certificate is res.certificate
+    assert again.certificate.angle == reused.certificate.angle
+    assert again.converged == reused.converged == 50
+    with pytest.raises(ConfigError, match="certificate: expected a CutCertificate"):
+        verify_orientation(res.policy, certificate=1.0, **kwargs)

@@ -356,6 +356,7 @@ def verify_orientation(
     dt: float | None = None,
     tangent: bool | VerificationReport = True,
     cells_per_axis: int | None = None,
+    certificate: CutCertificate | None = None,
     **verify_kwargs,
 ) -> OrientationReport:
     """The certificate of a manifold policy, with independent rollouts on the manifold.
@@ -380,10 +381,19 @@ def verify_orientation(
         Run :func:`~lsdtorch.verify_policy` on the tangent policy (``True``, its
         ``verify_kwargs`` passed on), skip it (``False``), or a report already made (e.g.
         the fit's).
+    certificate : CutCertificate, optional
+        The certified angle already proved for this policy (the fit's,
+        ``result.certificate``: the same cells, so the same bound); default: proved here
+        (:func:`certify_angle` with ``cells_per_axis``).
     """
     t0 = time.perf_counter()
     tp = _tangent(policy)
-    cert = certify_angle(policy, cells_per_axis)
+    if certificate is not None and not isinstance(certificate, CutCertificate):
+        raise ConfigError(
+            f"certificate: expected a CutCertificate (e.g. the fit's result.certificate), "
+            f"got {type(certificate).__name__}"
+        )
+    cert = certificate or certify_angle(policy, cells_per_axis)
     stated = cert.angle if max_angle is None else float(max_angle)
     if not 0 < stated <= math.pi:
         raise ConfigError(
