@@ -50,8 +50,8 @@ from lsdtorch.cli import main, parse_value  # noqa: E402
 from lsdtorch.obstacles import Obstacles, load_obstacles  # noqa: E402
 
 CASES: list[tuple[str, str, str, object]] = []  # (group, name, expect, fn)
-LIGHT = dict(verbose=False, verify_starts=0, verify_refine=1)
-CLI_LIGHT = ["--quiet", "--no-dtw", "--set", "verify_starts=0", "--set", "verify_refine=1"]
+LIGHT = dict(verbose=False, verify_starts=0, verify_subdivision=1)
+CLI_LIGHT = ["--quiet", "--no-dtw", "--set", "verify_starts=0", "--set", "verify_subdivision=1"]
 
 
 def case(group: str, name: str, expect: str = "error"):
@@ -560,9 +560,9 @@ def _(c):
     rollout(Ctx.policy, X, -0.1, 10)
 
 
-@case("api", "verify_policy refine=0")
+@case("api", "verify_policy subdivision=0")
 def _(c):
-    verify_policy(Ctx.policy, refine=0)
+    verify_policy(Ctx.policy, subdivision=0)
 
 
 @case("api", "verify_policy n_starts<0")
@@ -1019,7 +1019,7 @@ def _(c):
 def _(c):
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
-        fit(tiny(), verify_starts=0, verify_refine=1)
+        fit(tiny(), verify_starts=0, verify_subdivision=1)
     if "IQP" in err.getvalue() or "\r" in err.getvalue():
         raise Silent(f"stderr: {err.getvalue()[:100]!r}")
     return "stderr empty of bars"

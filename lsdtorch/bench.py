@@ -549,17 +549,14 @@ def _check_overrides(method: str, overrides: dict | None) -> dict:
             )
         return overrides
     from .learn import FitConfig
+    from .learn.config import field_name
 
     if "stability" in overrides:
         raise ConfigError(
             "overrides: 'stability' is set by the method (lsd-iqp or unconstrained), not by an override"
         )
-    unknown = set(overrides) - set(FitConfig.__dataclass_fields__)
-    if unknown:
-        raise ConfigError(
-            f"overrides: unknown FitConfig fields {sorted(unknown)}; valid: {sorted(FitConfig.__dataclass_fields__)}"
-        )
-    FitConfig(**{k: v for k, v in overrides.items() if k != "verbose"})  # range checks
+    overrides = {field_name(k): v for k, v in overrides.items()}  # renamed fields: new names
+    FitConfig().with_overrides({k: v for k, v in overrides.items() if k != "verbose"})
     return overrides
 
 

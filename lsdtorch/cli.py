@@ -98,6 +98,7 @@ def _config_overrides(args, fields: dict | None = None) -> dict:
     """``--set`` items typed by ``fields`` (name -> annotation; default FitConfig's)."""
     from .exceptions import ConfigError
 
+    fitting = fields is None  # FitConfig's fields (else a baseline's options)
     if fields is None:
         from .learn import FitConfig
 
@@ -107,6 +108,10 @@ def _config_overrides(args, fields: dict | None = None) -> dict:
         if "=" not in item:
             raise UsageError(f"--set: expected NAME=VALUE, got {item!r}")
         k, v = (part.strip() for part in item.split("=", 1))
+        if k not in fields and fitting:
+            from .learn.config import RENAMED, field_name
+
+            k = field_name(k) if k in RENAMED else k
         if k not in fields:
             raise ConfigError(f"--set: unknown field {k!r}; valid: {', '.join(sorted(fields))}")
         out[k] = parse_value(k, v, fields[k]) if fields[k] else _loose(v)
@@ -366,7 +371,7 @@ def _verify_stable(args, path, policy) -> int:
     report = verify_policy(
         policy,
         eps=eps,
-        refine=args.resolution,
+        subdivision=args.resolution,
         n_starts=args.starts,
         seed=args.seed,
         search=search,
@@ -396,7 +401,7 @@ def _verify_manifold(args, path, policy) -> int:
         n_starts=args.starts,
         seed=args.seed,
         horizon=horizon,
-        refine=args.resolution,
+        subdivision=args.resolution,
         search=args.search or getattr(tp, "search", "auto"),
         samples=args.samples,
         verbose=not args.quiet,

@@ -18,7 +18,7 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 SMALL = dict(
     energy_centers=8,
     controller_centers=8,
-    verify_refine=1,
+    verify_subdivision=1,
     verify_starts=16,
     verbose=False,
 )

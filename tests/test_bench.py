@@ -19,8 +19,8 @@ from lsdtorch.cli import main
 from lsdtorch.exceptions import ConfigError
 
 SHAPES = ["Line", "Multi_Models_1"]
-LIGHT = ["--set", "verify_starts=16", "--set", "verify_refine=2"]
-LIGHT_OVERRIDES = {"verify_starts": 16, "verify_refine": 2}
+LIGHT = ["--set", "verify_starts=16", "--set", "verify_subdivision=2"]
+LIGHT_OVERRIDES = {"verify_starts": 16, "verify_subdivision": 2}
 SEDS_LIGHT = {"max_iter": 20, "subsample": 20}
 CLFDM_LIGHT = {"max_iter": 30, "restarts": 1, "energy_subsample": 20, "n_asymmetric": 1}
 
@@ -116,7 +116,7 @@ def test_refined_row_carries_the_refinement(capsys):
 @pytest.mark.parametrize(
     ("method", "overrides"),
     [
-        ("unconstrained", {"verify_starts": 0, "verify_refine": 2}),
+        ("unconstrained", {"verify_starts": 0, "verify_subdivision": 2}),
         ("seds", SEDS_LIGHT),
         ("clf-dm", CLFDM_LIGHT),
     ],
@@ -169,7 +169,7 @@ def test_bad_method_and_options():
     assert METHODS == ("lsd-iqp", "unconstrained", "seds", "clf-dm")
     with pytest.raises(ConfigError, match="jobs: expected a positive integer"):
         bench(["Line"], jobs=0, verbose=False)
-    with pytest.raises(ConfigError, match="unknown FitConfig fields"):
+    with pytest.raises(ConfigError, match="unknown FitConfig field 'nope'"):
         bench_shape("Line", overrides={"nope": 1})
     with pytest.raises(ConfigError, match="unknown SEDS options"):
         bench_shape("Line", "seds", overrides={"eps": 1.0})

@@ -137,7 +137,7 @@ def test_bad_config(field, value, match):
 
 
 def test_unknown_override_lists_fields():
-    with pytest.raises(ConfigError, match="unknown FitConfig fields.*epsilon"):
+    with pytest.raises(ConfigError, match="unknown FitConfig field .epsilon."):
         fit(linear_system_demos(), epsilon=1.0)
 
 
@@ -206,3 +206,35 @@ def test_conflicting_rows_names_the_rows_that_conflict():
     assert [k for k, _, _ in out] == ["pair"]
     kind, count, relaxed = out[0]
     assert count >= 1 and 0.5 < relaxed <= 2.0 + 1e-6
+
+
+def test_renamed_grid_fields_warn_and_still_work():
+    """'refine' names only the trajectory refinement: the grid factors' old names
+    (grid_refine, verify_refine, verify_policy(refine=)) are accepted for one release with
+    a DeprecationWarning, through every override path; both names at once are an error."""
+    from lsdtorch import verify_policy
+    from lsdtorch.cli import _config_overrides
+
+    with pytest.warns(DeprecationWarning, match="'grid_refine' is now 'grid_subdivision'"):
+        config = FitConfig(grid_refine=3)
+    assert config.grid_subdivision == 3
+    with pytest.warns(DeprecationWarning, match="'verify_refine' is now 'verify_subdivision'"):
+        assert config.verify_refine == config.verify_subdivision == 4
+    with pytest.warns(DeprecationWarning):
+        assert FitConfig().with_overrides({"verify_refine": 2}).verify_subdivision == 2
+    with pytest.raises(ConfigError, match="either 'grid_refine' or 'grid_subdivision'"):
+        FitConfig(grid_refine=2, grid_subdivision=2)
+    with pytest.raises(ConfigError, match="unknown FitConfig field 'grid_refin'"):
+        FitConfig().with_overrides({"grid_refin": 2})
+
+    class Args:
+        set = ["grid_refine=3", "refine=2"]
+        eps, quiet = None, True
+
+    with pytest.warns(DeprecationWarning):
+        assert _config_overrides(Args()) == {"grid_subdivision": 3, "refine": 2, "verbose": False}
+    policy = fitted("Multi_Models_1").policy
+    with pytest.warns(DeprecationWarning, match="'refine' is now 'subdivision'"):
+        old = verify_policy(policy, refine=2, n_starts=0)
+    new = verify_policy(policy, subdivision=2, n_starts=0)
+    assert old.grid_nodes == new.grid_nodes and old.verified == new.verified

@@ -63,7 +63,7 @@ def tiny_fit():
             Demonstrations(_tiny_positions(), dt=0.025),
             verbose=False,
             verify_starts=0,
-            verify_refine=1,
+            verify_subdivision=1,
         )
 
 
@@ -116,7 +116,7 @@ def test_fits_end_in_a_result_or_a_clear_error(fields):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            r = fit(demos, verbose=False, verify_starts=0, verify_refine=1, **fields)
+            r = fit(demos, verbose=False, verify_starts=0, verify_subdivision=1, **fields)
         except LSDError:
             return
     assert isinstance(r, FitResult) and isinstance(r.verified, bool)

@@ -108,7 +108,7 @@ def _planted(offset: float):
 
 def test_a_minimum_planted_just_outside_the_workspace_is_found():
     policy = _planted(1.3)  # outside the box [-1, 1]^2: the old checks only looked inside
-    report = verify_policy(policy, eps=0.1, refine=1, n_starts=0)
+    report = verify_policy(policy, eps=0.1, subdivision=1, n_starts=0)
     assert not report.verified
     assert report.spurious_minima, report.summary()
     found = torch.tensor(report.spurious_minima, dtype=F64)
@@ -118,7 +118,7 @@ def test_a_minimum_planted_just_outside_the_workspace_is_found():
     clean.energy_model.weights.data[1] = 0.0  # the pit removed: verified on all of R^n
     # u = x climbs V; the law's descent at sigma = 0.1 brings the far starts (10x the box) in
     # at about 0.2 |z| per unit of time: a horizon of 5 (rollouts up to 100) covers them
-    assert verify_policy(clean, eps=0.1, refine=1, n_starts=16, horizon=5.0).verified
+    assert verify_policy(clean, eps=0.1, subdivision=1, n_starts=16, horizon=5.0).verified
 
 
 def test_starts_far_away_and_in_the_padded_box_reach_the_goal():

@@ -27,7 +27,7 @@ from lsdtorch.exceptions import ConfigError, MissingDependencyError
 ROOT = Path(__file__).resolve().parents[1]
 SHAPES = ["Line", "Multi_Models_1"]
 #: a small grid and a light verification: the code paths of the default, little work
-SMALL = {"energy_centers": 8, "controller_centers": 8, "verify_refine": 1, "verify_starts": 16}
+SMALL = {"energy_centers": 8, "controller_centers": 8, "verify_subdivision": 1, "verify_starts": 16}
 SETUPS: list[int] = []
 
 

@@ -40,7 +40,7 @@ def _fit(tag: str):
                 "error", category=UserWarning
             )  # an unverified fit fails the tests
             result = fit(
-                demos, obstacles=obstacles, verbose=False, verify_starts=0, verify_refine=2
+                demos, obstacles=obstacles, verbose=False, verify_starts=0, verify_subdivision=2
             )
         _FITS[tag] = (demos, obstacles, result)
     return _FITS[tag]
@@ -141,7 +141,7 @@ def test_no_spurious_minimum_on_the_feasible_grid(layout):
     demos, obstacles, result = layout
     policy, rep = result.policy, result.verification
     assert rep.grid_minima == 0 and rep.spurious_minima == []
-    eps = rep.grid_eps * 2 / float(policy.frame.length)  # training spacing (verify_refine=2)
+    eps = rep.grid_eps * 2 / float(policy.frame.length)  # training spacing (verify_subdivision=2)
     grid = Workspace(*policy._region).grid(torch.zeros(2, dtype=torch.float64), eps)  # canonical
     feasible = policy.barrier.obstacles.feasible_mask(grid.points)
     values = policy.energy_model(grid.points)

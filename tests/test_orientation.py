@@ -313,7 +313,7 @@ def test_certified_angle_of_the_bowl_and_a_planted_minimum():
     )
     from lsdtorch.check import verify_policy
 
-    report = verify_policy(bad.tangent, eps=0.2, refine=1, n_starts=16, horizon=0.5)
+    report = verify_policy(bad.tangent, eps=0.2, subdivision=1, n_starts=16, horizon=0.5)
     assert not report.verified and report.spurious_minima
     found = torch.tensor(report.spurious_minima, dtype=D)
     assert float((found - torch.tensor([1.5, 0.0], dtype=D)).norm(dim=-1).min()) < 0.2

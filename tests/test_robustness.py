@@ -29,7 +29,7 @@ from lsdtorch._validation import budget, memory_budget
 from lsdtorch.cli import main, parse_value
 from lsdtorch.obstacles import Obstacles, ObstacleWarning, load_obstacles
 
-LIGHT = dict(verbose=False, verify_starts=0, verify_refine=1)
+LIGHT = dict(verbose=False, verify_starts=0, verify_subdivision=1)
 
 
 def tiny_positions(n_steps: int = 40) -> np.ndarray:

@@ -23,7 +23,7 @@ from lsdtorch._files import atomic_write, check_outputs, save_torch, write_text
 from lsdtorch.checkpoint import read_config
 from lsdtorch.cli import main
 
-LIGHT = dict(verbose=False, verify_starts=0, verify_refine=1)
+LIGHT = dict(verbose=False, verify_starts=0, verify_subdivision=1)
 
 
 def tiny_positions(n_steps: int = 40) -> np.ndarray:

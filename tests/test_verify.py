@@ -99,7 +99,7 @@ class FunctionModule(torch.nn.Module):
 
 def test_discrete_minima_without_a_minimum_of_v_are_counted_not_failed():
     policy = _trough_policy()
-    report = verify_policy(policy, eps=0.1, refine=1, n_starts=0, search="grid")
+    report = verify_policy(policy, eps=0.1, subdivision=1, n_starts=0, search="grid")
     assert report.grid_minima > 0, report.summary()  # the trough's nodes
     assert report.grid_minima_confirmed == 0 and report.spurious_minima == [], report.summary()
     assert report.verified, report.summary()
@@ -115,7 +115,7 @@ def test_discrete_minima_without_a_minimum_of_v_are_counted_not_failed():
     broken = StablePolicy(
         dug, FunctionModule(lambda z: -dug.grad(z)), policy.goal, policy.workspace, sigma=0.01
     )
-    report = verify_policy(broken, eps=0.1, refine=1, n_starts=0, search="grid")
+    report = verify_policy(broken, eps=0.1, subdivision=1, n_starts=0, search="grid")
     assert report.grid_minima_confirmed >= 1 and not report.verified, report.summary()
     found = torch.tensor(report.spurious_minima)
     assert float((found - pit).norm(dim=-1).min()) < 0.05

@@ -30,7 +30,7 @@ over the feasible states only (nodes and minima inside an obstacle do not count;
 are drawn outside the obstacles, in the region), and three more are made:
 
 6. eq. (6) ``grad V . N < 0`` and eq. (7) ``f . N > 0`` (base controller) at boundary
-   samples every ``eps / (2 refine)``;
+   samples every ``eps / (2 subdivision)``;
 7. no rollout state (nor RK4 stage point) lies inside an obstacle, with steps no
    longer than the barrier's ``max_step``;
 8. the descent of ``V`` by the full policy, runtime barrier included, at the feasible
@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, cast
@@ -311,7 +312,7 @@ def verify_policy(
     policy: StablePolicy,
     *,
     eps: float | None = None,
-    refine: int = 4,
+    subdivision: int = 4,
     n_starts: int = 256,
     seed: int = 0,
     horizon: float | None = None,
@@ -323,6 +324,7 @@ def verify_policy(
     certificate: str = "auto",
     rollouts: str = "dopri5",
     verbose: bool = False,
+    refine: int | None = None,
 ) -> VerificationReport:
     """Check a policy's certificate (see the module docstring).
 
@@ -333,12 +335,13 @@ def verify_policy(
     ----------
     policy : StablePolicy
     eps : float, optional
-        The training grid spacing (data units); the check grid is ``eps / refine``.
+        The training grid spacing (data units); the check grid is ``eps / subdivision``.
         Default: the policy's (``policy.grid_eps``).  A check grid with fewer than
         :data:`MIN_NODES_PER_AXIS` nodes along the region's longest side is refused
         (:class:`~lsdtorch.exceptions.ConfigError`): it could not mean anything.
-    refine : int
-        Positive.
+    subdivision : int
+        Positive: how many times finer than ``eps`` the check grid is (``refine=`` until
+        24 Dec 2026, still accepted with a ``DeprecationWarning``).
     n_starts : int
         Random rollout starts in ``region``; a quarter as many again in the training box
         grown by half its size on every side, and a quarter at up to ten times its size.
@@ -380,8 +383,16 @@ def verify_policy(
     -------
     VerificationReport
     """
+    if refine is not None:  # the old name of subdivision
+        warnings.warn(
+            "verify_policy: 'refine' is now 'subdivision' ('refine' names only the trajectory "
+            "refinement); the old name goes in the next release",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        subdivision = refine
     _check_verify_args(
-        policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse, samples
+        policy, eps, subdivision, n_starts, seed, horizon, tol, region, search, coarse, samples
     )
     check_choice(certificate, "certificate", ("auto", "cells", "near"))
     check_choice(rollouts, "rollouts", ("dopri5", "rk4"))
@@ -390,7 +401,9 @@ def verify_policy(
     t0 = time.perf_counter()
     bar = progress(2 + n_starts, "verification", verbose, "check")  # + rollouts, once drawn
     with bar:
-        setting = _setting(policy, eps, refine, region, search, certificate, seed, coarse, samples)
+        setting = _setting(
+            policy, eps, subdivision, region, search, certificate, seed, coarse, samples
+        )
         minima = _minima_check(setting)
         bar.update(1)
         descent, fld = _descent_check(setting)
@@ -422,7 +435,7 @@ class _Setting:
     L: float  # the frame's length and time units
     T: float
     eps_c: float  # the training grid spacing, canonical
-    refine: int
+    subdivision: int
     ws: Workspace  # the checked region, canonical
     obstacles: Obstacles | None
     barrier: Any
@@ -435,7 +448,9 @@ class _Setting:
     depth: int  # and how often they are halved
 
 
-def _setting(policy, eps, refine, region, search, certificate, seed, coarse, samples) -> _Setting:
+def _setting(
+    policy, eps, subdivision, region, search, certificate, seed, coarse, samples
+) -> _Setting:
     frame = policy.frame
     L, T = float(frame.length), float(frame.time)
     if eps is None:
@@ -452,10 +467,10 @@ def _setting(policy, eps, refine, region, search, certificate, seed, coarse, sam
         obstacles = None
     search = resolve_search(search, policy.n, obstacles is not None)
     certificate = certificate if obstacles is None else "cells"
-    depth = 4 + max(refine - 1, 0).bit_length()
+    depth = 4 + max(subdivision - 1, 0).bit_length()
     grid = None
     if search == "grid":
-        grid = ws.grid(torch.zeros(policy.n, dtype=torch.float64), eps_c / refine, unit=L)
+        grid = ws.grid(torch.zeros(policy.n, dtype=torch.float64), eps_c / subdivision, unit=L)
         z, size = grid.points, eps_c
     else:  # the certificate covers the discrete check; descent at random states
         gen = torch.Generator().manual_seed(seed + 1)
@@ -467,7 +482,7 @@ def _setting(policy, eps, refine, region, search, certificate, seed, coarse, sam
         size, depth = eps_c * 2**coarse, depth + coarse
     feasible = None if obstacles is None else obstacles.feasible_mask(z.to(obstacles.vertices))
     return _Setting(
-        policy, L, T, eps_c, refine, ws, obstacles, barrier, search, certificate, z, feasible,
+        policy, L, T, eps_c, subdivision, ws, obstacles, barrier, search, certificate, z, feasible,
         grid, size, depth,
     )  # fmt: skip
 
@@ -607,7 +622,7 @@ class _ObstacleChecks:
 
 def _obstacle_check(s: _Setting, fld: _Field) -> _ObstacleChecks:
     policy, barrier, ws = s.policy, s.barrier, s.ws
-    pts, nrm = sample_boundary(barrier.obstacles, s.eps_c / (2 * s.refine))
+    pts, nrm = sample_boundary(barrier.obstacles, s.eps_c / (2 * s.subdivision))
     keep = ws.contains(pts.to(ws.lower))
     pts, nrm = pts[keep].to(ws.lower), nrm[keep].to(ws.lower)
     grad = policy.energy_model.grad(pts)
@@ -766,12 +781,12 @@ class _NoEntryWatch(nn.Module):
         return self.policy(x)
 
 
-MIN_NODES_PER_AXIS = 8  # a check grid (eps / refine) coarser than this cannot mean anything
+MIN_NODES_PER_AXIS = 8  # a check grid (eps / subdivision) coarser than this cannot mean anything
 MIN_SAMPLES = 1000  # adaptive search: random states where descent is checked
 
 
 def _check_verify_args(
-    policy, eps, refine, n_starts, seed, horizon, tol, region, search, coarse, samples
+    policy, eps, subdivision, n_starts, seed, horizon, tol, region, search, coarse, samples
 ):
     """:func:`verify_policy`'s arguments, validated (types, ranges, meaningful resolution)."""
     from .._validation import check_integer, check_positive
@@ -782,7 +797,7 @@ def _check_verify_args(
             f"policy: expected an lsdtorch StablePolicy (e.g. fit(...).policy), "
             f"got {type(policy).__name__}"
         )
-    check_integer(refine, "refine", minimum=1)
+    check_integer(subdivision, "subdivision", minimum=1)
     check_integer(n_starts, "n_starts", minimum=0)
     check_integer(seed, "seed", minimum=-(2**63))
     check_integer(coarse, "coarse", minimum=0)
@@ -796,11 +811,11 @@ def _check_verify_args(
             raise ShapeError(f"region: expected a tensor of shape (2, {policy.n}), got {got}")
         Workspace(region[0], region[1])  # finite, lower < upper
     side = float((policy.workspace[1] - policy.workspace[0]).max())
-    if eps is not None and eps / refine > side / MIN_NODES_PER_AXIS:
+    if eps is not None and eps / subdivision > side / MIN_NODES_PER_AXIS:
         raise ConfigError(
-            f"eps: the check grid eps / refine = {eps / refine:.4g} gives fewer than "
+            f"eps: the check grid eps / subdivision = {eps / subdivision:.4g} gives fewer than "
             f"{MIN_NODES_PER_AXIS} nodes along the workspace's longest side {side:.4g}; "
-            f"expected eps <= {side * refine / MIN_NODES_PER_AXIS:.4g} (or a larger refine)"
+            f"expected eps <= {side * subdivision / MIN_NODES_PER_AXIS:.4g} (or a larger subdivision)"
         )
     has_obstacles = getattr(policy, "barrier", None) is not None
     if samples < MIN_SAMPLES and resolve_search(search, policy.n, has_obstacles) != "grid":

@@ -70,8 +70,8 @@ PHASES = ("pick", "place")
 FAST_CONFIG = dict(
     energy_centers=6,
     controller_centers=8,
-    grid_refine=1,
-    verify_refine=1,
+    grid_subdivision=1,
+    verify_subdivision=1,
     verify_starts=16,
     verbose=False,
 )

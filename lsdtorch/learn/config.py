@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import warnings
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from typing import Any
 
 from .._validation import check_bool, check_choice, check_fraction, check_positive
 from ..check.grid import SEARCHES
@@ -18,8 +22,10 @@ __all__ = [
     "CENTERS",
     "CERTIFICATES",
     "PARTNERS",
+    "RENAMED",
     "FitConfig",
     "centers_per_axis",
+    "field_name",
     "resolve_centers",
 ]
 
@@ -139,9 +145,10 @@ class FitConfig:
         of its ``P`` (so it is scale-free): the energy's keeps the RBFs with little data
         support near zero (a smooth ``V`` whose certificate is cheap), the controller's
         only regularises PIQP.
-    grid_refine : int
-        After the grid is clean, the loop also checks a grid ``grid_refine`` times finer and
-        the local minima of ``V`` found by Newton descent between the nodes.
+    grid_subdivision : int
+        After the grid is clean, the loop also checks a grid ``grid_subdivision`` times
+        finer and the local minima of ``V`` found by Newton descent between the nodes
+        (``grid_refine`` until 24 Dec 2026: still accepted, with a ``DeprecationWarning``).
     max_iter : int
         Cap on the QP solves per stage.
     partners : {"auto", "demos", "goal"}
@@ -159,7 +166,7 @@ class FitConfig:
     search : {"auto", "grid", "adaptive"}
         How violations are searched (``docs/method.md``, "Searching without the full
         grid").  ``"grid"``: the paper's full ``eps``-grid (Algorithms 2 and 3), then
-        the ``grid_refine``-times finer grid, then the cell certificate between the nodes.
+        the ``grid_subdivision``-times finer grid, then the cell certificate between the nodes.
         ``"adaptive"``: no full grid -- the energy's critical points are bracketed by
         the Lipschitz cell certificate started on cells ``2**coarse`` times coarser
         than ``eps`` and refined only where ``grad V`` is small, and the controller's
@@ -176,8 +183,10 @@ class FitConfig:
     max_cuts : int
         Descent rows (eq. 5) added per controller iteration: the most violated ones
         (relative to their margin) when more break it.  Keeps the QP to the rows that bind.
-    verify_refine : int
-        The independent verification grid is ``verify_refine`` times finer than ``eps``.
+    verify_subdivision : int
+        The independent verification grid is ``verify_subdivision`` times finer than
+        ``eps`` (``verify_refine`` until 24 Dec 2026, still accepted with a warning).
+        "refine" now names only the trajectory refinement (``refine``, ``refine_*``).
     verify_starts : int
         Rollouts from random starts in the constraint region for the verification.
     verify_search : {"auto", "grid", "adaptive"}
@@ -270,14 +279,14 @@ class FitConfig:
     approach_time: float = 0.1
     energy_ridge: float = 0.05
     controller_ridge: float = 3e-5
-    grid_refine: int = 2
+    grid_subdivision: int = 2
     max_iter: int = 50
     partners: str = "auto"
     search: str = "auto"
     coarse: int = 2
     point_budget: int = 20000
     max_cuts: int = 1000
-    verify_refine: int = 4
+    verify_subdivision: int = 4
     verify_starts: int = 256
     verify_search: str = "auto"
     seed: int = 0
@@ -331,7 +340,13 @@ class FitConfig:
         for name in ("energy_centers", "controller_centers"):
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, integer=True)
-        for name in ("grid_refine", "max_iter", "verify_refine", "point_budget", "max_cuts"):
+        for name in (
+            "grid_subdivision",
+            "max_iter",
+            "verify_subdivision",
+            "point_budget",
+            "max_cuts",
+        ):
             check_positive(getattr(self, name), name, integer=True)
         for name in ("coarse", "refine", "refine_energy"):
             check_positive(getattr(self, name), name, integer=True, allow_zero=True)
@@ -387,3 +402,74 @@ class FitConfig:
     def to_dict(self) -> dict:
         """Plain dict (for reports and saved files)."""
         return asdict(self)
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> FitConfig:
+        """A copy with the fields of ``overrides`` replaced: the one override path of
+        ``fit(**overrides)``, ``lsdtorch train/bench --set NAME=VALUE`` and the bench.
+
+        Names are checked (:func:`field_name`: an unknown one is a
+        :class:`~lsdtorch.exceptions.ConfigError` listing the valid ones, a renamed one
+        is accepted with a ``DeprecationWarning``) and values by the constructor.
+        """
+        changes = {field_name(k, stacklevel=3): v for k, v in overrides.items()}
+        return FitConfig(**{**self.to_dict(), **changes})
+
+    @property
+    def grid_refine(self) -> int:
+        """Deprecated name of :attr:`grid_subdivision`."""
+        _warn_renamed("grid_refine", 3)
+        return self.grid_subdivision
+
+    @property
+    def verify_refine(self) -> int:
+        """Deprecated name of :attr:`verify_subdivision`."""
+        _warn_renamed("verify_refine", 3)
+        return self.verify_subdivision
+
+
+#: Fields renamed on 24 Dec 2026 (old -> new): the old names are accepted, with a
+#: ``DeprecationWarning``, until the next release.
+RENAMED = {"grid_refine": "grid_subdivision", "verify_refine": "verify_subdivision"}
+
+
+def _warn_renamed(old: str, stacklevel: int) -> None:
+    warnings.warn(
+        f"FitConfig: {old!r} is now {RENAMED[old]!r} ('refine' names only the trajectory "
+        f"refinement); the old name goes in the next release",
+        DeprecationWarning,
+        stacklevel=stacklevel,
+    )
+
+
+def field_name(name: str, *, stacklevel: int = 2) -> str:
+    """A :class:`FitConfig` field's name from a user's ``name``: itself, or the new name
+    of a renamed field (:data:`RENAMED`, with a ``DeprecationWarning``); an unknown name
+    is a :class:`~lsdtorch.exceptions.ConfigError` listing the valid ones."""
+    if name in RENAMED:
+        _warn_renamed(name, stacklevel + 1)
+        return RENAMED[name]
+    if name not in FitConfig.__dataclass_fields__:
+        raise ConfigError(
+            f"overrides: unknown FitConfig field {name!r}; valid: "
+            f"{', '.join(sorted(FitConfig.__dataclass_fields__))}"
+        )
+    return name
+
+
+def _init_with_renamed(init):
+    """The dataclass ``__init__``, taking the renamed fields' old names too."""
+
+    @functools.wraps(init)
+    def __init__(self, *args, **kwargs):
+        for old, new in RENAMED.items():
+            if old in kwargs:
+                if new in kwargs:
+                    raise ConfigError(f"{old}: expected either {old!r} or {new!r}, got both")
+                _warn_renamed(old, 3)
+                kwargs[new] = kwargs.pop(old)
+        init(self, *args, **kwargs)
+
+    return __init__
+
+
+FitConfig.__init__ = _init_with_renamed(FitConfig.__init__)  # type: ignore[method-assign]

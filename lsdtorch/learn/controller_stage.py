@@ -214,7 +214,7 @@ class ControllerSearch:
 def descent_points(problem: Problem, level: int) -> torch.Tensor:
     """Where eq. (5) is checked (goal-relative, feasible only), ``level`` 0 first, then 1.
 
-    Grid search: the ``eps``-grid, then the ``grid_refine``-times finer grid.  Adaptive:
+    Grid search: the ``eps``-grid, then the ``grid_subdivision``-times finer grid.  Adaptive:
     a grid over the region at :func:`~lsdtorch.learn.problem.budget_spacing`, then
     ``point_budget / 2`` uniform random states (seeded by ``config.seed``; with data
     centres half of them round the demonstrations, :func:`~lsdtorch.learn.data_bases.near_data_samples`).
@@ -225,7 +225,7 @@ def descent_points(problem: Problem, level: int) -> torch.Tensor:
         pts = (
             problem.grid.points
             if level == 0
-            else region.grid(goal, problem.eps / c.grid_refine).points
+            else region.grid(goal, problem.eps / c.grid_subdivision).points
         )
     elif level == 0:
         pts = region.grid(goal, budget_spacing(region, problem.eps, c.point_budget)).points

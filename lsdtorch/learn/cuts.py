@@ -192,8 +192,8 @@ class BoundaryRows:
     ``row(points, normals) -> (M, n_vars)`` gives ``R`` with ``R theta = grad V . N``
     (energy, ``sign=+1``: cut ``R theta <= -delta``) or ``f . N`` (controller,
     ``sign=-1``: cut ``-R theta <= -delta``).  Level 0 samples the boundary every
-    ``eps / 2``, level 1 every ``eps / (4 grid_refine)`` (rows are cheap; the verification
-    checks every ``eps / (2 verify_refine)``); only samples in the constraint region count.
+    ``eps / 2``, level 1 every ``eps / (4 grid_subdivision)`` (rows are cheap; the verification
+    checks every ``eps / (2 verify_subdivision)``); only samples in the constraint region count.
     """
 
     def __init__(self, problem: Problem, row, sign: float = 1.0):
@@ -205,7 +205,7 @@ class BoundaryRows:
             s = self.problem
             assert s.obstacles is not None  # boundary rows exist only with obstacles
             pts, nrm = sample_boundary(
-                s.obstacles, s.eps / (2 if level == 0 else 4 * s.config.grid_refine)
+                s.obstacles, s.eps / (2 if level == 0 else 4 * s.config.grid_subdivision)
             )
             keep = s.region.contains(pts + s.demos.goal.to(pts))  # the constraint region only
             pts, nrm = pts[keep], nrm[keep]

@@ -142,7 +142,7 @@ class EnergySearch:
     1. the grid (Algorithm 2, vectorised; feasible nodes only) and eq. (6) on the
        obstacle boundaries;
     2. the goal is a strict minimum: ``lambda_min(Hess V(0)) >= hessian_margin / L``;
-    3. grid search only: a grid ``grid_refine`` times finer (and finer boundary samples);
+    3. grid search only: a grid ``grid_subdivision`` times finer (and finer boundary samples);
     4. minima anywhere in ``R^n`` (the Lipschitz cell certificate over the region and the
        ball beyond which the bowl dominates, :meth:`~lsdtorch.models.Energy.bowl_radius`,
        and Newton descent), with a slope floor in the adaptive search (which has no fine
@@ -162,7 +162,7 @@ class EnergySearch:
         if self.grid_search:
             assert problem.grid is not None  # built for search="grid"
             self.coarse = GridValues(energy, problem.grid, problem.feasible, problem.rank)
-            self.fine = GridValues.finer(energy, problem, problem.eps / c.grid_refine)
+            self.fine = GridValues.finer(energy, problem, problem.eps / c.grid_subdivision)
             self.cell_size, self.depth = problem.eps, 4
         else:  # a grid within the point budget; cells 2**coarse times wider, refined that many more times
             spacing = budget_spacing(problem.region, problem.eps, c.point_budget)
@@ -192,7 +192,9 @@ class EnergySearch:
         if len(cuts):
             return cuts
         if self.grid_search:
-            cuts = grid_cuts(self.fine(), th, self.delta / c.grid_refine, "fine grid", self.stats)
+            cuts = grid_cuts(
+                self.fine(), th, self.delta / c.grid_subdivision, "fine grid", self.stats
+            )
             if self.boundary is not None:
                 cuts = cuts.merge(
                     self.boundary.cuts(th, 1, c.obstacle_margin, "fine boundary (eq. 6)")
@@ -213,8 +215,8 @@ class EnergySearch:
     def between_nodes_cuts(self) -> Cuts:
         """Cuts at the local minima of ``V`` anywhere in the cells (cell certificate + Newton).
 
-        Each cut asks ``V`` to fall by ``delta / grid_refine`` from a minimum to a point
-        ``eps / grid_refine`` away down the partner order (:func:`~lsdtorch.learn.cuts.step_down`).
+        Each cut asks ``V`` to fall by ``delta / grid_subdivision`` from a minimum to a point
+        ``eps / grid_subdivision`` away down the partner order (:func:`~lsdtorch.learn.cuts.step_down`).
         With the adaptive search's slope floor, states farther than ``eps`` from the
         goal where ``||grad V|| < energy_margin`` get the cut ``d . grad V >= 2 energy_margin``
         (``d``: the current ascent direction, or away from the goal where ``grad V`` vanishes).
@@ -265,13 +267,13 @@ class EnergySearch:
             ]  # minima inside an obstacle do not matter
         if len(bad) == 0:
             return slope
-        delta = self.delta / c.grid_refine
+        delta = self.delta / c.grid_subdivision
 
         def cuts(partner: torch.Tensor, kind: str, fallback: Cuts | None = None) -> Cuts:
             G = energy.value_features(partner) - energy.value_features(bad)
             return Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad), fallback).merge(slope)
 
-        partner, goalward = step_down(problem, bad, problem.eps / c.grid_refine)
+        partner, goalward = step_down(problem, bad, problem.eps / c.grid_subdivision)
         if goalward is None:
             return cuts(partner, "between nodes")
         return cuts(partner, "between nodes", cuts(goalward, "between nodes (towards the goal)"))

@@ -227,12 +227,7 @@ def fit(
     """
     config, workspace = _check_fit_args(demos, config, workspace, obstacles)
     if overrides:
-        unknown = set(overrides) - set(FitConfig.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(
-                f"overrides: unknown FitConfig fields {sorted(unknown)}; valid: {sorted(FitConfig.__dataclass_fields__)}"
-            )
-        config = FitConfig(**{**config.to_dict(), **overrides})
+        config = config.with_overrides(overrides)
     t0 = time.perf_counter()
     with torch.no_grad():
         problem, frame, energy, e_report = _best_energy(demos, config, workspace, obstacles)
@@ -249,7 +244,7 @@ def fit(
     def verify(policy):
         return verify_policy(
             policy,
-            refine=config.verify_refine,
+            subdivision=config.verify_subdivision,
             eps=problem.eps * float(frame.length),
             n_starts=config.verify_starts,
             seed=config.seed,
