@@ -321,6 +321,38 @@ def test_certified_angle_of_the_bowl_and_a_planted_minimum():
     assert not m.verified and m.converged < m.starts
 
 
+def test_adaptive_cells_certify_as_much_as_the_uniform_grid():
+    """``certify_angle`` refines its cells only where a bound is in doubt: on the bowl, a
+    planted well and a fitted SO(3) policy it certifies at least the uniform finest grid's
+    level and angle (here the same to 1e-12), with fewer cells."""
+    from lsdtorch.check.orientation import _certify
+
+    class Decay(torch.nn.Module):
+        def forward(self, u):
+            return -u
+
+    box = [[-4.0, -4.0], [4.0, 4.0]]
+    policies = []
+    for centre, weights in (([0.0, 0.0], [1.0, 0.0]), ([1.5, 0.0], [1.0, -4.0])):
+        energy = Energy(
+            GaussianRBF(torch.tensor([centre], dtype=D), 0.3), torch.tensor(weights, dtype=D)
+        )
+        tangent = StablePolicy(energy, Decay(), goal=[0.0, 0.0], workspace=box, sigma=0.1)
+        policies.append((SpherePolicy(tangent, [0.0, 0.0, 1.0]), 256))
+    policies.append((_fitted().policy, 48))
+    for policy, m in policies:
+        uniform = _certify(policy, m, 0, 8192)
+        adaptive = certify_angle(policy, m)
+        assert adaptive.level >= uniform.level - 1e-12 and adaptive.angle >= uniform.angle - 1e-12
+        torch.testing.assert_close(
+            torch.tensor([adaptive.level, adaptive.angle]),
+            torch.tensor([uniform.level, uniform.angle]),
+            rtol=1e-12,
+            atol=1e-12,
+        )
+        assert adaptive.cells < uniform.cells
+
+
 @pytest.mark.parametrize("manifold", ["S2", "SO3"])
 def test_manifold_rollouts_error_controlled_agree_with_rk4(manifold):
     """``sphere_converge``: the default error-controlled steps (renormalised every step)

@@ -101,45 +101,98 @@ def _tangent(policy):
 def certify_angle(policy, cells_per_axis: int | None = None, chunk: int = 8192) -> CutCertificate:
     """The certified angle ``θ_c`` of a manifold policy (module docstring).
 
+    The cells are refined where they decide something: a first grid of ``cells_per_axis /
+    2^k`` cells per axis (``k`` up to :data:`REFINEMENTS`), halved ``k`` times, only where
+    a bound is in doubt -- on the cut locus the cells whose lower bound is below the least
+    value of ``V`` found on it, inside the cells whose upper bound reaches the level.  The
+    result is at least as strong as the uniform grid of ``cells_per_axis`` per axis (the
+    same finest cells wherever the uniform grid's bounds would be read; elsewhere coarser
+    cells already prove more), for a fraction of the cells.
+
     Parameters
     ----------
     policy : OrientationPolicy or SpherePolicy
     cells_per_axis : int, optional
-        Default :data:`CELLS_PER_AXIS` for the tangent dimension (finer: a tighter bound,
-        ``cells_per_axis ** n`` cells).
+        The finest cells per axis; default :data:`CELLS_PER_AXIS` for the tangent
+        dimension (finer: a tighter bound).
     chunk : int
         States per energy evaluation.
     """
+    tangent = _tangent(policy)
+    m = cells_per_axis or CELLS_PER_AXIS.get(tangent.n, 32)
+    check_positive(m, "cells_per_axis", integer=True)
+    levels = 0
+    while levels < REFINEMENTS and m % 2 ** (levels + 1) == 0 and m >> (levels + 1) >= 4:
+        levels += 1
+    return _certify(policy, m, levels, chunk)
+
+
+#: The most halvings of :func:`certify_angle`'s first cells.
+REFINEMENTS = 5
+
+
+def _certify(policy, m: int, levels: int, chunk: int) -> CutCertificate:
+    """:func:`certify_angle` on cells of ``2π / m`` radians, from a first grid ``2^levels``
+    times coarser (``levels = 0``: the uniform grid)."""
     t0 = time.perf_counter()
     tangent = _tangent(policy)
-    n = tangent.n
-    m = cells_per_axis or CELLS_PER_AXIS.get(n, 32)
-    check_positive(m, "cells_per_axis", integer=True)
-    frame, energy = tangent.frame, tangent.energy_model
-    dtype = torch.float64
-    h = 2 * math.pi / m
-    axis = -math.pi + h * (torch.arange(m, dtype=dtype) + 0.5)
-    centres = torch.cartesian_prod(*([axis] * n)).reshape(-1, n)  # (m^n, n)
-    d = 0.5 * h * math.sqrt(n)  # half diagonal, radians
-    L = float(frame.length)
-    radius = centres.norm(dim=-1)
-    lower_bounds, upper_bounds = [], []
-    for c in centres.split(chunk):
-        z = frame.to_canonical(c.to(frame.origin))
-        value, grad, _ = energy.derivatives(z)
-        H = energy.hessian_bound(z.to(dtype), d / L)  # over the cell's ball, canonical
-        g = grad.to(dtype).norm(dim=-1) / L  # |grad_u V|, per radian
-        curv = 0.5 * H / L**2 * d * d
-        lower_bounds.append(value.to(dtype) - g * d - curv)
-        upper_bounds.append(value.to(dtype) + g * d + curv)
-    lb, ub = torch.cat(lower_bounds), torch.cat(upper_bounds)
-    shell = (radius - math.pi).abs() <= d
-    level = float(lb[shell].min())
-    inner = (radius - d).clamp_min(0)  # the nearest radius of each cell
-    bad = ub >= level
-    angle = float(inner[bad].min()) if bad.any() else math.pi
-    angle = min(angle, math.pi)
-    return CutCertificate(angle, level, int(centres.shape[0]), time.perf_counter() - t0)
+    n, frame, energy = tangent.n, tangent.frame, tangent.energy_model
+    dtype, L = torch.float64, float(frame.length)
+    evaluated = 0
+
+    def bounds(c: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lower and upper bounds of ``V`` over the cells of centres ``c`` and side ``h``:
+        value, gradient and a bound of ``|Hess V|`` over the cell's ball."""
+        nonlocal evaluated
+        evaluated += len(c)
+        d = 0.5 * h * math.sqrt(n)  # half diagonal, radians
+        lows, highs = [], []
+        for part in c.split(chunk):
+            z = frame.to_canonical(part.to(frame.origin))
+            value, grad, _ = energy.derivatives(z)
+            H = energy.hessian_bound(z.to(dtype), d / L)  # over the cell's ball, canonical
+            spread = grad.to(dtype).norm(dim=-1) / L * d + 0.5 * H / L**2 * d * d
+            lows.append(value.to(dtype) - spread)
+            highs.append(value.to(dtype) + spread)
+        return torch.cat(lows), torch.cat(highs)
+
+    def halves(c: torch.Tensor, h: float) -> torch.Tensor:
+        """The ``2^n`` cells of side ``h / 2`` of each cell."""
+        signs = torch.cartesian_prod(*([torch.tensor([-1.0, 1.0], dtype=dtype)] * n))
+        return (c[:, None, :] + 0.25 * h * signs.reshape(-1, n)[None]).reshape(-1, n)
+
+    h0 = 2 * math.pi / (m >> levels)
+    axis = -math.pi + h0 * (torch.arange(m >> levels, dtype=dtype) + 0.5)
+    first = torch.cartesian_prod(*([axis] * n)).reshape(-1, n)
+
+    def on_shell(c: torch.Tensor, h: float) -> torch.Tensor:
+        return c[(c.norm(dim=-1) - math.pi).abs() <= 0.5 * h * math.sqrt(n)]
+
+    # the level: a lower bound of V over the cut locus |u| = π, by cells meeting it
+    cells, h = on_shell(first, h0), h0
+    shell_points = cells / cells.norm(dim=-1, keepdim=True) * math.pi
+    least = float(energy(frame.to_canonical(shell_points.to(frame.origin))).min())
+    cover = []
+    for k in range(levels + 1):
+        low, _ = bounds(cells, h)
+        doubt = low < least if k < levels else torch.ones_like(low, dtype=torch.bool)
+        cover.append(low[~doubt] if k < levels else low)
+        if k < levels:
+            cells, h = on_shell(halves(cells[doubt], h), h / 2), h / 2
+    level = float(torch.cat(cover).min())
+    # the angle: the nearest radius of a cell where V may reach the level
+    cells, h = first[first.norm(dim=-1) - 0.5 * h0 * math.sqrt(n) < math.pi], h0
+    angle = math.pi
+    for k in range(levels + 1):
+        _, high = bounds(cells, h)
+        bad = cells[high >= level]
+        inner = (bad.norm(dim=-1) - 0.5 * h * math.sqrt(n)).clamp_min(0)
+        if k == levels:
+            angle = min(float(inner.min()), math.pi) if len(bad) else math.pi
+        else:
+            cells, h = halves(bad[inner < math.pi], h), h / 2
+            cells = cells[cells.norm(dim=-1) - 0.5 * h * math.sqrt(n) < math.pi]
+    return CutCertificate(angle, level, evaluated, time.perf_counter() - t0)
 
 
 def random_starts(policy, count: int, max_angle: float, seed: int = 0) -> torch.Tensor:
