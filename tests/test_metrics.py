@@ -95,3 +95,27 @@ def test_demonstrations_with_their_own_steps_roll_out_as_one_batch(gen):
         rollout(
             Spiral(), torch.zeros(2, 2, dtype=torch.float64), torch.ones(3, 5, dtype=torch.float64)
         )
+
+
+class _Bowl(torch.nn.Module):
+    """A planted policy whose energy is ``|x|^2`` (only ``energy`` is read)."""
+
+    def energy(self, x):
+        return (x * x).sum(-1)
+
+
+def test_energy_climb_of_a_demonstration_that_first_moves_away():
+    """Along a demonstration that goes out from radius 1 to 2 and then into the goal,
+    ``V = |x|^2`` climbs 3 and falls 4: a climb of 3/7; straight in, none."""
+    from lsdtorch.check.metrics import energy_climb
+
+    out = torch.linspace(1.0, 2.0, 11, dtype=torch.float64)
+    back = torch.linspace(2.0, 0.0, 21, dtype=torch.float64)[1:]
+    r = torch.cat([out, back])
+    away = torch.stack([r, torch.zeros_like(r)], -1)
+    straight = torch.stack([back, torch.zeros_like(back)], -1)
+    d = Demonstrations([away, straight], dt=0.1, goal=[0.0, 0.0], smooth=None)
+    got = energy_climb(_Bowl(), d)
+    torch.testing.assert_close(
+        got, torch.tensor([3 / 7, 0.0], dtype=torch.float64), rtol=1e-12, atol=1e-12
+    )

@@ -36,6 +36,7 @@ from .rollout import rollout
 __all__ = [
     "Scores",
     "dtw_distance",
+    "energy_climb",
     "path_distance",
     "quad_areas",
     "reproduce",
@@ -127,6 +128,30 @@ def _at_goal(policy: nn.Module, goal: torch.Tensor | None):
         yield
     finally:
         policy.goal = before
+
+
+def energy_climb(policy: nn.Module, demos: Demonstrations) -> torch.Tensor:
+    """How much the policy's energy *rises* along each demonstration, shape ``(n_demos,)``.
+
+    The climbs of ``V`` between consecutive demonstration points over its total variation,
+    ``sum_t max(0, V_{t+1} - V_t) / sum_t |V_{t+1} - V_t|`` (0 when ``V`` never rises along
+    the demonstration, 1/2 when it climbs as much as it falls).  Where ``V`` rises the
+    descent law must turn the flow off the demonstration, so a demonstration with a
+    climb cannot be followed from its own start.  ``policy`` needs ``energy(x)`` (data
+    coordinates, :meth:`~lsdtorch.models.StablePolicy.energy`); demonstrations with goals
+    of their own are measured with the policy moved to each goal.
+    """
+    out = []
+    shared = demos.shared_goal
+    with torch.no_grad():
+        for k in range(demos.n_demos):
+            with _at_goal(policy, None if shared else demos.goals[k]):
+                x = demos.demonstration(k)
+                dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), x.dtype)
+                dv = policy.energy(x.to(dtype)).to(torch.float64).diff()
+            total = dv.abs().sum()
+            out.append(dv.clamp_min(0).sum() / total if total > 0 else total)
+    return torch.stack(out)
 
 
 def path_distance(reproductions: list[torch.Tensor], demos: Demonstrations) -> torch.Tensor:

@@ -1,0 +1,226 @@
+"""The approach path from new starts (issue 25): does the flow follow the demonstrated path?
+
+For each configuration (``--config NAME=JSON``, ``FitConfig`` overrides; by default the
+presets below) on one file of demonstrations (``--npz``, default the recorded drawer
+pushes) or LASA motions (``--shapes``):
+
+* the fit on all demonstrations: learning and verification seconds, verified, the path
+  distance (symmetric Hausdorff, :func:`~lsdtorch.check.metrics.path_distance`) of each
+  reproduction and the energy's climb along each demonstration
+  (:func:`~lsdtorch.check.metrics.energy_climb`: 0 when ``V`` decreases along it);
+* the same policy with parts of the descent law turned off, to say which part moves the
+  flow off the path: ``law off`` (the stage-2 controller alone, ``policy.project = False``)
+  and ``step bound off`` (the law without its discrete-time step bound, ``law.dt = 0``).
+  Neither is a policy to run: they attribute the error;
+* with ``--folds N``, leave one demonstration out for the first ``N``: the held-out
+  demonstration's path distance (a start no fitted demonstration began at) against the
+  in-sample ones, verified, seconds.
+
+    PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/approach_path.py --folds 5 \\
+        --json outputs/approach/drawer.json
+    PYTHONPATH=. python benchmarks/approach_path.py --shapes Angle,Worm --folds 3 \\
+        --config default={} --config grid-uncapped='{"search": "grid", "energy_cap": "inf"}'
+    python benchmarks/approach_path.py --markdown outputs/approach/drawer.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from lsdtorch import fit, load_lasa
+from lsdtorch.check.metrics import energy_climb, path_distance, reproduce
+from lsdtorch.datasets import Demonstrations, load_npz
+
+DRAWER = "../shared/data/drawer_push_demos.npz"  # from the repository root of /work/main
+
+#: The configurations measured in docs/benchmarks.md ("The drawer's approach path").
+PRESETS = {
+    "default": {},
+    # the full eps-grid search (no slope floor; cuts down the demonstration potential) and
+    # no RBF weight cap: V decreases along the drawer demonstrations
+    "grid-uncapped": {"search": "grid", "energy_cap": math.inf, "energy_ridge": 0.001},
+}
+
+
+def subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
+    """Demonstrations ``keep`` of ``demos``, each at its own goal, as they are (no smoothing)."""
+    own = {} if demos.shared_goal else {"goals": demos.goals[keep]}
+    return Demonstrations(
+        [demos.demonstration(k) for k in keep],
+        times=[demos.times[k] for k in keep],
+        **(own or {"goal": demos.goal}),
+        smooth=None,
+    )
+
+
+def paths(policy, demos: Demonstrations) -> list[float]:
+    return [float(v) for v in path_distance(reproduce(policy, demos), demos)]
+
+
+def attribute(policy, demos: Demonstrations) -> dict:
+    """Path distances with the law off and with its step bound off (the policy restored)."""
+    out = {}
+    policy.project = False
+    try:
+        out["path_law_off"] = paths(policy, demos)
+    finally:
+        policy.project = True
+    dt = policy.law.dt.clone()
+    policy.law.dt.zero_()
+    try:
+        out["path_step_bound_off"] = paths(policy, demos)
+    finally:
+        policy.law.dt.copy_(dt)
+    return out
+
+
+def one_fit(demos: Demonstrations, overrides: dict) -> tuple[object, dict]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = fit(demos, **overrides)
+    row = dict(
+        verified=bool(r.verified),
+        seconds=r.seconds,
+        verify_seconds=r.verify_seconds,
+        energy_iterations=r.energy.iterations,
+    )
+    return r.policy, row
+
+
+def measure(demos: Demonstrations, overrides: dict, folds: int) -> dict:
+    policy, row = one_fit(demos, overrides)
+    row["path"] = paths(policy, demos)
+    row["climb"] = [float(v) for v in energy_climb(policy, demos)]
+    row.update(attribute(policy, demos))
+    loo = []
+    for k in range(min(folds, demos.n_demos)):
+        train = subset(demos, [j for j in range(demos.n_demos) if j != k])
+        held = subset(demos, [k])
+        p, fold = one_fit(train, overrides)
+        fold.update(
+            held_out=k,
+            path_held_out=paths(p, held)[0],
+            path_in_sample=sum(paths(p, train)) / train.n_demos,
+            climb_held_out=float(energy_climb(p, held)[0]),
+        )
+        loo.append(fold)
+    if loo:
+        row["loo"] = loo
+        row["path_held_out"] = sum(f["path_held_out"] for f in loo) / len(loo)
+        row["path_in_sample"] = sum(f["path_in_sample"] for f in loo) / len(loo)
+        row["loo_verified"] = [sum(f["verified"] for f in loo), len(loo)]
+        row["loo_seconds"] = [f["seconds"] + f["verify_seconds"] for f in loo]
+    return row
+
+
+def _mean(v: list[float]) -> float:
+    return sum(v) / len(v)
+
+
+def markdown(doc: dict) -> str:
+    head = (
+        "| motion | config | verified | learning + verification s | path, mean (max) | "
+        "V's climb, mean (max) | law off | step bound off | held out / in sample (ratio) | "
+        "folds verified | fold s, median |"
+    )
+    lines = [head, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in doc["rows"]:
+
+        def pm(v):
+            return f"{_mean(v):.3g} ({max(v):.3g})"
+
+        cells = [
+            r["motion"],
+            r["config"],
+            "yes" if r["verified"] else "**no**",
+            f"{r['seconds']:.1f} + {r['verify_seconds']:.1f}",
+            pm(r["path"]),
+            pm(r["climb"]),
+            f"{_mean(r['path_law_off']):.3g}",
+            f"{_mean(r['path_step_bound_off']):.3g}",
+        ]
+        if "loo" in r:
+            ratio = r["path_held_out"] / r["path_in_sample"]
+            secs = sorted(r["loo_seconds"])
+            cells += [
+                f"{r['path_held_out']:.3g} / {r['path_in_sample']:.3g} ({ratio:.2f}×)",
+                f"{r['loo_verified'][0]}/{r['loo_verified'][1]}",
+                f"{secs[len(secs) // 2]:.1f}",
+            ]
+        else:
+            cells += ["–", "–", "–"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _config(text: str) -> tuple[str, dict]:
+    name, _, body = text.partition("=")
+    if not body:
+        if name not in PRESETS:
+            raise SystemExit(
+                f"--config: expected NAME=JSON or one of {sorted(PRESETS)}, got {text!r}"
+            )
+        return name, PRESETS[name]
+    try:
+        ov = json.loads(body)
+    except json.JSONDecodeError as e:
+        raise SystemExit(
+            f"--config {name}: expected a JSON object of FitConfig fields, got {body!r}"
+        ) from e
+    return name, {k: (math.inf if v == "inf" else v) for k, v in ov.items()}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--npz", default=None, help=f"demonstrations (default {DRAWER})")
+    ap.add_argument("--shapes", default=None, help="comma-separated LASA names instead")
+    ap.add_argument("--config", action="append", default=[], help="NAME=JSON or a preset name")
+    ap.add_argument("--folds", type=int, default=0, help="held-out demonstrations per motion")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None, help="print the table of this --json file")
+    args = ap.parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(Path(args.markdown).read_text())))
+        return
+    configs = dict(_config(c) for c in args.config) if args.config else dict(PRESETS)
+    if args.shapes:
+        sets = [(name, load_lasa(name)) for name in args.shapes.split(",")]
+    else:
+        path = args.npz or DRAWER
+        sets = [(Path(path).stem, load_npz(path))]
+    torch.set_num_threads(1)
+    doc = {
+        "command": " ".join(["python", "benchmarks/approach_path.py", *sys.argv[1:]]),
+        "configs": {k: {f: str(v) for f, v in ov.items()} for k, ov in configs.items()},
+        "load_average_start": list(os.getloadavg()),
+        "rows": [],
+    }
+    t0 = time.perf_counter()
+    for motion, demos in sets:
+        for name, ov in configs.items():
+            row = dict(motion=motion, config=name, **measure(demos, ov, args.folds))
+            doc["rows"].append(row)
+            print(json.dumps({k: v for k, v in row.items() if k != "loo"}), flush=True)
+            if args.json:
+                Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+                Path(args.json).write_text(json.dumps(doc, indent=1))
+    doc["wall_seconds"] = time.perf_counter() - t0
+    doc["load_average_end"] = list(os.getloadavg())
+    if args.json:
+        Path(args.json).write_text(json.dumps(doc, indent=1))
+    print(markdown(doc))
+
+
+if __name__ == "__main__":
+    main()
