@@ -14,7 +14,9 @@ pushes) or LASA motions (``--shapes``):
   Neither is a policy to run: they attribute the error;
 * with ``--folds N``, leave one demonstration out for the first ``N``: the held-out
   demonstration's path distance (a start no fitted demonstration began at) against the
-  in-sample ones, verified, seconds.
+  in-sample ones, verified, seconds;
+* ``3× as long``: the path distance of rollouts three times the demonstration's
+  duration (a flow on the path but too slow reaches the end of it there).
 
     PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/approach_path.py --folds 5 \\
         --json outputs/approach/drawer.json
@@ -37,7 +39,8 @@ from pathlib import Path
 import torch
 
 from lsdtorch import fit, load_lasa
-from lsdtorch.check.metrics import energy_climb, path_distance, reproduce
+from lsdtorch.check.metrics import _at_goal, energy_climb, path_distance, reproduce
+from lsdtorch.check.rollout import rollout
 from lsdtorch.datasets import Demonstrations, load_npz
 
 DRAWER = "../shared/data/drawer_push_demos.npz"  # from the repository root of /work/main
@@ -64,6 +67,20 @@ def subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
 
 def paths(policy, demos: Demonstrations) -> list[float]:
     return [float(v) for v in path_distance(reproduce(policy, demos), demos)]
+
+
+def slow_paths(policy, demos: Demonstrations, repeat: int = 3) -> list[float]:
+    """Path distances of Euler rollouts ``repeat`` times as long as each demonstration
+    (same steps): a flow that follows the path too slowly reaches its end here."""
+    out = []
+    with torch.no_grad():
+        for k, dt in enumerate(demos.dts()):
+            x = demos.demonstration(k)
+            with _at_goal(policy, None if demos.shared_goal else demos.goals[k]):
+                y = rollout(policy, x[0], dt.repeat(repeat), method="euler")
+            d = torch.cdist(y.to(torch.float64), x)
+            out.append(float(torch.maximum(d.min(0).values.max(), d.min(1).values.max())))
+    return out
 
 
 def attribute(policy, demos: Demonstrations) -> dict:
@@ -100,6 +117,7 @@ def measure(demos: Demonstrations, overrides: dict, folds: int) -> dict:
     policy, row = one_fit(demos, overrides)
     row["path"] = paths(policy, demos)
     row["climb"] = [float(v) for v in energy_climb(policy, demos)]
+    row["path_3x"] = slow_paths(policy, demos)
     row.update(attribute(policy, demos))
     loo = []
     for k in range(min(folds, demos.n_demos)):
@@ -129,10 +147,10 @@ def _mean(v: list[float]) -> float:
 def markdown(doc: dict) -> str:
     head = (
         "| motion | config | verified | learning + verification s | path, mean (max) | "
-        "V's climb, mean (max) | law off | step bound off | held out / in sample (ratio) | "
+        "V's climb, mean (max) | 3× as long | law off | step bound off | held out / in sample (ratio) | "
         "folds verified | fold s, median |"
     )
-    lines = [head, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [head, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["rows"]:
 
         def pm(v):
@@ -145,6 +163,7 @@ def markdown(doc: dict) -> str:
             f"{r['seconds']:.1f} + {r['verify_seconds']:.1f}",
             pm(r["path"]),
             pm(r["climb"]),
+            pm(r["path_3x"]) if "path_3x" in r else "–",
             f"{_mean(r['path_law_off']):.3g}",
             f"{_mean(r['path_step_bound_off']):.3g}",
         ]
