@@ -119,3 +119,32 @@ def test_energy_climb_of_a_demonstration_that_first_moves_away():
     torch.testing.assert_close(
         got, torch.tensor([3 / 7, 0.0], dtype=torch.float64), rtol=1e-12, atol=1e-12
     )
+
+
+def test_energy_climb_of_a_fitted_policy_and_its_retargeted_copies():
+    """The default fit's ``V`` falls along Multi_Models_1's demonstrations (measured: at
+    most 4.8e-4 of its variation climbs, the tolerance 1e-3); demonstrations moved to goals
+    of their own give the same climbs, the policy moved to each goal (``V`` is goal-relative)."""
+    from conftest import fitted
+
+    from lsdtorch import load_lasa
+    from lsdtorch.check.metrics import energy_climb
+
+    result = fitted("Multi_Models_1")
+    demos = load_lasa("Multi_Models_1")
+    climb = energy_climb(result.policy, demos)
+    assert climb.shape == (demos.n_demos,)
+    assert float(climb.max()) < 1e-3
+    shifts = torch.arange(demos.n_demos, dtype=torch.float64)[:, None] * torch.tensor(
+        [3.0, -2.0], dtype=torch.float64
+    )
+    goals = demos.goal + shifts
+    moved = Demonstrations(
+        [demos.demonstration(k) + shifts[k] for k in range(demos.n_demos)],
+        times=demos.times,
+        goals=goals,
+        smooth=None,
+    )
+    goal = result.policy.goal.clone()
+    torch.testing.assert_close(energy_climb(result.policy, moved), climb, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(result.policy.goal, goal, rtol=0, atol=0)  # restored
