@@ -22,6 +22,7 @@ Velocity RMSE
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
 
@@ -148,7 +149,8 @@ def energy_climb(policy: nn.Module, demos: Demonstrations) -> torch.Tensor:
             with _at_goal(policy, None if shared else demos.goals[k]):
                 x = demos.demonstration(k)
                 dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), x.dtype)
-                dv = policy.energy(x.to(dtype)).to(torch.float64).diff()
+                energy = cast(Callable[[torch.Tensor], torch.Tensor], policy.energy)
+                dv = energy(x.to(dtype)).to(torch.float64).diff()
             total = dv.abs().sum()
             out.append(dv.clamp_min(0).sum() / total if total > 0 else total)
     return torch.stack(out)
