@@ -302,7 +302,7 @@ def test_converge_validates(tiny_fit):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(refine=0), "refine: expected an integer >= 1"),
+        (dict(subdivision=0), "subdivision: expected an integer >= 1"),
         (dict(n_starts=-1), "n_starts"),
         (dict(eps="2"), "eps: expected a positive number"),
         (dict(eps=1e4), "fewer than 8 nodes"),
