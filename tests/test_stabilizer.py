@@ -89,6 +89,21 @@ def test_controller_base_matches_a_direct_stable_policy(gen):
     assert float(_descent_gap(wrapped, x).max()) <= 1e-12
 
 
+def test_round_a_policy_inherits_its_target_offset(gen):
+    """A base wrapped round a re-targetable policy is re-targeted alike: ``target = t``
+    puts the goal at ``t + target_offset`` (robot tasks whose object moves)."""
+    V = _energy()
+    direct = StablePolicy(V, _mlp(), goal=[0.0, 0.0], workspace=[[-3, -3], [3, 3]], sigma=SIGMA)
+    direct.target_offset = [0.0, 0.05]
+    wrapped = stabilize(_mlp(1), direct)
+    torch.testing.assert_close(wrapped.target_offset, direct.target_offset, rtol=0, atol=0)
+    wrapped.target = [1.0, 2.0]
+    torch.testing.assert_close(
+        wrapped.goal, torch.tensor([1.0, 2.05], dtype=torch.float64), rtol=0, atol=1e-15
+    )
+    assert float(direct.goal.abs().max()) == 0.0  # the source is left as it was
+
+
 def test_shapes_batched_chunked_and_unbatched(gen):
     V = _energy()
     policy = stabilize(_mlp(), V, sigma=SIGMA)

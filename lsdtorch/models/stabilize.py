@@ -61,8 +61,8 @@ def stabilize(
         data units in and out.
     energy : Energy or StablePolicy
         The energy ``V``.  From a fitted policy (``lsdtorch.fit(...).policy``) its frame
-        (units, axes), goal, boxes, descent law (margin, cap, floor, **rate**, speed bound,
-        ``dt``) and obstacle barrier are the defaults: any base wrapped
+        (units, axes), goal, target offset (``policy.target = t``), boxes, descent law
+        (margin, cap, floor, **rate**, speed bound, ``dt``) and obstacle barrier are the defaults: any base wrapped
         round a fitted policy inherits its arrival rate.  The energy is copied, so
         converting the result with ``.to()`` never touches the original.
     sigma : float, optional
@@ -225,6 +225,7 @@ def _around_policy(
         barrier=copy.deepcopy(source.barrier),
         base_frame=frame,
     )
+    policy.target_offset = source.target_offset  # ``policy.target = t`` re-targets it alike
     return policy
 
 
