@@ -6,15 +6,17 @@ arm's action is the change of the end-effector position over one control period,
 
 1. **A scripted expert** (:func:`expert_skills`): closed-loop velocity laws on the measured
    end-effector position ``x`` towards each skill's goal, the gripper set by the sequence.
-   ``reach`` and ``place`` come from above (the height to spare shrinks with the horizontal
-   distance, so the fingers never sweep the cubes), ``lift`` goes straight up.
+   ``reach`` comes from above (the height to spare shrinks with the horizontal distance, so
+   the fingers never sweep the cube), ``lift`` goes straight up; Stack's place is a
+   ``carry`` to 5 cm over cube B and a ``lower`` onto it, both straight.
 2. **5 demonstrations per task** (:func:`collect`): the expert's episodes on 5 seeds,
    recorded per moving skill as states ``x_k`` and the velocities ``v_k`` the expert
-   commanded, with the target each was recorded for (the cube, where the grasp ended, the
-   other cube): ``Demonstrations(..., targets=...)`` learns the offset from target to goal.
+   commanded, each ending at its own goal (``Demonstrations(..., goals=...)``), and the
+   mean offset from the target each was recorded for (the cube, where the grasp ended,
+   cube B) to that goal.
 3. **One lsdtorch policy per moving skill** (:func:`fit_skills`): ``lsdtorch.fit``.
-4. **The skills sequenced** (:func:`run_sequence`): reach -> grasp -> lift (-> place ->
-   release for Stack). Each skill's goal comes from the state the previous one measurably
+4. **The skills sequenced** (:func:`run_sequence`): reach -> grasp -> lift (-> place, as
+   carry and lower, -> release for Stack). Each skill's goal comes from the state the previous one measurably
    ended in (``policy.target = t``: the cube where it stands when the reach starts, the
    hand where the grasp ended, the other cube), its velocity becomes the action through
    :class:`lsdtorch.control.ActionMap` and the gripper command passes through
@@ -58,6 +60,7 @@ SLOPE = 1.5  # height to spare per metre of horizontal distance
 LIFT = 0.12  # m: the lift's rise
 CUBE_A_HALF, CUBE_B_HALF = 0.02, 0.025  # Stack's cubes (half sizes, m)
 PLACE_ABOVE = CUBE_A_HALF + CUBE_B_HALF + 0.01  # the held cube's centre over cube B's
+CARRY_ABOVE = 0.05  # m: the carry ends this much above the set-down point
 
 TASKS = {  # skills in order: (name, moving?, gripper during it, where its target comes from)
     "lift": (
@@ -69,7 +72,8 @@ TASKS = {  # skills in order: (name, moving?, gripper during it, where its targe
         ("reach", True, OPEN, "cube"),
         ("grasp", False, CLOSED, None),
         ("lift", True, CLOSED, "hand"),
-        ("place", True, CLOSED, "base"),
+        ("carry", True, CLOSED, "base"),
+        ("lower", True, CLOSED, "base"),
         ("release", False, OPEN, None),
     ),
 }
@@ -150,7 +154,7 @@ class Retargetable(nn.Module):
 
 
 class FromAbove(Retargetable):
-    """The expert's reach and place: ``v = k (g + [0, 0, h] - x)``, ``|v| <= speed``, with
+    """The expert's reach: ``v = k (g + [0, 0, h] - x)``, ``|v| <= speed``, with
     the height to spare ``h = min(HOVER, SLOPE |x_xy - g_xy|)``."""
 
     def __init__(self, offset, hover: float = HOVER):
@@ -165,7 +169,7 @@ class FromAbove(Retargetable):
 
 
 class Straight(Retargetable):
-    """The expert's lift: ``v = k (g - x)``, ``|v| <= speed``."""
+    """The expert's lift, carry and lower: ``v = k (g - x)``, ``|v| <= speed``."""
 
     def forward(self, x):
         return _capped(GAIN * (self.goal - x))
@@ -191,8 +195,9 @@ def expert_skills(task: str) -> dict[str, nn.Module]:
         "reach": FromAbove([0.0, 0.0, 0.0]),  # the grip site at the cube's centre
         "lift": Straight([0.0, 0.0, LIFT]),
     }
-    if task == "stack":
-        skills["place"] = FromAbove([0.0, 0.0, PLACE_ABOVE])
+    if task == "stack":  # the place: carried over cube B, then lowered onto it
+        skills["carry"] = Straight([0.0, 0.0, PLACE_ABOVE + CARRY_ABOVE])
+        skills["lower"] = Straight([0.0, 0.0, PLACE_ABOVE])
     return skills
 
 
@@ -217,7 +222,7 @@ def targets(task: str, source: str, obs) -> np.ndarray:
 
 
 def run_sequence(env, obs, task: str, skills: dict[str, nn.Module], record: bool = False) -> Run:
-    """Reach -> grasp -> lift (-> place -> release): each skill's goal from the state the
+    """Reach -> grasp -> lift (-> carry -> lower -> release): each skill's goal from the state the
     last one ended in, its velocity to an OSC_POSITION action, the gripper passed through."""
     from lsdtorch.control import ActionMap, PolicyRunner
 
@@ -267,22 +272,27 @@ def collect(env, task: str, n_demos: int = 5):
             seeds.append(seed)
         if len(runs) == n_demos:
             break
-    demos = {}
+    demos, offsets = {}, {}
     for name in expert:
         xs, vs, ts = zip(*(r.records[name] for r in runs), strict=True)
+        ends = np.stack([x[-1] for x in xs])
+        # each demonstration ends at its own goal (goals=); the offset from the target to
+        # the goal is their mean. (targets= would learn it too, but refuses an offset
+        # longer than the motion, as the lower's 6 cm over cube B for a 5 cm motion.)
         demos[name] = Demonstrations(
             [torch.as_tensor(x) for x in xs],
             [torch.as_tensor(v) for v in vs],
             dt=DT,
-            targets=torch.as_tensor(np.stack(ts)),
-            shift_to_goal=True,  # each ends within TOL of its goal: translated onto it
+            goals=torch.as_tensor(ends),
             smooth=None,  # simulated, noise-free
         )
-    return demos, seeds
+        offsets[name] = torch.as_tensor((ends - np.stack(ts)).mean(0))
+    return demos, offsets, seeds
 
 
-def fit_skills(demos) -> tuple[dict[str, nn.Module], dict[str, float], dict[str, bool]]:
-    """One lsdtorch policy per moving skill: ``lsdtorch.fit``; wall times; verified?"""
+def fit_skills(demos, offsets) -> tuple[dict[str, nn.Module], dict[str, float], dict[str, bool]]:
+    """One lsdtorch policy per moving skill (``lsdtorch.fit``), re-targetable
+    (``policy.target = t`` puts its goal at ``t + offset``); wall times; verified?"""
     import lsdtorch
 
     policies, seconds, verified = {}, {}, {}
@@ -290,6 +300,7 @@ def fit_skills(demos) -> tuple[dict[str, nn.Module], dict[str, float], dict[str,
         t0 = time.perf_counter()
         result = lsdtorch.fit(d, verbose=False)
         seconds[name] = time.perf_counter() - t0
+        result.policy.target_offset = offsets[name]
         policies[name], verified[name] = result.policy, bool(result.verified)
     return policies, seconds, verified
 
@@ -311,13 +322,13 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DataWarning)
     for task in args.tasks:
         env = make_env(task)
-        demos, seeds = collect(env, task)
+        demos, offsets, seeds = collect(env, task)
         print(f"{task}: demonstrations from seeds {seeds}")
-        policies, seconds, verified = fit_skills(demos)
+        policies, seconds, verified = fit_skills(demos, offsets)
         for name in policies:
             print(
                 f"  {name}: {demos[name].n_demos} demos, offset "
-                f"{np.round(demos[name].target_offset.numpy(), 4).tolist()} m, fit "
+                f"{np.round(offsets[name].numpy(), 4).tolist()} m, fit "
                 f"{seconds[name]:.1f} s, verified {verified[name]}"
             )
         held_out = range(HELD_OUT, HELD_OUT + args.episodes)
