@@ -153,6 +153,17 @@ class Retargetable(nn.Module):
         self.goal = torch.as_tensor(t, dtype=torch.float64) + self.target_offset
 
 
+class GoalRelative(Retargetable):
+    """Any velocity field on goal-relative states (a behaviour-cloning network) as a skill."""
+
+    def __init__(self, base: nn.Module, offset):
+        super().__init__(offset)
+        self.base = base
+
+    def forward(self, x):
+        return self.base(x - self.goal)
+
+
 class FromAbove(Retargetable):
     """The expert's reach: ``v = k (g + [0, 0, h] - x)``, ``|v| <= speed``, with
     the height to spare ``h = min(HOVER, SLOPE |x_xy - g_xy|)``."""
