@@ -15,7 +15,9 @@ last one ended in. Four ways to drive the moving skills, on the same held-out se
   round the skill's fitted lsdtorch policy (its energy, goal, frame and target offset; no
   retraining).
 
-Success: robosuite's own check at the end of the sequence. Writes a JSON file
+Success: robosuite's own check at the end of the sequence. ``--spread`` and
+``--init-noise`` make the held-out states harder than the demonstrations' (the cubes
+placed wider, more joint noise at the start); the demonstrations stay as they are. Writes a JSON file
 (``--out``, default ``outputs/robosuite/results.json``) and prints a table. Fit times are
 the median of ``--repeats`` fits (one torch thread).
 
@@ -94,7 +96,9 @@ def median_time(fn, repeats: int):
     return out, statistics.median(times)
 
 
-def run_task(ex, task: str, episodes: int, repeats: int, bc_steps: int) -> dict:
+def run_task(
+    ex, task: str, episodes: int, repeats: int, bc_steps: int, spread=None, init_noise=None
+) -> dict:
     import lsdtorch
 
     env = ex.make_env(task)
@@ -118,6 +122,12 @@ def run_task(ex, task: str, episodes: int, repeats: int, bc_steps: int) -> dict:
         )
         methods["stabilized_mlp"][name] = wrapped
         fits["stabilized_mlp"][name] = wrap_seconds  # on top of the BC and lsdtorch fits
+    # harder held-out states than the demonstrations saw (the default: as they did)
+    sampler, robot = env.placement_initializer, env.robots[0]
+    if spread is not None:  # the cubes anywhere within +-spread (m) of the table centre
+        sampler.x_range, sampler.y_range = [-spread, spread], [-spread, spread]
+    if init_noise is not None:  # the joints' initial noise (rad, Gaussian)
+        robot.initialization_noise["magnitude"] = init_noise
     held_out = list(range(ex.HELD_OUT, ex.HELD_OUT + episodes))
     out = {
         "env": ex.ENVS[task],
@@ -129,6 +139,8 @@ def run_task(ex, task: str, episodes: int, repeats: int, bc_steps: int) -> dict:
         "lsdtorch_verified": verified,
         "fit_seconds": fits,
         "held_out_seeds": [held_out[0], held_out[-1]],
+        "held_out_placement_range": list(map(float, sampler.x_range)),
+        "held_out_init_noise": float(robot.initialization_noise["magnitude"]),
         "methods": {},
     }
     for method in METHODS:
@@ -162,6 +174,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="fits timed per skill")
     parser.add_argument("--bc-steps", type=int, default=2000)
     parser.add_argument("--out", type=Path, default=Path("outputs/robosuite/results.json"))
+    parser.add_argument(
+        "--spread",
+        type=float,
+        help="held-out cube placement within +-SPREAD m (default: the task's)",
+    )
+    parser.add_argument(
+        "--init-noise", type=float, help="held-out joint noise, rad (default: robosuite's 0.02)"
+    )
     args = parser.parse_args()
     ex = load_example()
     robosuite = ex.import_robosuite()[0]  # exits with a clear message when missing
@@ -185,7 +205,9 @@ def main() -> None:
     }
     t0 = time.perf_counter()
     for task in args.tasks:
-        results["tasks"][task] = run_task(ex, task, args.episodes, args.repeats, args.bc_steps)
+        results["tasks"][task] = run_task(
+            ex, task, args.episodes, args.repeats, args.bc_steps, args.spread, args.init_noise
+        )
         results["seconds"] = time.perf_counter() - t0
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))  # after each task
