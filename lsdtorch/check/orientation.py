@@ -27,6 +27,7 @@ from the policy's output alone (``q̇ = ½ (0, ω) ⊗ q`` for the angular veloc
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from torch import nn
 
 from .._validation import check_choice, check_positive
 from ..exceptions import ConfigError
+from ..models import fast
 from ..models.orientation import OrientationPolicy, SpherePolicy
 from ..models.rotations import quaternion_multiply
 from .rollout import converge
@@ -231,10 +233,16 @@ def _unit(x: torch.Tensor) -> torch.Tensor:
 
 
 class _Ambient(nn.Module):
-    """A manifold policy's velocity in the ambient space (:func:`_ambient_velocity`)."""
+    """A manifold policy's velocity in the ambient space (:func:`_ambient_velocity`), its
+    tangent policy's batches through the compiled map where that is compiled
+    (:func:`~lsdtorch.models.fast.rollout_map`: the same velocities to rounding)."""
 
     def __init__(self, policy):
         super().__init__()
+        tangent_map = fast.rollout_map(policy.tangent)
+        if tangent_map is not None:  # a shallow copy reading the same buffers
+            policy = copy.copy(policy)
+            policy._modules = {**policy._modules, "tangent": tangent_map}
         self.policy = policy
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
