@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -123,6 +124,8 @@ class Episode:
     success : bool
         ``info["is_success"]`` (or ``info["success"]``) at the last step, else ``terminated``.
     infos : list of dict
+    last_obs : object
+        The last observation, to go on from (``PolicyRunner.run(env, obs=episode.last_obs)``).
     """
 
     states: np.ndarray
@@ -133,6 +136,7 @@ class Episode:
     truncated: bool = False
     success: bool = False
     infos: list[dict] = field(default_factory=list, repr=False)
+    last_obs: Any = field(default=None, repr=False)
 
 
 class PolicyRunner:
@@ -246,21 +250,52 @@ class PolicyRunner:
         return action
 
     def run(
-        self, env, *, seed: int | None = None, max_steps: int = 1000, options: dict | None = None
+        self,
+        env,
+        *,
+        seed: int | None = None,
+        max_steps: int = 1000,
+        options: dict | None = None,
+        obs=None,
     ) -> Episode:
         """One episode from ``env.reset(seed=seed, options=options)`` until the environment
-        terminates or truncates it, or ``max_steps`` steps."""
+        terminates or truncates it, or ``max_steps`` steps.
+
+        ``obs``: go on from this observation instead of resetting (the next skill of a
+        sequence on the same simulation: the last episode's :attr:`Episode.last_obs`);
+        ``seed`` and ``options`` must then be left out.  Steps
+        in the Gymnasium API (``obs, reward, terminated, truncated, info``) and in the
+        older Gym one (``obs, reward, done, info``, as robosuite's) are both read; with
+        the latter ``done`` counts as terminated unless ``info["TimeLimit.truncated"]``.
+        """
         check_positive(max_steps, "max_steps", integer=True)
-        obs, info = env.reset(seed=seed, options=options)
+        if obs is None:
+            obs, info = env.reset(seed=seed, options=options)
+        elif seed is not None or options is not None:
+            raise ConfigError(
+                "obs: going on from an observation resets nothing; expected no seed or "
+                f"options with it, got seed={seed!r}, options={options!r}"
+            )
+        else:
+            info = {}
         space = getattr(env, "action_space", None)
         states, actions, infos = [self.read_state(obs)], [], [info]
         reward, terminated, truncated = 0.0, False, False
         for k in range(max_steps):
             action = self.act(obs, k, space)
             dtype = getattr(space, "dtype", None)
-            obs, r, terminated, truncated, info = env.step(
-                action.astype(dtype) if dtype is not None else action
-            )
+            out = env.step(action.astype(dtype) if dtype is not None else action)
+            if len(out) == 5:
+                obs, r, terminated, truncated, info = out
+            elif len(out) == 4:  # the older Gym API: done, and a time limit in info
+                obs, r, done, info = out
+                truncated = bool(info.get("TimeLimit.truncated", False))
+                terminated = bool(done) and not truncated
+            else:
+                raise ShapeError(
+                    f"env.step: expected (obs, reward, terminated, truncated, info) or (obs, "
+                    f"reward, done, info), got a {type(out).__name__} of {len(out)} items"
+                )
             reward += float(r)
             actions.append(action)
             states.append(self.read_state(obs))
@@ -280,4 +315,5 @@ class PolicyRunner:
             bool(truncated),
             bool(success),
             infos,
+            obs,
         )

@@ -100,6 +100,50 @@ def test_runner_drives_a_gymnasium_environment_to_success():
         assert ep.actions[-1, 2] == 1.0
 
 
+class OldApiPointMass(PointMass):
+    """:class:`PointMass` in the older Gym API (as robosuite's): ``reset()`` takes no seed
+    and gives the observation alone, ``step`` gives ``(obs, reward, done, info)``."""
+
+    def reset(self):  # type: ignore[override]
+        self.p = self.target + np.array([2.0, 1.5])
+        self.grip = -1.0
+        return self._obs()
+
+    def step(self, action):
+        obs, reward, terminated, _, info = super().step(action)
+        return obs, reward, terminated, info
+
+
+@pytest.mark.filterwarnings("ignore:.*symmetric and normalized")  # cm per step, as recorded
+def test_runner_goes_on_from_the_last_observation_in_the_older_gym_api():
+    """Two skills in sequence on one simulation: the first moves to a waypoint, the second
+    goes on from its last observation (no reset) to the target; steps in the older
+    (obs, reward, done, info) API are read, done as terminated."""
+    policy = fit(linear_system_demos(), **SMALL).policy
+    target = np.array([0.5, -0.25])
+    env = OldApiPointMass(target)
+    amap = ActionMap("delta", dt=0.02, scale=0.01)
+    waypoint = target + np.array([0.3, 0.0])
+    policy.goal = torch.as_tensor(waypoint, dtype=F64)
+    runner = PolicyRunner(policy, amap, state=[0, 1], passthrough=lambda obs, k: [-1.0])
+    first = runner.run(env, obs=env.reset(), max_steps=400)
+    assert first.truncated and not first.terminated  # ran its steps: no goal of the env's
+    assert np.linalg.norm(first.states[-1] - waypoint) < 0.01
+    np.testing.assert_allclose(first.last_obs[:2], first.states[-1], rtol=0, atol=0)
+    policy.goal = torch.as_tensor(target, dtype=F64)
+    closer = PolicyRunner(
+        policy,
+        amap,
+        state=[0, 1],
+        passthrough=lambda obs, k: [1.0 if np.linalg.norm(obs[:2] - target) < 0.004 else -1.0],
+    )
+    second = closer.run(env, obs=first.last_obs, max_steps=3000)
+    np.testing.assert_allclose(second.states[0], first.states[-1], rtol=0, atol=0)  # no reset
+    assert second.terminated and second.success
+    with pytest.raises(ConfigError, match="obs: going on from an observation resets nothing"):
+        closer.run(env, obs=first.last_obs, seed=0)
+
+
 def test_runner_places_passthrough_and_checks_shapes():
     class Toward(torch.nn.Module):
         dt = 0.1
