@@ -219,32 +219,6 @@ def render_grasp(mj_model, r, path: Path) -> None:
     plt.close(fig)
 
 
-def run_grasps(model, robot, pp):
-    """The 18 grasp episodes on one MuJoCo model (the cube put at each pick goal)."""
-    from lsdtorch.sim import load_panda_mujoco, run_pick_place
-
-    pairs = grasp_pairs(pp)
-    mj_model = load_panda_mujoco(robot, cubes=[(*PICK_CENTER, GRASP_Z)])
-    results = []
-    t0 = time.perf_counter()
-    for pick_goal, place_goal in pairs:
-        results.append(
-            run_pick_place(
-                model.policies["pick"],
-                model.policies["place"],
-                pick_goal,
-                place_goal,
-                model=mj_model,
-                control_dt=CONTROL_DT,
-                reach_time=8.0,
-                place_time=DURATION,
-                cube_start=(*pick_goal, GRASP_Z),
-                place_target=(*place_goal, PLACE_Z),
-            )
-        )
-    return mj_model, pairs, results, time.perf_counter() - t0
-
-
 def rotated_yaws(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Cube yaws and place yaws (rad), ``(n,)`` each, uniform in +-MAX_YAW, seeded."""
     rng = np.random.default_rng(seed)
@@ -252,18 +226,25 @@ def rotated_yaws(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return yaws[0], yaws[1]
 
 
-def run_rotated(model, robot, pp, orientation, seed: int):
-    """The 18 pairs with turned cubes and place targets, the hand turned by ``orientation``."""
+def run_grasps(model, robot, pp, seed: int | None = None, orientation=None):
+    """The 18 grasp episodes on one MuJoCo model (the cube put at each pick goal); with a
+    ``seed`` the cubes and place targets turned (:func:`rotated_yaws`), the hand by the
+    ``orientation`` policy (``None``: the learned yaw models, the baseline)."""
     from lsdtorch.sim import load_panda_mujoco, run_pick_place
 
     pairs = grasp_pairs(pp)
-    cube_yaws, place_yaws = rotated_yaws(len(pairs), seed)
+    turns: list[dict] = [{} for _ in pairs]
+    if seed is not None:
+        cube_yaws, place_yaws = rotated_yaws(len(pairs), seed)
+        turns = [
+            {"cube_yaw": float(c), "place_yaw": float(p), "orientation": orientation,
+             "approach_height": APPROACH_HEIGHT}
+            for c, p in zip(cube_yaws, place_yaws, strict=True)
+        ]  # fmt: skip
     mj_model = load_panda_mujoco(robot, cubes=[(*PICK_CENTER, GRASP_Z)])
     results = []
     t0 = time.perf_counter()
-    for (pick_goal, place_goal), cube_yaw, place_yaw in zip(
-        pairs, cube_yaws, place_yaws, strict=True
-    ):
+    for (pick_goal, place_goal), rotated in zip(pairs, turns, strict=True):
         results.append(
             run_pick_place(
                 model.policies["pick"],
@@ -276,10 +257,7 @@ def run_rotated(model, robot, pp, orientation, seed: int):
                 place_time=DURATION,
                 cube_start=(*pick_goal, GRASP_Z),
                 place_target=(*place_goal, PLACE_Z),
-                cube_yaw=float(cube_yaw),
-                place_yaw=float(place_yaw),
-                orientation=orientation,
-                approach_height=APPROACH_HEIGHT,
+                **rotated,
             )
         )
     return mj_model, pairs, results, time.perf_counter() - t0
@@ -348,7 +326,7 @@ def rotated_main(args, backend) -> None:
     train_seconds = time.perf_counter() - t0
     robot = model.policies["pick"].robot
     orientation = None if args.no_orientation else turn.policy
-    mj_model, pairs, results, seconds = run_rotated(model, robot, pp, orientation, args.seed)
+    mj_model, pairs, results, seconds = run_grasps(model, robot, pp, args.seed, orientation)
     tag = "_baseline" if args.no_orientation else ""
     command = f"python examples/mujoco_pick_place.py --rotated --seed {args.seed}" + (
         " --no-orientation" if args.no_orientation else ""

@@ -48,6 +48,12 @@ def policies(robot):
     return pick, place
 
 
+#: Short segments: 4 s reach, 10 cm lift, 4 s place, no carry floor.
+SHORT = dict(
+    reach_time=4.0, place_time=4.0, lift_height=0.1, retreat_height=0.05, carry_height=None
+)
+
+
 @pytest.fixture(scope="module")
 def episode(model, policies):
     """Straight-line pick and place, short segments: 4 s reach, 10 cm lift, 4 s place."""
@@ -58,11 +64,7 @@ def episode(model, policies):
         [*CUBE, 0.025],
         [*PLACE, 0.025],
         model=model,
-        reach_time=4.0,
-        place_time=4.0,
-        lift_height=0.1,
-        retreat_height=0.05,
-        carry_height=None,
+        **SHORT,
     )
 
 
@@ -205,11 +207,7 @@ def rotated(model, policies, hand_turn):
                 [*CUBE, 0.025],
                 [*PLACE, 0.025],
                 model=model,
-                reach_time=4.0,
-                place_time=4.0,
-                lift_height=0.1,
-                retreat_height=0.05,
-                carry_height=None,
+                **SHORT,
                 cube_yaw=cube_yaw,
                 place_yaw=place_yaw,
                 orientation=hand_turn,

@@ -690,6 +690,12 @@ def run_pick_place(
         segments[phase] = r
         return r
 
+    def straight(phase, last, goal, speed, gripper_width, turn, target):
+        """A straight segment from where ``last`` ended to ``goal`` at ``speed``."""
+        policy = line(goal, last.yaw[-1], speed, turn)
+        duration = _travel(last.position[-1], goal, speed)
+        return segment(phase, policy, goal, duration, gripper_width, target)
+
     grasp = aim(grasp_yaw)
     reach, reach_goal = _variant(pick, orientation=grasp), pick_goal_t
     if approach_height is not None:
@@ -704,27 +710,13 @@ def run_pick_place(
     reach_angle = angle_to(r.q[-1], grasp_yaw)
     if approach_height is not None:
         down = np.r_[r.position[-1, :2], start[2]]
-        r = segment(
-            "descend",
-            line(down, r.yaw[-1], lower_speed, grasp),
-            down,
-            _travel(r.position[-1], down, lower_speed),
-            open_width,
-            start,
-        )
+        r = straight("descend", r, down, lower_speed, open_width, grasp, start)
     grasp_position_error = float(np.linalg.norm(r.position[-1] - start))
     grasp_angle = angle_to(r.q[-1], grasp_yaw)
     here = r.position[-1]
     r = segment("close", line(here, r.yaw[-1], turn=grasp), here, close_time, width, stop=settled)
     up = r.position[-1] + (0.0, 0.0, lift_height)
-    r = segment(
-        "lift",
-        line(up, r.yaw[-1], turn=grasp),
-        up,
-        _travel(r.position[-1], up, lift_speed),
-        width,
-        up,
-    )
+    r = straight("lift", r, up, lift_speed, width, grasp, up)
     # the cube's yaw in the hand, measured: the hand's place yaw sets it down at place_yaw
     assert r.cube_pose is not None  # a scene with a cube
     w, x, y, z = r.cube_pose[-1, 0, 3:]
@@ -738,14 +730,7 @@ def run_pick_place(
         "place", carry, place_goal_t, place_time, width, target=target if floored is None else None
     )
     down = np.r_[r.position[-1, :2], target[2]]
-    r = segment(
-        "lower",
-        line(down, r.yaw[-1], lower_speed, placing),
-        down,
-        _travel(r.position[-1], down, lower_speed),
-        width,
-        target,
-    )
+    r = straight("lower", r, down, lower_speed, width, placing, target)
     here = r.position[-1]
     r = segment(
         "open", line(here, r.yaw[-1], turn=placing), here, open_time, open_width, stop=settled
