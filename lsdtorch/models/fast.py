@@ -42,11 +42,12 @@ __all__ = ["FAST_STATES", "ROLLOUT_STATES", "enable", "rollout_map", "usable", "
 #: many states it is faster than one pass of the modules on a CPU).
 FAST_STATES = 32
 
-#: The largest batch :func:`rollout_map` sends through the compiled map: some 4 to 5 us a
-#: state there, against eager torch's 0.85 ms a call plus 1 to 15 us a state (how many
+#: The largest batch :func:`rollout_map` sends through the compiled map: some 2.5 to 3 us
+#: a state there, against eager torch's 0.85 ms a call plus 1 to 15 us a state (how many
 #: rows need the exact step bound; LASA, one thread), so the compiled map is the faster up
-#: to some 400 to 1000 states; the verification's 384 default starts fit in one batch.
-ROLLOUT_STATES = 512
+#: to some 500 to 2000 states; the verification's 384 default starts (256 in the region,
+#: 64 padded, 64 far) fit in one batch.
+ROLLOUT_STATES = 1024
 
 #: The policies whose small batches take the compiled path (:func:`enable`).
 _ENABLED: weakref.WeakSet = weakref.WeakSet()

@@ -302,7 +302,9 @@ def _read_basis(rbf) -> tuple:
     Gaussians as products over the coordinates, ``phi_i = prod_j E[j, idx[i, j]]`` with
     ``E[j, a] = exp(-(z_j - values[j, a])^2 / 2 * scales[j, a])`` over the distinct pairs
     (coordinate, ``1 / s^2``) of each axis (``counts[j]`` of them): 12 + 12 exponentials
-    instead of 144 for a 12 x 12 grid of one width, and exact for any centres."""
+    instead of 144 for a 12 x 12 grid of one width, and exact for any centres.  The
+    indices ``idx`` and a copy of the centres ``cT`` come transposed, ``(n, K)``: the
+    kernels' loops over the centres read them contiguously."""
     c, iv = _np(rbf.centers), _np(rbf.inv_var)
     K, n = c.shape
     idx = np.empty((K, n), dtype=np.int64)
@@ -316,7 +318,7 @@ def _read_basis(rbf) -> tuple:
     for j, pairs in enumerate(axes):
         values[j, : len(pairs)], scales[j, : len(pairs)] = pairs[:, 0], pairs[:, 1]
     counts = np.array([len(a) for a in axes], dtype=np.int64)
-    return c, iv, values, scales, counts, idx
+    return c, iv, values, scales, counts, np.ascontiguousarray(idx.T), np.ascontiguousarray(c.T)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -330,20 +332,34 @@ def _law_params(policy: StablePolicy) -> np.ndarray:
     return np.array([values[k] for k in DescentLaw.PARAMETERS], dtype=np.float64)
 
 
-def _jit(fn):
+#: The floating-point liberties of the kernels' sums over the centres (:func:`_jit` with
+#: ``sums=True``): reassociation (so that they run on vector registers) and fused
+#: multiply-adds, no others (NaN and infinity keep their meaning); the sums move by
+#: rounding only (``tests/test_fused.py`` holds them to ``1e-12`` of the modules).
+SUM_LIBERTIES = frozenset({"reassoc", "contract", "nsz"})
+
+
+def _jit(fn=None, *, sums: bool = False):
     """``numba.njit`` with the on-disk cache; the plain function without numba (never called:
-    :func:`supported` is then false).
+    :func:`supported` is then false).  ``sums``: compiled with :data:`SUM_LIBERTIES`.
 
     Where numba finds no writable cache directory (a read-only install, no
     ``NUMBA_CACHE_DIR``) the kernels are compiled in memory, once per process, with a
     warning, rather than failing."""
+    if fn is None:
+        return lambda f: _jit(f, sums=sums)
     if numba is None:
         return fn
+    flags = {
+        "nogil": True,
+        "error_model": "numpy",
+        "fastmath": set(SUM_LIBERTIES) if sums else False,
+    }
     try:
-        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+        return numba.njit(cache=True, **flags)(fn)
     except RuntimeError as e:  # numba: "cannot cache function ...: no locator available"
         _warn_no_cache(e)
-        return numba.njit(cache=False, nogil=True, error_model="numpy")(fn)
+        return numba.njit(cache=False, **flags)(fn)
 
 
 _warned_no_cache = False
@@ -362,79 +378,89 @@ def _warn_no_cache(error: Exception) -> None:
         )
 
 
-@_jit
+@_jit(sums=True)
 def _gaussians(z, basis, E, phi):
     """``phi_i(z)`` of ``basis`` (:func:`_basis`) into ``phi``: products of per-axis factors
     (``E`` ``(n, A)`` scratch)."""
-    c, iv, values, scales, counts, idx = basis
-    n, K = z.shape[0], c.shape[0]
+    values, scales, counts, idx = basis[2], basis[3], basis[4], basis[5]
+    n, K = idx.shape
     for j in range(n):
         for a in range(counts[j]):
             d = z[j] - values[j, a]
             E[j, a] = math.exp(-0.5 * scales[j, a] * d * d)
+    row, e = idx[0], E[0]
     for i in range(K):
-        p = E[0, idx[i, 0]]
-        for j in range(1, n):
-            p *= E[j, idx[i, j]]
-        phi[i] = p
+        phi[i] = e[row[i]]
+    for j in range(1, n):
+        row, e = idx[j], E[j]
+        for i in range(K):
+            phi[i] *= e[row[i]]
 
 
-@_jit
-def _energy_at(z, w, eb, E, phi, g, H, hessian):
+@_jit(sums=True)
+def _energy_at(z, w, eb, E, phi, A, D, g, H, hessian):
     """``V`` (returned), ``grad V`` into ``g`` and (``hessian``) ``Hess V`` into ``H``, for the
-    weights ``w``; ``phi`` gets the Gaussians."""
-    c, iv = eb[0], eb[1]
-    n, K = z.shape[0], c.shape[0]
+    weights ``w``; ``phi`` gets the Gaussians (``A`` ``(K,)``, ``D`` ``(n, K)``: scratch,
+    ``D[j, i] = c_ij - z_j``)."""
+    iv, cT = eb[1], eb[6]
+    n, K = cT.shape
     _gaussians(z, eb, E, phi)
     zz = 0.0
     for j in range(n):
         zz += z[j] * z[j]
-        g[j] = 2.0 * w[0] * z[j]
     value = w[0] * zz
-    if hessian:
-        H[:, :] = 0.0
     sa = 0.0
     for i in range(K):
-        p = phi[i]
-        value += w[i + 1] * p
-        a = p * iv[i] * w[i + 1]
+        value += w[i + 1] * phi[i]
+        a = phi[i] * iv[i] * w[i + 1]
+        A[i] = a
         sa += a
+    for j in range(n):  # g_j = 2 w_0 z_j + sum_i a_i (c_ij - z_j)
+        c, d, zj = cT[j], D[j], z[j]
+        s = 0.0
+        for i in range(K):
+            d[i] = c[i] - zj
+            s += A[i] * d[i]
+        g[j] = 2.0 * w[0] * zj + s
+    if hessian:  # H = sum_i a_i / s_i^2 d_i d_i^T + (2 w_0 - sum_i a_i) I
+        for i in range(K):
+            A[i] *= iv[i]
         for j in range(n):
-            g[j] += a * (c[i, j] - z[j])
-        if hessian:
-            b = a * iv[i]
-            for j in range(n):
-                dj = b * (z[j] - c[i, j])
-                for k in range(n):
-                    H[j, k] += dj * (z[k] - c[i, k])
-    if hessian:
+            dj = D[j]
+            for k in range(j, n):
+                dk = D[k]
+                s = 0.0
+                for i in range(K):
+                    s += A[i] * dj[i] * dk[i]
+                H[j, k] = s
+                H[k, j] = s
         for j in range(n):
             H[j, j] += 2.0 * w[0] - sa
     return value
 
 
-@_jit
+@_jit(sums=True)
 def _controller_at(z, theta, g, cb, E, a, full, u):
     """``u = f(z) = sum_i W_i grad phi_i + w_v g``; ``a`` gets ``phi_i / s_i^2`` (``grad phi_i =
     a_i (c_i - z)``)."""
-    c, iv = cb[0], cb[1]
-    n, K = z.shape[0], c.shape[0]
+    iv, cT = cb[1], cb[6]
+    n, K = cT.shape
     _gaussians(z, cb, E, a)
     wv = theta[theta.shape[0] - 1]
-    for j in range(n):
-        u[j] = wv * g[j]
     for i in range(K):
         a[i] *= iv[i]
+    for j in range(n):
+        s = 0.0
         if full:
-            base = i * n * n
-            for j in range(n):
-                s = 0.0
-                for k in range(n):
-                    s += theta[base + j * n + k] * (c[i, k] - z[k])
-                u[j] += a[i] * s
+            for k in range(n):
+                c, zk, at = cT[k], z[k], j * n + k
+                for i in range(K):
+                    s += a[i] * theta[i * n * n + at] * (c[i] - zk)
         else:
-            for j in range(n):
-                u[j] += a[i] * theta[i * n + j] * (c[i, j] - z[j])
+            c, zj = cT[j], z[j]
+            for i in range(K):
+                s += a[i] * theta[i * n + j] * (c[i] - zj)
+        u[j] = wv * g[j] + s
 
 
 @_jit
@@ -460,20 +486,40 @@ def _third_bound(z, reach, eb, bound):
     return total
 
 
+#: The rows of :func:`_law_at`'s tangent scratch ``T``: the tangents of ``|g|^2``, ``|g|``,
+#: ``|z|``, ``g . u``, ``rho``, a bound ``rho`` is tied with, the projection's ``c``, ``|g|``
+#: clamped, ``a`` (the speed along ``-g``), ``|w|``, ``q``, ``min(a, q)``, ``a'``, ``S^2 -
+#: a'^2``, ``a' (q - a')``, their minimum and the shrink factor (compile-time constants).
+_T_G2 = 0
+_T_GN = 1
+_T_ZN = 2
+_T_GU = 3
+_T_RHO = 4
+_T_X = 5
+_T_C = 6
+_T_GNC = 7
+_T_A = 8
+_T_WN = 9
+_T_Q = 10
+_T_M1 = 11
+_T_AN = 12
+_T_R1 = 13
+_T_R2 = 14
+_T_ROOM = 15
+_T_SH = 16
+
+
 @_jit
-def _tie(x, y, dx, dy, out, larger):
-    """``max(x, y)`` (``larger``) or ``min(x, y)`` with its tangent into ``out`` (``dx``, ``dy``:
-    the tangents of ``x`` and ``y``): torch's ``maximum`` / ``minimum``, half each on a tie."""
+def _tie(x, y, T, dx, dy, out, larger, tan):
+    """``max(x, y)`` (``larger``) or ``min(x, y)``, with (``tan``) its tangent into row ``out``
+    of ``T`` (rows ``dx``, ``dy``: the tangents of ``x`` and ``y``): torch's ``maximum`` /
+    ``minimum``, half each on a tie."""
     first = x > y if larger else x < y
-    if x == y:
-        for k in range(out.shape[0]):
-            out[k] = 0.5 * (dx[k] + dy[k])
-        return x
-    if first:
-        out[:] = dx
-        return x
-    out[:] = dy
-    return y
+    if tan:
+        src = dx if first else dy
+        for k in range(T.shape[1]):
+            T[out, k] = 0.5 * (T[dx, k] + T[dy, k]) if x == y else T[src, k]
+    return x if first or x == y else y
 
 
 @_jit
@@ -491,10 +537,6 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
         p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10],
     )  # fmt: skip
     m = dv.shape[1]
-    d_g2, d_gn, d_zn, d_gu, d_rho, d_x, d_c, d_gnc, d_a, d_wn = (
-        T[0], T[1], T[2], T[3], T[4], T[5], T[6], T[7], T[8], T[9],
-    )  # fmt: skip
-    d_q, d_m1, d_an, d_r1, d_r2, d_room, d_sh = T[10], T[11], T[12], T[13], T[14], T[15], T[16]
     finite = True
     for j in range(n):
         if not math.isfinite(u[j]):
@@ -519,19 +561,19 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
                 s1 += 2.0 * g[j] * dg[j, k]
                 s2 += z[j] * dz[j, k]
                 s3 += dg[j, k] * u[j] + g[j] * du[j, k]
-            d_g2[k], d_zn[k], d_gu[k] = s1, (s2 / zn if zn > 0.0 else 0.0), s3
-            d_gn[k] = s1 / (2.0 * gn)
+            T[_T_G2, k], T[_T_ZN, k], T[_T_GU, k] = s1, (s2 / zn if zn > 0.0 else 0.0), s3
+            T[_T_GN, k] = s1 / (2.0 * gn)
     # rho (DescentLaw._rho)
     rho = sigma * min(gn, cap)
     if tan:
         for k in range(m):
-            d_rho[k] = sigma * d_gn[k] if gn <= cap else 0.0
+            T[_T_RHO, k] = sigma * T[_T_GN, k] if gn <= cap else 0.0
     if s0 > 0.0:
         floor = s0 * min(zn / r0, 1.0)
         if tan:
             for k in range(m):
-                d_x[k] = s0 * d_zn[k] / r0 if zn / r0 <= 1.0 else 0.0
-        rho = _tie(rho, floor, d_rho, d_x, d_rho, True)
+                T[_T_X, k] = s0 * T[_T_ZN, k] / r0 if zn / r0 <= 1.0 else 0.0
+        rho = _tie(rho, floor, T, _T_RHO, _T_X, _T_RHO, True, tan)
     if rate > 0.0:
         vc, gc = max(value, 0.0), max(gn, _TINY)
         want = rate * vc / gc
@@ -539,9 +581,9 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
         if tan:
             for k in range(m):
                 dvc = dval[k] if value >= 0.0 else 0.0
-                dgc = d_gn[k] if gn >= _TINY else 0.0
-                d_x[k] = rate * (dvc * gc - vc * dgc) / (gc * gc) if want <= rate_speed else 0.0
-        rho = _tie(rho, capped, d_rho, d_x, d_rho, True)
+                dgc = T[_T_GN, k] if gn >= _TINY else 0.0
+                T[_T_X, k] = rate * (dvc * gc - vc * dgc) / (gc * gc) if want <= rate_speed else 0.0
+        rho = _tie(rho, capped, T, _T_RHO, _T_X, _T_RHO, True, tan)
     ex = gu + gn * rho
     excess = ex if ex > 0.0 else 0.0
     g2c = max(g2, _TINY)
@@ -550,18 +592,18 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
         v[j] = u[j] - c * g[j]
     if tan:
         for k in range(m):
-            dex = d_gu[k] + d_gn[k] * rho + gn * d_rho[k] if ex > 0.0 else 0.0
-            dg2c = d_g2[k] if g2 >= _TINY else 0.0
-            d_c[k] = (dex * g2c - excess * dg2c) / (g2c * g2c)
+            dex = T[_T_GU, k] + T[_T_GN, k] * rho + gn * T[_T_RHO, k] if ex > 0.0 else 0.0
+            dg2c = T[_T_G2, k] if g2 >= _TINY else 0.0
+            T[_T_C, k] = (dex * g2c - excess * dg2c) / (g2c * g2c)
         for j in range(n):
             for k in range(m):
-                dv[j, k] = du[j, k] - d_c[k] * g[j] - c * dg[j, k]
+                dv[j, k] = du[j, k] - T[_T_C, k] * g[j] - c * dg[j, k]
     # 3.-4. speed and step bounds (DescentLaw._bounded): v -> w (across g) and a (along -g)
     gnc = max(gn, _TINY)
     inv = 1.0 / gnc
     if tan:
         for k in range(m):
-            d_gnc[k] = d_gn[k] if gn >= _TINY else 0.0
+            T[_T_GNC, k] = T[_T_GN, k] if gn >= _TINY else 0.0
     a = 0.0
     for j in range(n):
         a -= g[j] * inv * v[j]
@@ -569,16 +611,16 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
         for k in range(m):
             s1 = 0.0
             for j in range(n):
-                dghat = (dg[j, k] * gnc - g[j] * d_gnc[k]) / (gnc * gnc)
+                dghat = (dg[j, k] * gnc - g[j] * T[_T_GNC, k]) / (gnc * gnc)
                 s1 -= dghat * v[j] + g[j] * inv * dv[j, k]
-            d_a[k] = s1
+            T[_T_A, k] = s1
     wn2 = 0.0
     for j in range(n):
         wj = v[j] + a * g[j] * inv
         if tan:
             for k in range(m):
-                dghat = (dg[j, k] * gnc - g[j] * d_gnc[k]) / (gnc * gnc)
-                dv[j, k] = dv[j, k] + d_a[k] * g[j] * inv + a * dghat  # dv holds dw from here
+                dghat = (dg[j, k] * gnc - g[j] * T[_T_GNC, k]) / (gnc * gnc)
+                dv[j, k] = dv[j, k] + T[_T_A, k] * g[j] * inv + a * dghat  # dv holds dw from here
         v[j] = wj  # v holds the part across g from here
         wn2 += wj * wj
     wn = math.sqrt(wn2)
@@ -587,7 +629,7 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
             s1 = 0.0
             for j in range(n):
                 s1 += v[j] * dv[j, k]
-            d_wn[k] = s1 / wn if wn > 0.0 else 0.0
+            T[_T_WN, k] = s1 / wn if wn > 0.0 else 0.0
     S = min(S, _HUGE)
     if dt > 0.0:  # DescentLaw._step_speed: K's reach and third-derivative bound carry no tangent
         speed = math.hypot(a, wn)
@@ -607,43 +649,48 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
         if tan:
             Kc = max(K, _TINY)
             for k in range(m):
-                ds = 2.0 * (1.0 - STEP_SLACK) * d_gn[k] / max(dt, _TINY)
+                ds = 2.0 * (1.0 - STEP_SLACK) * T[_T_GN, k] / max(dt, _TINY)
                 dK = dHn[k] if K >= _TINY else 0.0
-                d_q[k] = (ds * Kc - scale * dK) / (Kc * Kc) if scale / Kc <= _HUGE else 0.0
+                T[_T_Q, k] = (ds * Kc - scale * dK) / (Kc * Kc) if scale / Kc <= _HUGE else 0.0
     else:
         q = _HUGE
         if tan:
-            d_q[:] = 0.0
-    m1 = _tie(a, q, d_a, d_q, d_m1, False)
+            T[_T_Q, :] = 0.0
+    m1 = _tie(a, q, T, _T_A, _T_Q, _T_M1, False, tan)
     a_new = min(m1, S)
     if tan:
         for k in range(m):
-            d_an[k] = d_m1[k] if m1 <= S else 0.0
+            T[_T_AN, k] = T[_T_M1, k] if m1 <= S else 0.0
     r1 = S * S - a_new * a_new
     r2 = a_new * (q - a_new)
     if tan:
         for k in range(m):
-            d_r1[k] = -2.0 * a_new * d_an[k]
-            d_r2[k] = d_an[k] * (q - a_new) + a_new * (d_q[k] - d_an[k])
-    room = _tie(r1, r2, d_r1, d_r2, d_room, False)
+            T[_T_R1, k] = -2.0 * a_new * T[_T_AN, k]
+            T[_T_R2, k] = T[_T_AN, k] * (q - a_new) + a_new * (T[_T_Q, k] - T[_T_AN, k])
+    room = _tie(r1, r2, T, _T_R1, _T_R2, _T_ROOM, False, tan)
     w_max = math.sqrt(room) if room > 0.0 else 0.0
     wnc = max(wn, _TINY)
     shrink = w_max / wnc if wn > w_max else 1.0
     if tan:
         for k in range(m):
-            dwm = d_room[k] / (2.0 * w_max) if room > 0.0 else 0.0
-            dwnc = d_wn[k] if wn >= _TINY else 0.0
-            d_sh[k] = (dwm * wnc - w_max * dwnc) / (wnc * wnc) if wn > w_max else 0.0
+            dwm = T[_T_ROOM, k] / (2.0 * w_max) if room > 0.0 else 0.0
+            dwnc = T[_T_WN, k] if wn >= _TINY else 0.0
+            T[_T_SH, k] = (dwm * wnc - w_max * dwnc) / (wnc * wnc) if wn > w_max else 0.0
     for j in range(n):
         if tan:
             for k in range(m):
-                dghat = (dg[j, k] * gnc - g[j] * d_gnc[k]) / (gnc * gnc)
-                dv[j, k] = dv[j, k] * shrink + v[j] * d_sh[k] - d_an[k] * g[j] * inv - a_new * dghat
+                dghat = (dg[j, k] * gnc - g[j] * T[_T_GNC, k]) / (gnc * gnc)
+                dv[j, k] = (
+                    dv[j, k] * shrink
+                    + v[j] * T[_T_SH, k]
+                    - T[_T_AN, k] * g[j] * inv
+                    - a_new * dghat
+                )
         v[j] = v[j] * shrink - a_new * g[j] * inv
     # 2. escape at a stationary point away from the goal (module Hessian, as the law)
     if gn < tol and zn > goal_r:
-        E, phi, Hm = W[0], W[1], W[6]
-        _energy_at(z, wm, eb, E, phi, u, Hm, True)
+        E, phi, Hm, A, D = W[0], W[1], W[6], W[14], W[15]
+        _energy_at(z, wm, eb, E, phi, A, D, u, Hm, True)
         _, vec = np.linalg.eigh(Hm)
         dzv = 0.0
         for j in range(n):
@@ -733,18 +780,20 @@ def _controller_tangents(z, theta, H, cb, a, full, du):
 def _scratch(n, model):
     """The per-state work arrays: ``E`` and the energy's and controller's Gaussians, ``g``,
     ``u``, ``H``, the escape's Hessian, and the tangents' (``dz = [I | 0]``, ``du``, ``dV``,
-    ``dg``, ``d||H||``, ``dv``, the law's ``(17, 2n)``)."""
+    ``dg``, ``d||H||``, ``dv``, the law's ``(17, 2n)``), and :func:`_energy_at`'s ``A``
+    ``(K,)`` and ``D`` ``(n, K)``."""
     eb, cb = model[1], model[2]
     m = 2 * n
     dz = np.zeros((n, m))
     for j in range(n):
         dz[j, j] = 1.0
     A = max(eb[2].shape[1], cb[2].shape[1])
+    K = eb[0].shape[0]
     return (
-        np.empty((n, A)), np.empty(eb[0].shape[0]), np.empty(cb[0].shape[0]),
+        np.empty((n, A)), np.empty(K), np.empty(cb[0].shape[0]),
         np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n)),
         dz, np.empty((n, m)), np.empty(m), np.empty((n, m)), np.empty(m), np.empty((n, m)),
-        np.empty((17, m)),
+        np.empty((17, m)), np.empty(K), np.empty((n, K)),
     )  # fmt: skip
 
 
@@ -758,8 +807,8 @@ def scratch(n: int, model: tuple) -> tuple:
 def _velocity_at(z, theta, w, model, W, v):
     """The policy's canonical velocity at ``z`` into ``v`` (:func:`~lsdtorch.learn.refine.velocity`)."""
     eb, cb, full, p, project = model[1], model[2], model[3], model[4], model[5]
-    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T = W
-    value = _energy_at(z, w, eb, E, phi, g, H, project and p[7] > 0.0)
+    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T, A, D = W
+    value = _energy_at(z, w, eb, E, phi, A, D, g, H, project and p[7] > 0.0)
     _controller_at(z, theta, g, cb, E, a, full, u)
     if project:
         _law_at(z, u, value, g, H, model, W, v, False, dz, du, dval, dg, dHn, dv, T)
@@ -795,14 +844,14 @@ def _jacobians(states, theta, w, model):
     P, n = states.shape
     eb, cb, full, p, project = model[1], model[2], model[3], model[4], model[5]
     W = _scratch(n, model)
-    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T = W
+    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T, A, D = W
     step = project and p[7] > 0.0
     Jz, Ju, G = np.empty((P, n, n)), np.empty((P, n, n)), np.empty((P, n))
     v = np.empty(n)
     ok = True
     for s in range(P):
         z = states[s]
-        value = _energy_at(z, w, eb, E, phi, g, H, True)
+        value = _energy_at(z, w, eb, E, phi, A, D, g, H, True)
         _controller_at(z, theta, g, cb, E, a, full, u)
         _energy_tangents(z, w, eb, phi, g, H, step, dval, dg, dHn)
         _controller_tangents(z, theta, H, cb, a, full, du)
