@@ -588,17 +588,23 @@ class _Field(NamedTuple):
 
 def _descent_check(s: _Setting) -> tuple[_Descent, _Field]:
     policy, z, energy = s.policy, s.z, s.policy.energy_model
-    g = _chunked(energy.grad, z)
+
+    def value_and_grad(zc: torch.Tensor) -> torch.Tensor:
+        value, grad, _ = energy.derivatives(zc)
+        return torch.cat([value[..., None], grad], -1)
+
+    vg = _chunked(value_and_grad, z)  # one pass over the centres for V and grad V
+    value, g = vg[:, 0], vg[:, 1:]
     gn = g.norm(dim=-1)
     moving = gn > 1e-6 * float(gn.median())
     if s.feasible is not None:
         moving &= s.feasible
     u = _chunked(policy.base_velocity, policy.frame.to_data(z), z, g)
-    v = _chunked(policy.stabilize, z, u)
+    v = _chunked(policy.stabilize, z, u, g, value)
     discrete = 0
     if policy.dt is not None:
         step = float(policy.law.dt)
-        drop = _chunked(lambda zc, vc: energy(zc + step * vc) - energy(zc), z, v)
+        drop = _chunked(lambda zc, vc, value_c: energy(zc + step * vc) - value_c, z, v, value)
         discrete = int(((drop >= 0) & moving).sum())
     report = _Descent(
         base_descent_violations=int((((g * u).sum(-1) >= 0) & moving).sum()),

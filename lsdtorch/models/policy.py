@@ -410,15 +410,24 @@ class StablePolicy(nn.Module):
         return self.law.descent_margin(z, g, value)
 
     def stabilize(
-        self, z: torch.Tensor, u: torch.Tensor, g: torch.Tensor | None = None
+        self,
+        z: torch.Tensor,
+        u: torch.Tensor,
+        g: torch.Tensor | None = None,
+        value: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The law at canonical states: base velocity ``u`` at ``z`` ``(..., n)`` -> ``zdot``.
 
-        ``g = grad V(z)`` may be passed when known.  Differentiable in ``z`` and ``u``;
+        ``g = grad V(z)`` ``(..., n)`` and ``value = V(z)`` ``(...)`` may be passed when known
+        (both: no pass over the energy's centres here).  Differentiable in ``z`` and ``u``;
         ``docs/stabilizer.md`` derives it.
         """
-        value, grad, H = self.energy_model.derivatives(z, hessian=_tracing())
-        return self.law(self.energy_model, z, u, value, grad if g is None else g, H)
+        H = None
+        if g is None or value is None or _tracing():
+            value_z, grad, H = self.energy_model.derivatives(z, hessian=_tracing())
+            g = grad if g is None else g
+            value = value_z if value is None else value
+        return self.law(self.energy_model, z, u, value, g, H)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``xdot``: ``(..., n)`` data-coordinate states -> ``(..., n)`` velocities.
