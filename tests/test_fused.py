@@ -287,6 +287,45 @@ def test_rollout_map_equals_the_modules(law):
         torch.testing.assert_close(v, expected[: len(v)], rtol=1e-12, atol=1e-12 * scale)
 
 
+@pytest.mark.parametrize("law", ["margin only", "control period", "speed bound"])
+def test_compiled_rollouts_row_by_row_equal_the_batched_loop(law, monkeypatch):
+    """``converge(rollout_map, method="dopri5")`` runs each row to its end in the kernel
+    (``_RolloutMap.dopri5``): the batched loop's final states, arrival times and finiteness
+    (the same velocities through ``forward``) to rounding, some rows arriving and some not
+    within ``max_time``; the progress callback sees every row; where that kernel is not
+    in the cache the batched loop runs instead."""
+    from lsdtorch.check.rollout import converge
+    from lsdtorch.models import fast
+
+    fused.warm_up_velocity()
+    policy = _policy(2, **LAWS[law])
+    rollout_map = fast.rollout_map(policy)
+    assert rollout_map is not None
+
+    class Batched(torch.nn.Module):  # the same map, no row-by-row path
+        def forward(self, x):
+            return rollout_map(x)
+
+    x0 = (torch.rand(70, 2, generator=torch.Generator().manual_seed(3), dtype=F64) * 2 - 1) * 1.5
+    kw = dict(dt=0.02, max_time=2.0, tol=0.3, method="dopri5")  # some arrive, some stall
+    seen: list[int] = []
+    rows = converge(rollout_map, x0, policy.goal, on_done=seen.append, **kw)
+    batched = converge(Batched(), x0, policy.goal, **kw)
+    arrived = torch.isfinite(batched[1])
+    assert 0 < int(arrived.sum()) < len(x0)  # both outcomes are exercised
+    # rounding only: torch's vectorised pow and norm differ from libm's by an ulp in the
+    # step control, amplified over some hundred steps by the rows that stall (measured:
+    # 1.1e-9 in a final state of order 1, 1e-13 in the arrival times)
+    torch.testing.assert_close(rows[0], batched[0], rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(rows[1], batched[1], rtol=1e-10, atol=1e-10)
+    assert torch.equal(rows[2], batched[2])
+    assert sum(seen) == len(x0)
+    monkeypatch.setattr(fused, "cached", lambda kernel, args: False)
+    fallback = converge(rollout_map, x0, policy.goal, **kw)
+    for got, expected in zip(fallback, batched, strict=True):
+        assert torch.equal(got, expected)
+
+
 def test_rollout_map_compiles_nothing_and_keeps_what_it_does_not_cover(monkeypatch):
     """No rollout map where the kernel is not compiled (it never compiles one), for a float32
     policy or one of a structure the kernel was not compiled for (no such policy here: the

@@ -216,6 +216,15 @@ def converge(
 
 def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done, project):
     """:func:`converge` with ``method="dopri5"`` (its docstring)."""
+    compiled = getattr(policy, "dopri5", None)  # models.fast.rollout_map's kernel
+    if compiled is not None and shrink and project is None:
+        out = compiled(
+            x, goal, dt=dt, max_time=max_time, tol=tol, tableau=_tableau(),
+            control=np.array([DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX]),
+            points=ARRIVAL_POINTS, done=done.count,
+        )  # fmt: skip
+        if out is not None:
+            return out
     B = x.shape[0]
     arrival = torch.full((B,), float("inf"), dtype=x.dtype)
     finite = torch.ones(B, dtype=torch.bool)
@@ -263,6 +272,15 @@ def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done, project):
         keep = ~over
         active, xa, ka = active[keep], xa[keep], ka[keep]
     return x, arrival, finite
+
+
+def _tableau() -> tuple[np.ndarray, np.ndarray]:
+    """The Dormand-Prince stage weights as a ``(7, 7)`` array (row ``s``: stage ``s``'s; the
+    last, the fifth-order solution's) and the error weights ``(7,)``: for compiled loops."""
+    A = np.zeros((len(_DP_A), len(_DP_A)))
+    for s, row in enumerate(_DP_A):
+        A[s, : len(row)] = row
+    return A, np.array(_DP_E, dtype=np.float64)
 
 
 def _first_entry(x0, k0, x1, k1, h, goal, tol):

@@ -11,6 +11,8 @@ Lemma 3.2 escape) as loops compiled by numba, state by state:
 
 * :func:`rollout`: every step of every candidate, no graph (LASA Angle, five candidates
   of the line search: 17 ms against 111 ms; a full-resolution score 29 ms against 770 ms);
+* :func:`_converge_rows`: :func:`lsdtorch.check.converge`'s Dormand-Prince rollouts, each
+  row to its end, for the verification (through :func:`lsdtorch.models.fast.rollout_map`);
 * :func:`jacobians`: ``dv/dz`` and ``dv/du`` at given states by forward-mode tangents,
   torch's derivative of every branch (``clamp`` passes at its bound, ``relu`` only above
   0, ``maximum`` splits a tie), for the adjoint of :meth:`Rollouts.gradient
@@ -59,6 +61,7 @@ __all__ = [
 ]
 
 _TINY = float(np.finfo(np.float64).tiny) ** 0.5
+_TINY_NORMAL = float(np.finfo(np.float64).tiny)
 _HUGE = float(np.finfo(np.float64).max) ** 0.25
 
 
@@ -176,29 +179,68 @@ def adjoint(J: np.ndarray, r: np.ndarray, dt: np.ndarray) -> np.ndarray:
 
 
 def warm_up_velocity() -> None:
-    """Compile (or load) :func:`_velocities`, the kernel of :mod:`lsdtorch.models.fast`."""
+    """Compile (or load) the kernels of :mod:`lsdtorch.models.fast`: :func:`_velocities`
+    and the rollouts' :func:`_converge_rows`."""
     if numba is None:
         return
-    _velocities(*_warm_up_arguments())
+    args = _warm_up_arguments()
+    _velocities(*args)
+    # any tableau of these shapes compiles the same code (the rollouts pass their own)
+    stages, error, control = np.zeros((7, 7)), np.zeros(7), np.array([1e-2, 1e-4, 1 / 64, 16.0])
+    x, goal = args[0].copy(), np.zeros(2)
+    _converge_rows(
+        *converge_arguments(args[:10], x, goal, 0.1, 0.2, 1e-3, stages, error, control, 64)
+    )
 
 
 def velocity_ready() -> bool:
     """Whether :func:`_velocities` runs without compiling: compiled or loaded in this
     process, or found in numba's on-disk cache (then loaded now, a few hundredths of a
     second).  ``False`` without numba; never compiles."""
+    args = _warm_up_arguments()
+    hit = cached(_velocities, args)
+    if hit and not _velocities.signatures:
+        _velocities(*args)  # loads what the probe found (no compile)
+    return hit
+
+
+def cached(kernel, args: tuple) -> bool:
+    """Whether ``kernel(*args)`` runs without compiling: compiled for these argument types
+    in this process, or found for them in numba's on-disk cache (a later call loads it).
+    ``False`` without numba; never compiles."""
     if numba is None:
         return False
-    if _velocities.signatures:
-        return True
-    try:  # numba's own first step of a compile: the on-disk cache, for the warm-up's types
-        signature = tuple(numba.typeof(a) for a in _warm_up_arguments())
-        cache = _velocities._cache  # NullCache (never a hit) where nothing is cached
-        hit = cache.load_overload(signature, _velocities.targetctx) is not None
+    try:
+        signature = tuple(numba.typeof(a) for a in args)
+        if signature in kernel.signatures:
+            return True
+        # numba's own first step of a compile: the on-disk cache (NullCache: never a hit)
+        return kernel._cache.load_overload(signature, kernel.targetctx) is not None
     except Exception:  # a numba without this internal API: treat as not compiled
         return False
-    if hit:
-        warm_up_velocity()  # loads what the probe found (no compile)
-    return hit
+
+
+def converge_arguments(
+    velocity_args: tuple,
+    x: np.ndarray,
+    goal: np.ndarray,
+    dt: float,
+    max_time: float,
+    tol: float,
+    stages: np.ndarray,
+    error: np.ndarray,
+    control: np.ndarray,
+    points: int,
+) -> tuple:
+    """:func:`_converge_rows`' arguments: ``velocity_args`` (:func:`_velocities`' first ten:
+    states, frame, weights, model, scratch, a velocity row), the rows ``x`` ``(B, n)``
+    (overwritten with the final states), the goal, the steps' tableau and control
+    (:func:`_converge_rows`), and the outputs."""
+    B = x.shape[0]
+    return (
+        x, goal, *velocity_args[1:10], float(dt), float(max_time), float(tol),
+        stages, error, control, int(points), np.empty(B), np.empty(B, dtype=np.bool_),
+    )  # fmt: skip
 
 
 def _warm_up_arguments() -> tuple:
@@ -817,23 +859,140 @@ def _velocity_at(z, theta, w, model, W, v):
 
 
 @_jit
+def _data_velocity(x, origin, rotation, length, speed, theta, w, model, W, z, v, out):
+    """The policy's data-coordinate velocity at the state ``x`` into ``out`` (both ``(n,)``;
+    ``z``, ``v``: scratch): ``z = R^T (x - x*) / L``, :func:`_velocity_at`, ``R v L / T``."""
+    n = x.shape[0]
+    for j in range(n):
+        acc = 0.0
+        for i in range(n):
+            acc += (x[i] - origin[i]) * rotation[i, j]
+        z[j] = acc / length
+    _velocity_at(z, theta, w, model, W, v)
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += rotation[i, j] * v[j]
+        out[i] = acc * speed
+
+
+@_jit
 def _velocities(x, origin, rotation, length, speed, theta, w, model, W, v, out):
     """The policy's data-coordinate velocities at the rows of ``x`` into ``out`` (both
-    ``(B, n)``): ``z = R^T (x - x*) / L``, :func:`_velocity_at`, ``R v L / T``."""
-    n = x.shape[1]
-    z = np.empty(n)
+    ``(B, n)``, :func:`_data_velocity`)."""
+    z = np.empty(x.shape[1])
     for b in range(x.shape[0]):
+        _data_velocity(x[b], origin, rotation, length, speed, theta, w, model, W, z, v, out[b])
+
+
+@_jit
+def _converge_rows(
+    x, goal, origin, rotation, length, speed, theta, w, model, W, v,
+    dt, max_time, tol, A, E, control, points, arrival, finite,
+):  # fmt: skip
+    """:func:`lsdtorch.check.rollout.converge`'s Dormand-Prince loop (``shrink``, no
+    projection) for each row of ``x`` ``(B, n)`` in turn, in place: the final states into
+    ``x``, arrival times into ``arrival`` and finiteness into ``finite`` (both ``(B,)``).
+    ``A`` ``(7, 7)`` and ``E`` ``(7,)``: the tableau's stage and error weights (the last
+    row of ``A`` the fifth-order solution); ``control``: the absolute and relative error
+    fractions and the least and largest step as multiples of ``dt``; ``points``: the
+    arrival's interpolation points per step.  Operation for operation the batched loop's
+    arithmetic, row by row."""
+    B, n = x.shape
+    S = A.shape[0]
+    atol, rtol, h_min, h_max = control[0], control[1], dt * control[2], dt * control[3]
+    least = h_min * (1 + 1e-12)
+    k = np.empty((S, n))
+    xa, xs, z = np.empty(n), np.empty(n), np.empty(n)
+    for b in range(B):
         for j in range(n):
-            acc = 0.0
-            for i in range(n):
-                acc += (x[b, i] - origin[i]) * rotation[i, j]
-            z[j] = acc / length
-        _velocity_at(z, theta, w, model, W, v)
-        for i in range(n):
-            acc = 0.0
+            xa[j] = x[b, j]
+        _data_velocity(xa, origin, rotation, length, speed, theta, w, model, W, z, v, k[0])
+        t, h = 0.0, dt
+        arrival[b], finite[b] = math.inf, True
+        while True:
+            hc = min(h, max_time - t)
+            for stage in range(1, S):
+                for j in range(n):
+                    acc = 0.0
+                    for q in range(stage):
+                        if A[stage, q] != 0.0:
+                            acc += A[stage, q] * k[q, j]
+                    xs[j] = xa[j] + hc * acc
+                _data_velocity(
+                    xs, origin, rotation, length, speed, theta, w, model, W, z, v, k[stage]
+                )
+            dist = 0.0
             for j in range(n):
-                acc += rotation[i, j] * v[j]
-            out[b, i] = acc * speed
+                dist += (xa[j] - goal[j]) ** 2
+            scale = atol * tol + rtol * math.sqrt(dist)
+            ok, ratio = True, 0.0
+            for j in range(n):
+                acc = 0.0
+                for q in range(S):
+                    if E[q] != 0.0:
+                        acc += E[q] * k[q, j]
+                r = abs(hc * acc / scale)
+                if not (math.isfinite(xs[j]) and math.isfinite(r)):
+                    ok = False
+                elif r > ratio:
+                    ratio = r
+            accept = (ratio <= 1.0 or hc <= least) and ok
+            blown = not ok and hc <= least
+            factor = min(max(0.9 * max(ratio, 1e-10) ** -0.2, 0.2), 5.0) if ok else 0.2
+            h = min(max(hc * factor, h_min), h_max)
+            if accept:
+                t += hc
+            inside = False
+            if accept:
+                d1 = 0.0
+                for j in range(n):
+                    d1 += (xs[j] - goal[j]) ** 2
+                inside = math.sqrt(d1) < tol
+            if inside:
+                arrival[b] = t - hc + _first_entry(xa, k[0], xs, k[S - 1], hc, goal, tol, points)
+            if accept:
+                for j in range(n):
+                    xa[j] = xs[j]
+                    k[0, j] = k[S - 1, j]
+            if blown:
+                finite[b] = False
+                for j in range(n):
+                    xa[j] = math.nan
+            if blown or inside or t >= max_time * (1 - 1e-12):
+                break
+        for j in range(n):
+            x[b, j] = xa[j]
+
+
+@_jit
+def _first_entry(x0, k0, x1, k1, h, goal, tol, points):
+    """When, after the step's start, the step ``x0 -> x1`` (slopes ``k0``, ``k1``, length
+    ``h``) first comes within ``tol`` of ``goal``: the cubic Hermite interpolant at
+    ``points + 1`` points, linear between the last outside and the first inside
+    (``lsdtorch.check.rollout._first_entry`` for one row)."""
+    n = x0.shape[0]
+    before = 0.0
+    for p in range(points + 1):
+        s = p / points
+        h00, h10 = (1 + 2 * s) * (1 - s) ** 2, s * (1 - s) ** 2
+        h01, h11 = s * s * (3 - 2 * s), s * s * (s - 1)
+        d2 = 0.0
+        for j in range(n):
+            c = (
+                h00 * (x0[j] - goal[j]) + h10 * (h * k0[j])
+                + h01 * (x1[j] - goal[j]) + h11 * (h * k1[j])
+            )  # fmt: skip
+            d2 += c * c
+        dist = math.sqrt(d2)
+        if dist < tol or p == points:
+            if p == 0:
+                return 0.0
+            gap = max(before - dist, _TINY_NORMAL)
+            part = min(max((before - tol) / gap, 0.0), 1.0)
+            return h * ((p - 1) / points + part / points)
+        before = dist
+    return h
 
 
 @_jit
