@@ -404,9 +404,10 @@ def verify_policy(
         setting = _setting(
             policy, eps, subdivision, region, search, certificate, seed, coarse, samples
         )
-        minima = _minima_check(setting)
+        value, grad = _energy_at(setting)  # one pass over the centres for both checks
+        minima = _minima_check(setting, value)
         bar.update(1)
-        descent, fld = _descent_check(setting)
+        descent, fld = _descent_check(setting, value, grad)
         bar.update(1)
         parts: list[Any] = [minima, descent]
         if setting.obstacles is not None:
@@ -507,13 +508,24 @@ class _Minima:
     certificate_error: str
 
 
-def _minima_check(s: _Setting) -> _Minima:
+def _energy_at(s: _Setting) -> tuple[torch.Tensor, torch.Tensor]:
+    """``V`` ``(N,)`` and ``grad V`` ``(N, n)`` at the check states, from one pass."""
+    energy = s.policy.energy_model
+
+    def value_and_grad(zc: torch.Tensor) -> torch.Tensor:
+        value, grad, _ = energy.derivatives(zc)
+        return torch.cat([value[..., None], grad], -1)
+
+    vg = _chunked(value_and_grad, s.z)
+    return vg[:, 0], vg[:, 1:]
+
+
+def _minima_check(s: _Setting, value: torch.Tensor) -> _Minima:
     energy, ws, obstacles, frame = s.policy.energy_model, s.ws, s.obstacles, s.policy.frame
     grid_minima = confirmed = 0
     nodes = None
     if s.grid is not None:
-        values = _chunked(energy, s.z)
-        nodes = grid_local_minima(values, s.grid, s.feasible)
+        nodes = grid_local_minima(value, s.grid, s.feasible)
         grid_minima = int(nodes.sum())
     radius = energy.bowl_radius()
     stats: dict[str, int] = {}
@@ -586,15 +598,8 @@ class _Field(NamedTuple):
     v: torch.Tensor
 
 
-def _descent_check(s: _Setting) -> tuple[_Descent, _Field]:
+def _descent_check(s: _Setting, value: torch.Tensor, g: torch.Tensor) -> tuple[_Descent, _Field]:
     policy, z, energy = s.policy, s.z, s.policy.energy_model
-
-    def value_and_grad(zc: torch.Tensor) -> torch.Tensor:
-        value, grad, _ = energy.derivatives(zc)
-        return torch.cat([value[..., None], grad], -1)
-
-    vg = _chunked(value_and_grad, z)  # one pass over the centres for V and grad V
-    value, g = vg[:, 0], vg[:, 1:]
     gn = g.norm(dim=-1)
     moving = gn > 1e-6 * float(gn.median())
     if s.feasible is not None:
