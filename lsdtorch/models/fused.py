@@ -381,21 +381,25 @@ def _law_params(policy: StablePolicy) -> np.ndarray:
 SUM_LIBERTIES = frozenset({"reassoc", "contract", "nsz"})
 
 
-def _jit(fn=None, *, sums: bool = False):
+def _jit(fn=None, *, sums: bool = False, inline: bool = False):
     """``numba.njit`` with the on-disk cache; the plain function without numba (never called:
     :func:`supported` is then false).  ``sums``: compiled with :data:`SUM_LIBERTIES`.
 
     Where numba finds no writable cache directory (a read-only install, no
     ``NUMBA_CACHE_DIR``) the kernels are compiled in memory, once per process, with a
-    warning, rather than failing."""
+    warning, rather than failing.  ``inline``: numba inlines the function where it is
+    called (the descent law: its sixteen arguments, tuples of arrays among them, cost a
+    fifth of a velocity when passed; inlining the smaller functions too gains little and
+    costs minutes of compilation)."""
     if fn is None:
-        return lambda f: _jit(f, sums=sums)
+        return lambda f: _jit(f, sums=sums, inline=inline)
     if numba is None:
         return fn
     flags = {
         "nogil": True,
         "error_model": "numpy",
         "fastmath": set(SUM_LIBERTIES) if sums else False,
+        "inline": "always" if inline else "never",
     }
     try:
         return numba.njit(cache=True, **flags)(fn)
@@ -564,7 +568,7 @@ def _tie(x, y, T, dx, dy, out, larger, tan):
     return x if first or x == y else y
 
 
-@_jit
+@_jit(inline=True)
 def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
     """:class:`DescentLaw` at one state into ``v`` (steps 1-4 and the escape); with ``tan``,
     forward-mode tangents too (``model``: :func:`_model`; ``W``: :func:`_scratch`):
