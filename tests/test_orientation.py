@@ -394,6 +394,37 @@ def test_manifold_rollouts_error_controlled_agree_with_rk4(manifold):
         assert bool(arrived.all())
 
 
+def test_sphere_rollouts_row_by_row_in_the_kernel_match_the_batched_loop(monkeypatch):
+    """``sphere_converge`` on a sphere policy whose tangent policy the kernel runs: each row
+    to its end in the kernel (renormalised every step) against the batched loop through
+    the same velocities, on a policy with a spurious well (some starts arrive, some stay):
+    the same verdicts and the arrival times to rounding.  The starts that stay creep
+    along the slow, switching field round the well, where rounding decides their path
+    (a 2e-11 difference in a stage state grows to 0.03 rad by ``max_time``): only their
+    verdict is compared, and that they stay finite."""
+    from problems import random_policy
+
+    from lsdtorch.check import orientation as check_orientation
+    from lsdtorch.check.orientation import sphere_converge
+    from lsdtorch.models import fused
+
+    if fused.numba is None:
+        pytest.skip("numba is not installed")
+    fused.warm_up_velocity()
+    policy = SpherePolicy(random_policy(2, sigma=0.2, dt=0.05), [0.0, 0.0, 1.0])
+    x0 = random_starts(policy, 96, 2.0, seed=4)
+    kw = dict(dt=0.01, max_time=4.0, tol=0.3)  # some arrive within 0.3 rad, some stall
+    rows = sphere_converge(policy, x0, **kw)
+    monkeypatch.setattr(check_orientation._Ambient, "dopri5", lambda self, *a, **k: None)
+    batched = sphere_converge(policy, x0, **kw)
+    arrived = torch.isfinite(batched[1])
+    assert 0 < int(arrived.sum()) < len(x0)
+    assert torch.equal(torch.isfinite(rows[1]), arrived)
+    torch.testing.assert_close(rows[1][arrived], batched[1][arrived], rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(rows[0][arrived], batched[0][arrived], rtol=1e-8, atol=1e-10)
+    assert bool(torch.isfinite(rows[0]).all()) and bool((rows[0][~arrived] >= 0.3).all())
+
+
 def test_sphere_policy_fit():
     t = torch.linspace(0, 1, 100, dtype=D)[:, None]
     north = torch.tensor([0.0, 0.0, 1.0], dtype=D)

@@ -239,7 +239,9 @@ class _Ambient(nn.Module):
 
     def __init__(self, policy):
         super().__init__()
+        self.sphere = policy if isinstance(policy, SpherePolicy) else None
         tangent_map = fast.rollout_map(policy.tangent)
+        self.compiled = tangent_map is not None
         if tangent_map is not None:  # a shallow copy reading the same buffers
             policy = copy.copy(policy)
             policy._modules = {**policy._modules, "tangent": tangent_map}
@@ -247,6 +249,14 @@ class _Ambient(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return _ambient_velocity(self.policy, x)
+
+    def dopri5(self, x, goal, *, project=None, **steps):
+        """A sphere policy's rollouts row by row in the compiled kernel
+        (:func:`lsdtorch.models.fast.dopri5`, renormalised after every step as ``project``
+        asks); ``None`` (the batched loop runs) for quaternions or without the kernel."""
+        if self.sphere is None or not self.compiled or project is not _unit:
+            return None
+        return fast.dopri5(self.sphere.tangent, x, goal, basis=self.sphere.basis, **steps)
 
 
 #: :func:`sphere_converge`'s integrators.

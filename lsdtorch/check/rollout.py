@@ -217,11 +217,11 @@ def converge(
 def _converge_dopri5(policy, x, goal, dt, max_time, tol, shrink, done, project):
     """:func:`converge` with ``method="dopri5"`` (its docstring)."""
     compiled = getattr(policy, "dopri5", None)  # models.fast.rollout_map's kernel
-    if compiled is not None and shrink and project is None:
+    if compiled is not None and shrink:
         out = compiled(
             x, goal, dt=dt, max_time=max_time, tol=tol, tableau=_tableau(),
             control=np.array([DOPRI_ATOL, DOPRI_RTOL, DOPRI_MIN, DOPRI_MAX]),
-            points=ARRIVAL_POINTS, done=done.count,
+            points=ARRIVAL_POINTS, done=done.count, project=project,
         )  # fmt: skip
         if out is not None:
             return out

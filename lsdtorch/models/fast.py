@@ -157,39 +157,55 @@ class _RolloutMap(nn.Module):
         control: np.ndarray,
         points: int,
         done=None,
+        project=None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """:func:`lsdtorch.check.rollout.converge`'s Dormand-Prince rollouts of the rows of
         ``x`` ``(B, n)`` in the compiled kernel, each row to its end in turn (the same
         arithmetic as the batched loop, without its per-step tensor work): ``(final,
-        arrival, finite)``; ``None`` (nothing done) where that kernel is not compiled.
-        ``done``: called with a ``(B,)`` mask of the rows finished so far, after every
-        :data:`CONVERGE_ROWS` rows."""
-        from . import fused
+        arrival, finite)``; ``None`` (nothing done) where that kernel is not compiled or a
+        ``project`` is asked.  ``done``: called with a ``(B,)`` mask of the rows finished so
+        far, after every :data:`CONVERGE_ROWS` rows."""
+        if project is not None:
+            return None
+        return dopri5(self.policy, x, goal, dt, max_time, tol, tableau, control, points, done)
 
-        if not (x.ndim == 2 and _eligible(self.policy, x)):
-            return None
-        snap = _snapshot(self.policy)
-        W, v = snap.scratch()
-        final = x.detach().contiguous().numpy().copy()
-        frame = (
-            final, snap.origin, snap.rotation, snap.length, snap.speed,
-            snap.theta, snap.model[0], snap.model, W, v,
-        )  # fmt: skip
-        g = goal.detach().to(x).contiguous().numpy()
-        args = fused.converge_arguments(
-            frame, final, g, dt, max_time, tol, *tableau, control, points
-        )
-        if not fused.cached(fused._converge_rows, args):
-            return None
-        arrival, finite = args[-2], args[-1]
-        finished = np.zeros(len(final), dtype=np.bool_)
-        for start in range(0, len(final), CONVERGE_ROWS):
-            rows = slice(start, start + CONVERGE_ROWS)
-            fused._converge_rows(final[rows], *args[1:-2], arrival[rows], finite[rows])
-            finished[rows] = True
-            if done is not None:
-                done(torch.from_numpy(finished))
-        return torch.from_numpy(final), torch.from_numpy(arrival), torch.from_numpy(finite)
+
+def dopri5(
+    policy, x, goal, dt, max_time, tol, tableau, control, points, done=None, basis=None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """:meth:`_RolloutMap.dopri5` for ``policy`` (a :class:`StablePolicy`), or with ``basis``
+    ``E`` ``(n, n - 1)`` for the :class:`~lsdtorch.models.SpherePolicy` round it as tangent
+    policy (goal ``goal``, each step renormalised); ``None`` where the kernel does not run
+    without compiling or does not apply."""
+    from . import fused
+
+    probe = torch.zeros(1, policy.n, dtype=x.dtype)
+    if not (x.ndim == 2 and x.dtype == torch.float64 and _eligible(policy, probe)):
+        return None
+    snap = _snapshot(policy)
+    W, v = snap.scratch()
+    final = x.detach().contiguous().numpy().copy()
+    velocity_args = (
+        final, snap.origin, snap.rotation, snap.length, snap.speed,
+        snap.theta, snap.model[0], snap.model, W, v,
+    )  # fmt: skip
+    g = goal.detach().to(x).contiguous().numpy()
+    E = None if basis is None else basis.detach().to(x).contiguous().numpy()
+    stages, error = tableau
+    args = fused.converge_arguments(
+        velocity_args, final, g, dt, max_time, tol, stages, error, control, points, E
+    )
+    if not fused.cached(fused._converge_rows, args):
+        return None
+    arrival, finite = args[-2], args[-1]
+    finished = np.zeros(len(final), dtype=np.bool_)
+    for start in range(0, len(final), CONVERGE_ROWS):
+        rows = slice(start, start + CONVERGE_ROWS)
+        fused._converge_rows(final[rows], *args[1:-2], arrival[rows], finite[rows])
+        finished[rows] = True
+        if done is not None:
+            done(torch.from_numpy(finished))
+    return torch.from_numpy(final), torch.from_numpy(arrival), torch.from_numpy(finite)
 
 
 class _Snapshot:

@@ -42,6 +42,7 @@ from .controller import Controller
 from .descent import STEP_SLACK, DescentLaw
 from .energy import _G3_KNEE, _G3_PEAK, Energy
 from .policy import StablePolicy
+from .rotations import _SMALL as _SPHERE_SMALL
 
 numba: Any
 try:  # a core dependency; the refinement falls back to the modules without it
@@ -62,6 +63,7 @@ __all__ = [
 
 _TINY = float(np.finfo(np.float64).tiny) ** 0.5
 _TINY_NORMAL = float(np.finfo(np.float64).tiny)
+
 _HUGE = float(np.finfo(np.float64).max) ** 0.25
 
 
@@ -231,15 +233,23 @@ def converge_arguments(
     error: np.ndarray,
     control: np.ndarray,
     points: int,
+    basis: np.ndarray | None = None,
 ) -> tuple:
     """:func:`_converge_rows`' arguments: ``velocity_args`` (:func:`_velocities`' first ten:
     states, frame, weights, model, scratch, a velocity row), the rows ``x`` ``(B, n)``
     (overwritten with the final states), the goal, the steps' tableau and control
-    (:func:`_converge_rows`), and the outputs."""
-    B = x.shape[0]
+    (:func:`_converge_rows`), the tangent basis ``(n, n - 1)`` of a sphere policy (else
+    ``None``), and the outputs."""
+    B, n = x.shape
+    _, origin, rotation, length, speed, theta, w, model, W, v = velocity_args[:10]
+    m = origin.shape[0]
+    sphere = basis is not None
+    E = np.zeros((1, 1)) if basis is None else basis
+    work = (np.empty(m), v, np.empty(n), np.empty(m), np.empty(m), np.empty(n), np.empty(n))
     return (
-        x, goal, *velocity_args[1:10], float(dt), float(max_time), float(tol),
-        stages, error, control, int(points), np.empty(B), np.empty(B, dtype=np.bool_),
+        x, goal, sphere, E, (origin, rotation, length, speed), theta, w, model, W, work,
+        float(dt), float(max_time), float(tol), stages, error, control, int(points),
+        np.empty(B), np.empty(B, dtype=np.bool_),
     )  # fmt: skip
 
 
@@ -862,7 +872,7 @@ def _velocity_at(z, theta, w, model, W, v):
         v[:] = u
 
 
-@_jit
+@_jit(inline=True)
 def _data_velocity(x, origin, rotation, length, speed, theta, w, model, W, z, v, out):
     """The policy's data-coordinate velocity at the state ``x`` into ``out`` (both ``(n,)``;
     ``z``, ``v``: scratch): ``z = R^T (x - x*) / L``, :func:`_velocity_at`, ``R v L / T``."""
@@ -889,29 +899,88 @@ def _velocities(x, origin, rotation, length, speed, theta, w, model, W, v, out):
         _data_velocity(x[b], origin, rotation, length, speed, theta, w, model, W, z, v, out[b])
 
 
+@_jit(inline=True)
+def _field(x, sphere, basis, goal, frame, theta, w, model, W, work, out):
+    """The rollouts' velocity at ``x`` into ``out``: the policy's (:func:`_data_velocity`;
+    ``frame``: origin, rotation, length, speed), or with ``sphere`` a
+    :class:`~lsdtorch.models.SpherePolicy`'s ``ṗ`` round it (``basis`` ``E`` ``(m + 1, m)``
+    at ``goal``): ``u = E^T log_{p*}(x / |x|)``, the policy's ``f(u)``, and ``d exp_{p*}`` at
+    ``E u`` applied to ``E f(u)`` (:func:`~lsdtorch.models.rotations.sphere_log`,
+    :func:`~lsdtorch.models.rotations.sphere_velocity`, the same formulas and branches).
+    ``work``: scratch (:func:`converge_arguments`)."""
+    origin, rotation, length, speed = frame
+    z, v, p, u, ud, tv, tvd = work
+    if not sphere:
+        _data_velocity(x, origin, rotation, length, speed, theta, w, model, W, z, v, out)
+        return
+    n, m = basis.shape
+    norm = 0.0
+    for i in range(n):
+        norm += x[i] * x[i]
+    norm = math.sqrt(norm)
+    c = 0.0
+    for i in range(n):
+        p[i] = x[i] / norm
+        c += p[i] * goal[i]
+    s2 = 0.0
+    for i in range(n):
+        p[i] = p[i] - c * goal[i]  # w, the part of p across the goal
+        s2 += p[i] * p[i]
+    sw = math.sqrt(s2)
+    if sw < _SPHERE_SMALL:
+        factor = (1 - sw * sw / (3 * c * c)) / c if c > 0 else 0.0
+    else:
+        factor = math.atan2(sw, c) / sw
+    for k in range(m):
+        acc = 0.0
+        for i in range(n):
+            acc += factor * p[i] * basis[i, k]
+        u[k] = acc
+    _data_velocity(u, origin, rotation, length, speed, theta, w, model, W, z, v, ud)
+    th2, dot = 0.0, 0.0
+    for i in range(n):
+        a1 = 0.0
+        a2 = 0.0
+        for k in range(m):
+            a1 += u[k] * basis[i, k]
+            a2 += ud[k] * basis[i, k]
+        tv[i], tvd[i] = a1, a2
+        th2 += a1 * a1
+        dot += a1 * a2
+    th = math.sqrt(th2)
+    if th < _SPHERE_SMALL:
+        sinc, coeff = 1 - th * th / 6, -1.0 / 3 + th * th / 30
+    else:
+        sinc = math.sin(th) / th
+        coeff = (math.cos(th) - sinc) / (th * th)
+    for i in range(n):
+        out[i] = -sinc * dot * goal[i] + sinc * tvd[i] + coeff * dot * tv[i]
+
+
 @_jit
 def _converge_rows(
-    x, goal, origin, rotation, length, speed, theta, w, model, W, v,
+    x, goal, sphere, basis, frame, theta, w, model, W, work,
     dt, max_time, tol, A, E, control, points, arrival, finite,
 ):  # fmt: skip
-    """:func:`lsdtorch.check.rollout.converge`'s Dormand-Prince loop (``shrink``, no
-    projection) for each row of ``x`` ``(B, n)`` in turn, in place: the final states into
-    ``x``, arrival times into ``arrival`` and finiteness into ``finite`` (both ``(B,)``).
-    ``A`` ``(7, 7)`` and ``E`` ``(7,)``: the tableau's stage and error weights (the last
-    row of ``A`` the fifth-order solution); ``control``: the absolute and relative error
-    fractions and the least and largest step as multiples of ``dt``; ``points``: the
-    arrival's interpolation points per step.  Operation for operation the batched loop's
-    arithmetic, row by row."""
+    """:func:`lsdtorch.check.rollout.converge`'s Dormand-Prince loop (``shrink``) for each
+    row of ``x`` ``(B, n)`` in turn, in place: the final states into ``x``, arrival times
+    into ``arrival`` and finiteness into ``finite`` (both ``(B,)``).  The velocity is
+    :func:`_field`'s (with ``sphere``, each step renormalised onto the sphere, as
+    :func:`~lsdtorch.check.orientation.sphere_converge` asks).  ``A`` ``(7, 7)`` and ``E``
+    ``(7,)``: the tableau's stage and error weights (the last row of ``A`` the fifth-order
+    solution); ``control``: the absolute and relative error fractions and the least and
+    largest step as multiples of ``dt``; ``points``: the arrival's interpolation points per
+    step.  Operation for operation the batched loop's arithmetic, row by row."""
     B, n = x.shape
     S = A.shape[0]
     atol, rtol, h_min, h_max = control[0], control[1], dt * control[2], dt * control[3]
     least = h_min * (1 + 1e-12)
     k = np.empty((S, n))
-    xa, xs, z = np.empty(n), np.empty(n), np.empty(n)
+    xa, xs = np.empty(n), np.empty(n)
     for b in range(B):
         for j in range(n):
             xa[j] = x[b, j]
-        _data_velocity(xa, origin, rotation, length, speed, theta, w, model, W, z, v, k[0])
+        _field(xa, sphere, basis, goal, frame, theta, w, model, W, work, k[0])
         t, h = 0.0, dt
         arrival[b], finite[b] = math.inf, True
         while True:
@@ -923,9 +992,14 @@ def _converge_rows(
                         if A[stage, q] != 0.0:
                             acc += A[stage, q] * k[q, j]
                     xs[j] = xa[j] + hc * acc
-                _data_velocity(
-                    xs, origin, rotation, length, speed, theta, w, model, W, z, v, k[stage]
-                )
+                _field(xs, sphere, basis, goal, frame, theta, w, model, W, work, k[stage])
+            if sphere:  # the step's end renormalised (its slope k[S - 1] is read before)
+                norm = 0.0
+                for j in range(n):
+                    norm += xs[j] * xs[j]
+                norm = math.sqrt(norm)
+                for j in range(n):
+                    xs[j] = xs[j] / norm
             dist = 0.0
             for j in range(n):
                 dist += (xa[j] - goal[j]) ** 2
