@@ -326,6 +326,48 @@ def test_compiled_rollouts_row_by_row_equal_the_batched_loop(law, monkeypatch):
         assert torch.equal(got, expected)
 
 
+def test_kernels_refuse_parts_they_were_not_written_from(monkeypatch):
+    """A subclass of the energy (a formula the kernels cannot see), of the controller or of
+    the law, or a law with hyperparameters the kernels do not read: no compiled path
+    (``supported``, ``rollout_map``, ``realtime()``'s ``usable``), so the modules' own
+    velocity is what the policy returns."""
+    from lsdtorch.models import Controller, DescentLaw, Energy, fast
+
+    fused.warm_up_velocity()
+    x = _states(2, 16)
+    plain = _policy(2, sigma=0.2, dt=0.05)
+    assert fused.supported(plain) and fast.rollout_map(plain) is not None
+
+    class Steeper(Energy):  # twice the plain energy: a policy of its own
+        def derivatives(self, x, weights=None, hessian=False):
+            value, grad, H = super().derivatives(x, weights, hessian)
+            return 2 * value, 2 * grad, None if H is None else 2 * H
+
+        def forward(self, x):
+            return 2 * super().forward(x)
+
+    class OwnController(Controller):
+        pass
+
+    class OwnLaw(DescentLaw):
+        pass
+
+    steep = copy.deepcopy(plain)
+    steep.energy_model = Steeper(plain.energy_model.rbf, plain.energy_model.weights.detach())
+    own_ctrl, own_law = copy.deepcopy(plain), copy.deepcopy(plain)
+    own_ctrl.base.__class__ = OwnController
+    own_law.law.__class__ = OwnLaw
+    for policy in (steep, own_ctrl, own_law):
+        assert not fused.supported(policy)
+        assert fast.rollout_map(policy) is None
+        policy.realtime()
+        assert not fast.usable(policy, x)
+    with torch.no_grad():
+        assert not torch.allclose(steep(x), plain(x))  # the subclass's own map is run
+    monkeypatch.setattr(DescentLaw, "PARAMETERS", (*DescentLaw.PARAMETERS, "new_feature"))
+    assert not fused.supported(plain) and fast.rollout_map(plain) is None
+
+
 def test_rollout_map_compiles_nothing_and_keeps_what_it_does_not_cover(monkeypatch):
     """No rollout map where the kernel is not compiled (it never compiles one), for a float32
     policy or one of a structure the kernel was not compiled for (no such policy here: the

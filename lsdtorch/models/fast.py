@@ -33,8 +33,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from .basis import GaussianRBF
 from .controller import Controller
-from .descent import _tracing
+from .descent import DescentLaw, _tracing
+from .energy import Energy
 
 __all__ = ["FAST_STATES", "ROLLOUT_STATES", "enable", "rollout_map", "usable", "velocity"]
 
@@ -81,11 +83,37 @@ def usable(policy, x: torch.Tensor) -> bool:
     return _eligible(policy, x)
 
 
+#: The law's hyperparameters in the order the kernels read them (``fused._law_at``): a
+#: :class:`DescentLaw` whose :data:`~DescentLaw.PARAMETERS` differ is not run compiled.
+KNOWN_LAW = (
+    "sigma", "descent_cap", "min_descent_speed", "min_descent_radius", "rate", "rate_speed",
+    "max_speed", "dt", "stationary_tol", "goal_radius", "escape_speed",
+)  # fmt: skip
+
+
+def kernel_structure(policy) -> bool:
+    """Whether the compiled kernels compute ``policy``'s map: its parts are exactly the
+    modules the kernels were written from -- an :class:`Energy` and a :class:`Controller`
+    over :class:`GaussianRBF` bases, a :class:`DescentLaw` with :data:`KNOWN_LAW`'s
+    hyperparameters, no obstacle barrier.  A subclass of any of them may change a formula
+    the kernels cannot see, so it is refused (the modules run it)."""
+    energy, base = policy.energy_model, policy.base
+    return (
+        policy.barrier is None
+        and type(energy) is Energy
+        and type(base) is Controller
+        and type(energy.rbf) is GaussianRBF
+        and type(base.rbf) is GaussianRBF
+        and type(policy.law) is DescentLaw
+        and DescentLaw.PARAMETERS == KNOWN_LAW
+    )
+
+
 def _eligible(policy, x: torch.Tensor) -> bool:
     """The module docstring's conditions on ``policy`` and ``x`` (any batch size)."""
     if _tracing() or x.dtype != torch.float64 or x.device.type != "cpu":
         return False  # no shape is read under tracing
-    if policy.barrier is not None or not isinstance(policy.base, Controller):
+    if not kernel_structure(policy):
         return False
     if torch._C._functorch.is_functorch_wrapped_tensor(x):
         return False

@@ -68,14 +68,12 @@ _HUGE = float(np.finfo(np.float64).max) ** 0.25
 
 
 def supported(policy: StablePolicy, dtype: torch.dtype = torch.float64) -> bool:
-    """Whether :func:`rollout` and :func:`jacobians` run ``policy``'s map: numba present, a
-    :class:`~lsdtorch.models.Controller` base, no barrier, float64 states."""
-    return (
-        numba is not None
-        and dtype == torch.float64
-        and isinstance(policy.base, Controller)
-        and policy.barrier is None
-    )
+    """Whether :func:`rollout` and :func:`jacobians` run ``policy``'s map: numba present,
+    float64 states, and the parts the kernels were written from
+    (:func:`lsdtorch.models.fast.kernel_structure`: no subclass, a known law, no barrier)."""
+    from .fast import kernel_structure
+
+    return numba is not None and dtype == torch.float64 and kernel_structure(policy)
 
 
 def rollout(
