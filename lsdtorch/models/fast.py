@@ -15,8 +15,11 @@ first time; numba keeps them on disk, and later processes load them in well unde
 second): :meth:`~lsdtorch.models.StablePolicy.realtime` does that up front, so nothing
 compiles inside a control loop, and no other call ever does.
 
-It is taken only where nothing is lost: a float64 policy on the CPU with a learned
-:class:`~lsdtorch.models.Controller` base and no obstacle barrier, a float64 CPU tensor
+It is taken only where nothing is lost: a float64 policy on the CPU made of exactly the
+modules the kernel was written from (:func:`kernel_structure`: an
+:class:`~lsdtorch.models.Energy` and a learned :class:`~lsdtorch.models.Controller` over
+Gaussian bases, a :class:`~lsdtorch.models.DescentLaw` whose hyperparameters the kernel
+knows; no subclass, no obstacle barrier), a float64 CPU tensor
 as input that needs no autograd graph (no ``requires_grad`` input or weight while grad
 mode is on), no ``torch.func`` transform, no tracing.  Everything else takes the
 modules' path.  The policy's weights and buffers are read once and kept while none
