@@ -148,3 +148,43 @@ def test_energy_climb_of_a_fitted_policy_and_its_retargeted_copies():
     goal = result.policy.goal.clone()
     torch.testing.assert_close(energy_climb(result.policy, moved), climb, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(result.policy.goal, goal, rtol=0, atol=0)  # restored
+
+
+def test_scores_through_the_compiled_map_equal_the_modules(monkeypatch):
+    """A StablePolicy's reproductions step through its compiled map where that is compiled
+    (``fast.rollout_map``): the same reproductions, SEA and DTWD as the modules' path to
+    rounding, also with a goal per demonstration (the policy re-targeted)."""
+    import pytest
+    from problems import random_policy
+
+    from lsdtorch.check import metrics
+    from lsdtorch.check.metrics import reproduce
+    from lsdtorch.models import fast, fused
+
+    if fused.numba is None:
+        pytest.skip("numba is not installed")
+    fused.warm_up_velocity()
+    policy = random_policy(2, sigma=0.2, dt=0.05)
+    assert fast.rollout_map(policy) is not None
+    t = torch.linspace(0, 1, 80, dtype=torch.float64)[:, None]
+    ends = torch.tensor([[0.0, 0.0], [0.3, -0.2], [-0.2, 0.1]], dtype=torch.float64)
+    curves = [
+        e + torch.tensor([1.0 - 0.4 * k, 0.5], dtype=torch.float64) * (1 - t) ** 2
+        for k, e in enumerate(ends)
+    ]
+    for demos in (
+        Demonstrations(curves[:1] * 2, dt=0.02, goal=[0.0, 0.0]),
+        Demonstrations(curves, dt=0.02, goals=ends),
+    ):
+        compiled, scores = reproduce(policy, demos), score(policy, demos)
+        with monkeypatch.context() as m:
+            m.setattr(metrics.fast, "rollout_map", lambda p: None)
+            modules, expected = reproduce(policy, demos), score(policy, demos)
+        for a, b in zip(compiled, modules, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(
+            torch.tensor([scores.sea, scores.dtwd]),
+            torch.tensor([expected.sea, expected.dtwd]),
+            rtol=1e-10,
+            atol=1e-12,
+        )

@@ -32,6 +32,7 @@ from torch import nn
 
 from ..datasets import Demonstrations
 from ..exceptions import ConfigError
+from ..models import StablePolicy, fast
 from .rollout import rollout
 
 __all__ = [
@@ -93,7 +94,11 @@ def reproduce(policy: nn.Module, demos: Demonstrations) -> list[torch.Tensor]:
     Demonstrations of the same length and goal are integrated as one batch, each with
     its own time steps.  Demonstrations with goals of their own
     (:attr:`~lsdtorch.datasets.Demonstrations.goals`) are reproduced with the policy
-    re-targeted to each (``policy.goal``, restored afterwards).
+    re-targeted to each (``policy.goal``, restored afterwards).  A
+    :class:`~lsdtorch.models.StablePolicy` steps through its compiled map where that is
+    compiled (:func:`lsdtorch.models.fast.rollout_map`: the same velocities to rounding, a
+    few states a step for a thousand steps, where each call of the modules costs some
+    0.85 ms).
     """
     out: list[torch.Tensor | None] = [None] * demos.n_demos
     dts = demos.dts()
@@ -106,7 +111,8 @@ def reproduce(policy: nn.Module, demos: Demonstrations) -> list[torch.Tensor]:
         x0 = torch.stack([demos.demonstration(k)[0] for k in ks]).to(dtype)
         steps = torch.stack([dts[k] for k in ks]).to(dtype)  # (B, T - 1)
         with _at_goal(policy, None if shared else demos.goals[ks[0]]):
-            traj = rollout(policy, x0, steps, method="euler")
+            stepper = fast.rollout_map(policy) if isinstance(policy, StablePolicy) else None
+            traj = rollout(stepper or policy, x0, steps, method="euler")
         for i, k in enumerate(ks):
             out[k] = traj[i].to(torch.float64)
     return out  # type: ignore[return-value]
