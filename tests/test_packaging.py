@@ -82,6 +82,22 @@ def test_every_data_file_is_package_data():
 
 
 # -- lazy imports ------------------------------------------------------------------------------
+def test_import_leaves_the_heavy_core_dependencies_to_their_first_use():
+    """``import lsdtorch`` loads neither numba (the kernels), qpsolvers and PIQP (the first
+    QP) nor scipy (the fit's nearest-point tree): an import close to torch's own."""
+    code = (
+        "import sys\n"
+        "import lsdtorch\n"
+        "heavy = ('numba', 'llvmlite', 'qpsolvers', 'piqp', 'scipy')\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules if m.split('.')[0] in heavy}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]"
+
+
 def test_import_pulls_in_no_optional_dependency():
     code = (
         "import sys\n"

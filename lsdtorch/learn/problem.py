@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from ..check.grid import feasible_hops, resolve_search
 from ..check.workspace import Grid, Workspace
@@ -20,6 +20,9 @@ from ..exceptions import ConfigError, DataError, QPSolveError, ShapeError
 from ..obstacles import Obstacles
 from ..obstacles.reachability import goal_reachable, segments_cross
 from .config import FitConfig, centers_per_axis
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 __all__ = ["Problem", "budget_spacing", "obstacle_infeasibility", "unit"]
 
@@ -115,6 +118,8 @@ class Problem:
                 obj = obj[obs_rel.feasible_mask(obj)]
         if not data:
             _check_features(demos.n, len(obj), config)
+        from scipy.spatial import cKDTree  # at the fit, not at import (0.3 s with scipy)
+
         tree = cKDTree(xi.numpy())
         idx = _nearest(obj, tree)
         if (

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import qpsolvers
 
 from .._progress import progress
 from ..exceptions import QPSolveError
@@ -107,6 +106,8 @@ def solve_qp(P, q, G=None, h=None, A=None, b=None, lb=None, ub=None) -> np.ndarr
     if A is not None:
         rn = np.linalg.norm(A, axis=1).clip(min=1e-300)
         A, b = A / rn[:, None], b / rn
+    import qpsolvers  # at the first QP, not at import (it brings scipy.sparse)
+
     problem = qpsolvers.Problem(Ps, qs, G, h, A, b, lb, ub)
     statuses = []
     for settings in _PIQP_ATTEMPTS:
