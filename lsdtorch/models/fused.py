@@ -197,6 +197,8 @@ def velocity_ready() -> bool:
     """Whether :func:`_velocities` runs without compiling: compiled or loaded in this
     process, or found in numba's on-disk cache (then loaded now, a few hundredths of a
     second).  ``False`` without numba; never compiles."""
+    if numba is not None and _velocities.signatures:
+        return True  # loaded in this process (building the probe's arguments costs ~2 ms)
     args = _warm_up_arguments()
     hit = cached(_velocities, args)
     if hit and not _velocities.signatures:
