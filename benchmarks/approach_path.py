@@ -13,13 +13,17 @@ pushes) or LASA motions (``--shapes``):
   and ``step bound off`` (the law without its discrete-time step bound, ``law.dt = 0``).
   Neither is a policy to run: they attribute the error;
 * with ``--folds N``, leave one demonstration out for the first ``N``: the held-out
-  demonstration's path distance (a start no fitted demonstration began at) against the
-  in-sample ones, verified, seconds;
+  demonstration's path distance and swept error area (a start no fitted demonstration
+  began at) against the in-sample ones, verified, seconds;
+* the ``chain`` preset (``{"chain": true}``: :func:`lsdtorch.fit_chain`, one policy per
+  leg where the demonstrations leave their goal) has no energy, law or ``3×`` columns;
 * ``3× as long``: the path distance of rollouts three times the demonstration's
   duration (a flow on the path but too slow reaches the end of it there).
 
     PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/approach_path.py --folds 5 \\
         --json outputs/approach/drawer.json
+    PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/approach_path.py --folds 5 \\
+        --config default --config chain --json outputs/approach/drawer_chain.json
     PYTHONPATH=. python benchmarks/approach_path.py --shapes Angle,Worm --folds 3 \\
         --config default={} --config grid-uncapped='{"search": "grid", "energy_cap": "inf"}'
     python benchmarks/approach_path.py --markdown outputs/approach/drawer.json
@@ -38,8 +42,15 @@ from pathlib import Path
 
 import torch
 
-from lsdtorch import fit, load_lasa
-from lsdtorch.check.metrics import _at_goal, energy_climb, path_distance, reproduce
+from lsdtorch import fit, fit_chain, load_lasa
+from lsdtorch.check.metrics import (
+    _at_goal,
+    _goal_for,
+    energy_climb,
+    path_distance,
+    reproduce,
+    swept_error_area,
+)
 from lsdtorch.check.rollout import rollout
 from lsdtorch.datasets import Demonstrations, load_npz
 
@@ -51,6 +62,8 @@ PRESETS = {
     # the full eps-grid search (no slope floor; cuts down the demonstration potential) and
     # no RBF weight cap: V decreases along the drawer demonstrations
     "grid-uncapped": {"search": "grid", "energy_cap": math.inf, "energy_ridge": 0.001},
+    # lsdtorch.fit_chain: one policy per leg where the demonstrations leave their goal
+    "chain": {"chain": True},
 }
 
 
@@ -69,6 +82,11 @@ def paths(policy, demos: Demonstrations) -> list[float]:
     return [float(v) for v in path_distance(reproduce(policy, demos), demos)]
 
 
+def areas(policy, demos: Demonstrations) -> list[float]:
+    """Each reproduction's swept error area (data units squared)."""
+    return [float(v) for v in swept_error_area(reproduce(policy, demos), demos)]
+
+
 def slow_paths(policy, demos: Demonstrations, repeat: int = 3) -> list[float]:
     """Path distances of Euler rollouts ``repeat`` times as long as each demonstration
     (same steps): a flow that follows the path too slowly reaches its end here."""
@@ -76,7 +94,7 @@ def slow_paths(policy, demos: Demonstrations, repeat: int = 3) -> list[float]:
     with torch.no_grad():
         for k, dt in enumerate(demos.dts()):
             x = demos.demonstration(k)
-            with _at_goal(policy, None if demos.shared_goal else demos.goals[k]):
+            with _at_goal(policy, _goal_for(policy, demos.goals[k], demos.shared_goal)):
                 y = rollout(policy, x[0], dt.repeat(repeat), method="euler")
             d = torch.cdist(y.to(torch.float64), x)
             out.append(float(torch.maximum(d.min(0).values.max(), d.min(1).values.max())))
@@ -101,24 +119,28 @@ def attribute(policy, demos: Demonstrations) -> dict:
 
 
 def one_fit(demos: Demonstrations, overrides: dict) -> tuple[object, dict]:
+    """``overrides`` with ``"chain": true``: :func:`lsdtorch.fit_chain` (one policy per leg)."""
+    overrides = dict(overrides)
+    chain = bool(overrides.pop("chain", False))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(demos, **overrides)
-    row = dict(
-        verified=bool(r.verified),
-        seconds=r.seconds,
-        verify_seconds=r.verify_seconds,
-        energy_iterations=r.energy.iterations,
-    )
+        r = (fit_chain if chain else fit)(demos, **overrides)
+    row = dict(verified=bool(r.verified), seconds=r.seconds, verify_seconds=r.verify_seconds)
+    if chain:
+        row.update(legs=r.policy.legs, via=[v.kind for v in r.via])
+    else:
+        row.update(energy_iterations=r.energy.iterations)
     return r.policy, row
 
 
 def measure(demos: Demonstrations, overrides: dict, folds: int) -> dict:
     policy, row = one_fit(demos, overrides)
     row["path"] = paths(policy, demos)
-    row["climb"] = [float(v) for v in energy_climb(policy, demos)]
-    row["path_3x"] = slow_paths(policy, demos)
-    row.update(attribute(policy, demos))
+    row["sea"] = areas(policy, demos)
+    if not overrides.get("chain"):  # one policy: where its energy and law take it off the path
+        row["climb"] = [float(v) for v in energy_climb(policy, demos)]
+        row["path_3x"] = slow_paths(policy, demos)
+        row.update(attribute(policy, demos))
     loo = []
     for k in range(min(folds, demos.n_demos)):
         train = subset(demos, [j for j in range(demos.n_demos) if j != k])
@@ -128,13 +150,14 @@ def measure(demos: Demonstrations, overrides: dict, folds: int) -> dict:
             held_out=k,
             path_held_out=paths(p, held)[0],
             path_in_sample=sum(paths(p, train)) / train.n_demos,
-            climb_held_out=float(energy_climb(p, held)[0]),
+            sea_held_out=areas(p, held)[0],
+            sea_in_sample=sum(areas(p, train)) / train.n_demos,
         )
         loo.append(fold)
     if loo:
         row["loo"] = loo
-        row["path_held_out"] = sum(f["path_held_out"] for f in loo) / len(loo)
-        row["path_in_sample"] = sum(f["path_in_sample"] for f in loo) / len(loo)
+        for key in ("path_held_out", "path_in_sample", "sea_held_out", "sea_in_sample"):
+            row[key] = sum(f[key] for f in loo) / len(loo)
         row["loo_verified"] = [sum(f["verified"] for f in loo), len(loo)]
         row["loo_seconds"] = [f["seconds"] + f["verify_seconds"] for f in loo]
     return row
@@ -147,36 +170,44 @@ def _mean(v: list[float]) -> float:
 def markdown(doc: dict) -> str:
     head = (
         "| motion | config | verified | learning + verification s | path, mean (max) | "
-        "V's climb, mean (max) | 3× as long | law off | step bound off | held out / in sample (ratio) | "
+        "SEA, mean | V's climb, mean (max) | 3× as long | law off | step bound off | "
+        "path held out / in sample (ratio) | SEA held out / in sample (ratio) | "
         "folds verified | fold s, median |"
     )
-    lines = [head, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [head, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["rows"]:
 
-        def pm(v):
-            return f"{_mean(v):.3g} ({max(v):.3g})"
+        def pm(key, r=r):
+            v = r.get(key)
+            return f"{_mean(v):.3g} ({max(v):.3g})" if v else "–"
+
+        def mean(key, r=r):
+            return f"{_mean(r[key]):.3g}" if r.get(key) else "–"
 
         cells = [
             r["motion"],
-            r["config"],
+            r["config"] + (f" ({r['legs']} legs)" if "legs" in r else ""),
             "yes" if r["verified"] else "**no**",
             f"{r['seconds']:.1f} + {r['verify_seconds']:.1f}",
-            pm(r["path"]),
-            pm(r["climb"]),
-            pm(r["path_3x"]) if "path_3x" in r else "–",
-            f"{_mean(r['path_law_off']):.3g}",
-            f"{_mean(r['path_step_bound_off']):.3g}",
+            pm("path"),
+            mean("sea"),
+            pm("climb"),
+            pm("path_3x"),
+            mean("path_law_off"),
+            mean("path_step_bound_off"),
         ]
         if "loo" in r:
-            ratio = r["path_held_out"] / r["path_in_sample"]
             secs = sorted(r["loo_seconds"])
             cells += [
-                f"{r['path_held_out']:.3g} / {r['path_in_sample']:.3g} ({ratio:.2f}×)",
+                f"{r['path_held_out']:.3g} / {r['path_in_sample']:.3g} "
+                f"({r['path_held_out'] / r['path_in_sample']:.2f}×)",
+                f"{r['sea_held_out']:.3g} / {r['sea_in_sample']:.3g} "
+                f"({r['sea_held_out'] / r['sea_in_sample']:.2f}×)",
                 f"{r['loo_verified'][0]}/{r['loo_verified'][1]}",
                 f"{secs[len(secs) // 2]:.1f}",
             ]
         else:
-            cells += ["–", "–", "–"]
+            cells += ["–", "–", "–", "–"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -75,10 +75,12 @@ try:  # torch and the solvers take a second or two to import
     )
     from .export import export_policy, load_exported
     from .learn import (
+        ChainResult,
         FitConfig,
         FitResult,
         StageReport,
         fit,
+        fit_chain,
         fit_controller,
         fit_energy,
         fit_orientation,
@@ -90,6 +92,7 @@ try:  # torch and the solvers take a second or two to import
         Energy,
         GaussianRBF,
         OrientationPolicy,
+        PolicyChain,
         PosePolicy,
         SpherePolicy,
         StablePolicy,
@@ -110,6 +113,7 @@ register_safe_classes()  # plain torch.load(path) (weights_only=True) reads lsdt
 
 __all__ = [
     "LASA_NAMES",
+    "ChainResult",
     "CheckpointError",
     "ConfigError",
     "Controller",
@@ -125,6 +129,7 @@ __all__ = [
     "NotVerifiedWarning",
     "OrientationPolicy",
     "OutputError",
+    "PolicyChain",
     "PosePolicy",
     "QPSolveError",
     "Scores",
@@ -138,6 +143,7 @@ __all__ = [
     "converge",
     "export_policy",
     "fit",
+    "fit_chain",
     "fit_controller",
     "fit_energy",
     "fit_orientation",

@@ -96,6 +96,7 @@ _SAFE_NAMES = (
     "lsdtorch.models.orientation:PosePolicy",
     "lsdtorch.models.orientation:SpherePolicy",
     "lsdtorch.models.policy:StablePolicy",
+    "lsdtorch.models.chain:PolicyChain",
     "lsdtorch.obstacles.barrier:ObstacleBarrier",
     "lsdtorch.obstacles.collection:Obstacles",
     "lsdtorch.robot.dependent:DependentModel",

@@ -167,6 +167,8 @@ def _train(args) -> int:
         from .obstacles import load_obstacles
 
         obstacles = load_obstacles(args.obstacles)  # data coordinates, like the demonstrations
+    if args.chain:
+        return _train_chain(args, demos, name, obstacles, overrides, paths)
     result = fit(demos, obstacles=obstacles, **overrides)
     scores = score(result.policy, demos, dtw=not args.no_dtw)
     save_torch(result.policy, out, overwrite=args.overwrite)
@@ -218,6 +220,59 @@ def _train(args) -> int:
                     "refinement": None if refinement is None else dataclasses.asdict(refinement),
                     "verified": result.verified,
                     "failures": result.verification.failures(),
+                },
+                indent=2,
+            ),
+            overwrite=args.overwrite,
+        )
+        lines.append(f"report saved to {paths['--json']}")
+    print("\n".join(lines))
+    return EXIT_OK if result.verified else EXIT_NOT_VERIFIED
+
+
+def _train_chain(args, demos, name: str, obstacles, overrides: dict, paths: dict) -> int:
+    """``lsdtorch train --chain``: :func:`lsdtorch.fit_chain`, scored and saved."""
+    from ._files import save_torch, write_text
+    from .check.metrics import path_distance, reproduce, score
+    from .learn import fit_chain
+
+    if args.plot:
+        raise UsageError(
+            "--plot: a chain's field depends on the leg it is on; leave --plot out and plot "
+            "each leg (lsdtorch.plotting.plot_policy(result.legs[j].policy, ...))"
+        )
+    result = fit_chain(demos, obstacles=obstacles, **overrides)
+    chain = result.policy
+    scores = score(chain, demos, dtw=not args.no_dtw)
+    hausdorff = path_distance(reproduce(chain, demos), demos)
+    save_torch(chain, paths["--out"], overwrite=args.overwrite)
+    lines = [
+        f"motion: {name} ({demos.n_demos} demonstrations, n={demos.n})",
+        f"SEA: {scores.sea:.4g} (data units^2){'' if args.no_dtw else f'   DTWD: {scores.dtwd:.4g}'}"
+        f"   velocity RMSE: {scores.vrmse:.4g}   path distance: mean {float(hausdorff.mean()):.4g}, "
+        f"max {float(hausdorff.max()):.4g}",
+        result.summary(),
+        f"verified: {'yes' if result.verified else 'NO'}",
+        f"policy saved to {paths['--out']}",
+    ]
+    if args.json:
+        write_text(
+            paths["--json"],
+            json.dumps(
+                {
+                    "shape": name,
+                    "legs": chain.legs,
+                    "sea": scores.sea,
+                    "dtwd": scores.dtwd,
+                    "vrmse": scores.vrmse,
+                    "path_distance": hausdorff.tolist(),
+                    "train_seconds": result.seconds,
+                    "verify_seconds": result.verify_seconds,
+                    "via": [
+                        {"kind": v.kind, "held_out_error": v.held_out_error} for v in result.via
+                    ],
+                    "verified": result.verified,
+                    "failures": [r.verification.failures() for r in result.legs],
                 },
                 indent=2,
             ),
@@ -322,7 +377,7 @@ def _verify(args) -> int:
 
     from .checkpoint import load
     from .exceptions import CheckpointError, DataError
-    from .models import StablePolicy
+    from .models import PolicyChain, StablePolicy
 
     path = Path(args.policy)
     if not path.is_file():
@@ -352,10 +407,22 @@ def _verify(args) -> int:
         verified = position == EXIT_OK and orientation == EXIT_OK
         print(f"pose verified: {'yes' if verified else 'NO'}")
         return EXIT_OK if verified else EXIT_NOT_VERIFIED
+    if isinstance(policy, PolicyChain):  # every leg's certificate: the chain's guarantee
+        legs = policy.policies
+        if not all(isinstance(p, StablePolicy) for p in legs):
+            raise DataError(
+                "policy: expected a chain of StablePolicy legs (lsdtorch.fit_chain), got "
+                f"{[type(p).__name__ for p in legs]}"
+            )
+        print(f"policy chain: {path} ({len(legs)} legs)")
+        codes = [_verify_stable(args, f"{path} leg {j}", p) for j, p in enumerate(legs)]
+        verified = all(c == EXIT_OK for c in codes)
+        print(f"chain verified: {'yes' if verified else 'NO'}")
+        return EXIT_OK if verified else EXIT_NOT_VERIFIED
     if not isinstance(policy, StablePolicy):
         raise DataError(
-            "policy: expected a saved lsdtorch StablePolicy, OrientationPolicy, SpherePolicy "
-            f"or PosePolicy, got {type(policy).__name__}"
+            "policy: expected a saved lsdtorch StablePolicy, OrientationPolicy, SpherePolicy, "
+            f"PosePolicy or PolicyChain, got {type(policy).__name__}"
         )
     return _verify_stable(args, path, policy)
 
@@ -457,6 +524,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="replace existing --out/--json/--plot files (never an input)",
     )
     train.add_argument("--quiet", action="store_true", help="no progress bars")
+    train.add_argument(
+        "--chain",
+        action="store_true",
+        help="one policy per leg where the demonstrations leave their goal first "
+        "(lsdtorch.fit_chain; saves a PolicyChain)",
+    )
     train.add_argument(
         "--obstacles",
         metavar="FILE.json",

@@ -263,12 +263,15 @@ class PolicyRunner:
 
         ``obs``: go on from this observation instead of resetting (the next skill of a
         sequence on the same simulation: the last episode's :attr:`Episode.last_obs`);
-        ``seed`` and ``options`` must then be left out.  Steps
+        ``seed`` and ``options`` must then be left out.  A policy with a ``reset(x0)``
+        method (:class:`~lsdtorch.models.PolicyChain`) is reset at the first state of a
+        new episode (not when going on from ``obs``).  Steps
         in the Gymnasium API (``obs, reward, terminated, truncated, info``) and in the
         older Gym one (``obs, reward, done, info``, as robosuite's) are both read; with
         the latter ``done`` counts as terminated unless ``info["TimeLimit.truncated"]``.
         """
         check_positive(max_steps, "max_steps", integer=True)
+        fresh = obs is None
         if obs is None:
             obs, info = env.reset(seed=seed, options=options)
         elif seed is not None or options is not None:
@@ -280,6 +283,9 @@ class PolicyRunner:
             info = {}
         space = getattr(env, "action_space", None)
         states, actions, infos = [self.read_state(obs)], [], [info]
+        reset = getattr(self.policy, "reset", None)
+        if fresh and callable(reset):  # an episodic policy (a PolicyChain): via points from here
+            reset(torch.as_tensor(states[0], dtype=self.dtype))
         reward, terminated, truncated = 0.0, False, False
         for k in range(max_steps):
             action = self.act(obs, k, space)

@@ -173,3 +173,42 @@ def test_runner_places_passthrough_and_checks_shapes():
 def test_policy_dt_is_the_sampling_period():
     result = fit(linear_system_demos(dt=0.0125), **SMALL)
     assert result.policy.dt == 0.0125
+
+
+class _Toward(torch.nn.Module):
+    """Stands in for a fitted leg: ``2 (g - x)``."""
+
+    dt = 0.02
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("goal", torch.zeros(2, dtype=F64))
+
+    def forward(self, x):
+        return 2.0 * (self.goal - x)
+
+
+def test_runner_resets_a_chain_at_each_new_episode():
+    """A PolicyChain through the runner: each episode's via point from its own start, the
+    second leg only after the first reached it, and success at the target."""
+    from lsdtorch import PolicyChain
+
+    target = np.array([0.5, -0.25])
+    offset = torch.tensor([[0.0, 0.5]], dtype=F64)  # the via point: 5 dm past the start in y
+    chain = PolicyChain([_Toward(), _Toward()], offset, torch.eye(2, dtype=F64)[None], [0.01])
+    chain.goal = torch.as_tensor(target, dtype=F64)
+    env = PointMass(target)
+
+    def grip(obs, step):
+        return [1.0 if np.linalg.norm(obs[:2] - target) < 0.004 else -1.0]
+
+    runner = PolicyRunner(
+        chain, ActionMap("delta", dt=0.02, scale=0.01), state=[0, 1], passthrough=grip
+    )
+    for seed in range(2):
+        ep = runner.run(env, seed=seed, max_steps=3000)
+        assert ep.success, (seed, ep.steps, ep.states[-1])
+        via = ep.states[0] + np.array([0.0, 0.5])
+        d = np.linalg.norm(ep.states - via, axis=1)
+        assert d.min() < 0.012, d.min()  # it went through this episode's via point
+        assert int(d.argmin()) < int(np.linalg.norm(ep.states - target, axis=1).argmin())

@@ -32,7 +32,7 @@ from torch import nn
 
 from ..datasets import Demonstrations
 from ..exceptions import ConfigError
-from ..models import StablePolicy, fast
+from ..models import PolicyChain, StablePolicy, fast
 from .rollout import rollout
 
 __all__ = [
@@ -92,13 +92,14 @@ def reproduce(policy: nn.Module, demos: Demonstrations) -> list[torch.Tensor]:
     """The Euler reproductions of every demonstration (data coordinates, each ``(T, n)``).
 
     Demonstrations of the same length and goal are integrated as one batch, each with
-    its own time steps.  Demonstrations with goals of their own
-    (:attr:`~lsdtorch.datasets.Demonstrations.goals`) are reproduced with the policy
-    re-targeted to each (``policy.goal``, restored afterwards).  A
+    its own time steps.  Each demonstration is reproduced at its own goal
+    (:attr:`~lsdtorch.datasets.Demonstrations.goals`): the policy is re-targeted
+    (``policy.goal``, restored afterwards) wherever that is not its goal already.  A
     :class:`~lsdtorch.models.StablePolicy` steps through its compiled map where that is
     compiled (:func:`lsdtorch.models.fast.rollout_map`: the same velocities to rounding, a
     few states a step for a thousand steps, where each call of the modules costs some
-    0.85 ms).
+    0.85 ms).  A :class:`~lsdtorch.models.PolicyChain` runs one episode per
+    demonstration from its start (its via points from that start and goal).
     """
     out: list[torch.Tensor | None] = [None] * demos.n_demos
     dts = demos.dts()
@@ -110,12 +111,25 @@ def reproduce(policy: nn.Module, demos: Demonstrations) -> list[torch.Tensor]:
     for ks in groups.values():
         x0 = torch.stack([demos.demonstration(k)[0] for k in ks]).to(dtype)
         steps = torch.stack([dts[k] for k in ks]).to(dtype)  # (B, T - 1)
-        with _at_goal(policy, None if shared else demos.goals[ks[0]]):
-            stepper = fast.rollout_map(policy) if isinstance(policy, StablePolicy) else None
-            traj = rollout(stepper or policy, x0, steps, method="euler")
+        with _at_goal(policy, _goal_for(policy, demos.goals[ks[0]], shared)):
+            if isinstance(policy, PolicyChain):  # episodes: each row's legs and via points
+                traj = torch.stack([policy.rollout(x0[i], steps[i])[0] for i in range(len(ks))])
+            else:
+                stepper = fast.rollout_map(policy) if isinstance(policy, StablePolicy) else None
+                traj = rollout(stepper or policy, x0, steps, method="euler")
         for i, k in enumerate(ks):
             out[k] = traj[i].to(torch.float64)
     return out  # type: ignore[return-value]
+
+
+def _goal_for(policy: nn.Module, goal: torch.Tensor, shared: bool) -> torch.Tensor | None:
+    """The goal to reproduce demonstrations ending at ``goal`` with (``None``: the policy's
+    own).  Demonstrations with one goal that is not the policy's (a held-out recording at
+    its own goal) move it too; a policy without a goal runs as it is then."""
+    own = getattr(policy, "goal", None)
+    if shared and (not isinstance(own, torch.Tensor) or torch.equal(own.to(goal), goal)):
+        return None
+    return goal
 
 
 @contextlib.contextmanager
@@ -152,7 +166,7 @@ def energy_climb(policy: nn.Module, demos: Demonstrations) -> torch.Tensor:
     shared = demos.shared_goal
     with torch.no_grad():
         for k in range(demos.n_demos):
-            with _at_goal(policy, None if shared else demos.goals[k]):
+            with _at_goal(policy, _goal_for(policy, demos.goals[k], shared)):
                 x = demos.demonstration(k)
                 dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), x.dtype)
                 energy = cast(Callable[[torch.Tensor], torch.Tensor], policy.energy)
@@ -203,7 +217,9 @@ def dtw_distance(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor) -> 
 
 
 def velocity_rmse(policy: nn.Module, demos: Demonstrations) -> float:
-    """``sqrt(mean ||f(xi) - xi_dot||^2)`` over all demonstration points."""
+    """``sqrt(mean ||f(xi) - xi_dot||^2)`` over all demonstration points (a
+    :class:`~lsdtorch.models.PolicyChain`: each point on the leg the chain is on there,
+    :meth:`~lsdtorch.models.PolicyChain.along`)."""
     dtype = next((b.dtype for b in policy.buffers() if b.is_floating_point()), torch.float64)
     shared = demos.shared_goal
     errors = []
@@ -211,8 +227,12 @@ def velocity_rmse(policy: nn.Module, demos: Demonstrations) -> float:
         for ks in [range(demos.n_demos)] if shared else [[k] for k in range(demos.n_demos)]:
             xi = torch.cat([demos.demonstration(k) for k in ks]).to(dtype)
             xi_dot = torch.cat([demos.velocities[k] for k in ks])
-            with _at_goal(policy, None if shared else demos.goals[ks[0]]):
-                f = policy(xi).to(torch.float64)
+            with _at_goal(policy, _goal_for(policy, demos.goals[ks[0]], shared)):
+                if isinstance(policy, PolicyChain):  # each point on the leg it is reached on
+                    f = torch.cat([policy.along(demos.demonstration(k).to(dtype)) for k in ks])
+                else:
+                    f = policy(xi)
+                f = f.to(torch.float64)
             errors.append(((f - xi_dot) ** 2).sum(-1))
     return float(torch.cat(errors).mean().sqrt())
 

@@ -12,6 +12,7 @@
   :func:`fit_pose`: the same fit in the tangent space at the goal.
 """
 
+from .chain import ChainResult, ViaFit, fit_chain, fit_via_points
 from .config import FitConfig, centers_per_axis
 from .fit import FitResult, fit, fit_controller, fit_energy
 from .orientation import (
@@ -27,6 +28,7 @@ from .orientation import (
 from .qp import Cuts, StageReport, constraint_generation, solve_qp
 
 __all__ = [
+    "ChainResult",
     "Cuts",
     "FitConfig",
     "FitResult",
@@ -34,14 +36,17 @@ __all__ = [
     "OrientationFit",
     "PoseFit",
     "StageReport",
+    "ViaFit",
     "centers_per_axis",
     "constraint_generation",
     "fit",
+    "fit_chain",
     "fit_controller",
     "fit_energy",
     "fit_orientation",
     "fit_pose",
     "fit_sphere",
+    "fit_via_points",
     "orientation_demonstrations",
     "solve_qp",
     "sphere_demonstrations",

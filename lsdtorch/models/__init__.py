@@ -18,6 +18,7 @@ and the stable policy that descends ``V`` at every state.
 """
 
 from .basis import GaussianRBF, grid_centers, quadratic_bowl
+from .chain import PolicyChain
 from .controller import Controller
 from .descent import DescentLaw
 from .energy import Energy
@@ -33,6 +34,7 @@ __all__ = [
     "Frame",
     "GaussianRBF",
     "OrientationPolicy",
+    "PolicyChain",
     "PosePolicy",
     "SpherePolicy",
     "StablePolicy",
