@@ -184,6 +184,7 @@ def _train(args) -> int:
         f"constraints: energy {result.energy.constraints}, controller {result.controller.constraints}",
         *([refinement.summary()] if refinement is not None else []),
         result.verification.summary(),
+        *(f"note: {n} (lsdtorch train --chain)" for n in result.notes),
         f"verified: {'yes' if result.verified else 'NO'}",
         f"policy saved to {out}",
     ]

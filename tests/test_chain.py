@@ -49,7 +49,7 @@ def test_via_indices_split_where_the_motion_turns_back_and_only_there():
         assert abs(i - int(r.argmax())) <= 1, (k, i, int(r.argmax()))
     # a motion that only approaches its goal is one leg
     s = torch.linspace(0, 1, 50, dtype=torch.float64)[:, None]
-    straight = Demonstrations([(1 - s) * torch.tensor([[0.3, 0.1]]) ** 1.0], dt=0.01)
+    straight = Demonstrations([(1 - s) * torch.tensor([[0.3, 0.1]])], dt=0.01)
     assert via_indices(straight) == ([[]], [])
     with pytest.raises(ConfigError, match="fraction"):
         via_indices(demos, fraction=1.5)
@@ -242,3 +242,10 @@ def test_cli_trains_verifies_and_refuses_a_chain_figure(tmp_path, capsys):
     plot = ["--plot", str(tmp_path / "f.png"), "--overwrite"]
     assert main([*argv, *plot, "--no-dtw", *sets]) == 2
     assert "--plot: a chain's field" in capsys.readouterr().err
+
+
+def test_fit_says_when_the_demonstrations_leave_their_goal(chain_fit):
+    single = fit(_demos([1, 2]), **SMALL)
+    assert any("lsdtorch.fit_chain" in n and "2 legs" in n for n in single.notes)
+    assert "note: the demonstrations move away from their goal" in single.summary()
+    assert all(r.notes == [] for r in chain_fit.legs)  # each leg only approaches its end

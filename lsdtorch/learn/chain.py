@@ -24,8 +24,10 @@ from ..models.chain import PolicyChain
 from .config import FitConfig
 from .fit import FitResult, fit
 
-#: A leg hands over within this fraction of its median length of its via point.
-SWITCH_FRACTION = 0.1
+#: A leg hands over within this fraction of its median length of its via point (LASA
+#: Sshape, NShape, Leaf_1: SEA 179, 212, 121 mm^2 at 0.1; 164, 149, 77 at 0.02; the drawer's
+#: path the same at both).
+SWITCH_FRACTION = 0.02
 
 
 @dataclass(frozen=True)
@@ -114,7 +116,9 @@ class ChainResult:
     @property
     def verified(self) -> bool:
         """Every leg verified: from any start each leg reaches its via point's switching
-        ball (its energy's only minimum is the via point), so the chain ends at the goal."""
+        ball (its energy's only minimum is the via point; its rollouts end within the
+        verification's tolerance, which the radius is never below), so the chain ends at
+        the goal."""
         return all(r.verified for r in self.legs)
 
     @property
@@ -214,6 +218,15 @@ def fit_chain(
         offsets.append(v.offset)
         gains.append(v.gain)
         radii.append(switch_fraction * float(length.norm(dim=-1).median()))
+    for j, r in enumerate(results[:-1]):
+        # the leg's verified arrival: every region start ends within tol of its via point
+        tol = float(r.verification.tol)
+        if radii[j] < tol:
+            notes.append(
+                f"leg {j}: switching radius {radii[j]:.3g} below its verified arrival tolerance "
+                f"{tol:.3g}; raised to it"
+            )
+            radii[j] = tol
     n = demos.n
     policy = PolicyChain(
         [r.policy for r in results],

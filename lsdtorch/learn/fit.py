@@ -19,7 +19,7 @@ import torch
 from .._validation import budget
 from ..check.verify import VerificationReport, verify_policy
 from ..check.workspace import Workspace
-from ..datasets import Demonstrations
+from ..datasets import Demonstrations, via_indices
 from ..exceptions import ConfigError, DataError, NotVerifiedWarning, QPSolveError
 from ..models.controller import Controller
 from ..models.energy import Energy
@@ -62,6 +62,9 @@ class FitResult:
     refinement : RefineReport or None
         What the trajectory-level refinement did (``FitConfig.refine`` /
         ``refine_energy``), or ``None`` when it was off.
+    notes : list of str
+        What the fit noticed about the data that the user may want to act on (e.g.
+        demonstrations that leave their goal before reaching it: :func:`~lsdtorch.fit_chain`).
     """
 
     policy: StablePolicy
@@ -71,6 +74,7 @@ class FitResult:
     config: FitConfig
     seconds: float = 0.0
     refinement: RefineReport | None = None
+    notes: list[str] = field(default_factory=list)
     stages_converged: bool = field(init=False)
 
     def __post_init__(self) -> None:
@@ -100,6 +104,7 @@ class FitResult:
             f"learning: {self.seconds:.2f} s, verification: {self.verify_seconds:.2f} s, "
             f"total {self.total_seconds:.2f} s",
             self.verification.summary(),
+            *(f"note: {n}" for n in self.notes),
             f"VERIFIED: {'yes' if self.verified else 'NO'}",
         ]
         return "\n".join(lines)
@@ -271,11 +276,26 @@ def fit(
             )
     if demos.target_offset is not None:  # re-targeting: goal = target + offset
         policy.target_offset = demos.target_offset
-    result = FitResult(policy, e_report, c_report, verification, config, seconds, refinement)
+    result = FitResult(
+        policy, e_report, c_report, verification, config, seconds, refinement, _notes(demos)
+    )
     if not result.verified and config.stability:
         msg = "lsdtorch.fit: the policy is NOT verified:\n" + result.summary()
         warnings.warn(msg, NotVerifiedWarning, stacklevel=2)
     return result
+
+
+def _notes(demos: Demonstrations) -> list[str]:
+    """What the data says about the fit: demonstrations that move away from their goal."""
+    indices, _ = via_indices(demos)
+    if not indices[0]:
+        return []
+    return [
+        f"the demonstrations move away from their goal before approaching it ({len(indices[0]) + 1} "
+        "legs, lsdtorch.datasets.via_indices): one policy's energy only falls towards the "
+        "goal, so from their starts it reaches the goal by another path; lsdtorch.fit_chain "
+        "fits one verified policy per leg and follows them"
+    ]
 
 
 def _best_energy(demos, config, workspace, obstacles):

@@ -16,11 +16,17 @@ and the leg of each row at the start of an episode.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
 from .._validation import as_tensor, check_finite
 from ..exceptions import ConfigError, ShapeError
+
+#: A leg also hands over once the state moves away from its via point after coming within
+#: this many switching radii of it.
+PASSING = 3.0
 
 
 class PolicyChain(nn.Module):
@@ -38,7 +44,10 @@ class PolicyChain(nn.Module):
     via_gain : torch.Tensor, shape (K - 1, n, n)
         ``A_j``: how each via point moves with the start relative to the goal.
     switch_radius : torch.Tensor, shape (K - 1,)
-        Leg ``j`` hands over once the state is this close to via point ``j`` (data units).
+        Leg ``j`` hands over once the state is this close to via point ``j`` (data units),
+        or once it moves away from it after coming within :data:`PASSING` times that.
+        Either way the next leg converges from wherever it takes over (its certificate
+        holds on all of ``R^n``); the radius decides only how close to the via point.
 
     Examples
     --------
@@ -60,6 +69,7 @@ class PolicyChain(nn.Module):
     #: a loaded chain starts with no episode)
     _via: torch.Tensor | None = None
     _leg: torch.Tensor | None = None
+    _closest: torch.Tensor | None = None  # (B,) each row's closest approach to its via point
     via_offset: torch.Tensor
     via_gain: torch.Tensor
     switch_radius: torch.Tensor
@@ -104,8 +114,8 @@ class PolicyChain(nn.Module):
 
     def __getstate__(self) -> dict:
         state = dict(super().__getstate__())
-        state.pop("_via", None)
-        state.pop("_leg", None)
+        for episode in ("_via", "_leg", "_closest"):
+            state.pop(episode, None)
         return state
 
     @staticmethod
@@ -182,6 +192,7 @@ class PolicyChain(nn.Module):
         x0 = self._states(x0, "x0")
         self._via = self.via_points(x0)
         self._leg = torch.zeros(x0.shape[0], dtype=torch.long, device=x0.device)
+        self._closest = torch.full((x0.shape[0],), math.inf, dtype=x0.dtype, device=x0.device)
         self._advance(x0)
         return self._via
 
@@ -195,7 +206,10 @@ class PolicyChain(nn.Module):
         return x
 
     def _advance(self, x: torch.Tensor) -> None:
-        assert self._via is not None and self._leg is not None
+        """Rows within their via point's switching radius, or moving away from it after
+        coming within :data:`PASSING` radii (a plant that lags its commands circles the
+        via point rather than settling), go on to the next leg."""
+        assert self._via is not None and self._leg is not None and self._closest is not None
         last = self.legs - 1
         for _ in range(last):
             on = self._leg < last
@@ -203,8 +217,11 @@ class PolicyChain(nn.Module):
                 return
             j = self._leg.clamp(max=last - 1)
             via = self._via.gather(1, j[:, None, None].expand(-1, 1, self.n))[:, 0]
-            near = (x - via).norm(dim=-1) < self.switch_radius.to(x)[j]
-            step = on & near
+            d = (x - via).norm(dim=-1)
+            r = self.switch_radius.to(x)[j]
+            passed = (self._closest < PASSING * r) & (d > self._closest)
+            step = on & ((d < r) | passed)
+            self._closest = torch.where(step, math.inf, torch.minimum(self._closest, d))
             if not bool(step.any()):
                 return
             self._leg = self._leg + step.long()
