@@ -8,6 +8,8 @@ demonstrations there (:func:`lsdtorch.fit_chain` fits one policy per leg).
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from ..exceptions import ConfigError
@@ -81,25 +83,29 @@ def via_indices(
 def split_legs(demos: Demonstrations, indices: list[list[int]]) -> list[Demonstrations]:
     """The demonstrations of each leg, cut at ``indices`` (per demonstration, as from
     :func:`via_indices`): intermediate legs end at their own via points (``goals=``), the
-    last keeps the demonstrations' goal, goals or targets.  Positions as they are
-    (``smooth=None``); the cut samples belong to both legs they join."""
+    last keeps the demonstrations' goal, goals or targets.  Positions and velocities as
+    they are (``smooth=None``; the velocity at a via point is the demonstration's, not
+    zero); the cut samples belong to both legs they join.  No via point: ``[demos]``."""
     count = len(indices[0]) + 1
+    if count == 1:
+        return [demos]
     legs = []
     for j in range(count):
-        pos, times = [], []
+        pos, vel, times = [], [], []
         for k in range(demos.n_demos):
             cuts = [0, *indices[k], demos.positions[k].shape[0] - 1]
-            pos.append(demos.demonstration(k)[cuts[j] : cuts[j + 1] + 1])
-            times.append(demos.times[k][cuts[j] : cuts[j + 1] + 1])
+            part = slice(cuts[j], cuts[j + 1] + 1)
+            pos.append(demos.demonstration(k)[part])
+            vel.append(demos.velocities[k][part])
+            times.append(demos.times[k][part])
+        ends: dict[str, Any]  # the one of goal, goals and targets this leg ends at
         if j < count - 1:
-            leg = Demonstrations(
-                pos, times=times, smooth=None, goals=torch.stack([p[-1] for p in pos])
-            )
+            ends = {"goals": torch.stack([p[-1] for p in pos])}
         elif demos.targets is not None:
-            leg = Demonstrations(pos, times=times, smooth=None, targets=demos.targets)
+            ends = {"targets": demos.targets}
         elif demos.shared_goal:
-            leg = Demonstrations(pos, times=times, smooth=None, goal=demos.goal)
+            ends = {"goal": demos.goal}
         else:
-            leg = Demonstrations(pos, times=times, smooth=None, goals=demos.goals)
-        legs.append(leg)
+            ends = {"goals": demos.goals}
+        legs.append(Demonstrations(pos, vel, times=times, smooth=None, **ends))
     return legs
