@@ -249,3 +249,33 @@ def test_fit_says_when_the_demonstrations_leave_their_goal(chain_fit):
     assert any("lsdtorch.fit_chain" in n and "2 legs" in n for n in single.notes)
     assert "note: the demonstrations move away from their goal" in single.summary()
     assert all(r.notes == [] for r in chain_fit.legs)  # each leg only approaches its end
+
+
+def test_a_leg_circling_its_via_point_hands_over():
+    """A plant that lags circles the via point outside the switching radius: the chain
+    goes on at the first step away after coming within PASSING radii, and not before."""
+    from lsdtorch.models.chain import PASSING
+
+    radius = 0.01
+    chain = PolicyChain(
+        [_Toward(), _Toward()], torch.tensor([[-1.0, 1.0]]), torch.zeros(1, 2, 2), [radius]
+    )
+    chain.goal = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    via = torch.tensor([0.0, 1.0], dtype=torch.float64)  # goal + offset
+    a = torch.linspace(0, 6.0, 40, dtype=torch.float64)
+    d = (
+        2.0 * radius + 0.05 * torch.exp(-a) + 0.003 * torch.sin(3 * a) ** 2
+    )  # closes in, then circles
+    path = via + d[:, None] * torch.stack([torch.cos(a), torch.sin(a)], -1)
+    torch.testing.assert_close(chain.reset(path[:1])[0, 0], via)
+    legs = []
+    for x in path[1:]:
+        chain(x[None])
+        legs.append(int(chain.leg[0]))
+    assert bool((d > radius).all())  # never inside the switching radius
+    closest = torch.cummin(d, 0).values
+    expected = next(
+        k for k in range(1, len(d)) if closest[k - 1] < PASSING * radius and d[k] > closest[k - 1]
+    )
+    assert legs.index(1) == expected - 1, (legs, expected)
+    assert legs[expected - 1 :] == [1] * (len(legs) - expected + 1)
