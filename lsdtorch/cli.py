@@ -237,11 +237,6 @@ def _train_chain(args, demos, name: str, obstacles, overrides: dict, paths: dict
     from .check.metrics import path_distance, reproduce, score
     from .learn import fit_chain
 
-    if args.plot:
-        raise UsageError(
-            "--plot: a chain's field depends on the leg it is on; leave --plot out and plot "
-            "each leg (lsdtorch.plotting.plot_policy(result.legs[j].policy, ...))"
-        )
     result = fit_chain(demos, obstacles=obstacles, **overrides)
     chain = result.policy
     scores = score(chain, demos, dtw=not args.no_dtw)
@@ -256,6 +251,13 @@ def _train_chain(args, demos, name: str, obstacles, overrides: dict, paths: dict
         f"verified: {'yes' if result.verified else 'NO'}",
         f"policy saved to {paths['--out']}",
     ]
+    if args.plot:  # one panel per leg, and the whole motion
+        from .plotting import plot_chain, save_figure
+
+        units = "mm" if args.demos.startswith("lasa:") else "data units"
+        fig = plot_chain(result, demos, units=units)
+        saved = save_figure(fig.axes[0], paths["--plot"], overwrite=args.overwrite)
+        lines.append(f"figure saved to {saved}")
     if args.json:
         write_text(
             paths["--json"],

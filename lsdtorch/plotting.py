@@ -15,7 +15,7 @@ from torch import nn
 from ._optional import require
 from .datasets import Demonstrations
 
-__all__ = ["plot_policy", "save_figure"]
+__all__ = ["plot_chain", "plot_policy", "save_figure"]
 
 
 def _plt():
@@ -128,8 +128,8 @@ def plot_policy(
             p = np.asarray(poly.vertices if hasattr(poly, "vertices") else poly)
             ax.fill(p[:, 0], p[:, 1], color="0.55", zorder=3)
     if demos is not None:
-        for k, demo in enumerate(demos.positions):
-            xy = (demo + demos.goal).numpy()
+        for k in range(demos.n_demos):
+            xy = demos.demonstration(k).numpy()  # at its own goal
             ax.plot(
                 xy[:, i],
                 xy[:, j],
@@ -160,6 +160,104 @@ def plot_policy(
     if title:
         ax.set_title(title)
     return ax
+
+
+def plot_chain(
+    result,
+    demos: Demonstrations,
+    *,
+    dims: tuple[int, int] | None = None,
+    units: str | None = None,
+    resolution: int = 80,
+):
+    """One panel per leg of a :func:`~lsdtorch.fit_chain` result, and the whole motion.
+
+    Panel ``j`` is :func:`plot_policy` of leg ``j``'s policy (its field, its energy's
+    level sets, the legs of the demonstrations it was fitted to, the via point as its
+    goal); the last panel draws the demonstrations and the chain's reproductions
+    (:func:`lsdtorch.check.metrics.reproduce`, one episode each), every via point marked.
+
+    Parameters
+    ----------
+    result : ChainResult
+    demos : Demonstrations
+        The demonstrations ``result`` was fitted to.
+    dims : (int, int), optional
+        The two coordinates to show; default the two along which the demonstrations
+        extend most (for ``n > 2`` the others are held at each panel's goal).
+    units : str, optional
+    resolution : int
+        Grid points per axis of each field.
+
+    Returns
+    -------
+    matplotlib Figure
+    """
+    from .check.metrics import reproduce
+    from .datasets import split_legs
+
+    plt = _plt()
+    chain = result.policy
+    if dims is None:
+        pts = torch.cat([demos.demonstration(k) for k in range(demos.n_demos)])
+        extent = pts.max(0).values - pts.min(0).values
+        top = sorted(torch.argsort(extent, descending=True)[:2].tolist()) if demos.n > 1 else [0]
+        dims = (top[0], top[1])
+    legs = split_legs(demos, result.indices)
+    fig, axes = plt.subplots(1, chain.legs + 1, figsize=(5 * (chain.legs + 1), 4.5), squeeze=False)
+    for j, (leg, fitted) in enumerate(zip(legs, result.legs, strict=True)):
+        status = "verified" if fitted.verified else "NOT verified"
+        plot_policy(
+            fitted.policy,
+            leg,
+            ax=axes[0, j],
+            dims=dims,
+            resolution=resolution,
+            units=units,
+            colorbar=False,
+            legend=j == 0,
+            title=f"leg {j + 1} of {chain.legs} ({status})",
+        )
+    ax = axes[0, -1]
+    i, k = dims
+    reps = reproduce(chain, demos)
+    before = chain.goal.detach().clone()
+    for d in range(demos.n_demos):
+        x = demos.demonstration(d).numpy()
+        ax.plot(x[:, i], x[:, k], "k-", lw=1.2, label="demonstrations" if d == 0 else None)
+        ax.plot(x[0, i], x[0, k], "ko", ms=3)
+        r = reps[d].numpy()
+        ax.plot(r[:, i], r[:, k], "r--", lw=1.0, label="chain" if d == 0 else None)
+        with torch.no_grad():
+            chain.goal = demos.goals[d]
+            via = chain.via_points(demos.demonstration(d)[0])[0].numpy()
+        ax.plot(
+            via[:, i],
+            via[:, k],
+            "D",
+            color="orange",
+            mec="k",
+            ms=5,
+            label="via points" if d == 0 else None,
+        )
+        ax.plot(
+            float(demos.goals[d, i]),
+            float(demos.goals[d, k]),
+            "*",
+            color="gold",
+            mec="k",
+            ms=10,
+            label="goals" if d == 0 else None,
+        )
+    chain.goal = before
+    ax.set_aspect("equal")
+    unit = f" ({units})" if units else ""
+    ax.set_xlabel(f"x{i + 1}{unit}")
+    ax.set_ylabel(f"x{k + 1}{unit}")
+    ax.legend(loc="best", fontsize="small", framealpha=0.8)
+    ax.set_title("the chain: " + ("verified" if result.verified else "NOT verified"))
+    fig.tight_layout()
+    return fig
 
 
 def _plt_color(cmap: str):

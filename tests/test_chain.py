@@ -219,7 +219,7 @@ def test_chain_scores_along_each_demonstration(chain_fit):
     )
 
 
-def test_cli_trains_verifies_and_refuses_a_chain_figure(tmp_path, capsys):
+def test_cli_trains_plots_and_verifies_a_chain(tmp_path, capsys):
     from lsdtorch.cli import main
 
     demos = _demos([1, 2, 3])
@@ -239,9 +239,9 @@ def test_cli_trains_verifies_and_refuses_a_chain_figure(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "policy chain:" in text and text.count("\nverified: yes") == 2
     assert "chain verified: yes" in text
-    plot = ["--plot", str(tmp_path / "f.png"), "--overwrite"]
-    assert main([*argv, *plot, "--no-dtw", *sets]) == 2
-    assert "--plot: a chain's field" in capsys.readouterr().err
+    fig = tmp_path / "f.png"
+    assert main([*argv, "--plot", str(fig), "--overwrite", "--no-dtw", *sets]) == 0
+    assert "figure saved to" in capsys.readouterr().out and fig.stat().st_size > 20_000
 
 
 def test_fit_says_when_the_demonstrations_leave_their_goal(chain_fit):
@@ -279,3 +279,18 @@ def test_a_leg_circling_its_via_point_hands_over():
     )
     assert legs.index(1) == expected - 1, (legs, expected)
     assert legs[expected - 1 :] == [1] * (len(legs) - expected + 1)
+
+
+def test_figures_draw_demonstrations_at_their_own_goals(chain_fit):
+    pytest.importorskip("matplotlib")
+    from lsdtorch.plotting import plot_chain, plot_policy
+
+    demos = _demos([1, 2, 3])
+    ax = plot_policy(chain_fit.legs[1].policy, demos, resolution=20, legend=False, colorbar=False)
+    drawn = [line.get_xydata() for line in ax.lines if line.get_label() != "goal"][::2][:3]
+    for k, xy in enumerate(drawn):  # each demonstration where it was recorded
+        torch.testing.assert_close(torch.as_tensor(xy), demos.demonstration(k), rtol=0, atol=1e-12)
+    goal = chain_fit.policy.goal.clone()
+    fig = plot_chain(chain_fit, demos, resolution=20)
+    assert len(fig.axes) == 3 and "verified" in fig.axes[-1].get_title()
+    torch.testing.assert_close(chain_fit.policy.goal, goal)  # left as it was
