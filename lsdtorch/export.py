@@ -73,6 +73,15 @@ def export_policy(
     """
     if not isinstance(policy, nn.Module):
         raise ConfigError(f"policy: expected an nn.Module, got {type(policy).__name__}")
+    from .models import PolicyChain
+
+    if isinstance(policy, PolicyChain):
+        raise ConfigError(
+            f"policy: expected a stateless (B, n) -> (B, n) map, got a {type(policy).__name__}, "
+            "which keeps each episode's leg; export its legs one by one "
+            "(export_policy(chain.policies[j], ...)) with chain.via_offset, via_gain and "
+            "switch_radius"
+        )
     n = getattr(policy, "n", None)
     if example_batch is None:
         ws = getattr(policy, "workspace", None)

@@ -294,3 +294,8 @@ def test_figures_draw_demonstrations_at_their_own_goals(chain_fit):
     fig = plot_chain(chain_fit, demos, resolution=20)
     assert len(fig.axes) == 3 and "verified" in fig.axes[-1].get_title()
     torch.testing.assert_close(chain_fit.policy.goal, goal)  # left as it was
+
+
+def test_export_refuses_a_chain_and_names_the_way(chain_fit, tmp_path):
+    with pytest.raises(ConfigError, match="keeps each episode's leg; export its legs"):
+        lsdtorch.export_policy(chain_fit.policy, tmp_path / "c.pt2")

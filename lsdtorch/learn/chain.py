@@ -12,6 +12,7 @@ goal gives a chain of one policy: the plain fit.
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -207,7 +208,12 @@ def fit_chain(
     else:
         indices = _checked_indices(at, demos)
     legs = split_legs(demos, indices)
-    results = [fit(leg, config, **overrides) for leg in legs]
+    verbose = bool(overrides.get("verbose", (config or FitConfig()).verbose))
+    results = []
+    for j, leg in enumerate(legs):
+        if verbose and len(legs) > 1:  # which fit the progress bars below belong to
+            print(f"lsdtorch.fit_chain: leg {j + 1} of {len(legs)}", file=sys.stderr, flush=True)
+        results.append(fit(leg, config, **overrides))
     starts = torch.stack([demos.demonstration(k)[0] for k in range(demos.n_demos)])
     vias, offsets, gains, radii = [], [], [], []
     for leg in legs[:-1]:
