@@ -299,3 +299,22 @@ def test_figures_draw_demonstrations_at_their_own_goals(chain_fit):
 def test_export_refuses_a_chain_and_names_the_way(chain_fit, tmp_path):
     with pytest.raises(ConfigError, match="keeps each episode's leg; export its legs"):
         lsdtorch.export_policy(chain_fit.policy, tmp_path / "c.pt2")
+
+
+def test_via_points_the_demonstrations_disagree_on_are_dropped():
+    """Each recording turns back at a different place: no via point form predicts the
+    held-out ones, so the chain does not split there (and says so)."""
+    turns = torch.tensor([[-0.15, 0.0], [0.15, 0.05], [0.0, -0.1], [0.2, 0.1]], dtype=torch.float64)
+    pos = []
+    for k, t in enumerate(turns):  # the same motion bent by a bump of its own, 0 at both ends
+        p = _out_and_back(GOALS[k])
+        s = torch.linspace(0, 1, len(p), dtype=torch.float64)[:, None]
+        pos.append(p + t * torch.sin(torch.pi * s))
+    demos = Demonstrations(pos, dt=0.0125, goals=GOALS, smooth=None)
+    assert via_indices(demos)[0][0]  # each one turns back somewhere
+    result = fit_chain(demos, **SMALL)
+    assert result.policy.legs == 1 and result.verified
+    assert any("dropped" in n for n in result.notes), result.notes
+    # indices given by the user are kept as they are
+    kept = fit_chain(demos, at=via_indices(demos)[0], **SMALL)
+    assert kept.policy.legs == 2

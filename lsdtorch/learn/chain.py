@@ -29,6 +29,11 @@ from .fit import FitResult, fit
 #: Sshape, NShape, Leaf_1: SEA 179, 212, 121 mm^2 at 0.1; 164, 149, 77 at 0.02; the drawer's
 #: path the same at both).
 SWITCH_FRACTION = 0.02
+#: A via point is kept when the held-out demonstrations' via points lie within this
+#: fraction of its leg's median length of where its form predicts them (the drawer file:
+#: 0.14-0.20 over its leave-one-out folds; LASA's split motions 0.03-0.08; GShape, whose
+#: demonstrations turn back at different curls, 0.36).
+VIA_AGREEMENT = 0.3
 
 
 @dataclass(frozen=True)
@@ -207,23 +212,19 @@ def fit_chain(
         indices, notes = via_indices(demos, fraction)
     else:
         indices = _checked_indices(at, demos)
-    legs = split_legs(demos, indices)
+    starts = torch.stack([demos.demonstration(k)[0] for k in range(demos.n_demos)])
+    legs, indices, vias, lengths = _agreed_legs(
+        demos, starts, indices, notes, user_given=at is not None
+    )
     verbose = bool(overrides.get("verbose", (config or FitConfig()).verbose))
     results = []
     for j, leg in enumerate(legs):
         if verbose and len(legs) > 1:  # which fit the progress bars below belong to
             print(f"lsdtorch.fit_chain: leg {j + 1} of {len(legs)}", file=sys.stderr, flush=True)
         results.append(fit(leg, config, **overrides))
-    starts = torch.stack([demos.demonstration(k)[0] for k in range(demos.n_demos)])
-    vias, offsets, gains, radii = [], [], [], []
-    for leg in legs[:-1]:
-        ends = leg.goals
-        v = fit_via_points(starts, demos.goals, ends)
-        length = torch.stack([leg.demonstration(k)[0] - ends[k] for k in range(leg.n_demos)])
-        vias.append(v)
-        offsets.append(v.offset)
-        gains.append(v.gain)
-        radii.append(switch_fraction * float(length.norm(dim=-1).median()))
+    offsets = [v.offset for v in vias]
+    gains = [v.gain for v in vias]
+    radii = [switch_fraction * length for length in lengths]
     for j, r in enumerate(results[:-1]):
         # the leg's verified arrival: every region start ends within tol of its via point
         tol = float(r.verification.tol)
@@ -241,6 +242,41 @@ def fit_chain(
         switch_radius=torch.tensor(radii, dtype=torch.float64),
     )
     return ChainResult(policy, results, vias, indices, notes, time.perf_counter() - t0)
+
+
+def _agreed_legs(
+    demos: Demonstrations,
+    starts: torch.Tensor,
+    indices: list[list[int]],
+    notes: list[str],
+    user_given: bool,
+) -> tuple[list[Demonstrations], list[list[int]], list[ViaFit], list[float]]:
+    """The legs, their via fits and median lengths, with via points the demonstrations
+    agree on: a via point that no form predicts within :data:`VIA_AGREEMENT` of its leg's
+    median length for the held-out demonstrations (the demonstrations turned back at
+    different places, e.g. each at its own largest of several turns) is dropped, the two
+    legs it joined merged (:func:`via_indices` only; indices the user gave are kept)."""
+    while True:
+        legs = split_legs(demos, indices)
+        vias, lengths, worst = [], [], (0.0, -1)
+        for j, leg in enumerate(legs[:-1]):
+            v = fit_via_points(starts, demos.goals, leg.goals)
+            run = torch.stack([leg.demonstration(k)[0] - leg.goals[k] for k in range(leg.n_demos)])
+            length = float(run.norm(dim=-1).median())
+            errors = [e for e in v.held_out_error.values() if e == e]
+            ratio = min(errors) / length if errors and length > 0 else 0.0
+            vias.append(v)
+            lengths.append(length)
+            worst = max(worst, (ratio, j))
+        if user_given or worst[0] <= VIA_AGREEMENT:
+            return legs, indices, vias, lengths
+        j = worst[1]
+        notes.append(
+            f"via point {j}: the held-out demonstrations' via points lie {worst[0]:.2f} of the "
+            f"leg's length from where any form predicts them (more than {VIA_AGREEMENT}): "
+            "they turn back at different places; dropped, its two legs fitted as one"
+        )
+        indices = [row[:j] + row[j + 1 :] for row in indices]
 
 
 def _checked_indices(at, demos: Demonstrations) -> list[list[int]]:
