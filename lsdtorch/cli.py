@@ -149,7 +149,7 @@ def _train_outputs(args) -> dict:
 def _train(args) -> int:
     import warnings
 
-    from ._files import save_torch, write_text
+    from ._files import save_torch
     from .check.metrics import reproduce, score
     from .learn import fit
     from .obstacles import ObstacleWarning
@@ -206,34 +206,30 @@ def _train(args) -> int:
             )
         saved = save_figure(ax, paths["--plot"], overwrite=args.overwrite)
         lines.append(f"figure saved to {saved}")
-    if args.json:
-        write_text(
-            paths["--json"],
-            json.dumps(
-                {
-                    "shape": name,
-                    "sea": scores.sea,
-                    "dtwd": scores.dtwd,
-                    "vrmse": scores.vrmse,
-                    "train_seconds": result.seconds,
-                    "energy": result.energy.as_dict(),
-                    "controller": result.controller.as_dict(),
-                    "refinement": None if refinement is None else dataclasses.asdict(refinement),
-                    "verified": result.verified,
-                    "failures": result.verification.failures(),
-                },
-                indent=2,
-            ),
-            overwrite=args.overwrite,
-        )
-        lines.append(f"report saved to {paths['--json']}")
+    _write_report(
+        args,
+        paths,
+        lines,
+        {
+            "shape": name,
+            "sea": scores.sea,
+            "dtwd": scores.dtwd,
+            "vrmse": scores.vrmse,
+            "train_seconds": result.seconds,
+            "energy": result.energy.as_dict(),
+            "controller": result.controller.as_dict(),
+            "refinement": None if refinement is None else dataclasses.asdict(refinement),
+            "verified": result.verified,
+            "failures": result.verification.failures(),
+        },
+    )
     print("\n".join(lines))
     return EXIT_OK if result.verified else EXIT_NOT_VERIFIED
 
 
 def _train_chain(args, demos, name: str, obstacles, overrides: dict, paths: dict) -> int:
     """``lsdtorch train --chain``: :func:`lsdtorch.fit_chain`, scored and saved."""
-    from ._files import save_torch, write_text
+    from ._files import save_torch
     from .check.metrics import path_distance, reproduce, score
     from .learn import fit_chain
 
@@ -258,32 +254,36 @@ def _train_chain(args, demos, name: str, obstacles, overrides: dict, paths: dict
         fig = plot_chain(result, demos, units=units)
         saved = save_figure(fig.axes[0], paths["--plot"], overwrite=args.overwrite)
         lines.append(f"figure saved to {saved}")
-    if args.json:
-        write_text(
-            paths["--json"],
-            json.dumps(
-                {
-                    "shape": name,
-                    "legs": chain.legs,
-                    "sea": scores.sea,
-                    "dtwd": scores.dtwd,
-                    "vrmse": scores.vrmse,
-                    "path_distance": hausdorff.tolist(),
-                    "train_seconds": result.seconds,
-                    "verify_seconds": result.verify_seconds,
-                    "via": [
-                        {"kind": v.kind, "held_out_error": v.held_out_error} for v in result.via
-                    ],
-                    "verified": result.verified,
-                    "failures": [r.verification.failures() for r in result.legs],
-                },
-                indent=2,
-            ),
-            overwrite=args.overwrite,
-        )
-        lines.append(f"report saved to {paths['--json']}")
+    _write_report(
+        args,
+        paths,
+        lines,
+        {
+            "shape": name,
+            "legs": chain.legs,
+            "sea": scores.sea,
+            "dtwd": scores.dtwd,
+            "vrmse": scores.vrmse,
+            "path_distance": hausdorff.tolist(),
+            "train_seconds": result.seconds,
+            "verify_seconds": result.verify_seconds,
+            "via": [{"kind": v.kind, "held_out_error": v.held_out_error} for v in result.via],
+            "verified": result.verified,
+            "failures": [r.verification.failures() for r in result.legs],
+        },
+    )
     print("\n".join(lines))
     return EXIT_OK if result.verified else EXIT_NOT_VERIFIED
+
+
+def _write_report(args, paths: dict, lines: list[str], report: dict) -> None:
+    """``--json``: write ``report`` there (and say so in ``lines``); nothing without it."""
+    if not args.json:
+        return
+    from ._files import write_text
+
+    write_text(paths["--json"], json.dumps(report, indent=2), overwrite=args.overwrite)
+    lines.append(f"report saved to {paths['--json']}")
 
 
 def _bench_command(args) -> str:
