@@ -43,7 +43,7 @@ bench: $(STAMP)
 # The refined headline row of docs/benchmarks.md (two motions at a time, one per core).
 bench-refined: $(STAMP)
 	OMP_NUM_THREADS=1 $(VENV)/bin/lsdtorch bench lasa --method lsd-iqp --jobs 2 --seed 0 --no-latency --no-dtw \
-		--set refine=20 --set refine_energy=1 --set refine_stride=16 --json outputs/bench/lsd-iqp-refined.json
+		--set refinement.iterations=20 --set refinement.energy_steps=1 --set refinement.stride=16 --json outputs/bench/lsd-iqp-refined.json
 
 # The documentation site (mkdocs.yml): guides + the API reference from the docstrings, offline;
 # --strict turns every warning (a broken link, a docstring mkdocstrings cannot parse) into an

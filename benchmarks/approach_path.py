@@ -1,6 +1,6 @@
 """The approach path from new starts (issue 25): does the flow follow the demonstrated path?
 
-For each configuration (``--config NAME=JSON``, ``FitConfig`` overrides; by default the
+For each configuration (``--config NAME=JSON``, ``FitConfig`` settings, ``section.key``; by default the
 presets below) on one file of demonstrations (``--npz``, default the recorded drawer
 pushes) or LASA motions (``--shapes``):
 
@@ -25,7 +25,7 @@ pushes) or LASA motions (``--shapes``):
     PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/approach_path.py --folds 5 \\
         --config default --config chain --json outputs/approach/drawer_chain.json
     PYTHONPATH=. python benchmarks/approach_path.py --shapes Angle,Worm --folds 3 \\
-        --config default={} --config grid-uncapped='{"search": "grid", "energy_cap": "inf"}'
+        --config default={} --config grid-uncapped='{"grid.search": "grid", "energy.cap": "inf"}'
     python benchmarks/approach_path.py --markdown outputs/approach/drawer.json
 """
 
@@ -61,7 +61,7 @@ PRESETS = {
     "default": {},
     # the full eps-grid search (no slope floor; cuts down the demonstration potential) and
     # no RBF weight cap: V decreases along the drawer demonstrations
-    "grid-uncapped": {"search": "grid", "energy_cap": math.inf, "energy_ridge": 0.001},
+    "grid-uncapped": {"grid.search": "grid", "energy.cap": math.inf, "energy.ridge": 0.001},
     # lsdtorch.fit_chain: one policy per leg where the demonstrations leave their goal
     "chain": {"chain": True},
 }
@@ -224,7 +224,7 @@ def _config(text: str) -> tuple[str, dict]:
         ov = json.loads(body)
     except json.JSONDecodeError as e:
         raise SystemExit(
-            f"--config {name}: expected a JSON object of FitConfig fields, got {body!r}"
+            f"--config {name}: expected a JSON object of FitConfig settings (section.key), got {body!r}"
         ) from e
     return name, {k: (math.inf if v == "inf" else v) for k, v in ov.items()}
 

@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--json", help="write the table here")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    policy = fit(load_lasa(args.shape), verify_starts=0).policy
+    policy = fit(load_lasa(args.shape), **{"verification.starts": 0}).policy
     t0 = time.perf_counter()
     fused.warm_up_velocity()
     kernel_compile = time.perf_counter() - t0

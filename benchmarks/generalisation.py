@@ -23,7 +23,7 @@ each with one torch thread, on local processes or, with ``--backend ray``, on Ra
     PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/generalisation.py \\
         --shapes Angle,Leaf_1,Sshape,GShape,BendedLine,Worm --folds 3 --noise 0.5,2 \\
         [--methods lsd-iqp,seds,clf-dm,unconstrained] [--jobs 2] [--backend ray] \\
-        [--smooth 31] [--set refine=10] [--set seds:max_iter=200] --json generalisation.json
+        [--smooth 31] [--set refinement.iterations=10] [--set seds:max_iter=200] --json generalisation.json
     python benchmarks/generalisation.py --markdown generalisation.json
     PYTHONPATH=. python benchmarks/generalisation.py --npz ../shared/data/drawer_push_demos.npz
 

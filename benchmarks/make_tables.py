@@ -56,7 +56,7 @@ def load(folder: Path) -> dict[str, dict]:
 
 
 def label(data: dict) -> str:
-    """The method's name, with the ``--set`` overrides of its run (``lsd-iqp (refine=10)``)."""
+    """The method's name, with the ``--set`` overrides of its run (``lsd-iqp (refinement.iterations=10)``)."""
     overrides = data.get("settings", {}).get("overrides") or {}
     if not overrides:
         return data["method"]
@@ -188,11 +188,16 @@ def per_shape(results: dict[str, dict]) -> str:
     return "\n".join(lines).rstrip()
 
 
+def _refine_iterations(overrides: dict) -> int:
+    """The refinement's iterations of a run's overrides, new or old name."""
+    return overrides.get("refinement.iterations", overrides.get("refine", 0))
+
+
 def refine(results: dict[str, dict]) -> str:
     """Plain vs refined fit per motion: every run with ``refine`` in its overrides against the
     plain ``lsd-iqp`` run (SEA, kept, learning time and the refinement's split)."""
     plain = results.get("lsd-iqp")
-    runs = {k: d for k, d in results.items() if d["settings"].get("overrides", {}).get("refine")}
+    runs = {k: d for k, d in results.items() if _refine_iterations(d["settings"].get("overrides", {}))}
     if plain is None or not runs:
         return "No plain and refined lsd-iqp runs in the results folder."
     base = {r["shape"]: r for r in plain["shapes"]}

@@ -1,7 +1,7 @@
 """Refinement on LASA motions: SEA before/after, verification, time split (``docs/benchmarks.md``).
 
     PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/refine_subset.py --shapes Angle,Leaf_1 \\
-        --set refine=10 --set refine_energy=1 --json refine.json
+        --set refinement.iterations=10 --set refinement.energy_steps=1 --json refine.json
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ SUBSET = "Angle,Leaf_1,Sshape,GShape,BendedLine,Worm"
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--shapes", default=SUBSET, help="comma-separated LASA names, or 'all'")
-    ap.add_argument("--set", action="append", default=[], help="FitConfig field=int")
+    ap.add_argument("--set", action="append", default=[], help="fit setting section.key=int")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)

@@ -50,8 +50,8 @@ from lsdtorch.cli import main, parse_value  # noqa: E402
 from lsdtorch.obstacles import Obstacles, load_obstacles  # noqa: E402
 
 CASES: list[tuple[str, str, str, object]] = []  # (group, name, expect, fn)
-LIGHT = dict(verbose=False, verify_starts=0, verify_subdivision=1)
-CLI_LIGHT = ["--quiet", "--no-dtw", "--set", "verify_starts=0", "--set", "verify_subdivision=1"]
+LIGHT = {"verbose": False, "verification.starts": 0, "verification.subdivision": 1}
+CLI_LIGHT = ["--quiet", "--no-dtw", "--set", "verification.starts=0", "--set", "verification.subdivision=1"]
 
 
 def case(group: str, name: str, expect: str = "error"):
@@ -306,9 +306,9 @@ def _(c):
     return refused(c, "train", c.npz, "--out", c.path("p.pt"), "--set", "max_iter=2.5")
 
 
-@case("cli", "--set eps=abc")
+@case("cli", "--set grid.eps=abc")
 def _(c):
-    return refused(c, "train", c.npz, "--out", c.path("p.pt"), "--set", "eps=abc")
+    return refused(c, "train", c.npz, "--out", c.path("p.pt"), "--set", "grid.eps=abc")
 
 
 @case("cli", "--set without '='")
@@ -316,9 +316,9 @@ def _(c):
     return refused(c, "train", c.npz, "--out", c.path("p.pt"), "--set", "eps")
 
 
-@case("cli", "--set eps=-1 (out of range)")
+@case("cli", "--set grid.eps=-1 (out of range)")
 def _(c):
-    return refused(c, "train", c.npz, "--out", c.path("p.pt"), "--set", "eps=-1")
+    return refused(c, "train", c.npz, "--out", c.path("p.pt"), "--set", "grid.eps=-1")
 
 
 @case("cli", "train demos.txt (not .npz)")
@@ -625,7 +625,7 @@ def _(c):
 
 @case("api", "fit(config=dict)")
 def _(c):
-    fit(tiny(), config={"eps": 0.1})
+    fit(tiny(), config={"grid.eps": 0.1})
 
 
 @case("api", "fit(workspace=str)")
@@ -702,9 +702,9 @@ def _(c):
 
 
 # ---- resources -------------------------------------------------------------------------------
-@case("resources", "eps=0.01 on LASA Angle (a 1e8-node grid)")
+@case("resources", "grid.eps=0.01 on LASA Angle (a 1e8-node grid)")
 def _(c):
-    fit(load_lasa("Angle"), eps=0.01, verbose=False)
+    fit(load_lasa("Angle"), **{"grid.eps": 0.01}, verbose=False)
 
 
 @case("resources", "n=5 demonstrations (cell splitting; fits now, verified)", "ok")
@@ -719,14 +719,14 @@ def _(c):
     return f"verified={r.verified} in {r.seconds:.1f} s"
 
 
-@case("resources", "energy_centers=200 in 2-D (features)")
+@case("resources", "energy.centers=200 in 2-D (features)")
 def _(c):
-    fit(tiny(), energy_centers=200, **LIGHT)
+    fit(tiny(), **{"energy.centers": 200}, **LIGHT)
 
 
 @case("resources", "a grid over memory_budget=0.01 GB")
 def _(c):
-    fit(tiny(), eps=1e-3, memory_budget=0.01, **LIGHT)
+    fit(tiny(), **{"grid.eps": 1e-3}, memory_budget=0.01, **LIGHT)
 
 
 @case("resources", "Workspace.grid with eps=1e-6")
@@ -1019,7 +1019,7 @@ def _(c):
 def _(c):
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
-        fit(tiny(), verify_starts=0, verify_subdivision=1)
+        fit(tiny(), **{"verification.starts": 0, "verification.subdivision": 1})
     if "IQP" in err.getvalue() or "\r" in err.getvalue():
         raise Silent(f"stderr: {err.getvalue()[:100]!r}")
     return "stderr empty of bars"

@@ -55,7 +55,7 @@ demos = {2: lambda: load_lasa("Angle"), 3: lambda: load_lasa_lifted("Angle", "Si
 from lsdtorch.check.workspace import Workspace
 xi = torch.cat(demos.positions)
 L = float(Workspace.around(torch.cat([xi, torch.zeros(1, n, dtype=xi.dtype)]), 0.2).size.max())
-r = fit(demos, eps=L / k, search=search, verify_search="adaptive", verbose=False)
+r = fit(demos, grid={"eps": L / k, "search": search}, verification={"search": "adaptive"}, verbose=False)
 out = dict(n=n, k=k, search=search, eps=L / k, train_seconds=r.seconds, verified=r.verified,
            energy_evaluations=r.energy.evaluations, controller_evaluations=r.controller.evaluations,
            energy_iterations=r.energy.iterations, controller_iterations=r.controller.iterations,

@@ -31,7 +31,7 @@ def main() -> None:
     paths = {"compiled": compiled, "modules": lambda policy: None}
     try:
         for name in args.shapes.split(","):
-            policy = fit(load_lasa(name), verify_starts=0).policy
+            policy = fit(load_lasa(name), **{"verification.starts": 0}).policy
             best = {label: float("inf") for label in paths}
             reports = {}
             for _ in range(args.repeats):

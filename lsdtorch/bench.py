@@ -404,7 +404,9 @@ def _score(policy, demos, dtw):
 def _run_iqp(demos, row: ShapeResult, seed: int, overrides: dict, *, stability: bool):
     from .learn import FitConfig, fit
 
-    config = FitConfig(**{"seed": seed, **overrides, "verbose": False, "stability": stability})
+    config = FitConfig().with_overrides(
+        {"seed": seed, **overrides, "verbose": False, "stability": stability}
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the row records the verdict and what failed
         result = fit(demos, config)
@@ -427,7 +429,7 @@ def _run_iqp(demos, row: ShapeResult, seed: int, overrides: dict, *, stability: 
         "rollouts_converged": f"{result.verification.converged}/{result.verification.rollouts}",
     }
     ref = result.refinement
-    if ref is not None:  # FitConfig(refine=...): the refinement's share of train_seconds
+    if ref is not None:  # refinement.iterations > 0: the refinement's share of train_seconds
         row.extra["refine"] = {
             "loss_before_mm2": ref.loss_before,
             "loss_after_mm2": ref.loss_after,
@@ -705,8 +707,8 @@ def _method_config(method: str, seed: int, overrides: dict | None) -> dict:
     from .learn import FitConfig
 
     try:
-        cfg = FitConfig(
-            **{"seed": seed, **overrides, "verbose": False, "stability": method == "lsd-iqp"}
+        cfg = FitConfig().with_overrides(
+            {"seed": seed, **overrides, "verbose": False, "stability": method == "lsd-iqp"}
         )
     except (TypeError, LSDError):
         return overrides

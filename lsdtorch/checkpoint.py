@@ -56,6 +56,7 @@ import sys
 import textwrap
 import warnings
 from collections.abc import Iterable, Mapping
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, cast
 
@@ -63,6 +64,7 @@ import torch
 from torch import nn
 
 from .exceptions import CheckpointError, LSDError
+from .models.policy import FitRecord
 
 __all__ = [
     "FORMAT",
@@ -96,6 +98,7 @@ _SAFE_NAMES = (
     "lsdtorch.models.orientation:PosePolicy",
     "lsdtorch.models.orientation:SpherePolicy",
     "lsdtorch.models.policy:StablePolicy",
+    "lsdtorch.models.policy:FitRecord",
     "lsdtorch.models.chain:PolicyChain",
     "lsdtorch.obstacles.barrier:ObstacleBarrier",
     "lsdtorch.obstacles.collection:Obstacles",
@@ -170,9 +173,11 @@ def _encode(value, where: str):
         return {"__dict__": {k: _encode(v, f"{where}[{k!r}]") for k, v in value.items()}}
     if isinstance(value, torch.dtype):
         return {"__dtype__": str(value).removeprefix("torch.")}
+    if isinstance(value, FitRecord):
+        return {"__fit_record__": {k: _encode(v, where) for k, v in asdict(value).items()}}
     raise CheckpointError(
         f"save: {where}: expected a plain attribute (None, bool, int, float, str, tuple, list, "
-        f"dict of str, torch.dtype), got {type(value).__name__}; keep tensors as buffers and "
+        f"dict of str, torch.dtype, FitRecord), got {type(value).__name__}; keep tensors as buffers and "
         "other state out of the module"
     )
 
@@ -190,6 +195,11 @@ def _decode(value):
             return float(inner)
         if tag == "__dict__" and isinstance(inner, dict):
             return {k: _decode(v) for k, v in inner.items()}
+        if tag == "__fit_record__" and isinstance(inner, dict):
+            try:
+                return FitRecord(**{k: _decode(v) for k, v in inner.items()})
+            except (TypeError, LSDError) as e:
+                raise CheckpointError(f"load: malformed fit record ({e})") from None
         if tag == "__dtype__" and isinstance(inner, str):
             dtype = getattr(torch, inner, None)
             if not isinstance(dtype, torch.dtype):

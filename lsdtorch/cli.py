@@ -62,7 +62,7 @@ _TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
 
 
 def parse_value(name: str, text: str, annotation: str):
-    """``--set NAME=TEXT`` -> a value of the FitConfig field type ``annotation``.
+    """``--set NAME=TEXT`` -> a value of the setting's type ``annotation`` (:meth:`FitConfig.settings`).
 
     ``bool``: ``true/false`` (also ``yes/no``, ``on/off``, ``1/0``, any case), nothing else;
     ``int``: an integer literal; ``float``: a number; ``str``: the text; ``... | None``:
@@ -102,7 +102,7 @@ def _config_overrides(args, fields: dict | None = None) -> dict:
     if fields is None:
         from .learn import FitConfig
 
-        fields = {k: str(f.type) for k, f in FitConfig.__dataclass_fields__.items()}
+        fields = FitConfig.settings()
     out = {}
     for item in args.set or []:
         if "=" not in item:
@@ -116,7 +116,7 @@ def _config_overrides(args, fields: dict | None = None) -> dict:
             raise ConfigError(f"--set: unknown field {k!r}; valid: {', '.join(sorted(fields))}")
         out[k] = parse_value(k, v, fields[k]) if fields[k] else _loose(v)
     if args.eps is not None:
-        out["eps"] = args.eps
+        out["grid.eps"] = args.eps
     out["verbose"] = not args.quiet
     return out
 
@@ -434,10 +434,11 @@ def _verify_stable(args, path, policy) -> int:
     """``lsdtorch verify`` of a :class:`StablePolicy`: its certificate, printed."""
     from .check import verify_policy
 
-    eps = getattr(policy, "grid_eps", None)
-    if eps is None:
-        eps = float((policy.workspace[1] - policy.workspace[0]).max()) / 30
-    search = args.search or getattr(policy, "search", "auto")
+    from .models.policy import fit_record
+
+    record = fit_record(policy)
+    eps = record.grid_eps if record else float((policy.workspace[1] - policy.workspace[0]).max()) / 30
+    search = args.search or (record.search if record else "auto")
     report = verify_policy(
         policy,
         eps=eps,
@@ -461,8 +462,10 @@ def _verify_manifold(args, path, policy) -> int:
     import math
 
     from .check.orientation import verify_orientation
+    from .models.policy import fit_record
 
     tp = policy.tangent
+    tp_record = fit_record(tp)
     # the longest demonstration, as fitted (else the canonical time unit: about a demonstration)
     horizon = getattr(policy, "horizon", None) or float(tp.frame.time)
     report = verify_orientation(
@@ -472,7 +475,7 @@ def _verify_manifold(args, path, policy) -> int:
         seed=args.seed,
         horizon=horizon,
         subdivision=args.resolution,
-        search=args.search or getattr(tp, "search", "auto"),
+        search=args.search or (tp_record.search if tp_record else "auto"),
         samples=args.samples,
         verbose=not args.quiet,
     )
@@ -513,7 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--set",
         action="append",
         metavar="NAME=VALUE",
-        help="override a FitConfig field (repeatable)",
+        help="override a fit setting, section.key=value (e.g. grid.eps=2 or "
+        "refinement.iterations=20; repeatable; docs/api/learn.md lists them)",
     )
     train.add_argument(
         "--shift-to-goal",
@@ -569,7 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--set",
         action="append",
         metavar="NAME=VALUE",
-        help="override a FitConfig field / fit_seds / fit_clfdm option (repeatable)",
+        help="override a fit setting (section.key=value) / fit_seds / fit_clfdm option "
+        "(repeatable)",
     )
     bench.add_argument("--no-dtw", action="store_true", help="skip the (slower) DTW distance")
     bench.add_argument(

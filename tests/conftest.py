@@ -15,13 +15,13 @@ torch.set_num_threads(int(os.environ.get("LSDTORCH_TEST_THREADS", "2")))
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 #: A small fit configuration: the same code paths as the default, a fraction of the work.
-SMALL = dict(
-    energy_centers=8,
-    controller_centers=8,
-    verify_subdivision=1,
-    verify_starts=16,
-    verbose=False,
-)
+SMALL = {
+    "energy.centers": 8,
+    "controller.centers": 8,
+    "verification.subdivision": 1,
+    "verification.starts": 16,
+    "verbose": False,
+}
 
 
 @pytest.fixture(params=DEVICES)

@@ -43,15 +43,15 @@ def test_adaptive_search_reaches_the_grid_search_verdict_in_2d(name):
     # 10 energy centres per axis (the 2-D default is 12).  Leaf_1 is not here: in the
     # canonical frame the adaptive search's slope floor does not settle on it within
     # max_iter (50), and the fit says NOT verified (2-D uses the grid search; docs/method.md)
-    grid = _fit(name, search="grid", energy_centers=10)
-    adaptive = _fit(name, search="adaptive", energy_centers=10)
+    grid = _fit(name, **{"grid.search": "grid", "energy.centers": 10})
+    adaptive = _fit(name, **{"grid.search": "adaptive", "energy.centers": 10})
     assert grid.verified and adaptive.verified
-    assert adaptive.policy.search == "adaptive" and grid.policy.search == "grid"
+    assert adaptive.policy.fit_record.search == "adaptive" and grid.policy.fit_record.search == "grid"
     # each policy also passes the other search's certificate: no minimum of V between
     # nodes of the 4x finer grid, and every rollout arrives
     for result, other in ((adaptive, "grid"), (grid, "adaptive")):
         p = result.policy
-        report = verify_policy(p, eps=p.grid_eps, search=other, n_starts=128)
+        report = verify_policy(p, eps=p.fit_record.grid_eps, search=other, n_starts=128)
         assert not report.spurious_minima and report.converged == report.rollouts, report.summary()
         assert report.policy_descent_violations == 0 and report.goal_min_eigenvalue > 0
 
@@ -80,7 +80,7 @@ def test_slope_floor_finds_a_flat_shelf_that_has_no_minimum():
 def test_3d_lifted_lasa_converges_from_2000_starts_and_verifies(tmp_path, capsys):
     result = _fit("Angle+Sine")
     policy = result.policy
-    assert policy.n == 3 and policy.search == "adaptive" and result.verified, result.summary()
+    assert policy.n == 3 and policy.fit_record.search == "adaptive" and result.verified, result.summary()
     assert result.energy.evaluations > 0 and result.controller.evaluations > 0
     gen = torch.Generator().manual_seed(7)
     starts = Workspace(policy.region[0], policy.region[1]).sample(2000, gen)
@@ -116,7 +116,7 @@ def test_verify_fails_on_a_planted_minimum_in_3d(tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == EXIT_NOT_VERIFIED
     assert "FAILED" in out and "local minima of V between nodes" in out
-    report = verify_policy(broken, eps=policy.grid_eps, n_starts=0, samples=20000)
+    report = verify_policy(broken, eps=policy.fit_record.grid_eps, n_starts=0, samples=20000)
     found = torch.tensor(report.spurious_minima)
     assert float((found - where).norm(dim=-1).min()) < 1.0  # it points at the pit
 

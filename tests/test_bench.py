@@ -19,8 +19,8 @@ from lsdtorch.cli import main
 from lsdtorch.exceptions import ConfigError
 
 SHAPES = ["Line", "Multi_Models_1"]
-LIGHT = ["--set", "verify_starts=16", "--set", "verify_subdivision=2"]
-LIGHT_OVERRIDES = {"verify_starts": 16, "verify_subdivision": 2}
+LIGHT = ["--set", "verification.starts=16", "--set", "verification.subdivision=2"]
+LIGHT_OVERRIDES = {"verification.starts": 16, "verification.subdivision": 2}
 SEDS_LIGHT = {"max_iter": 20, "subsample": 20}
 CLFDM_LIGHT = {"max_iter": 30, "restarts": 1, "energy_subsample": 20, "n_asymmetric": 1}
 
@@ -101,7 +101,7 @@ def test_refined_row_carries_the_refinement(capsys):
     and the full-resolution checks in its extras."""
     row = bench_shape(
         "Multi_Models_1",
-        overrides={**LIGHT_OVERRIDES, "refine": 2, "refine_folds": 0},
+        overrides={**LIGHT_OVERRIDES, "refinement.iterations": 2, "refinement.folds": 0},
         latency=False,
         dtw=False,
     )
@@ -116,7 +116,7 @@ def test_refined_row_carries_the_refinement(capsys):
 @pytest.mark.parametrize(
     ("method", "overrides"),
     [
-        ("unconstrained", {"verify_starts": 0, "verify_subdivision": 2}),
+        ("unconstrained", {"verification.starts": 0, "verification.subdivision": 2}),
         ("seds", SEDS_LIGHT),
         ("clf-dm", CLFDM_LIGHT),
     ],
@@ -169,10 +169,10 @@ def test_bad_method_and_options():
     assert METHODS == ("lsd-iqp", "unconstrained", "seds", "clf-dm")
     with pytest.raises(ConfigError, match="jobs: expected a positive integer"):
         bench(["Line"], jobs=0, verbose=False)
-    with pytest.raises(ConfigError, match="unknown FitConfig field 'nope'"):
+    with pytest.raises(ConfigError, match="unknown FitConfig setting 'nope'"):
         bench_shape("Line", overrides={"nope": 1})
     with pytest.raises(ConfigError, match="unknown SEDS options"):
-        bench_shape("Line", "seds", overrides={"eps": 1.0})
+        bench_shape("Line", "seds", overrides={"grid.eps": 1.0})
     with pytest.raises(ConfigError, match="unknown CLF-DM options"):
         bench_shape("Line", "clf-dm", overrides={"subsample": 2})
     with pytest.raises(ConfigError, match="stability"):

@@ -1,5 +1,6 @@
 """Safe checkpoints: lsdtorch.save / lsdtorch.load, plain torch.load, refused pickles."""
 
+import copy
 import io
 import pathlib
 import pickle
@@ -13,7 +14,7 @@ from problems import random_rbf
 from torch import nn
 
 import lsdtorch
-from lsdtorch import CheckpointError, Controller, Energy, StablePolicy, stabilize
+from lsdtorch import CheckpointError, ConfigError, Controller, Energy, StablePolicy, stabilize
 from lsdtorch.checkpoint import build, read_config
 from lsdtorch.cli import EXIT_USAGE, main
 from lsdtorch.obstacles import ObstacleBarrier, Obstacles
@@ -187,8 +188,8 @@ def test_fitted_policy_round_trip_and_attributes(tmp_path):
     g = torch.Generator().manual_seed(0)
     x = lo + (hi - lo) * torch.rand(300, 2, generator=g, dtype=torch.float64)
     _same(q, p, x)
-    assert q.grid_eps == p.grid_eps and q.search == p.search
-    assert q.certificate == p.certificate == "cells"  # 2-D: the cell certificate
+    assert q.fit_record == p.fit_record  # how it was fitted: spacing, search, certificate
+    assert p.fit_record.certificate == "cells" and p.fit_record.search == "grid"  # 2-D
     for name, buf in p.law.named_buffers():  # the law's hyperparameters, dt included
         torch.testing.assert_close(getattr(q.law, name), buf, rtol=0, atol=0)
     assert q.dt == p.dt is not None
@@ -464,3 +465,24 @@ def test_a_barrier_pickled_with_plain_attributes_still_loads(tmp_path):
     back = torch.load(tmp_path / "old.pt")
     assert (back.barrier.max_step, back.barrier.rate, back.barrier.clearance) == (0.05, 3.0, 0.01)
     _same(back, p, _states("barrier"))
+
+
+def test_policies_saved_with_loose_fit_attributes_still_read_their_record(tmp_path):
+    """Before 24 Dec 2026 ``fit`` set ``grid_eps``, ``search`` and ``certificate`` as loose
+    attributes; such a policy (pickled, or in an lsdtorch checkpoint) reads them back as its
+    :class:`FitRecord`, and ``lsdtorch verify``'s defaults follow it."""
+    from lsdtorch.models.policy import FitRecord, fit_record
+
+    p = fitted("Multi_Models_1").policy
+    old = copy.deepcopy(p)
+    del old.fit_record  # the instance attribute; the class default is None
+    assert fit_record(old) is None
+    rec = p.fit_record
+    vars(old).update(grid_eps=rec.grid_eps, search=rec.search, certificate=rec.certificate)
+    assert fit_record(old) == rec
+    lsdtorch.save(old, tmp_path / "old.lsd")
+    assert fit_record(lsdtorch.load(tmp_path / "old.lsd")) == rec
+    torch.save(old, tmp_path / "old.pt")
+    assert fit_record(torch.load(tmp_path / "old.pt")) == rec
+    with pytest.raises(ConfigError, match="fit_record.search"):
+        FitRecord(1.0, "everywhere", "cells")

@@ -25,7 +25,7 @@ def test_fit_is_verified(name):
 
 def _training_grid(p):
     """The training grid, in the policy's canonical frame (where V and f live)."""
-    eps = p.grid_eps / float(p.frame.length)
+    eps = p.fit_record.grid_eps / float(p.frame.length)
     return Workspace(p._region[0], p._region[1]).grid(torch.zeros(2, dtype=torch.float64), eps)
 
 
@@ -86,7 +86,7 @@ def test_known_linear_system_is_learned_and_verified():
     demos = linear_system_demos()
     with warnings.catch_warnings():
         warnings.simplefilter("error", NotVerifiedWarning)
-        r = fit(demos, verbose=False, energy_centers=6, controller_centers=6, verify_starts=64)
+        r = fit(demos, verbose=False, **{"energy.centers": 6, "controller.centers": 6, "verification.starts": 64})
     assert r.verified
     xi, xi_dot = demos.stacked()
     speed = xi_dot.norm(dim=-1).mean()
@@ -105,10 +105,9 @@ def test_iteration_cap_is_reported_loudly():
         r = fit(
             demos,
             verbose=False,
-            energy_centers=6,
-            controller_centers=6,
+            **{"energy.centers": 6, "controller.centers": 6},
             max_iter=1,
-            verify_starts=8,
+            **{"verification.starts": 8},
         )
     assert not r.verified
     assert "max_iter=1" in r.controller.message or "max_iter=1" in r.energy.message
@@ -137,13 +136,13 @@ def test_bad_config(field, value, match):
 
 
 def test_unknown_override_lists_fields():
-    with pytest.raises(ConfigError, match="unknown FitConfig field .epsilon."):
+    with pytest.raises(ConfigError, match="unknown FitConfig setting .epsilon."):
         fit(linear_system_demos(), epsilon=1.0)
 
 
 def test_eps_too_large_for_the_workspace():
     with pytest.raises(ConfigError, match="eps: expected at most a quarter"):
-        fit(linear_system_demos(), eps=100.0, verbose=False)
+        fit(linear_system_demos(), **{"grid.eps": 100.0}, verbose=False)
 
 
 @pytest.mark.parametrize("name", ["Angle", "Sshape", "JShape"])
@@ -208,23 +207,29 @@ def test_conflicting_rows_names_the_rows_that_conflict():
     assert count >= 1 and 0.5 < relaxed <= 2.0 + 1e-6
 
 
-def test_renamed_grid_fields_warn_and_still_work():
-    """'refine' names only the trajectory refinement: the grid factors' old names
-    (grid_refine, verify_refine, verify_policy(refine=)) are accepted for one release with
-    a DeprecationWarning, through every override path; both names at once are an error."""
+def test_flat_names_of_earlier_releases_warn_and_still_work():
+    """Settings are named section.key; the flat names of earlier releases (eps, refine,
+    grid_refine, ...) are accepted for one release with a DeprecationWarning, through every
+    override path, and reach the same setting; a setting given twice is an error."""
     from lsdtorch import verify_policy
     from lsdtorch.cli import _config_overrides
 
-    with pytest.warns(DeprecationWarning, match="'grid_refine' is now 'grid_subdivision'"):
+    with pytest.warns(DeprecationWarning, match="'grid_refine' is now 'grid.subdivision'"):
         config = FitConfig(grid_refine=3)
-    assert config.grid_subdivision == 3
-    with pytest.warns(DeprecationWarning, match="'verify_refine' is now 'verify_subdivision'"):
-        assert config.verify_refine == config.verify_subdivision == 4
+    assert config.grid.subdivision == 3
+    with pytest.warns(DeprecationWarning, match="'verify_refine' is now 'verification.subdivision'"):
+        assert config.verify_refine == config.verification.subdivision == 4
+    with pytest.warns(DeprecationWarning, match="'refine' is now 'refinement.iterations'"):
+        assert FitConfig().with_overrides({"refine": 2}).refinement.iterations == 2
     with pytest.warns(DeprecationWarning):
-        assert FitConfig().with_overrides({"verify_refine": 2}).verify_subdivision == 2
-    with pytest.raises(ConfigError, match="either 'grid_refine' or 'grid_subdivision'"):
+        assert FitConfig(eps=2.0, alpha_c=0.3) == FitConfig(
+            grid={"eps": 2.0}, controller={"alpha": 0.3}
+        )
+    with pytest.warns(DeprecationWarning), pytest.raises(ConfigError, match="expected one name"):
         FitConfig(grid_refine=2, grid_subdivision=2)
-    with pytest.raises(ConfigError, match="unknown FitConfig field 'grid_refin'"):
+    with pytest.warns(DeprecationWarning), pytest.raises(ConfigError, match="grid.eps: expected it once"):
+        FitConfig(eps=2.0, grid={"eps": 3.0})
+    with pytest.raises(ConfigError, match="unknown FitConfig setting 'grid_refin'"):
         FitConfig().with_overrides({"grid_refin": 2})
 
     class Args:
@@ -232,7 +237,11 @@ def test_renamed_grid_fields_warn_and_still_work():
         eps, quiet = None, True
 
     with pytest.warns(DeprecationWarning):
-        assert _config_overrides(Args()) == {"grid_subdivision": 3, "refine": 2, "verbose": False}
+        assert _config_overrides(Args()) == {
+            "grid.subdivision": 3,
+            "refinement.iterations": 2,
+            "verbose": False,
+        }
     policy = fitted("Multi_Models_1").policy
     with pytest.warns(DeprecationWarning, match="'refine' is now 'subdivision'"):
         old = verify_policy(policy, refine=2, n_starts=0)

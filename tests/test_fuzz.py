@@ -62,8 +62,7 @@ def tiny_fit():
         return fit(
             Demonstrations(_tiny_positions(), dt=0.025),
             verbose=False,
-            verify_starts=0,
-            verify_subdivision=1,
+            **{"verification.starts": 0, "verification.subdivision": 1},
         )
 
 
@@ -103,10 +102,10 @@ def test_configs(fields):
     fields=st.fixed_dictionaries(
         {},
         optional={
-            "eps": st.sampled_from([1e-5, 0.02, 0.1, 0.5, 2.0]),
-            "padding": st.sampled_from([0.0, 0.2, 3.0]),
+            "grid.eps": st.sampled_from([1e-5, 0.02, 0.1, 0.5, 2.0]),
+            "grid.padding": st.sampled_from([0.0, 0.2, 3.0]),
             "stability": st.booleans(),
-            "energy_centers": st.sampled_from([2, 5, 14]),
+            "energy.centers": st.sampled_from([2, 5, 14]),
             "memory_budget": st.sampled_from([0.05, 1.0]),
         },
     )
@@ -116,7 +115,7 @@ def test_fits_end_in_a_result_or_a_clear_error(fields):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            r = fit(demos, verbose=False, verify_starts=0, verify_subdivision=1, **fields)
+            r = fit(demos, verbose=False, **{"verification.starts": 0, "verification.subdivision": 1}, **fields)
         except LSDError:
             return
     assert isinstance(r, FitResult) and isinstance(r.verified, bool)
@@ -232,7 +231,7 @@ def test_cli_arguments(cli_files, tiny_fit, monkeypatch, data):
         if data.draw(st.booleans()):
             argv += [flag, data.draw(st.sampled_from(paths))]
     items = st.sampled_from(
-        ["stability=False", "stability=maybe", "eps=0.1", "eps=x", "max_iter=2.5", "nope=1", "x"]
+        ["stability=False", "stability=maybe", "grid.eps=0.1", "grid.eps=x", "max_iter=2.5", "nope=1", "x"]
     )
     for item in data.draw(st.lists(items, max_size=2)):
         argv += ["--set", item]

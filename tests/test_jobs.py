@@ -27,7 +27,12 @@ from lsdtorch.exceptions import ConfigError, MissingDependencyError
 ROOT = Path(__file__).resolve().parents[1]
 SHAPES = ["Line", "Multi_Models_1"]
 #: a small grid and a light verification: the code paths of the default, little work
-SMALL = {"energy_centers": 8, "controller_centers": 8, "verify_subdivision": 1, "verify_starts": 16}
+SMALL = {
+    "energy.centers": 8,
+    "controller.centers": 8,
+    "verification.subdivision": 1,
+    "verification.starts": 16,
+}
 SETUPS: list[int] = []
 
 
@@ -133,7 +138,7 @@ def _planted(job: dict) -> dict:
 
 def test_generalisation_rows_and_summaries_per_method():
     g = _generalisation()
-    overrides = {"lsd-iqp": {"refine": 2}, "seds": {}}
+    overrides = {"lsd-iqp": {"refinement.iterations": 2}, "seds": {}}
     jobs = g.jobs_for(
         ["lsd-iqp", "seds"],
         ["Line", "Angle"],
@@ -144,7 +149,7 @@ def test_generalisation_rows_and_summaries_per_method():
     )
     # per motion and method: the clean fit, 2 folds, 2 noisy fits; every method alike
     assert len(jobs) == 2 * 2 * 5
-    assert {j["method"] for j in jobs[:5]} == {"lsd-iqp"} and jobs[0]["overrides"] == {"refine": 2}
+    assert {j["method"] for j in jobs[:5]} == {"lsd-iqp"} and jobs[0]["overrides"] == {"refinement.iterations": 2}
     assert [j["task"] for j in jobs[5:10]] == [j["task"] for j in jobs[:5]]
     results = {i: _planted(j) for i, j in enumerate(jobs)}
     rows = g.assemble(jobs, results)
@@ -187,13 +192,15 @@ def test_generalisation_reads_the_single_method_format():
 
 def test_generalisation_set_targets_one_method():
     g = _generalisation()
-    out = g.parse_overrides(["verify_starts=16", "lsd-iqp:refine=2"], ["lsd-iqp", "unconstrained"])
+    out = g.parse_overrides(
+        ["verification.starts=16", "lsd-iqp:refinement.iterations=2"], ["lsd-iqp", "unconstrained"]
+    )
     assert out == {
-        "lsd-iqp": {"verify_starts": 16, "refine": 2},
-        "unconstrained": {"verify_starts": 16},
+        "lsd-iqp": {"verification.starts": 16, "refinement.iterations": 2},
+        "unconstrained": {"verification.starts": 16},
     }
     with pytest.raises(SystemExit, match="for seds"):
-        g.parse_overrides(["verify_starts=16"], ["lsd-iqp", "seds"])
+        g.parse_overrides(["verification.starts=16"], ["lsd-iqp", "seds"])
     with pytest.raises(SystemExit, match="not one of --methods"):
         g.parse_overrides(["clf-dm:max_iter=3"], ["lsd-iqp"])
 

@@ -209,15 +209,15 @@ def test_fit_config_centre_options():
     )  # the 2-D LASA default is unchanged
     assert (c.resolved_centers(3), c.resolved_certificate(3)) == ("data", "near")
     assert c.resolved_energy_cap(7) == 0.05
-    assert FitConfig(energy_cap=math.inf).resolved_energy_cap(7) is None
+    assert FitConfig(**{"energy.cap": math.inf}).resolved_energy_cap(7) is None
     with pytest.raises(ConfigError, match="centers: expected one of 'auto', 'grid', 'data'"):
-        FitConfig(centers="kmeans")
+        FitConfig(**{"bases.placement": "kmeans"})
     with pytest.raises(ConfigError, match="certificate: expected one of"):
-        FitConfig(certificate="none")
+        FitConfig(**{"grid.certificate": "none"})
     with pytest.raises(ConfigError, match="center_spacing"):
-        FitConfig(center_spacing=0.0)
+        FitConfig(**{"bases.spacing": 0.0})
     with pytest.raises(ConfigError, match="energy_cap"):
-        FitConfig(energy_cap=-1.0)
+        FitConfig(**{"energy.cap": -1.0})
 
 
 def test_fit_with_data_centres_in_3d_is_verified_and_close_to_its_unconstrained_fit():
@@ -226,7 +226,7 @@ def test_fit_with_data_centres_in_3d_is_verified_and_close_to_its_unconstrained_
     from lsdtorch.datasets import synthetic_demos
 
     demos = synthetic_demos(3, 3, 80)
-    kw = dict(verbose=False, verify_starts=16, center_spacing=0.16)
+    kw = {"verbose": False, "verification.starts": 16, "bases.spacing": 0.16}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = fit(demos, **kw)
@@ -253,7 +253,7 @@ def test_fit_in_5d_keeps_the_weight_cap_and_verifies_on_all_of_rn():
     demos = synthetic_demos(5, 3, 60)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(demos, verbose=False, verify_starts=16)
+        r = fit(demos, verbose=False, **{"verification.starts": 16})
     assert r.verified, r.summary()
     v = r.verification
     assert v.certificate == "near" and 0 < v.bowl_volume_fraction <= 1

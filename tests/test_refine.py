@@ -22,7 +22,7 @@ from lsdtorch.learn.refine import TrajectoryLoss, energy_qp_step
 F64 = torch.float64
 #: Two demonstrations of Angle, every 10th point (100 points each), a small fit; the
 #: refinement's mechanics on the demonstrations it sees (the held-out selection: below).
-SMALL = dict(SMALL_FIT, refine_stride=5, refine_folds=0)
+SMALL = {**SMALL_FIT, "refinement.stride": 5, "refinement.folds": 0}
 
 
 def _short() -> Demonstrations:
@@ -40,7 +40,7 @@ def fits():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         plain = fit(demos, **SMALL)
-        refined = fit(demos, refine=4, refine_energy=1, **SMALL)
+        refined = fit(demos, **{"refinement.iterations": 4, "refinement.energy_steps": 1}, **SMALL)
     return demos, plain, refined
 
 
@@ -83,7 +83,7 @@ def test_refinement_in_metres_equals_millimetres(fits):
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        met = fit(metres, refine=4, refine_energy=1, **SMALL)
+        met = fit(metres, **{"refinement.iterations": 4, "refinement.energy_steps": 1}, **SMALL)
     a, b = refined.refinement, met.refinement
     assert met.verified and refined.verified
     assert (b.kept, b.energy_accepted, b.iterations) == (a.kept, a.energy_accepted, a.iterations)
@@ -108,7 +108,7 @@ def test_a_refinement_that_raises_the_sea_keeps_the_plain_fit(fits, monkeypatch)
     monkeypatch.setattr(refine_module, "swept_areas", worse)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        kept = fit(demos, refine=2, **SMALL)
+        kept = fit(demos, **{"refinement.iterations": 2}, **SMALL)
     rep = kept.refinement
     assert len(seen) == 1 + len(rep.sea_checked) and not rep.kept
     assert "kept the plain fit" in rep.message
@@ -137,7 +137,7 @@ def test_the_iterate_of_lowest_full_resolution_sea_is_kept(fits, monkeypatch):
     monkeypatch.setattr(refine_module, "swept_areas", first_lowest)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(demos, refine=6, **SMALL)
+        r = fit(demos, **{"refinement.iterations": 6}, **SMALL)
     rep = r.refinement
     assert len(rep.sea_checked) == 3 and len(seen) == 4, rep.sea_checked
     assert rep.kept and rep.sea_refined == 10.0
@@ -327,7 +327,7 @@ def test_adjoint_gradient_in_three_dimensions():
     demos = Demonstrations([p + goal for p in lift], times=d.times[:3])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        plain = fit(demos, verbose=False, verify_starts=0, verify_subdivision=1)
+        plain = fit(demos, verbose=False, **{"verification.starts": 0, "verification.subdivision": 1})
     policy = plain.policy
     loss = TrajectoryLoss(_problem(demos, plain).demos, stride=25)
     theta = policy.base.weights.detach()
@@ -446,7 +446,7 @@ def test_a_refined_policy_that_fails_the_verification_gives_way_to_the_plain_fit
     monkeypatch.setattr(fit_module, "verify_policy", verify)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = fit(demos, refine=2, **SMALL)
+        result = fit(demos, **{"refinement.iterations": 2}, **SMALL)
     assert len(seen) == 2 and seen[0] is not seen[1]
     assert result.verified and result.policy is seen[1]
     rep = result.refinement
@@ -468,7 +468,7 @@ def test_choose_length_never_picks_a_length_worse_than_plain_on_a_fold():
     assert refine_module.choose_length(ratios[:, :3]) == 0  # only a worse one: plain
     assert refine_module.choose_length(np.ones((2, 4))) == 0  # ties: the shortest
     with pytest.raises(ConfigError, match="refine_folds: expected 0 .* got 1"):
-        FitConfig(refine_folds=1)
+        FitConfig(**{"refinement.folds": 1})
 
 
 def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
@@ -483,7 +483,7 @@ def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(demos, **dict(SMALL, refine=6, refine_folds=2))
+        r = fit(demos, **{**SMALL, "refinement.iterations": 6, "refinement.folds": 2})
     rep = r.refinement
     assert len(rep.held_out) == 2
     assert [h["held_out"] for h in rep.held_out] == [[0, 2], [1, 3]]

@@ -29,7 +29,7 @@ from lsdtorch._validation import budget, memory_budget
 from lsdtorch.cli import main, parse_value
 from lsdtorch.obstacles import Obstacles, ObstacleWarning, load_obstacles
 
-LIGHT = dict(verbose=False, verify_starts=0, verify_subdivision=1)
+LIGHT = {"verbose": False, "verification.starts": 0, "verification.subdivision": 1}
 
 
 def tiny_positions(n_steps: int = 40) -> np.ndarray:
@@ -178,10 +178,10 @@ def test_set_booleans(text, want):
     [
         ("stability=Fals", "expected a boolean"),
         ("max_iter=2.5", "expected an integer"),
-        ("eps=abc", "expected a number"),
+        ("grid.eps=abc", "expected a number"),
         ("bogus=1", "unknown field 'bogus'"),
         ("noequals", "NAME=VALUE"),
-        ("eps=-1", "eps: expected a positive number"),
+        ("grid.eps=-1", "grid.eps: expected a positive number"),
     ],
 )
 def test_set_refuses_bad_values(npz, tmp_path, monkeypatch, tiny_fit, capsys, item, match):
@@ -392,7 +392,7 @@ def test_grid_over_budget_is_refused_up_front():
     with budget(1e-4), pytest.raises(ConfigError, match=r"eps >= .*adaptive"):
         ws.grid(torch.zeros(2), 1e-3)  # 4e6 nodes
     with pytest.raises(ConfigError, match="memory budget"):
-        fit(tiny_demos(), eps=2e-3, memory_budget=0.01, **LIGHT)
+        fit(tiny_demos(), **{"grid.eps": 2e-3}, memory_budget=0.01, **LIGHT)
 
 
 def test_budget_sources(monkeypatch):
@@ -417,7 +417,7 @@ def test_cell_split_over_budget_is_refused():
 
 def test_feature_matrices_over_budget_are_refused():
     with pytest.raises(ConfigError, match="energy stage's features"):
-        fit(tiny_demos(), energy_centers=60, memory_budget=1e-3, **LIGHT)
+        fit(tiny_demos(), **{"energy.centers": 60}, memory_budget=1e-3, **LIGHT)
 
 
 def test_every_error_is_an_lsd_error():

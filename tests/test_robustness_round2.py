@@ -23,7 +23,7 @@ from lsdtorch._files import atomic_write, check_outputs, save_torch, write_text
 from lsdtorch.checkpoint import read_config
 from lsdtorch.cli import main
 
-LIGHT = dict(verbose=False, verify_starts=0, verify_subdivision=1)
+LIGHT = {"verbose": False, "verification.starts": 0, "verification.subdivision": 1}
 
 
 def tiny_positions(n_steps: int = 40) -> np.ndarray:
@@ -410,7 +410,7 @@ def test_progress_bars_one_per_stage_only_on_a_terminal_and_off_in_a_library(
     monkeypatch.setattr(qp, "progress", spy)
     term = _Terminal()
     monkeypatch.setattr(sys, "stderr", term)
-    fit(Demonstrations(tiny_positions(), dt=0.025), verbose=True, verify_starts=0)
+    fit(Demonstrations(tiny_positions(), dt=0.025), verbose=True, **{"verification.starts": 0})
     energy = [d for d, off in made if d.startswith("energy IQP")]
     assert len(energy) == 1 and not any(off for _, off in made)  # shown, one energy bar
     assert "energy IQP" in term.getvalue()
@@ -418,7 +418,7 @@ def test_progress_bars_one_per_stage_only_on_a_terminal_and_off_in_a_library(
     made.clear()
     monkeypatch.setattr(qp, "progress", spy)
     argv = ["train", str(npz), "--out", str(tmp_path / "p.pt"), "--no-dtw"]
-    main([*argv, "--set", "verify_starts=0"])
+    main([*argv, "--set", "verification.starts=0"])
     err = capsys.readouterr().err
     assert made and all(off for _, off in made)  # stderr is not a terminal here: no bars
     assert "\r" not in err

@@ -31,8 +31,8 @@ def _planted(policy: StablePolicy, where: torch.Tensor) -> StablePolicy:
         frame=copy.deepcopy(frame),
         sigma=policy.sigma,
         dt=policy.dt,
+        fit_record=policy.fit_record,
     )
-    out.grid_eps = policy.grid_eps
     return out
 
 
@@ -49,7 +49,7 @@ def test_verify_fails_on_a_planted_minimum(tmp_path, capsys):
     p = fitted("Multi_Models_1").policy
     where = torch.tensor([-10.0, 5.0], dtype=torch.float64)
     broken = _planted(p, where)
-    report = verify_policy(broken, eps=p.grid_eps, n_starts=64)
+    report = verify_policy(broken, eps=p.fit_record.grid_eps, n_starts=64)
     assert not report.verified
     assert report.spurious_minima, report.summary()
     found = torch.tensor(report.spurious_minima)
@@ -198,7 +198,7 @@ def test_adaptive_rollouts_place_arrival_inside_the_step():
 def test_verification_with_adaptive_rollouts_equals_rk4_on_a_fitted_policy():
     policy = fit(linear_system_demos(), **SMALL).policy
     reports = [
-        verify_policy(policy, eps=policy.grid_eps, n_starts=8, horizon=4.0, rollouts=m)
+        verify_policy(policy, eps=policy.fit_record.grid_eps, n_starts=8, horizon=4.0, rollouts=m)
         for m in ("dopri5", "rk4")
     ]
     assert reports[0].verified and reports[1].verified
@@ -239,7 +239,7 @@ def test_verification_progress_bar_counts_checks_and_rollouts(monkeypatch):
 
     monkeypatch.setattr(verify_module, "progress", spy)
     policy = fit(linear_system_demos(), **SMALL).policy
-    rep = verify_policy(policy, eps=policy.grid_eps, n_starts=8, horizon=4.0, verbose=True)
+    rep = verify_policy(policy, eps=policy.fit_record.grid_eps, n_starts=8, horizon=4.0, verbose=True)
     bar, verbose = bars[-1]  # the fit verified too, without a bar
     assert verbose and not bars[0][1] and rep.verified
     assert bar.total == 2 + 8 + 2 * 2 and bar.n == bar.total
@@ -261,7 +261,7 @@ def test_compiled_rollouts_reach_the_verdicts_of_the_modules(monkeypatch, failur
         pytest.skip("numba is not installed")
     fused.warm_up_velocity()
     p = fitted("Multi_Models_1").policy
-    kwargs: dict = dict(eps=p.grid_eps, n_starts=48)
+    kwargs: dict = dict(eps=p.fit_record.grid_eps, n_starts=48)
     if failure == "spurious minimum":
         p = _planted(p, torch.tensor([-10.0, 5.0], dtype=torch.float64))
     elif failure == "slow arrival":

@@ -345,7 +345,7 @@ def _check_split(cells: int, n: int, half: float, level: int) -> None:
         children * n * n / 4,
         f"the cell certificate's split at level {level} ({cells} open cells of half side "
         f"{half:.3g} into {children} children, n={n}; node equivalents)",
-        "expected a coarser eps (fewer, larger cells), a larger energy_ridge (a smoother V), "
+        "expected a coarser grid.eps (fewer, larger cells), a larger energy.ridge (a smoother V), "
         "or fewer refinement levels",
     )
     # centres, gradients, Lipschitz bounds and Hessians of the open ones: 8 (3n + n^2 + 2)
@@ -353,6 +353,6 @@ def _check_split(cells: int, n: int, half: float, level: int) -> None:
         children * 8 * (3 * n + n * n + 2),
         f"the cell certificate's split at level {level} ({cells} open cells of half side "
         f"{half:.3g} into {children} children, n={n})",
-        "expected a coarser eps (fewer, larger cells), a larger energy_ridge (a smoother V), "
+        "expected a coarser grid.eps (fewer, larger cells), a larger energy.ridge (a smoother V), "
         "or fewer refinement levels",
     )

@@ -266,7 +266,7 @@ def near_critical_boxes(
                 f"the near-centre certificate would test more than {limit:,} boxes "
                 f"(work budget LSDTORCH_MAX_NODES / (n^2 / 4), n={n}; {tested:,} tested, "
                 f"{sum(len(s[0]) for s in stack) + len(c):,} waiting); expected a coarser finest "
-                f"box (eps or coarse), a larger energy_ridge (a smoother V) or fewer centres"
+                f"box (grid.eps or grid.coarse), a larger energy.ridge (a smoother V) or fewer centres"
             )
         tested += len(c)
         open_ = _tests(energy, c, h, floor, floor_radius, stats, ball, goal_radius)
@@ -279,7 +279,7 @@ def near_critical_boxes(
             check_memory(
                 kept * 16.0 * n,
                 f"the near-centre certificate's open boxes ({kept:,} of side <= {finest:.3g}, n={n})",
-                "expected a coarser finest box (eps or coarse) or a larger energy_ridge",
+                "expected a coarser finest box (grid.eps or grid.coarse) or a larger energy.ridge",
             )
             found_c.append(c[done])
             found_h.append(h[done])

@@ -39,6 +39,7 @@ from .._validation import check_choice, check_positive
 from ..exceptions import ConfigError
 from ..models import fast
 from ..models.orientation import OrientationPolicy, SpherePolicy
+from ..models.policy import fit_record
 from ..models.rotations import quaternion_multiply
 from .rollout import converge
 from .verify import VerificationReport, verify_policy
@@ -484,10 +485,9 @@ def verify_orientation(
     if isinstance(tangent, VerificationReport):
         tangent_report = tangent
     elif tangent:
-        eps = getattr(tp, "grid_eps", None)
-        if eps is None:
-            eps = float((tp.workspace[1] - tp.workspace[0]).max()) / 30
-        verify_kwargs.setdefault("search", getattr(tp, "search", "auto"))
+        record = fit_record(tp)
+        eps = record.grid_eps if record else float((tp.workspace[1] - tp.workspace[0]).max()) / 30
+        verify_kwargs.setdefault("search", record.search if record else "auto")
         if horizon is not None:
             verify_kwargs.setdefault("horizon", float(horizon))
         tangent_report = verify_policy(tp, eps=eps, seed=seed, **verify_kwargs)

@@ -67,7 +67,7 @@ from .._progress import progress
 from .._validation import check_choice
 from ..exceptions import ConfigError
 from ..models import fast
-from ..models.policy import StablePolicy
+from ..models.policy import StablePolicy, fit_record
 from ..obstacles import ObstacleBarrier, Obstacles
 from ..obstacles.boundary import sample_boundary
 from .cells import covering_cells, first_of_each, local_minima, spurious_minima
@@ -336,7 +336,7 @@ def verify_policy(
     policy : StablePolicy
     eps : float, optional
         The training grid spacing (data units); the check grid is ``eps / subdivision``.
-        Default: the policy's (``policy.grid_eps``).  A check grid with fewer than
+        Default: the policy's (``policy.fit_record.grid_eps``).  A check grid with fewer than
         :data:`MIN_NODES_PER_AXIS` nodes along the region's longest side is refused
         (:class:`~lsdtorch.exceptions.ConfigError`): it could not mean anything.
     subdivision : int
@@ -368,7 +368,7 @@ def verify_policy(
         the region and the ball of :meth:`~lsdtorch.models.Energy.bowl_radius`;
         ``"near"``, the bisection of :func:`~lsdtorch.check.near.near_defects`, whose
         boxes far from the centres the bowl bound clears (to the same finest side).
-        ``"auto"``: the policy's (``policy.certificate``, set by :func:`~lsdtorch.fit`),
+        ``"auto"``: the policy's (``policy.fit_record.certificate``, set by :func:`~lsdtorch.fit`),
         else ``"cells"``.  With obstacles always ``"cells"``.
     rollouts : {"dopri5", "rk4"}
         How the rollouts integrate (:func:`~lsdtorch.check.rollout.converge`): the
@@ -397,7 +397,8 @@ def verify_policy(
     check_choice(certificate, "certificate", ("auto", "cells", "near"))
     check_choice(rollouts, "rollouts", ("dopri5", "rk4"))
     if certificate == "auto":
-        certificate = getattr(policy, "certificate", "cells")
+        record = fit_record(policy)
+        certificate = record.certificate if record else "cells"
     t0 = time.perf_counter()
     bar = progress(2 + n_starts, "verification", verbose, "check")  # + rollouts, once drawn
     with bar:
@@ -455,10 +456,8 @@ def _setting(
     frame = policy.frame
     L, T = float(frame.length), float(frame.time)
     if eps is None:
-        eps = (
-            getattr(policy, "grid_eps", None)
-            or L * float((policy._box[1] - policy._box[0]).max()) / 30
-        )
+        record = fit_record(policy)
+        eps = record.grid_eps if record else L * float((policy._box[1] - policy._box[0]).max()) / 30
     eps_c = eps / L
     box = policy._region if region is None else frame.box_to_canonical(region.to(torch.float64))
     ws = Workspace(box[0].to(torch.float64), box[1].to(torch.float64))

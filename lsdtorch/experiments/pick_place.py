@@ -67,14 +67,14 @@ PHASES = ("pick", "place")
 #: Small fit settings that serve these demonstrations (metres): 6 energy and 8 controller
 #: centres per axis, the default eps (longest workspace side / 30, about 3 cm), a light
 #: verification (the eps grid, 16 rollouts).
-FAST_CONFIG = dict(
-    energy_centers=6,
-    controller_centers=8,
-    grid_subdivision=1,
-    verify_subdivision=1,
-    verify_starts=16,
-    verbose=False,
-)
+FAST_CONFIG = {
+    "energy.centers": 6,
+    "controller.centers": 8,
+    "grid.subdivision": 1,
+    "verification.subdivision": 1,
+    "verification.starts": 16,
+    "verbose": False,
+}
 
 
 def demo_path() -> Path:
@@ -245,10 +245,9 @@ def fit_pick_place(
     """
     demos = load_pick_place() if demos is None else demos
     robot = load_panda() if robot is None else robot
-    if config is None:
-        config = FitConfig(**{**FAST_CONFIG, **overrides})
-    elif overrides:
-        config = FitConfig(**{**config.to_dict(), **overrides})
+    config = (FitConfig().with_overrides(FAST_CONFIG) if config is None else config).with_overrides(
+        overrides
+    )
     policies, fits, deps, seconds = {}, {}, {}, {}
     for phase in phases:
         t0 = time.perf_counter()
@@ -323,10 +322,9 @@ def fit_hand_orientation(
     from ..models.rotations import quaternion_exp, quaternion_multiply
 
     demos = load_pick_place() if demos is None else demos
-    if config is None:
-        config = FitConfig(**{**FAST_CONFIG, **overrides})
-    elif overrides:
-        config = FitConfig(**{**config.to_dict(), **overrides})
+    config = (FitConfig().with_overrides(FAST_CONFIG) if config is None else config).with_overrides(
+        overrides
+    )
     goal = down_quaternion(0.0)
     recordings: list[torch.Tensor] = []
     times: list[torch.Tensor] = []

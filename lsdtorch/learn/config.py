@@ -1,13 +1,36 @@
-"""``FitConfig``: every choice of a fit, with defaults that serve the LASA benchmark."""
+"""``FitConfig``: every choice of a fit, in sections, with defaults that serve the LASA benchmark.
+
+A fit's choices come in frozen sections, one per concern, each read only by the part of the
+fit it concerns:
+
+========================  ==================================================================
+``grid``                  where the constraints hold and how violations are searched
+``bases``                 where the RBF centres of both stages sit
+``energy``                stage 1: ``V``'s basis, objective and constraints (eqs. 10-14)
+``controller``            stage 2: the controller's basis, objective and descent (eqs. 15-19)
+``law``                   the fitted policy's runtime descent law (rate, floor, speed bound)
+``verification``          the independent check of the fitted policy
+``refinement``            the trajectory-level refinement (off by default)
+========================  ==================================================================
+
+plus a few choices of the whole fit (``axes``, ``stability``, ``obstacle_margin``,
+``max_iter``, ``seed``, ``verbose``, ``memory_budget``).  A setting is named
+``section.key`` everywhere: ``FitConfig().with_overrides({"grid.eps": 2.0})``,
+``fit(demos, grid={"eps": 2.0})`` and ``lsdtorch train ... --set grid.eps=2.0`` are the
+same override.  The flat names of earlier releases (``eps``, ``refine``, ...,
+:data:`RENAMED`) still work for one release, with a ``DeprecationWarning``.
+
+Lengths are in data units unless they are fractions.
+"""
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 import math
 import warnings
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import asdict, dataclass, field
+from typing import Any, ClassVar
 
 from .._validation import check_bool, check_choice, check_fraction, check_positive
 from ..check.grid import SEARCHES
@@ -17,23 +40,31 @@ from ..models.controller import STRUCTURES
 AXES = ("principal", "data")
 CENTERS = ("auto", "grid", "data")
 CERTIFICATES = ("auto", "cells", "near")
+PARTNERS = ("auto", "demos", "goal")
 
 __all__ = [
     "CENTERS",
     "CERTIFICATES",
     "PARTNERS",
     "RENAMED",
+    "SECTIONS",
+    "BasesConfig",
+    "ControllerConfig",
+    "EnergyConfig",
     "FitConfig",
+    "GridConfig",
+    "LawConfig",
+    "RefinementConfig",
+    "VerificationConfig",
     "centers_per_axis",
     "field_name",
     "resolve_centers",
 ]
 
-PARTNERS = ("auto", "demos", "goal")
-
 
 def centers_per_axis(n: int, requested: int | None = None, stage: str = "controller") -> int:
-    """RBF centres per axis: ``requested``, or by the dimension and stage when ``None`` (see :class:`FitConfig`)."""
+    """RBF centres per axis: ``requested``, or by the dimension and stage when ``None``
+    (``EnergyConfig.centers`` / ``ControllerConfig.centers``)."""
     if requested is not None:
         return requested
     if stage == "energy" and n <= 2:
@@ -42,431 +73,680 @@ def centers_per_axis(n: int, requested: int | None = None, stage: str = "control
 
 
 def resolve_centers(centers: str, n: int) -> str:
-    """``"grid"`` or ``"data"`` for a ``centers`` setting; ``"auto"`` is ``"grid"`` for
-    ``n <= 2`` and ``"data"`` beyond (see :class:`FitConfig`)."""
-    check_choice(centers, "centers", CENTERS)
+    """``"grid"`` or ``"data"`` for a ``bases.placement`` setting; ``"auto"`` is ``"grid"``
+    for ``n <= 2`` and ``"data"`` beyond (:class:`BasesConfig`)."""
+    check_choice(centers, "bases.placement", CENTERS)
     if centers != "auto":
         return centers
     return "grid" if n <= 2 else "data"
 
 
-@dataclass
-class FitConfig:
-    """All the choices of a fit, with defaults that serve the LASA benchmark.
+class _Section:
+    """A frozen section of :class:`FitConfig`: its values are checked at construction,
+    and each message names the setting as ``section.key``."""
 
-    Lengths are in data units unless they are fractions.
+    NAME: ClassVar[str]
+
+    def _positive(self, *names: str, **kw) -> None:
+        for k in names:
+            v = getattr(self, k)
+            if v is not None:
+                check_positive(v, f"{self.NAME}.{k}", **kw)
+
+    def _choice(self, k: str, choices) -> None:
+        check_choice(getattr(self, k), f"{self.NAME}.{k}", choices)
+
+    def _fraction(self, k: str, **kw) -> None:
+        check_fraction(getattr(self, k), f"{self.NAME}.{k}", **kw)
+
+
+@dataclass(frozen=True)
+class GridConfig(_Section):
+    """Where the constraints hold and how violations are searched (Algorithms 2 and 3).
 
     Attributes
     ----------
     eps : float or None
-        Grid spacing of the violation searches (Algorithms 2 and 3).  ``None``: the
-        longest side of the workspace / 30.
+        Grid spacing of the violation searches, in data units.  ``None``: the longest
+        side of the workspace / 30.
     padding : float
         The workspace is the demonstrations' bounding box grown by this fraction of its
         size on every side.
     guard : float
-        The constraints hold on the workspace grown by a further ``guard`` fraction
-        per side, so the guarantee reaches past where the objective looks.
-    centers : {"auto", "grid", "data"}
-        Where the RBF centres of both stages sit.  ``"grid"``: a regular grid over the
-        workspace (``energy_centers`` / ``controller_centers`` per axis, ``K^n`` in
-        all).  ``"data"``: along and around the demonstrations
-        (:mod:`lsdtorch.models.centers`: farthest-point samples of the demonstration
-        points at ``center_spacing``, a margin shell of ``center_shell`` layers off
-        them, widths from the local spacing), so their number grows with the data,
-        not with ``K^n``; the objective points (eqs. 11 and 16) are then sampled along
-        and around the demonstrations too.  ``"auto"``: ``"grid"`` for ``n <= 2``,
-        ``"data"`` beyond.
-    center_spacing : float or None
-        ``centers="data"``: the distance between neighbouring centres as a fraction of
-        the workspace's longest side (the controller's centres at the same spacing).
-        ``None``: by the dimension, ``0.1`` for ``n = 3`` and ``0.2`` beyond.
-    center_shell : int
-        ``centers="data"``: layers of the margin shell (``0``: none).
-    energy_cap : float or None
-        ``centers="data"``: every energy RBF weight is kept within
-        ``|w_i| <= energy_cap * s_i * w_0`` (``s_i``: its width), linear rows of the
-        stage-1 QP from the first solve on, so the bowl dominates ``V`` wherever few RBFs
-        reach and the near-centre certificate stays cheap beyond 2-D.  ``None``: by
-        the dimension, off for ``n <= 2``, ``0.05`` beyond (the recorded 3-D drawer
-        demonstrations: 2 energy iterations and 2.3 M evaluations with it, 34 and 12.6 M
-        without, the same SEA within 3%); ``inf``: off.
-    certificate : {"auto", "cells", "near"}
-        How the adaptive search and the verification bracket the critical points of
-        ``V`` (``docs/method.md``).  ``"cells"``: cubes covering the region and the ball
-        of :meth:`~lsdtorch.models.Energy.bowl_radius`, split ``2^n`` ways.
-        ``"near"``: one box bisected along its longest side, each box first tested by
-        the bowl bound (:func:`~lsdtorch.check.near.bowl_slope`: far from the centres
-        ``z . grad V > 0`` is proven from bounds on every RBF's gradient), so the work
-        goes only to the boxes near the centres and the goal, streamed in chunks within
-        the memory budget (:mod:`lsdtorch.check.near`).  ``"auto"``: ``"near"`` with
-        ``centers="data"``, else ``"cells"``.
-    energy_centers, controller_centers : int or None
-        ``centers="grid"``: RBF centres per axis (a regular grid over the workspace).  ``None``: by the
-        dimension ``n``, 10 for ``n <= 2`` (12 for the energy), 6 for ``n = 3``, 4 for
-        ``n = 4``, 3 beyond (about 100-250 centres in all).
-    energy_band : float
-        The energy also gets RBFs on the twice finer grid (half the width) at the nodes
-        within ``energy_band`` coarse spacings of a demonstration point; ``0``: none.
-    energy_width, controller_width : float
-        RBF standard deviation in units of the centre spacing.
-    controller_structure : {"diagonal", "full"}
-        How the controller weights act on the basis gradients (see :class:`Controller`).
-    alpha, beta : float
-        Energy objective: ``alpha J^lp + (1 - alpha) J^ld`` (eq. 14) with the position
-        term's target slope ``beta`` (eq. 12).
-    alpha_c : float
-        Controller objective: ``alpha_c J^cp + (1 - alpha_c) J^cd`` (eq. 19).
-    energy_margin : float
-        A cut asks ``V(node) - V(partner) >= energy_margin * step`` (a minimum slope).
-    hessian_margin : float
-        The Hessian of ``V`` at the goal is kept ``>= hessian_margin / L`` (L: the
-        longest side of the workspace), so the goal is a strict minimum.
-    descent_margin : float
-        Eq. (5) with a margin: the controller must satisfy
-        ``grad V . f <= -sigma ||grad V|| min(||grad V||, g_cap)`` with ``g_cap`` the
-        median ``||grad V||`` on the demonstrations and ``sigma = descent_margin *
-        (median demo speed) / g_cap``.  The speed it asks along ``-grad V / ||grad V||``
-        is ``sigma ||grad V||``, capped at ``descent_margin * (median demo speed)``: where
-        ``V`` is steep (a motion that starts at rest on a hill of ``V``) the margin does not
-        push the flow off the demonstration.
-    descent_floor : float
-        The fitted policy's ``min_descent_speed`` (:class:`StablePolicy`) as a fraction
-        of the median demonstration speed: its runtime projection keeps at least that
-        speed along ``-grad V / ||grad V||`` (ramping to 0 at the goal), so no flow crawls
-        where ``V`` is nearly flat.  ``0``: off (only the ``descent_margin`` descent).
-    approach_time : float
-        Off the demonstrations the controller's target (eq. 16) moves towards the
-        nearest demonstration point no slower than covering the distance in
-        ``approach_time`` times the demonstrations' duration (eq. 16 alone uses that
-        point's speed, which vanishes near the goal).
-    energy_ridge, controller_ridge : float
-        Tikhonov weight on each stage's QP variables, relative to the median diagonal
-        of its ``P`` (so it is scale-free): the energy's keeps the RBFs with little data
-        support near zero (a smooth ``V`` whose certificate is cheap), the controller's
-        only regularises PIQP.
-    grid_subdivision : int
-        After the grid is clean, the loop also checks a grid ``grid_subdivision`` times
-        finer and the local minima of ``V`` found by Newton descent between the nodes
-        (``grid_refine`` until 24 Dec 2026: still accepted, with a ``DeprecationWarning``).
-    max_iter : int
-        Cap on the QP solves per stage.
-    partners : {"auto", "demos", "goal"}
-        Which neighbour an energy cut asks to be lower than a spurious minimum.
-        ``"demos"``: the neighbour down the *demonstration potential*
-        ``U(x) = s(p) + 0.5 ||x - p||`` (``p``: the nearest demonstration point, ``s``:
-        its arc length still to go), so the cuts agree with the demonstrated flow (a
-        motion that starts near the goal and loops away keeps its loop).  ``"goal"``:
-        one step towards the goal along an axis, which the bowl ``||x||^2`` satisfies,
-        so the accumulated QP is feasible whatever the data; a QP that the
-        ``"demos"`` cuts make infeasible falls back to these (:attr:`Cuts.fallback`).
-        ``"auto"``: ``"demos"`` with the grid search, ``"goal"`` with the adaptive one
-        (whose slope floor settles more reliably with them).  Obstacles always use hop
-        counts round them (``docs/obstacles.md``).
+        The constraints hold on the workspace grown by a further ``guard`` fraction per
+        side, so the guarantee reaches past where the objective looks.
     search : {"auto", "grid", "adaptive"}
         How violations are searched (``docs/method.md``, "Searching without the full
-        grid").  ``"grid"``: the paper's full ``eps``-grid (Algorithms 2 and 3), then
-        the ``grid_subdivision``-times finer grid, then the cell certificate between the nodes.
-        ``"adaptive"``: no full grid -- the energy's critical points are bracketed by
-        the Lipschitz cell certificate started on cells ``2**coarse`` times coarser
-        than ``eps`` and refined only where ``grad V`` is small, and the controller's
-        descent is checked at a budget of grid nodes, the demonstrations and random
-        states.  ``"auto"``: ``"grid"`` for ``n <= 2`` (or with obstacles),
-        ``"adaptive"`` beyond.
+        grid").  ``"grid"``: the paper's full ``eps``-grid, then the
+        ``subdivision``-times finer grid, then the cell certificate between the nodes.
+        ``"adaptive"``: no full grid -- the energy's critical points are bracketed by the
+        Lipschitz cell certificate started on cells ``2**coarse`` times coarser than
+        ``eps`` and refined only where ``grad V`` is small, and the controller's descent
+        is checked at a budget of grid nodes, the demonstrations and random states.
+        ``"auto"``: ``"grid"`` for ``n <= 2`` (or with obstacles), ``"adaptive"`` beyond.
     coarse : int
         Adaptive search: the first cells are ``2**coarse * eps`` wide (and refined
         ``coarse`` more times, down to the grid search's finest cells).
+    subdivision : int
+        After the grid is clean, the loop also checks a grid ``subdivision`` times finer
+        and the local minima of ``V`` found by Newton descent between the nodes.
     point_budget : int
-        The most objective points (eqs. 11 and 16: grid nodes in the workspace) and,
-        in the adaptive search, controller check points per set; a grid whose nodes
-        would exceed it is made coarser.  In 2-D at the default ``eps`` it never binds.
-    max_cuts : int
-        Descent rows (eq. 5) added per controller iteration: the most violated ones
-        (relative to their margin) when more break it.  Keeps the QP to the rows that bind.
-    verify_subdivision : int
-        The independent verification grid is ``verify_subdivision`` times finer than
-        ``eps`` (``verify_refine`` until 24 Dec 2026, still accepted with a warning).
-        "refine" now names only the trajectory refinement (``refine``, ``refine_*``).
-    verify_starts : int
-        Rollouts from random starts in the constraint region for the verification.
-    verify_search : {"auto", "grid", "adaptive"}
-        The verification's search (:func:`~lsdtorch.verify_policy`); ``"auto"``: the
-        one the fit used.
-    seed : int
-        Seeds the verification's random starts.
-    verbose : bool
-        Progress bars on stderr while fitting, shown only when stderr is a terminal (or
-        in a notebook); default ``False``: a library call prints nothing (the
-        ``lsdtorch`` command line turns them on unless ``--quiet``).
-    stability : bool
-        ``False`` drops every stability constraint and the runtime projection: the
-        same bases and objectives fitted by one unconstrained QP.  This is the
-        *unconstrained baseline* (accuracy and time reference), never a policy to run
-        on a robot; its verification is still run and reported.
-    obstacle_margin : float
-        With obstacles: eq. (6) is asked as ``grad V . N <= -obstacle_margin`` and
-        eq. (7) as ``f . N >= obstacle_margin * (median demo speed)`` at every boundary
-        sample (``N``: outward normal, into the feasible states; see
-        ``docs/obstacles.md`` for the sign of eq. 6).
-    axes : {"principal", "data"}
-        Axes of the canonical frame the fit runs in (:mod:`lsdtorch.learn.frame`): the
-        principal axes of the demonstrations (the same fit whatever the data's
-        orientation) or the data's own axes.  Either way the frame centres the goal and
-        scales lengths by the data and times by the demonstrations' duration.
-    rate : float
-        ``gamma`` of the policy's rate ``dV/dt <= -gamma V`` (:class:`~lsdtorch.models.DescentLaw`),
-        per median demonstration duration; 0 turns it off.  Gentle by default: a
-        demonstration starts at rest, and a rate it does not show itself would pull the
-        flow off it.  :func:`~lsdtorch.stabilize` around a fitted policy asks at least
-        :data:`~lsdtorch.models.stabilize.STABILIZE_RATE` of any other base.
-    speed_bound : float
-        The policy's speed bound, in units of the fastest demonstrated speed (the rate
-        never asks more along ``-grad V``).
-    memory_budget : float or None
-        GB one allocation of the fit (grids, cells, features) may take; a configuration
-        that needs more is refused up front with a :class:`~lsdtorch.exceptions.ConfigError`
-        saying what would fit.  ``None``: ``LSDTORCH_MEMORY_BUDGET`` (GB) if set, else
-        half the machine's memory (``docs/robustness.md``).
-    barrier_step : float or None
-        With obstacles: the largest RK4 step (Euler: twice it) for which the policy's
-        runtime barrier guarantees that no rollout enters an obstacle
-        (:class:`~lsdtorch.obstacles.ObstacleBarrier`).  ``None``: twice
-        the median demonstration time step.
-    refine : int
-        Trajectory-level refinement (:mod:`lsdtorch.learn.refine`): SQP iterations on the
-        controller weights against the swept error area of differentiable coarse-grid
-        rollouts, ``f(0) = 0`` and every stage-2 row kept.  ``0``: off (the plain fit).
-        ``20`` with ``refine_energy=1``: LASA mean SEA 121.9 -> 76.7 mm², 1.6 s of
-        learning a motion on one core (the rollouts and gradients compiled,
-        :mod:`lsdtorch.models.fused`); ``30``: 75.4 mm², 2.4 s (the path moves with
-        rounding from version to version; ``docs/benchmarks.md``).  A refined policy
-        that fails the verification gives way to the plain fit when that one passes.
-    refine_energy : int
-        Energy steps of the refinement (before the controller's): QPs on the
-        trajectory loss under the stage-1 cut set, with the stage-1 search re-run after
-        each, then stage 2 re-solved.  ``0``: off.
-    refine_stride : int
-        The refinement's rollouts use every ``refine_stride``-th demonstration point
-        (the time grid coarsened by that factor; Heun steps on it).
-    refine_folds : int
-        The refinement's length (its energy steps and how many of its ``refine``
-        iterations) is chosen on held-out demonstrations: dealt into this many folds,
-        the refinement run on the others' loss and scored on each fold's own
-        (:func:`~lsdtorch.learn.refine.held_out_schedule`), the length with the lowest
-        mean held-out SEA kept if it lowers it on every fold, else the plain fit; then
-        the refinement runs on all demonstrations for that long.  It costs
-        ``refine_folds`` refinements on part of the data.  ``0``: no selection, the
-        refinement as configured (it fits the demonstrations it sees; on new starts it
-        can do worse than the plain fit).
+        The most objective points (eqs. 11 and 16: grid nodes in the workspace) and, in
+        the adaptive search, controller check points per set; a grid whose nodes would
+        exceed it is made coarser.  In 2-D at the default ``eps`` it never binds.
+    certificate : {"auto", "cells", "near"}
+        How the adaptive search and the verification bracket the critical points of ``V``
+        (``docs/method.md``).  ``"cells"``: cubes covering the region and the ball of
+        :meth:`~lsdtorch.models.Energy.bowl_radius`, split ``2^n`` ways.  ``"near"``: one
+        box bisected along its longest side, each box first tested by the bowl bound
+        (:func:`~lsdtorch.check.near.bowl_slope`), so the work goes only to the boxes near
+        the centres and the goal (:mod:`lsdtorch.check.near`).  ``"auto"``: ``"near"``
+        with centres along the data (``bases.placement``), else ``"cells"``.
     """
 
+    NAME: ClassVar[str] = "grid"
     eps: float | None = None
     padding: float = 0.2
     guard: float = 0.25
-    energy_centers: int | None = None
-    energy_width: float = 1.0
-    energy_band: float = 0.0
-    controller_centers: int | None = None
-    controller_width: float = 1.0
-    controller_structure: str = "diagonal"
-    alpha: float = 0.1
-    beta: float = 1.0
-    alpha_c: float = 0.1
-    energy_margin: float = 0.05
-    hessian_margin: float = 0.05
-    descent_margin: float = 0.05
-    descent_floor: float = 0.1
-    approach_time: float = 0.1
-    energy_ridge: float = 0.05
-    controller_ridge: float = 3e-5
-    grid_subdivision: int = 2
-    max_iter: int = 50
-    partners: str = "auto"
     search: str = "auto"
     coarse: int = 2
+    subdivision: int = 2
     point_budget: int = 20000
-    max_cuts: int = 1000
-    verify_subdivision: int = 4
-    verify_starts: int = 256
-    verify_search: str = "auto"
-    seed: int = 0
-    verbose: bool = False
-    stability: bool = True
-    obstacle_margin: float = 0.05
-    axes: str = "principal"
-    rate: float = 0.5
-    speed_bound: float = 2.0
-    barrier_step: float | None = None
-    memory_budget: float | None = None
-    refine: int = 0
-    refine_energy: int = 0
-    refine_stride: int = 16
-    refine_folds: int = 2
-    centers: str = "auto"
-    center_spacing: float | None = None
-    center_shell: int = 1
     certificate: str = "auto"
-    energy_cap: float | None = None
 
     def __post_init__(self) -> None:
-        if self.eps is not None:
-            check_positive(self.eps, "eps")
-        for name in (
-            "padding",
-            "guard",
-            "energy_ridge",
-            "controller_ridge",
-            "descent_floor",
-            "energy_band",
-            "rate",
-        ):
-            check_positive(getattr(self, name), name, allow_zero=True)
-        for name in (
-            "energy_width",
-            "controller_width",
-            "beta",
-            "approach_time",
-            "energy_margin",
-            "hessian_margin",
-            "descent_margin",
-            "obstacle_margin",
-            "speed_bound",
-        ):
-            check_positive(getattr(self, name), name)
-        if self.barrier_step is not None:
-            check_positive(self.barrier_step, "barrier_step")
-        if self.memory_budget is not None:
-            check_positive(self.memory_budget, "memory_budget")
-        for name in ("energy_centers", "controller_centers"):
-            if getattr(self, name) is not None:
-                check_positive(getattr(self, name), name, integer=True)
-        for name in (
-            "grid_subdivision",
-            "max_iter",
-            "verify_subdivision",
-            "point_budget",
-            "max_cuts",
-        ):
-            check_positive(getattr(self, name), name, integer=True)
-        for name in ("coarse", "refine", "refine_energy"):
-            check_positive(getattr(self, name), name, integer=True, allow_zero=True)
-        check_positive(self.refine_stride, "refine_stride", integer=True)
-        check_positive(self.refine_folds, "refine_folds", integer=True, allow_zero=True)
-        if self.refine_folds == 1:
-            raise ConfigError(
-                "refine_folds: expected 0 (no held-out selection) or at least 2 folds, got 1"
-            )
-        check_choice(self.search, "search", SEARCHES)
-        check_choice(self.centers, "centers", CENTERS)
-        check_choice(self.certificate, "certificate", CERTIFICATES)
-        if self.center_spacing is not None:
-            check_fraction(self.center_spacing, "center_spacing", open_low=True)
-        check_positive(self.center_shell, "center_shell", integer=True, allow_zero=True)
-        if self.energy_cap is not None and self.energy_cap != math.inf:
-            check_positive(self.energy_cap, "energy_cap")
-        check_choice(self.partners, "partners", PARTNERS)
-        check_choice(self.verify_search, "verify_search", SEARCHES)
-        check_positive(self.verify_starts, "verify_starts", integer=True, allow_zero=True)
-        check_fraction(self.alpha, "alpha")
-        check_fraction(self.alpha_c, "alpha_c")
-        check_choice(self.controller_structure, "controller_structure", STRUCTURES)
-        check_choice(self.axes, "axes", AXES)
-        for name in ("verbose", "stability"):
-            check_bool(getattr(self, name), name)
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-            raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
+        self._positive("eps")
+        self._positive("padding", "guard", allow_zero=True)
+        self._positive("coarse", integer=True, allow_zero=True)
+        self._positive("subdivision", "point_budget", integer=True)
+        self._choice("search", SEARCHES)
+        self._choice("certificate", CERTIFICATES)
 
-    def resolved_centers(self, n: int) -> str:
-        """``"grid"`` or ``"data"``: :attr:`centers` for states of dimension ``n``."""
-        return resolve_centers(self.centers, n)
 
-    def resolved_certificate(self, n: int) -> str:
-        """``"cells"`` or ``"near"``: :attr:`certificate` for states of dimension ``n``."""
-        if self.certificate != "auto":
-            return self.certificate
-        return "near" if self.resolved_centers(n) == "data" else "cells"
+@dataclass(frozen=True)
+class BasesConfig(_Section):
+    """Where the RBF centres of both stages sit.
 
-    def resolved_energy_cap(self, n: int) -> float | None:
-        """:attr:`energy_cap` for states of dimension ``n`` (``None``: off)."""
-        cap = self.energy_cap
+    Attributes
+    ----------
+    placement : {"auto", "grid", "data"}
+        ``"grid"``: a regular grid over the workspace (``energy.centers`` /
+        ``controller.centers`` per axis, ``K^n`` in all).  ``"data"``: along and around the
+        demonstrations (:mod:`lsdtorch.models.centers`: farthest-point samples of the
+        demonstration points at ``spacing``, a margin shell of ``shell`` layers off them,
+        widths from the local spacing), so their number grows with the data, not with
+        ``K^n``; the objective points (eqs. 11 and 16) are then sampled along and around
+        the demonstrations too.  ``"auto"``: ``"grid"`` for ``n <= 2``, ``"data"`` beyond.
+    spacing : float or None
+        ``placement="data"``: the distance between neighbouring centres as a fraction of
+        the workspace's longest side (the controller's centres at the same spacing).
+        ``None``: by the dimension, ``0.1`` for ``n <= 3`` and ``0.2`` beyond.
+    shell : int
+        ``placement="data"``: layers of the margin shell (``0``: none).
+    """
+
+    NAME: ClassVar[str] = "bases"
+    placement: str = "auto"
+    spacing: float | None = None
+    shell: int = 1
+
+    def __post_init__(self) -> None:
+        self._choice("placement", CENTERS)
+        if self.spacing is not None:
+            self._fraction("spacing", open_low=True)
+        self._positive("shell", integer=True, allow_zero=True)
+
+    def resolved(self, n: int) -> str:
+        """``"grid"`` or ``"data"``: :attr:`placement` for states of dimension ``n``."""
+        return resolve_centers(self.placement, n)
+
+    def spacing_for(self, n: int) -> float:
+        """``placement="data"``: the centre spacing as a fraction of the workspace's longest side."""
+        if self.spacing is not None:
+            return self.spacing
+        return 0.1 if n <= 3 else 0.2
+
+
+@dataclass(frozen=True)
+class EnergyConfig(_Section):
+    """Stage 1, the energy ``V`` (eqs. 10-14).
+
+    Attributes
+    ----------
+    centers : int or None
+        ``bases.placement="grid"``: RBF centres per axis.  ``None``: 12 for ``n <= 2``,
+        6 for ``n = 3``, 4 for ``n = 4``, 3 beyond.
+    width : float
+        RBF standard deviation in units of the centre spacing.
+    band : float
+        The energy also gets RBFs on the twice finer grid (half the width) at the nodes
+        within ``band`` coarse spacings of a demonstration point; ``0``: none.
+    alpha, beta : float
+        The objective ``alpha J^lp + (1 - alpha) J^ld`` (eq. 14) with the position term's
+        target slope ``beta`` (eq. 12).
+    margin : float
+        A cut asks ``V(node) - V(partner) >= margin * step`` (a minimum slope).
+    hessian_margin : float
+        The Hessian of ``V`` at the goal is kept ``>= hessian_margin / L`` (L: the longest
+        side of the workspace), so the goal is a strict minimum.
+    ridge : float
+        Tikhonov weight on the QP variables, relative to the median diagonal of ``P`` (so
+        it is scale-free): it keeps the RBFs with little data support near zero (a smooth
+        ``V`` whose certificate is cheap).
+    cap : float or None
+        ``bases.placement="data"``: every RBF weight is kept within
+        ``|w_i| <= cap * s_i * w_0`` (``s_i``: its width), linear rows of the QP from the
+        first solve on, so the bowl dominates ``V`` wherever few RBFs reach and the
+        near-centre certificate stays cheap beyond 2-D.  ``None``: by the dimension, off
+        for ``n <= 2``, ``0.05`` beyond (the recorded 3-D drawer demonstrations: 2 energy
+        iterations and 2.3 M evaluations with it, 34 and 12.6 M without, the same SEA
+        within 3%); ``inf``: off.
+    partners : {"auto", "demos", "goal"}
+        Which neighbour a cut asks to be lower than a spurious minimum.  ``"demos"``: the
+        neighbour down the *demonstration potential* ``U(x) = s(p) + 0.5 ||x - p||``
+        (``p``: the nearest demonstration point, ``s``: its arc length still to go), so
+        the cuts agree with the demonstrated flow.  ``"goal"``: one step towards the goal
+        along an axis, which the bowl ``||x||^2`` satisfies, so the accumulated QP is
+        feasible whatever the data; a QP that the ``"demos"`` cuts make infeasible falls
+        back to these (:attr:`Cuts.fallback`).  ``"auto"``: ``"demos"`` with the grid
+        search, ``"goal"`` with the adaptive one.  Obstacles always use hop counts round
+        them (``docs/obstacles.md``).
+    """
+
+    NAME: ClassVar[str] = "energy"
+    centers: int | None = None
+    width: float = 1.0
+    band: float = 0.0
+    alpha: float = 0.1
+    beta: float = 1.0
+    margin: float = 0.05
+    hessian_margin: float = 0.05
+    ridge: float = 0.05
+    cap: float | None = None
+    partners: str = "auto"
+
+    def __post_init__(self) -> None:
+        self._positive("centers", integer=True)
+        self._positive("band", "ridge", allow_zero=True)
+        self._positive("width", "beta", "margin", "hessian_margin")
+        self._fraction("alpha")
+        if self.cap is not None and self.cap != math.inf:
+            self._positive("cap")
+        self._choice("partners", PARTNERS)
+
+    def resolved_cap(self, n: int) -> float | None:
+        """:attr:`cap` for states of dimension ``n`` (``None``: off)."""
+        cap = self.cap
         if cap is None:
             cap = math.inf if n <= 2 else 0.05
         return None if math.isinf(cap) else cap
 
-    def spacing(self, n: int) -> float:
-        """``centers="data"``: the centre spacing as a fraction of the workspace's longest side."""
-        if self.center_spacing is not None:
-            return self.center_spacing
-        return 0.1 if n <= 3 else 0.2
 
-    def to_dict(self) -> dict:
-        """Plain dict (for reports and saved files)."""
-        return asdict(self)
+@dataclass(frozen=True)
+class ControllerConfig(_Section):
+    """Stage 2, the controller ``f`` (eqs. 15-19).
 
-    def with_overrides(self, overrides: Mapping[str, Any]) -> FitConfig:
-        """A copy with the fields of ``overrides`` replaced: the one override path of
-        ``fit(**overrides)``, ``lsdtorch train/bench --set NAME=VALUE`` and the bench.
+    Attributes
+    ----------
+    centers : int or None
+        ``bases.placement="grid"``: RBF centres per axis.  ``None``: 10 for ``n <= 2``,
+        6 for ``n = 3``, 4 for ``n = 4``, 3 beyond.
+    width : float
+        RBF standard deviation in units of the centre spacing.
+    structure : {"diagonal", "full"}
+        How the weights act on the basis gradients (see :class:`Controller`).
+    alpha : float
+        The objective ``alpha J^cp + (1 - alpha) J^cd`` (eq. 19).
+    descent_margin : float
+        Eq. (5) with a margin: ``grad V . f <= -sigma ||grad V|| min(||grad V||, g_cap)``
+        with ``g_cap`` the median ``||grad V||`` on the demonstrations and ``sigma =
+        descent_margin * (median demo speed) / g_cap``.  The speed it asks along
+        ``-grad V / ||grad V||`` is ``sigma ||grad V||``, capped at ``descent_margin *
+        (median demo speed)``: where ``V`` is steep the margin does not push the flow off
+        the demonstration.
+    approach_time : float
+        Off the demonstrations the target (eq. 16) moves towards the nearest demonstration
+        point no slower than covering the distance in ``approach_time`` times the
+        demonstrations' duration (eq. 16 alone uses that point's speed, which vanishes
+        near the goal).
+    ridge : float
+        Tikhonov weight on the QP variables, relative to the median diagonal of ``P``;
+        it only regularises PIQP.
+    max_cuts : int
+        Descent rows (eq. 5) added per iteration: the most violated ones (relative to
+        their margin) when more break it.
+    """
 
-        Names are checked (:func:`field_name`: an unknown one is a
-        :class:`~lsdtorch.exceptions.ConfigError` listing the valid ones, a renamed one
-        is accepted with a ``DeprecationWarning``) and values by the constructor.
-        """
-        changes = {field_name(k, stacklevel=3): v for k, v in overrides.items()}
-        return FitConfig(**{**self.to_dict(), **changes})
+    NAME: ClassVar[str] = "controller"
+    centers: int | None = None
+    width: float = 1.0
+    structure: str = "diagonal"
+    alpha: float = 0.1
+    descent_margin: float = 0.05
+    approach_time: float = 0.1
+    ridge: float = 3e-5
+    max_cuts: int = 1000
+
+    def __post_init__(self) -> None:
+        self._positive("centers", "max_cuts", integer=True)
+        self._positive("ridge", allow_zero=True)
+        self._positive("width", "descent_margin", "approach_time")
+        self._fraction("alpha")
+        self._choice("structure", STRUCTURES)
+
+
+@dataclass(frozen=True)
+class LawConfig(_Section):
+    """The fitted policy's runtime descent law (:class:`~lsdtorch.models.DescentLaw`), in
+    the demonstrations' own scales.
+
+    Attributes
+    ----------
+    descent_floor : float
+        The policy's ``min_descent_speed`` as a fraction of the median demonstration
+        speed: its runtime projection keeps at least that speed along
+        ``-grad V / ||grad V||`` (ramping to 0 at the goal), so no flow crawls where ``V``
+        is nearly flat.  ``0``: off.
+    rate : float
+        ``gamma`` of the rate ``dV/dt <= -gamma V`` per median demonstration duration; 0
+        turns it off.  Gentle by default: a demonstration starts at rest, and a rate it
+        does not show itself would pull the flow off it.  :func:`~lsdtorch.stabilize`
+        around a fitted policy asks at least
+        :data:`~lsdtorch.models.stabilize.STABILIZE_RATE` of any other base.
+    speed_bound : float
+        The speed bound, in units of the fastest demonstrated speed.
+    barrier_step : float or None
+        With obstacles: the largest RK4 step (Euler: twice it), in data time units, for
+        which the runtime barrier guarantees that no rollout enters an obstacle
+        (:class:`~lsdtorch.obstacles.ObstacleBarrier`).  ``None``: twice the median
+        demonstration time step.
+    """
+
+    NAME: ClassVar[str] = "law"
+    descent_floor: float = 0.1
+    rate: float = 0.5
+    speed_bound: float = 2.0
+    barrier_step: float | None = None
+
+    def __post_init__(self) -> None:
+        self._positive("descent_floor", "rate", allow_zero=True)
+        self._positive("speed_bound", "barrier_step")
+
+
+@dataclass(frozen=True)
+class VerificationConfig(_Section):
+    """The independent verification of the fitted policy (:func:`~lsdtorch.verify_policy`).
+
+    Attributes
+    ----------
+    subdivision : int
+        The check grid is ``subdivision`` times finer than ``grid.eps``.
+    starts : int
+        Rollouts from random starts in the constraint region.
+    search : {"auto", "grid", "adaptive"}
+        The verification's search; ``"auto"``: the one the fit used.
+    """
+
+    NAME: ClassVar[str] = "verification"
+    subdivision: int = 4
+    starts: int = 256
+    search: str = "auto"
+
+    def __post_init__(self) -> None:
+        self._positive("subdivision", integer=True)
+        self._positive("starts", integer=True, allow_zero=True)
+        self._choice("search", SEARCHES)
+
+
+@dataclass(frozen=True)
+class RefinementConfig(_Section):
+    """The trajectory-level refinement (:mod:`lsdtorch.learn.refine`), off by default.
+
+    Attributes
+    ----------
+    iterations : int
+        SQP iterations on the controller weights against the swept error area of
+        differentiable coarse-grid rollouts, ``f(0) = 0`` and every stage-2 row kept.
+        ``0``: off (the plain fit).  ``20`` with ``energy_steps=1``: LASA mean SEA in
+        sample 121.9 -> 76.7 mm² (``docs/benchmarks.md``); a refined policy that fails the
+        verification gives way to the plain fit when that one passes.
+    energy_steps : int
+        Energy steps before the controller's: QPs on the trajectory loss under the
+        stage-1 cut set, with the stage-1 search re-run after each, then stage 2
+        re-solved.  ``0``: off.
+    stride : int
+        The rollouts use every ``stride``-th demonstration point (the time grid coarsened
+        by that factor; Heun steps on it).
+    folds : int
+        The refinement's length (its energy steps and how many of its iterations) is
+        chosen on held-out demonstrations: dealt into this many folds, the refinement run
+        on the others' loss and scored on each fold's own
+        (:func:`~lsdtorch.learn.refine.held_out_schedule`), the length with the lowest
+        mean held-out SEA kept if it lowers it on every fold, else the plain fit; then the
+        refinement runs on all demonstrations for that long.  ``0``: no selection (it fits
+        the demonstrations it sees; on new starts it can do worse than the plain fit).
+    """
+
+    NAME: ClassVar[str] = "refinement"
+    iterations: int = 0
+    energy_steps: int = 0
+    stride: int = 16
+    folds: int = 2
+
+    def __post_init__(self) -> None:
+        self._positive("iterations", "energy_steps", "folds", integer=True, allow_zero=True)
+        self._positive("stride", integer=True)
+        if self.folds == 1:
+            raise ConfigError(
+                "refinement.folds: expected 0 (no held-out selection) or at least 2 folds, got 1"
+            )
 
     @property
-    def grid_refine(self) -> int:
-        """Deprecated name of :attr:`grid_subdivision`."""
-        _warn_renamed("grid_refine", 3)
-        return self.grid_subdivision
-
-    @property
-    def verify_refine(self) -> int:
-        """Deprecated name of :attr:`verify_subdivision`."""
-        _warn_renamed("verify_refine", 3)
-        return self.verify_subdivision
+    def on(self) -> bool:
+        """Whether the refinement runs at all."""
+        return bool(self.iterations or self.energy_steps)
 
 
-#: Fields renamed on 24 Dec 2026 (old -> new): the old names are accepted, with a
-#: ``DeprecationWarning``, until the next release.
-RENAMED = {"grid_refine": "grid_subdivision", "verify_refine": "verify_subdivision"}
+#: The sections of :class:`FitConfig`, by name.
+SECTIONS: dict[str, type] = {
+    s.NAME: s
+    for s in (
+        GridConfig,
+        BasesConfig,
+        EnergyConfig,
+        ControllerConfig,
+        LawConfig,
+        VerificationConfig,
+        RefinementConfig,
+    )
+}
+
+
+#: The flat names of the releases before 24 Dec 2026 (old -> ``section.key``): accepted, with a
+#: ``DeprecationWarning``, until the next release, in ``FitConfig(...)``, ``fit(**overrides)``,
+#: :meth:`FitConfig.with_overrides`, ``--set`` and as attributes (``config.eps``).
+RENAMED: dict[str, str] = {
+    "eps": "grid.eps",
+    "padding": "grid.padding",
+    "guard": "grid.guard",
+    "search": "grid.search",
+    "coarse": "grid.coarse",
+    "grid_subdivision": "grid.subdivision",
+    "grid_refine": "grid.subdivision",
+    "point_budget": "grid.point_budget",
+    "certificate": "grid.certificate",
+    "centers": "bases.placement",
+    "center_spacing": "bases.spacing",
+    "center_shell": "bases.shell",
+    "energy_centers": "energy.centers",
+    "energy_width": "energy.width",
+    "energy_band": "energy.band",
+    "alpha": "energy.alpha",
+    "beta": "energy.beta",
+    "energy_margin": "energy.margin",
+    "hessian_margin": "energy.hessian_margin",
+    "energy_ridge": "energy.ridge",
+    "energy_cap": "energy.cap",
+    "partners": "energy.partners",
+    "controller_centers": "controller.centers",
+    "controller_width": "controller.width",
+    "controller_structure": "controller.structure",
+    "alpha_c": "controller.alpha",
+    "descent_margin": "controller.descent_margin",
+    "approach_time": "controller.approach_time",
+    "controller_ridge": "controller.ridge",
+    "max_cuts": "controller.max_cuts",
+    "descent_floor": "law.descent_floor",
+    "rate": "law.rate",
+    "speed_bound": "law.speed_bound",
+    "barrier_step": "law.barrier_step",
+    "verify_subdivision": "verification.subdivision",
+    "verify_refine": "verification.subdivision",
+    "verify_starts": "verification.starts",
+    "verify_search": "verification.search",
+    "refine": "refinement.iterations",
+    "refine_energy": "refinement.energy_steps",
+    "refine_stride": "refinement.stride",
+    "refine_folds": "refinement.folds",
+}
 
 
 def _warn_renamed(old: str, stacklevel: int) -> None:
     warnings.warn(
-        f"FitConfig: {old!r} is now {RENAMED[old]!r} ('refine' names only the trajectory "
-        f"refinement); the old name goes in the next release",
+        f"FitConfig: {old!r} is now {RENAMED[old]!r} (settings are named section.key); the old "
+        f"name goes in the next release",
         DeprecationWarning,
         stacklevel=stacklevel,
     )
 
 
+@dataclass(frozen=True)
+class FitConfig:
+    """All the choices of a fit, in frozen sections (module docstring), with defaults that
+    serve the LASA benchmark.
+
+    Build one with sections (``FitConfig(grid=GridConfig(eps=2.0))``, a section may also be
+    given as a dict of its fields: ``FitConfig(grid={"eps": 2.0})``) or change settings by
+    name with :meth:`with_overrides` (``{"grid.eps": 2.0}``).  Every value is checked at
+    construction; a config never changes afterwards.
+
+    Attributes
+    ----------
+    grid : GridConfig
+    bases : BasesConfig
+    energy : EnergyConfig
+    controller : ControllerConfig
+    law : LawConfig
+    verification : VerificationConfig
+    refinement : RefinementConfig
+    axes : {"principal", "data"}
+        Axes of the canonical frame the fit runs in (:mod:`lsdtorch.learn.frame`): the
+        principal axes of the demonstrations (the same fit whatever the data's
+        orientation) or the data's own axes.  Either way the frame centres the goal and
+        scales lengths by the data and times by the demonstrations' duration.
+    stability : bool
+        ``False`` drops every stability constraint and the runtime projection: the same
+        bases and objectives fitted by one unconstrained QP.  This is the *unconstrained
+        baseline* (accuracy and time reference), never a policy to run on a robot; its
+        verification is still run and reported.
+    obstacle_margin : float
+        With obstacles: eq. (6) is asked as ``grad V . N <= -obstacle_margin`` and eq. (7)
+        as ``f . N >= obstacle_margin * (median demo speed)`` at every boundary sample
+        (``N``: outward normal, into the feasible states; ``docs/obstacles.md``).
+    max_iter : int
+        Cap on the QP solves per stage (and per refinement re-solve).
+    seed : int
+        Seeds the controller search's and the verification's random states.
+    verbose : bool
+        Progress bars on stderr while fitting, shown only when stderr is a terminal (or in
+        a notebook); default ``False``: a library call prints nothing (the ``lsdtorch``
+        command line turns them on unless ``--quiet``).
+    memory_budget : float or None
+        GB one allocation of the fit (grids, cells, features) may take; a configuration
+        that needs more is refused up front with a :class:`~lsdtorch.exceptions.ConfigError`
+        saying what would fit.  ``None``: ``LSDTORCH_MEMORY_BUDGET`` (GB) if set, else half
+        the machine's memory (``docs/robustness.md``).
+
+    Examples
+    --------
+    >>> from lsdtorch import FitConfig
+    >>> cfg = FitConfig().with_overrides({"grid.eps": 2.0, "refinement.iterations": 20})
+    >>> cfg.grid.eps, cfg.refinement.iterations, cfg.energy.alpha
+    (2.0, 20, 0.1)
+    >>> cfg.to_dict()["grid"]["eps"]
+    2.0
+    """
+
+    grid: GridConfig = field(default_factory=GridConfig)
+    bases: BasesConfig = field(default_factory=BasesConfig)
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    law: LawConfig = field(default_factory=LawConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    refinement: RefinementConfig = field(default_factory=RefinementConfig)
+    axes: str = "principal"
+    stability: bool = True
+    obstacle_margin: float = 0.05
+    max_iter: int = 50
+    seed: int = 0
+    verbose: bool = False
+    memory_budget: float | None = None
+
+    def __post_init__(self) -> None:
+        for name, kind in SECTIONS.items():
+            value = getattr(self, name)
+            if isinstance(value, Mapping):
+                value = _section(kind, value)
+                object.__setattr__(self, name, value)
+            elif type(value) is not kind:
+                raise ConfigError(
+                    f"{name}: expected a {kind.__name__} or a dict of its fields, got "
+                    f"{type(value).__name__}"
+                )
+        check_choice(self.axes, "axes", AXES)
+        for name in ("verbose", "stability"):
+            check_bool(getattr(self, name), name)
+        check_positive(self.obstacle_margin, "obstacle_margin")
+        check_positive(self.max_iter, "max_iter", integer=True)
+        if self.memory_budget is not None:
+            check_positive(self.memory_budget, "memory_budget")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
+
+    def resolved_certificate(self, n: int) -> str:
+        """``"cells"`` or ``"near"``: ``grid.certificate`` for states of dimension ``n``."""
+        if self.grid.certificate != "auto":
+            return self.grid.certificate
+        return "near" if self.bases.resolved(n) == "data" else "cells"
+
+    # -- named settings -----------------------------------------------------------------
+
+    @classmethod
+    def settings(cls) -> dict[str, str]:
+        """Every setting's name (``section.key`` or a top-level name) -> its type, as text
+        (what ``--set`` parses a value as)."""
+        out: dict[str, str] = {}
+        for f in dataclasses.fields(cls):
+            if f.name in SECTIONS:
+                out.update(
+                    {f"{f.name}.{g.name}": str(g.type) for g in dataclasses.fields(SECTIONS[f.name])}
+                )
+            else:
+                out[f.name] = str(f.type)
+        return out
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> FitConfig:
+        """A copy with the settings of ``overrides`` replaced: the one override path of
+        ``fit(**overrides)``, ``lsdtorch train/bench --set NAME=VALUE`` and the bench.
+
+        Keys are ``section.key`` (``"grid.eps"``), a top-level name (``"seed"``), a section
+        name with a dict of its fields or a section (``"grid": {"eps": 2.0}``), or a flat
+        name of earlier releases (:data:`RENAMED`, with a ``DeprecationWarning``).  An
+        unknown name is a :class:`~lsdtorch.exceptions.ConfigError` listing the valid ones;
+        values are checked by the sections' constructors.
+        """
+        top: dict[str, Any] = {}
+        parts: dict[str, dict[str, Any]] = {}
+        for key, value in overrides.items():
+            name = field_name(key, stacklevel=3)
+            if name in SECTIONS:
+                if isinstance(value, SECTIONS[name]):
+                    value = asdict(value)
+                elif not isinstance(value, Mapping):
+                    raise ConfigError(
+                        f"{name}: expected a {SECTIONS[name].__name__} or a dict of its fields, "
+                        f"got {type(value).__name__}"
+                    )
+                for k, v in value.items():
+                    parts.setdefault(name, {})[field_name(f"{name}.{k}").split(".")[1]] = v
+            elif "." in name:
+                section, k = name.split(".")
+                parts.setdefault(section, {})[k] = value
+            else:
+                top[name] = value
+        for section, changes in parts.items():
+            top[section] = _section(SECTIONS[section], {**asdict(getattr(self, section)), **changes})
+        return dataclasses.replace(self, **top)
+
+    def to_dict(self) -> dict:
+        """Plain nested dict (for reports and saved files); :meth:`from_dict` reads it back."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> FitConfig:
+        """The config of :meth:`to_dict`'s dict; a flat dict of an earlier release (a saved
+        report) is read too, without a warning."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return cls().with_overrides(data)
+
+    def __getattr__(self, name: str):
+        # only reached when normal lookup fails: the flat names of earlier releases
+        if name in RENAMED:
+            _warn_renamed(name, 3)
+            section, key = RENAMED[name].split(".")
+            return getattr(getattr(self, section), key)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+
+def _section(kind: type, values: Mapping[str, Any]):
+    """A section from a dict of its fields; an unknown field is a ConfigError."""
+    names = {f.name for f in dataclasses.fields(kind)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(
+            f"{kind.NAME}: unknown field {unknown[0]!r}; valid: {', '.join(sorted(names))}"
+        )
+    return kind(**values)
+
+
 def field_name(name: str, *, stacklevel: int = 2) -> str:
-    """A :class:`FitConfig` field's name from a user's ``name``: itself, or the new name
-    of a renamed field (:data:`RENAMED`, with a ``DeprecationWarning``); an unknown name
-    is a :class:`~lsdtorch.exceptions.ConfigError` listing the valid ones."""
+    """A setting's name from a user's ``name``: itself (``section.key``, a top-level name or a
+    section's name), or the new name of a flat one of earlier releases (:data:`RENAMED`,
+    with a ``DeprecationWarning``); an unknown name is a
+    :class:`~lsdtorch.exceptions.ConfigError` listing the valid ones."""
+    if not isinstance(name, str):
+        raise ConfigError(f"overrides: expected setting names as text, got {name!r}")
     if name in RENAMED:
         _warn_renamed(name, stacklevel + 1)
         return RENAMED[name]
-    if name not in FitConfig.__dataclass_fields__:
-        raise ConfigError(
-            f"overrides: unknown FitConfig field {name!r}; valid: "
-            f"{', '.join(sorted(FitConfig.__dataclass_fields__))}"
-        )
-    return name
+    if name in SECTIONS or name in FitConfig.settings():
+        return name
+    raise ConfigError(
+        f"overrides: unknown FitConfig setting {name!r}; valid: "
+        f"{', '.join(sorted(FitConfig.settings()))} (or a section's name with a dict)"
+    )
 
 
 def _init_with_renamed(init):
-    """The dataclass ``__init__``, taking the renamed fields' old names too."""
+    """The dataclass ``__init__``, taking ``section.key`` names (``FitConfig(**{"grid.eps": 2.0})``)
+    and the flat names of earlier releases too."""
+    import functools
 
     @functools.wraps(init)
     def __init__(self, *args, **kwargs):
-        for old, new in RENAMED.items():
-            if old in kwargs:
-                if new in kwargs:
-                    raise ConfigError(f"{old}: expected either {old!r} or {new!r}, got both")
-                _warn_renamed(old, 3)
-                kwargs[new] = kwargs.pop(old)
+        named = [k for k in kwargs if k in RENAMED or "." in k]
+        if named:
+            flat = {}
+            for k in named:
+                new = field_name(k, stacklevel=3)
+                if new in flat:
+                    raise ConfigError(f"{k}: expected one name for {new!r}, got two")
+                flat[new] = kwargs.pop(k)
+            parts: dict[str, dict] = {}
+            for new, v in flat.items():
+                section, key = new.split(".")
+                parts.setdefault(section, {})[key] = v
+            for section, changes in parts.items():
+                given = kwargs.get(section, {})
+                base = asdict(given) if dataclasses.is_dataclass(given) else dict(given)
+                both = sorted(set(base) & set(changes))
+                if both:
+                    raise ConfigError(
+                        f"{section}.{both[0]}: expected it once, got it in {section!r} and by "
+                        "its old flat name"
+                    )
+                kwargs[section] = {**base, **changes}
         init(self, *args, **kwargs)
 
     return __init__

@@ -6,7 +6,7 @@
 2. **descent margin** -- eq. (5) is asked with a margin,
    ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` (:func:`descent_margin`);
 3. **objective** -- towards the nearest demonstration (``J^cp``, eqs. 16-17) and along
-   the demonstrated velocities (``J^cd``, eq. 18), mixed by ``alpha_c`` (eq. 19);
+   the demonstrated velocities (``J^cd``, eq. 18), mixed by ``controller.alpha`` (eq. 19);
 4. **constraints from the start** -- ``f(0) = 0``;
 5. **search and cut** -- :class:`ControllerSearch` checks eq. (5) (and (7)) at the
    training nodes, then at a finer grid or at random states (Algorithm 3, all violations
@@ -44,7 +44,7 @@ def fit_controller_stage(
     c = problem.config
     t_start = time.perf_counter()
     report = StageReport("controller")
-    ctrl = Controller(controller_bases(problem), energy, c.controller_structure)
+    ctrl = Controller(controller_bases(problem), energy, c.controller.structure)
     xi_grad = energy.grad(problem.xi)  # grad V on the demonstrations, shared by the three below
     sigma, cap = descent_margin(problem, energy, xi_grad)
     P, q = controller_objective(problem, ctrl, xi_grad)
@@ -62,15 +62,15 @@ def fit_controller_stage(
 
 
 def controller_bases(problem: Problem) -> GaussianRBF:
-    """A grid of ``controller_centers`` per axis over the workspace, widths in units of the spacing."""
-    c = problem.config
+    """A grid of ``controller.centers`` per axis over the workspace, widths in units of the spacing."""
+    c = problem.config.controller
     if problem.data_centers:
-        return data_bases(problem, c.controller_width)
+        return data_bases(problem, c.width)
     lo = problem.workspace.lower - problem.demos.goal
     hi = problem.workspace.upper - problem.demos.goal
-    count = problem.centers(c.controller_centers, "controller")
+    count = problem.centers(c.centers, "controller")
     spacing = float((hi - lo).max()) / max(count - 1, 1)
-    return GaussianRBF(grid_centers(lo, hi, count), c.controller_width * spacing)
+    return GaussianRBF(grid_centers(lo, hi, count), c.width * spacing)
 
 
 def descent_margin(
@@ -79,28 +79,28 @@ def descent_margin(
     """``sigma`` and ``cap`` of ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)``.
 
     ``cap`` is the median ``||grad V||`` on the moving demonstration points and
-    ``sigma = descent_margin * (median demo speed) / cap`` (``FitConfig.descent_margin``).
+    ``sigma = descent_margin * (median demo speed) / cap`` (``ControllerConfig.descent_margin``).
     ``xi_grad``: ``grad V(problem.xi)`` when known.
     """
     gd = energy.grad(problem.xi) if xi_grad is None else xi_grad
     speed = problem.xi_dot.norm(dim=-1)
     moving = speed > 1e-9 * float(speed.max())
     cap = float(gd[moving].norm(dim=-1).median().clamp_min(1e-12))
-    sigma = problem.config.descent_margin * float(speed[moving].median()) / cap
+    sigma = problem.config.controller.descent_margin * float(speed[moving].median()) / cap
     return sigma, cap
 
 
 def controller_objective(
     problem: Problem, ctrl: Controller, xi_grad: torch.Tensor | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``alpha_c J^cp + (1 - alpha_c) J^cd`` (eqs. 16-19) as the QP's ``(P, q)``, per point.
+    """``alpha J^cp + (1 - alpha) J^cd`` (``controller.alpha``) (eqs. 16-19) as the QP's ``(P, q)``, per point.
 
     ``g(x)`` (eq. 16) points to the nearest demonstration point at its speed -- but never
     slower than covering the distance in ``approach_time`` times the demonstrations'
     median duration (demonstrations end at rest, so eq. 16 alone leaves a crawl around
     the goal).  ``xi_grad``: ``grad V(problem.xi)`` when known.
     """
-    c, n = problem.config, problem.demos.n
+    c, n = problem.config.controller, problem.demos.n
     offset = problem.near_points - problem.objective_points
     u, ok = unit(offset)
     dist = offset.norm(dim=-1)[ok]
@@ -109,8 +109,8 @@ def controller_objective(
     floor = torch.minimum(dist / (c.approach_time * duration), speed.max())
     target_p = torch.maximum(problem.near_speed[ok], floor)[:, None] * u[ok]
     terms = [
-        (problem.objective_points[ok], None, target_p, c.alpha_c),
-        (problem.xi, xi_grad, problem.xi_dot, 1 - c.alpha_c),
+        (problem.objective_points[ok], None, target_p, c.alpha),
+        (problem.xi, xi_grad, problem.xi_dot, 1 - c.alpha),
     ]
     rows: list[tuple] = []
     for x, grad, target, weight in terms:
@@ -120,7 +120,7 @@ def controller_objective(
         else:
             F = ctrl.features(x, grad)  # (N, n, n_vars)
             rows.append((F.reshape(-1, ctrl.n_vars), target.reshape(-1), weight))
-    P, q = least_squares(rows, c.controller_ridge, ctrl.n_vars)
+    P, q = least_squares(rows, c.ridge, ctrl.n_vars)
     return P * n, q * n  # per point, not per coordinate
 
 
@@ -187,7 +187,7 @@ class ControllerSearch:
             self.sigma,
             self.cap,
             self.grad_tol,
-            self.problem.config.max_cuts,
+            self.problem.config.controller.max_cuts,
             self.stats,
             # level 1 is searched a few times only: f there, rows only for its violators
             dense=level == 0 or self.all_levels,
@@ -214,23 +214,23 @@ class ControllerSearch:
 def descent_points(problem: Problem, level: int) -> torch.Tensor:
     """Where eq. (5) is checked (goal-relative, feasible only), ``level`` 0 first, then 1.
 
-    Grid search: the ``eps``-grid, then the ``grid_subdivision``-times finer grid.  Adaptive:
+    Grid search: the ``eps``-grid, then the ``grid.subdivision``-times finer grid.  Adaptive:
     a grid over the region at :func:`~lsdtorch.learn.problem.budget_spacing`, then
-    ``point_budget / 2`` uniform random states (seeded by ``config.seed``; with data
+    ``grid.point_budget / 2`` uniform random states (seeded by ``config.seed``; with data
     centres half of them round the demonstrations, :func:`~lsdtorch.learn.data_bases.near_data_samples`).
     """
-    c, region, goal = problem.config, problem.region, problem.demos.goal
+    c, region, goal = problem.config.grid, problem.region, problem.demos.goal
     if problem.search == "grid":
         assert problem.grid is not None  # built for search="grid"
         pts = (
             problem.grid.points
             if level == 0
-            else region.grid(goal, problem.eps / c.grid_subdivision).points
+            else region.grid(goal, problem.eps / c.subdivision).points
         )
     elif level == 0:
         pts = region.grid(goal, budget_spacing(region, problem.eps, c.point_budget)).points
     else:
-        gen = torch.Generator().manual_seed(c.seed)
+        gen = torch.Generator().manual_seed(problem.config.seed)
         pts = region.sample(c.point_budget // 2, gen) - goal
         if problem.data_centers:  # half of them round the demonstrations
             half = len(pts) // 2

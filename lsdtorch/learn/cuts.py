@@ -6,7 +6,7 @@
 * obstacle boundary rows, eqs. (6)-(7) (:class:`BoundaryRows`).
 
 Which neighbour a cut asks to be lower matters: it decides what the accumulated QP can
-still satisfy (``FitConfig.partners``, ``docs/method.md``).
+still satisfy (``energy.partners``, ``docs/method.md``).
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def descent_partners(
     orders them).  Ranks in use are the hop count round obstacles
     (:func:`feasible_hops`, where the ``|k_j|`` rule could cycle round a non-convex
     obstacle; ``-1`` marks unreachable nodes) and the demonstration potential of
-    ``FitConfig(partners="demos")``.
+    ``FitConfig(energy={"partners": "demos"})``.
 
     Returns
     -------
@@ -155,7 +155,7 @@ def step_down(
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """For each of ``points`` ``(P, n)``, a point ``step`` away that a cut asks to be lower.
 
-    Down the partner order of :attr:`FitConfig.partners`: one axis step down the
+    Down the partner order of ``energy.partners``: one axis step down the
     demonstration potential, or towards the goal along the dominant axis (which the
     bowl satisfies); with obstacles, towards the grid neighbour one hop closer round them.
     Returns the partners ``(P, n)`` and, for the demonstration potential, the
@@ -205,7 +205,7 @@ class BoundaryRows:
             s = self.problem
             assert s.obstacles is not None  # boundary rows exist only with obstacles
             pts, nrm = sample_boundary(
-                s.obstacles, s.eps / (2 if level == 0 else 4 * s.config.grid_subdivision)
+                s.obstacles, s.eps / (2 if level == 0 else 4 * s.config.grid.subdivision)
             )
             keep = s.region.contains(pts + s.demos.goal.to(pts))  # the constraint region only
             pts, nrm = pts[keep], nrm[keep]

@@ -1,8 +1,8 @@
-"""Bases and objective points that follow the demonstrations (``FitConfig.centers="data"``).
+"""Bases and objective points that follow the demonstrations (``bases.placement="data"``).
 
 Both stages take their RBF centres from :func:`~lsdtorch.models.centers.data_centers`
 on the problem's (thinned, goal-relative) demonstration points at
-``FitConfig.center_spacing`` times the workspace's longest side, and the objectives
+``bases.spacing`` times the workspace's longest side, and the objectives
 (eqs. 12 and 16) look at :func:`~lsdtorch.models.centers.tube_points` around them, so
 a fit's size follows the length of the demonstrations, not ``K^n``.
 """
@@ -30,7 +30,7 @@ __all__ = [
 
 def data_spacing(problem) -> float:
     """The centre spacing in the problem's (canonical) length units."""
-    return problem.config.spacing(problem.demos.n) * problem.length
+    return problem.config.bases.spacing_for(problem.demos.n) * problem.length
 
 
 def data_bases(problem, width: float) -> GaussianRBF:
@@ -40,21 +40,21 @@ def data_bases(problem, width: float) -> GaussianRBF:
     ----------
     problem : lsdtorch.learn.problem.Problem
     width : float
-        ``FitConfig.energy_width`` or ``controller_width``.
+        ``energy.width`` or ``controller.width``.
     """
     goal = problem.demos.goal
     lo, hi = problem.region.lower - goal, problem.region.upper - goal
     centers, widths = data_centers(
         problem.xi,
         data_spacing(problem),
-        shell=problem.config.center_shell,
+        shell=problem.config.bases.shell,
         width=width,
         lower=lo,
         upper=hi,
     )
     c = problem.config
     check_data_features(
-        problem.demos.n, len(problem.objective_points), len(centers), c.controller_structure
+        problem.demos.n, len(problem.objective_points), len(centers), c.controller.structure
     )
     return GaussianRBF(centers, widths)
 
@@ -81,8 +81,8 @@ def check_data_features(n: int, points: int, centers: int, structure: str) -> No
             8.0 * (2 * points * n * m + m * m),
             f"the {stage} stage's features ({points} points x {n} x {m} variables, "
             f"{centers} data centres)",
-            "expected a larger center_spacing (fewer centres), center_shell=0 or a smaller "
-            "point_budget",
+            "expected a larger bases.spacing (fewer centres), bases.shell=0 or a smaller "
+            "grid.point_budget",
         )
 
 
@@ -106,23 +106,23 @@ def near_search(problem, energy, finest: float, floor: float, stats: dict):
         goal_radius=problem.eps / 4,
         floor=floor,
         floor_radius=problem.eps,
-        dedupe_size=problem.eps / 2**problem.config.coarse,
+        dedupe_size=problem.eps / 2**problem.config.grid.coarse,
         stats=stats,
         stop_at_flat=True,  # the slope-floor cuts first; the next search checks it all again
     )
 
 
 def weight_cap_cuts(problem, energy) -> list[Cuts]:
-    """``|w_i| <= energy_cap * s_i * w_0`` as rows ``G theta <= 0`` (``FitConfig.energy_cap``).
+    """``|w_i| <= cap * s_i * w_0`` as rows ``G theta <= 0`` (``energy.cap``).
 
-    Then ``|sum_i w_i grad phi_i(z)| <= energy_cap * w_0 * sum_i H(rho_i)``: the bowl's
+    Then ``|sum_i w_i grad phi_i(z)| <= cap * w_0 * sum_i H(rho_i)``: the bowl's
     ``2 w_0 |z|`` dominates wherever few RBFs reach, so the near-centre certificate
     (:func:`~lsdtorch.check.near.bowl_slope`) clears all but a thin neighbourhood of the
     demonstrations and the goal.  Empty without data centres, without stability or with
     the cap off.
     """
     c = problem.config
-    cap = c.resolved_energy_cap(problem.demos.n)
+    cap = c.energy.resolved_cap(problem.demos.n)
     if not (problem.data_centers and c.stability and cap is not None):
         return []
     K = len(energy.rbf)

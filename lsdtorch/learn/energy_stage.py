@@ -84,26 +84,26 @@ class EnergyStage:
 def energy_bases(problem: Problem) -> GaussianRBF:
     """The energy's RBFs: a grid over the workspace, plus a twice finer band along the demonstrations.
 
-    The band (``FitConfig.energy_band``) gives ``V`` the resolution to rise where a
+    The band (``energy.band``) gives ``V`` the resolution to rise where a
     motion starts close to the goal and loops away before it comes back.
     """
     c = problem.config
     if problem.data_centers:
-        return data_bases(problem, c.energy_width)
+        return data_bases(problem, c.energy.width)
     lo = problem.workspace.lower - problem.demos.goal
     hi = problem.workspace.upper - problem.demos.goal
-    count = problem.centers(c.energy_centers, "energy")
+    count = problem.centers(c.energy.centers, "energy")
     centers = grid_centers(lo, hi, count)
     spacing = float((hi - lo).max()) / max(count - 1, 1)
-    widths = torch.full((len(centers),), c.energy_width * spacing, dtype=torch.float64)
-    if c.energy_band > 0 and count > 1:
+    widths = torch.full((len(centers),), c.energy.width * spacing, dtype=torch.float64)
+    if c.energy.band > 0 and count > 1:
         fine = grid_centers(lo, hi, 2 * count - 1)
         idx = problem.nearest(fine)
-        near = (fine - problem.xi[idx]).norm(dim=-1) < c.energy_band * spacing
+        near = (fine - problem.xi[idx]).norm(dim=-1) < c.energy.band * spacing
         new = torch.cdist(fine, centers).min(-1).values > 1e-9 * spacing
         band = fine[near & new]
         centers = torch.cat([centers, band])
-        widths = torch.cat([widths, widths.new_full((len(band),), c.energy_width * spacing / 2)])
+        widths = torch.cat([widths, widths.new_full((len(band),), c.energy.width * spacing / 2)])
     return GaussianRBF(centers, widths)
 
 
@@ -118,10 +118,10 @@ def energy_objective(problem: Problem, energy: Energy) -> tuple[np.ndarray, np.n
     R_ld = -energy.grad_features_along(problem.xi[okd], vhat[okd])  # -grad V . xi_dot / |xi_dot|
     return least_squares(
         [
-            (R_lp, torch.full((len(R_lp),), c.beta, dtype=torch.float64), c.alpha),
-            (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.alpha),
+            (R_lp, torch.full((len(R_lp),), c.energy.beta, dtype=torch.float64), c.energy.alpha),
+            (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.energy.alpha),
         ],
-        c.energy_ridge,
+        c.energy.ridge,
     )
 
 
@@ -155,21 +155,21 @@ class EnergySearch:
         c = problem.config
         self.problem, self.energy = problem, energy
         self.stats: dict[str, int] = {}
-        self.delta = c.energy_margin * problem.eps  # a cut's least drop of V
-        self.kappa = c.hessian_margin / problem.length
+        self.delta = c.energy.margin * problem.eps  # a cut's least drop of V
+        self.kappa = c.energy.hessian_margin / problem.length
         self.H0 = energy.hessian_features(torch.zeros(1, problem.demos.n, dtype=torch.float64))[0]
         self.grid_search = problem.search == "grid"
         if self.grid_search:
             assert problem.grid is not None  # built for search="grid"
             self.coarse = GridValues(energy, problem.grid, problem.feasible, problem.rank)
-            self.fine = GridValues.finer(energy, problem, problem.eps / c.grid_subdivision)
+            self.fine = GridValues.finer(energy, problem, problem.eps / c.grid.subdivision)
             self.cell_size, self.depth = problem.eps, 4
         else:  # a grid within the point budget; cells 2**coarse times wider, refined that many more times
-            spacing = budget_spacing(problem.region, problem.eps, c.point_budget)
+            spacing = budget_spacing(problem.region, problem.eps, c.grid.point_budget)
             self.coarse = GridValues.finer(energy, problem, spacing)()
             self.fine = None
-            self.cell_size = problem.eps * 2**c.coarse
-            self.depth = 4 + c.coarse
+            self.cell_size = problem.eps * 2**c.grid.coarse
+            self.depth = 4 + c.grid.coarse
         self.boundary = None
         if problem.obstacles is not None:
             self.boundary = BoundaryRows(
@@ -193,7 +193,7 @@ class EnergySearch:
             return cuts
         if self.grid_search:
             cuts = grid_cuts(
-                self.fine(), th, self.delta / c.grid_subdivision, "fine grid", self.stats
+                self.fine(), th, self.delta / c.grid.subdivision, "fine grid", self.stats
             )
             if self.boundary is not None:
                 cuts = cuts.merge(
@@ -222,7 +222,7 @@ class EnergySearch:
         (``d``: the current ascent direction, or away from the goal where ``grad V`` vanishes).
         """
         problem, energy, c = self.problem, self.energy, self.problem.config
-        floor = 0.0 if self.grid_search else c.energy_margin
+        floor = 0.0 if self.grid_search else c.energy.margin
         # the region and the ball beyond which the bowl dominates: no minimum anywhere else
         region = problem.region
         if problem.certificate == "near":  # bisection near the centres (lsdtorch.check.near)
@@ -249,7 +249,7 @@ class EnergySearch:
                 goal_radius=problem.eps / 4,
                 floor=floor,
                 floor_radius=problem.eps,
-                dedupe=c.coarse,
+                dedupe=c.grid.coarse,
                 stats=self.stats,
             )
         if problem.obstacles is not None and len(flat):
@@ -267,13 +267,13 @@ class EnergySearch:
             ]  # minima inside an obstacle do not matter
         if len(bad) == 0:
             return slope
-        delta = self.delta / c.grid_subdivision
+        delta = self.delta / c.grid.subdivision
 
         def cuts(partner: torch.Tensor, kind: str, fallback: Cuts | None = None) -> Cuts:
             G = energy.value_features(partner) - energy.value_features(bad)
             return Cuts(G.numpy(), np.full(len(G), -delta), kind, len(bad), fallback).merge(slope)
 
-        partner, goalward = step_down(problem, bad, problem.eps / c.grid_subdivision)
+        partner, goalward = step_down(problem, bad, problem.eps / c.grid.subdivision)
         if goalward is None:
             return cuts(partner, "between nodes")
         return cuts(partner, "between nodes", cuts(goalward, "between nodes (towards the goal)"))

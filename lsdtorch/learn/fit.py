@@ -7,7 +7,6 @@ Everything trains in float64.  The stages are :mod:`lsdtorch.learn.energy_stage`
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 import warnings
@@ -24,7 +23,7 @@ from ..exceptions import ConfigError, DataError, NotVerifiedWarning, QPSolveErro
 from ..models.controller import Controller
 from ..models.energy import Energy
 from ..models.frame import Frame
-from ..models.policy import StablePolicy
+from ..models.policy import FitRecord, StablePolicy
 from ..obstacles import ObstacleBarrier, Obstacles
 from .config import FitConfig
 from .controller_stage import fit_controller_stage
@@ -60,7 +59,7 @@ class FitResult:
         The independent verification's wall time (a user waits for both:
         :attr:`total_seconds`).
     refinement : RefineReport or None
-        What the trajectory-level refinement did (``FitConfig.refine`` /
+        What the trajectory-level refinement did (``refinement.iterations`` /
         ``refine_energy``), or ``None`` when it was off.
     notes : list of str
         What the fit noticed about the data that the user may want to act on (e.g.
@@ -124,7 +123,7 @@ def fit_energy(
     config : FitConfig, optional
     workspace : Workspace, optional
         Data coordinates.  Default: the demonstrations' bounding box (in the canonical
-        frame) padded by ``config.padding``.
+        frame) padded by ``config.grid.padding``.
     obstacles : Obstacles, optional
         Polygons in data coordinates (see :func:`fit`).
 
@@ -159,7 +158,7 @@ def fit_controller(
         On canonical states.
     sigma, cap : float
         The descent margin it was trained to:
-        ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` (``FitConfig.descent_margin``).
+        ``grad V . f <= -sigma ||grad V|| min(||grad V||, cap)`` (``controller.descent_margin``).
     report : StageReport
     """
     config = config or FitConfig()
@@ -200,11 +199,12 @@ def fit(
     demos : Demonstrations
         E.g. from :func:`lsdtorch.datasets.load_lasa`.
     config : FitConfig, optional
-        Defaults serve LASA; keyword ``overrides`` replace single fields
-        (``fit(demos, eps=2.0)``).
+        Defaults serve LASA; keyword ``overrides`` replace settings
+        (:meth:`FitConfig.with_overrides`): a section's fields as a dict
+        (``fit(demos, grid={"eps": 2.0})``) or a top-level one (``fit(demos, seed=1)``).
     workspace : Workspace or tensor (2, n) or (lower, upper), optional
         Data coordinates; default: the demonstrations' bounding box (canonical axes)
-        padded by ``config.padding``.  It must contain every demonstration point and
+        padded by ``config.grid.padding``.  It must contain every demonstration point and
         the goal (else :class:`~lsdtorch.exceptions.DataError`).
     obstacles : Obstacles, optional
         Polygons in data coordinates (2-D only).  The feasible set excludes their
@@ -240,7 +240,7 @@ def fit(
         policy = stable_policy(problem, frame, energy, ctrl, sigma, cap)
         refinement = None
         plain = (policy, e_report, c_report)  # refine_policy leaves it as it was
-        if (config.refine or config.refine_energy) and isinstance(policy.base, Controller):
+        if config.refinement.on and isinstance(policy.base, Controller):
             policy, e_report, c_report, refinement = refine_policy(
                 problem, frame, policy, e_report, c_report, stable_policy
             )
@@ -249,13 +249,13 @@ def fit(
     def verify(policy):
         return verify_policy(
             policy,
-            subdivision=config.verify_subdivision,
+            subdivision=config.verification.subdivision,
             eps=problem.eps * float(frame.length),
-            n_starts=config.verify_starts,
+            n_starts=config.verification.starts,
             seed=config.seed,
             horizon=float(max(t[-1] for t in demos.times)),
-            search=problem.search if config.verify_search == "auto" else config.verify_search,
-            coarse=config.coarse,
+            search=problem.search if config.verification.search == "auto" else config.verification.search,
+            coarse=config.grid.coarse,
             verbose=config.verbose,
         )
 
@@ -312,7 +312,7 @@ def _best_energy(demos, config, workspace, obstacles):
     of centres whose orientation matters: the principal frame alone."""
     t0 = time.perf_counter()
     frames = list(reversed(candidate_frames(demos, config.axes)))
-    if config.resolved_centers(demos.n) == "data":  # centres along the data: no grid to turn
+    if config.bases.resolved(demos.n) == "data":  # centres along the data: no grid to turn
         frames = frames[-1:]
     problems = [_canonical_problem(demos, config, workspace, obstacles, f)[0] for f in frames]
     labels = ["turned frame", "principal frame"] if len(frames) > 1 else [""]
@@ -392,8 +392,6 @@ def _canonical_problem(
                 f"demonstrations, got n={demos.n}"
             )
         obstacles = canonical_obstacles(obstacles, frame)
-    if config.eps is not None:  # data units -> canonical
-        config = dataclasses.replace(config, eps=config.eps / float(frame.length))
     problem = Problem.build(
         canonical_demonstrations(demos, frame), config, workspace, obstacles, float(frame.length)
     )
@@ -403,21 +401,21 @@ def _canonical_problem(
 def stable_policy(
     problem: Problem, frame: Frame, energy: Energy, ctrl: Controller, sigma: float, cap: float
 ) -> StablePolicy:
-    """The fitted policy: the stages' energy and controller under the descent law of ``config``.
+    """The fitted policy: the stages' energy and controller under the descent law of ``config.law``.
 
     In the canonical frame: the escape at the median demonstration speed, the descent
-    floor, the rate ``gamma = config.rate`` (per median duration), the speed bound
-    ``config.speed_bound`` times the fastest demonstration speed, and descent in discrete
+    floor, the rate ``gamma = config.law.rate`` (per median duration), the speed bound
+    ``config.law.speed_bound`` times the fastest demonstration speed, and descent in discrete
     time at the median demonstration step (the law's local step bound).
     """
-    config = problem.config
+    config, law = problem.config, problem.config.law
     speeds = problem.xi_dot.norm(dim=-1)
     dt = float(torch.cat(problem.demos.dts()).median())  # canonical
     T = float(frame.time)
     escape_speed = float(speeds.median()) or 1.0
     barrier = None
     if problem.obstacles is not None:
-        step = config.barrier_step / T if config.barrier_step else 2 * dt
+        step = law.barrier_step / T if law.barrier_step else 2 * dt
         barrier = ObstacleBarrier(problem.obstacles, step)
     stable = config.stability
     policy = StablePolicy(
@@ -429,18 +427,17 @@ def stable_policy(
         sigma=sigma,
         descent_cap=cap,
         escape_speed=escape_speed,
-        min_descent_speed=config.descent_floor * escape_speed
-        if config.descent_floor > 0 and stable
+        min_descent_speed=law.descent_floor * escape_speed
+        if law.descent_floor > 0 and stable
         else None,
-        rate=config.rate if stable else 0.0,
-        max_speed=config.speed_bound * float(speeds.max()) if stable else None,
+        rate=law.rate if stable else 0.0,
+        max_speed=law.speed_bound * float(speeds.max()) if stable else None,
         dt=dt * T if stable else None,
         barrier=barrier,
         project=stable,
+        # `lsdtorch verify` re-checks at the fit's spacing, search and certificate
+        fit_record=FitRecord(problem.eps * float(frame.length), problem.search, problem.certificate),
     )
-    policy.grid_eps = problem.eps * float(frame.length)  # `lsdtorch verify` re-checks at it
-    policy.search = problem.search  # ... with the same kind of search
-    policy.certificate = problem.certificate  # ... and certificate
     return policy
 
 

@@ -62,7 +62,7 @@ class Problem:
         unit: float = 1.0,
     ) -> Problem:
         """The set-up of a fit on (canonical) ``demos``; ``unit`` is the data length of one
-        of their length units, for messages in the user's units."""
+        of their length units (``config``'s lengths are in data units, as the user gave them)."""
         if not isinstance(demos, Demonstrations):
             raise ConfigError(
                 f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
@@ -70,16 +70,16 @@ class Problem:
         xi, xi_dot = demos.stacked()
         goal = demos.goal
         if workspace is None:
-            workspace = Workspace.around(torch.cat([xi + goal, goal[None]]), config.padding)
+            workspace = Workspace.around(torch.cat([xi + goal, goal[None]]), config.grid.padding)
         elif workspace.n != demos.n:
             raise ConfigError(
                 f"workspace: expected dimension {demos.n} like the demonstrations, got {workspace.n}"
             )
         length = float(workspace.size.max())
-        eps = config.eps if config.eps is not None else length / 30
+        eps = config.grid.eps / unit if config.grid.eps is not None else length / 30
         if eps > length / 4:
             raise ConfigError(
-                f"eps: expected at most a quarter of the workspace's longest side "
+                f"grid.eps: expected at most a quarter of the workspace's longest side "
                 f"({length / 4 * unit:.4g}), got {eps * unit:.4g}"
             )
         # the objectives use every k-th demonstration point (median step about eps / 16):
@@ -89,23 +89,23 @@ class Problem:
         xi = torch.cat([p[k] for p, _, k in pairs])
         xi_dot = torch.cat([v[k] for _, v, k in pairs])
         to_go = torch.cat([_arc_length_to_go(p)[k] for p, _, k in pairs])
-        region = workspace.padded(config.guard)
-        search = resolve_search(config.search, demos.n, obstacles is not None)
+        region = workspace.padded(config.grid.guard)
+        search = resolve_search(config.grid.search, demos.n, obstacles is not None)
         grid = (
             region.grid(goal, eps, unit=unit) if search == "grid" or obstacles is not None else None
         )
         obs_rel, feasible = _obstacle_setup(obstacles, demos, region, grid, eps)
-        spacing = budget_spacing(workspace, eps, config.point_budget)
-        data = config.resolved_centers(demos.n) == "data" and obstacles is None
+        spacing = budget_spacing(workspace, eps, config.grid.point_budget)
+        data = config.bases.resolved(demos.n) == "data" and obstacles is None
         if data:  # along and around the demonstrations (lsdtorch.learn.data_bases)
             from .data_bases import data_objective_points
 
             obj = data_objective_points(
                 xi,
-                config.spacing(demos.n) * length,
+                config.bases.spacing_for(demos.n) * length,
                 workspace.lower - goal,
                 workspace.upper - goal,
-                config.point_budget,
+                config.grid.point_budget,
             )
         elif grid is not None and spacing == eps:
             inside = workspace.contains(grid.points + goal)
@@ -157,7 +157,7 @@ class Problem:
         return _nearest(points, self.tree)
 
     def potential(self, points: torch.Tensor) -> torch.Tensor:
-        """The demonstration potential ``U`` (``FitConfig.partners``): ``(P, n) -> (P,)``."""
+        """The demonstration potential ``U`` (``EnergyConfig.partners``): ``(P, n) -> (P,)``."""
         idx = self.nearest(points)
         assert self.to_go is not None  # set by Problem.build
         return self.to_go[idx] + _OFF_DEMO_SLOPE * (points - self.xi[idx]).norm(dim=-1)
@@ -174,20 +174,20 @@ class Problem:
 
     @property
     def data_centers(self) -> bool:
-        """The RBF centres follow the demonstrations (``FitConfig.centers``, :mod:`lsdtorch.learn.data_bases`)."""
-        return self.config.resolved_centers(self.demos.n) == "data" and self.obstacles is None
+        """The RBF centres follow the demonstrations (``BasesConfig.placement``, :mod:`lsdtorch.learn.data_bases`)."""
+        return self.config.bases.resolved(self.demos.n) == "data" and self.obstacles is None
 
     @property
     def certificate(self) -> str:
-        """``"cells"`` or ``"near"`` (``FitConfig.certificate``; obstacles: always ``"cells"``)."""
+        """``"cells"`` or ``"near"`` (``GridConfig.certificate``; obstacles: always ``"cells"``)."""
         if self.obstacles is not None:
             return "cells"
         return self.config.resolved_certificate(self.demos.n)
 
     @property
     def demo_partners(self) -> bool:
-        """Cuts descend the demonstration potential (``FitConfig.partners``)."""
-        p = self.config.partners
+        """Cuts descend the demonstration potential (``EnergyConfig.partners``)."""
+        p = self.config.energy.partners
         return p == "demos" or (p == "auto" and self.search == "grid")
 
 
@@ -359,14 +359,14 @@ def _check_features(n: int, points: int, config: FitConfig) -> None:
     """Refuse feature matrices (objective points x basis gradients) over the memory budget."""
     from .._validation import check_memory
 
-    m_e = centers_per_axis(n, config.energy_centers, "energy") ** n
-    m_c = centers_per_axis(n, config.controller_centers, "controller") ** n
-    vars_c = m_c * n * (n if config.controller_structure == "full" else 1)
+    m_e = centers_per_axis(n, config.energy.centers, "energy") ** n
+    m_c = centers_per_axis(n, config.controller.centers, "controller") ** n
+    vars_c = m_c * n * (n if config.controller.structure == "full" else 1)
     for stage, m in (("energy", m_e), ("controller", vars_c)):
         # features (points, n, vars) twice (the matrix and its products) and P (vars, vars)
         check_memory(
             8.0 * (2 * points * n * m + m * m),
             f"the {stage} stage's features ({points} points x {n} x {m} variables)",
-            "expected fewer RBF centres (energy_centers/controller_centers), a smaller "
-            "point_budget or a coarser eps",
+            "expected fewer RBF centres (energy.centers/controller.centers), a smaller "
+            "grid.point_budget or a coarser grid.eps",
         )

@@ -7,14 +7,14 @@ policy -- the real :class:`~lsdtorch.models.Energy`, :class:`~lsdtorch.models.Co
 and :class:`~lsdtorch.models.DescentLaw` modules under autograd, the runtime projection
 applied at every step -- and keeps every guarantee of the fit:
 
-* **controller** (``FitConfig.refine`` SQP iterations): the weights move only in the
+* **controller** (``refinement.iterations`` SQP iterations): the weights move only in the
   null space of ``d f(0) / d theta`` (so ``f(0) = 0`` exactly), each step is a QP
   (a damped BFGS model of the trajectory loss, started from the stage-2 objective's
   Hessian) under every stage-2 row, with the stage's violation search re-run by
   constraint generation (:func:`~lsdtorch.learn.qp.constraint_generation`, PIQP), and a
   batched line search between the last iterate and the QP's solution (a segment between
   two points that meet every linear row);
-* **energy** (``FitConfig.refine_energy`` steps, before the controller): ``V`` is linear
+* **energy** (``refinement.energy_steps`` steps, before the controller): ``V`` is linear
   in its weights, so the stage-1 cuts are linear rows; each step is a QP on the
   trajectory loss's gradient (with the controller weights held) under the stage-1 cut
   set, the origin equalities and the bowl bound, with the stage-1 violation search
@@ -28,7 +28,7 @@ applied at every step -- and keeps every guarantee of the fit:
   :func:`~lsdtorch.fit` verifies the result like any fit.
 
 The loss (:class:`TrajectoryLoss`): the demonstrations in the fit's canonical frame,
-every ``refine_stride``-th point (the time grid coarsened), all of them in one batch;
+every ``refinement.stride``-th point (the time grid coarsened), all of them in one batch;
 from each start, Heun steps (explicit trapezoid, two velocity evaluations) over the
 coarse grid, ``z' = z + h/2 (v(z) + v(z + h v(z)))``; and the SEA of those points
 against the kept demonstration points, with the benchmark's own quadrilateral areas
@@ -479,7 +479,7 @@ def refine_policy(
 ) -> tuple[StablePolicy, StageReport, StageReport, RefineReport]:
     """Refine a fitted policy (module docstring); returns it with the stages' reports and the refinement's.
 
-    With ``FitConfig.refine_folds`` (default 2) the refinement's length is chosen on
+    With ``refinement.folds`` (default 2) the refinement's length is chosen on
     demonstrations it did not see first (:func:`held_out_schedule`), then the refinement
     runs on all of them for that long.
 
@@ -502,8 +502,8 @@ def refine_policy(
     report = RefineReport()
     plain = (policy, energy_report, controller_report)
     report.sea_before = _timed(report, lambda: swept_areas(policy, problem, frame))[0]
-    energy_steps, iterations = c.refine_energy, c.refine
-    if c.refine_folds:
+    energy_steps, iterations = c.refinement.energy_steps, c.refinement.iterations
+    if c.refinement.folds:
         energy_steps, iterations = held_out_schedule(
             problem, frame, policy, energy_report, controller_report, build, report
         )
@@ -513,7 +513,7 @@ def refine_policy(
         report.message = "held-out selection: " + report.held_out_message
         report.total_seconds = time.perf_counter() - t0
         return *plain, report
-    loss = TrajectoryLoss(problem.demos, c.refine_stride)
+    loss = TrajectoryLoss(problem.demos, c.refinement.stride)
     policy, energy_report, controller_report, iterates = _refine(
         problem,
         frame,
@@ -538,7 +538,7 @@ def refine_policy(
     report.kept = report.sea_refined < report.sea_before
     if report.kept:
         report.message = "done" + (
-            f"; held-out selection: {report.held_out_message}" if c.refine_folds else ""
+            f"; held-out selection: {report.held_out_message}" if c.refinement.folds else ""
         )
     else:
         policy, energy_report, controller_report = plain
@@ -600,9 +600,9 @@ def held_out_schedule(
     """The refinement's length, chosen on demonstrations it did not see: ``(energy_steps,
     iterations)``, ``(-1, 0)`` for the plain fit.
 
-    The demonstrations are dealt into ``FitConfig.refine_folds`` folds (demonstration
-    ``k`` into fold ``k mod folds``).  For each fold, the refinement (``refine_energy``
-    energy steps, then ``refine`` controller iterations) runs on the trajectory loss of
+    The demonstrations are dealt into ``refinement.folds`` folds (demonstration
+    ``k`` into fold ``k mod folds``).  For each fold, the refinement (``refinement.energy_steps``
+    energy steps, then ``refinement.iterations`` controller iterations) runs on the trajectory loss of
     the other folds' demonstrations, and the benchmark's SEA of the fold's own
     (full-resolution Euler reproductions) is scored for the plain fit and after every
     iteration (the best iterate so far on the loss).  The length chosen has the lowest
@@ -612,7 +612,7 @@ def held_out_schedule(
     :attr:`RefineReport.held_out`."""
     c = problem.config
     demos = problem.demos
-    folds = [list(range(j, demos.n_demos, c.refine_folds)) for j in range(c.refine_folds)]
+    folds = [list(range(j, demos.n_demos, c.refinement.folds)) for j in range(c.refinement.folds)]
     folds = [f for f in folds if f]
     if len(folds) < 2:
         report.held_out_message = (
@@ -623,7 +623,7 @@ def held_out_schedule(
     ratios = []
     for held in folds:
         train = [k for k in range(demos.n_demos) if k not in held]
-        loss = TrajectoryLoss(_subset(demos, train), c.refine_stride)
+        loss = TrajectoryLoss(_subset(demos, train), c.refinement.stride)
         score = TrajectoryLoss(_subset(demos, held), stride=1, scheme="euler")
         before = float(_timed(report, lambda s=score: s.run(policy).values[0]))
         fold_report = RefineReport()
@@ -637,8 +637,8 @@ def held_out_schedule(
             build,
             loss,
             fold_report,
-            c.refine_energy,
-            c.refine,
+            c.refinement.energy_steps,
+            c.refinement.iterations,
             trace,
         )
         report._absorb(fold_report)
@@ -646,7 +646,7 @@ def held_out_schedule(
         after = _timed(report, lambda s=score, p=fold_policy, t=thetas: s.run(p, t).values)
         curve = [1.0] + [float(a) / max(before, 1e-300) for a in after]
         # a fold whose SQP stopped early keeps its last iterate for the later lengths
-        curve += [curve[-1]] * (c.refine + 2 - len(curve))
+        curve += [curve[-1]] * (c.refinement.iterations + 2 - len(curve))
         ratios.append(curve)
         report.held_out.append({"held_out": held, "sea_plain": before * area, "ratio": curve})
     r = np.array(ratios)  # (folds, 1 + 1 + refine): plain, after the energy steps, iterations
@@ -661,11 +661,11 @@ def held_out_schedule(
         return -1, 0
     iterations = j - 1
     report.held_out_message = (
-        f"{len(folds)} folds chose {c.refine_energy} energy steps and {iterations} of "
-        f"{c.refine} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
+        f"{len(folds)} folds chose {c.refinement.energy_steps} energy steps and {iterations} of "
+        f"{c.refinement.iterations} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
         f"worst fold {worst[j]:.3f} x)"
     )
-    return c.refine_energy, iterations
+    return c.refinement.energy_steps, iterations
 
 
 def choose_length(ratios: np.ndarray) -> int:

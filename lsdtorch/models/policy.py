@@ -21,6 +21,7 @@ With ``V``'s only minimum at the goal (what :func:`~lsdtorch.fit` certifies, on 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -41,7 +42,7 @@ from .descent import DescentLaw, _tracing
 from .energy import BRANCH_FREE, Energy
 from .frame import Frame
 
-__all__ = ["StablePolicy"]
+__all__ = ["FitRecord", "StablePolicy", "fit_record"]
 
 BASE_FRAMES = ("goal", "data")
 
@@ -81,6 +82,46 @@ class _LawValue:
             check_positive(value, self.name, allow_zero=self.name == "rate")
         buf = getattr(policy.law, self.name)
         buf.fill_(float(value))
+
+
+@dataclass(frozen=True)
+class FitRecord:
+    """How :func:`~lsdtorch.fit` checked a policy, so that :func:`~lsdtorch.verify_policy`
+    and ``lsdtorch verify`` re-check it the same way (``policy.fit_record``).
+
+    Attributes
+    ----------
+    grid_eps : float
+        The fit's grid spacing, data units.
+    search : {"grid", "adaptive"}
+        The fit's violation search.
+    certificate : {"cells", "near"}
+        How the fit bracketed the critical points of ``V``.
+    """
+
+    grid_eps: float
+    search: str
+    certificate: str
+
+    def __post_init__(self) -> None:
+        check_positive(self.grid_eps, "fit_record.grid_eps")
+        check_choice(self.search, "fit_record.search", ("grid", "adaptive"))
+        check_choice(self.certificate, "fit_record.certificate", ("cells", "near"))
+
+
+def fit_record(policy: nn.Module) -> FitRecord | None:
+    """``policy``'s :class:`FitRecord`; ``None`` for a policy :func:`~lsdtorch.fit` did not
+    make.  Policies saved before 24 Dec 2026 carried the three values as loose attributes
+    (``grid_eps``, ``search``, ``certificate``): they are read into a record."""
+    record = getattr(policy, "fit_record", None)
+    if isinstance(record, FitRecord):
+        return record
+    legacy = vars(policy)
+    if isinstance(legacy.get("grid_eps"), float):
+        return FitRecord(
+            legacy["grid_eps"], legacy.get("search", "grid"), legacy.get("certificate", "cells")
+        )
+    return None
 
 
 class StablePolicy(nn.Module):
@@ -145,6 +186,8 @@ class StablePolicy(nn.Module):
         one pass.
     frame : Frame, optional
         The canonical frame (``fit`` sets it from the demonstrations); give either it or ``goal``.
+    fit_record : FitRecord, optional
+        How :func:`~lsdtorch.fit` checked the policy (``fit`` gives it); ``None`` otherwise.
 
     Notes
     -----
@@ -179,9 +222,7 @@ class StablePolicy(nn.Module):
     _box: torch.Tensor
     _region: torch.Tensor
     barrier: Any  # an ObstacleBarrier (lsdtorch.obstacles, a layer above) or None
-    grid_eps: float  # set by lsdtorch.fit
-    search: str  # set by lsdtorch.fit
-    certificate: str  # set by lsdtorch.fit
+    fit_record: FitRecord | None = None  # how lsdtorch.fit checked it (None: not fitted)
 
     def __init__(
         self,
@@ -206,9 +247,14 @@ class StablePolicy(nn.Module):
         base_frame: str = "goal",
         chunk_size: int | None = 4096,
         frame: Frame | None = None,
+        fit_record: FitRecord | None = None,
     ):
         super().__init__()
         n = energy.n
+        if fit_record is not None and not isinstance(fit_record, FitRecord):
+            raise ConfigError(
+                f"fit_record: expected a FitRecord or None, got {type(fit_record).__name__}"
+            )
         frame = _frame(goal, frame, n, energy.weights.dtype)
         if workspace is None:
             raise ShapeError(f"workspace: expected shape (2, {n}), got None")
@@ -263,6 +309,7 @@ class StablePolicy(nn.Module):
         self.project = bool(project)
         self.base_frame = base_frame
         self.chunk_size = chunk_size
+        self.fit_record = fit_record
 
     # -- the contract ---------------------------------------------------------------------
     @property
