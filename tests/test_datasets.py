@@ -141,22 +141,42 @@ def _noisy_spiral(sigma, seed=0, n_steps=1000):
 
 
 @pytest.mark.parametrize(("sigma", "seed"), [(0.5, 0), (2.0, 1), (5.0, 2)])
-def test_auto_smoothing_recovers_the_best_window(sigma, seed):
-    """GCV's window is (nearly) the one of least error against the clean curve."""
-    from scipy.signal import savgol_filter
-
-    from lsdtorch.datasets._demonstrations import AUTO_WINDOWS, gcv_window
+def test_gcv_window_recovers_the_best_position_window(sigma, seed):
+    """GCV's window is (nearly) the one of least position error against the clean curve."""
+    from lsdtorch.datasets._demonstrations import AUTO_WINDOWS, _savgol_one, gcv_window
 
     clean, noisy = _noisy_spiral(sigma, seed)
 
     def error(w):
-        return float(
-            ((torch.from_numpy(savgol_filter(noisy.numpy(), w, 3, axis=0)) - clean) ** 2).mean()
-        )
+        return float(((torch.from_numpy(_savgol_one(noisy.numpy(), w)) - clean) ** 2).mean())
 
-    errors = {w: error(w) for w in AUTO_WINDOWS}
+    errors = {w: error(w) for w in AUTO_WINDOWS if w <= len(clean) - 2}
     best = min(errors, key=errors.get)
     chosen = gcv_window(noisy)
+    assert errors[chosen] <= 1.1 * errors[best], (chosen, best)
+    assert abs(chosen - best) <= 0.15 * best, (chosen, best)
+
+
+@pytest.mark.parametrize(("sigma", "seed"), [(0.5, 0), (2.0, 1), (5.0, 2)])
+def test_auto_smoothing_recovers_the_best_velocity_window(sigma, seed):
+    """The intake's window is (nearly) the one of least error of the velocities (finite
+    differences of the smoothed positions) against the clean curve's."""
+    from lsdtorch.datasets._demonstrations import (
+        AUTO_WINDOWS,
+        _differences,
+        _savgol_one,
+        velocity_window,
+    )
+
+    clean, noisy = _noisy_spiral(sigma, seed)
+    v_clean = _differences(clean.numpy())
+
+    def error(w):
+        return float(((_differences(_savgol_one(noisy.numpy(), w)) - v_clean) ** 2).mean())
+
+    errors = {w: error(w) for w in AUTO_WINDOWS if w <= len(clean) - 2}
+    best = min(errors, key=errors.get)
+    chosen = velocity_window(noisy)
     assert errors[chosen] <= 1.1 * errors[best], (chosen, best)
     assert abs(chosen - best) <= 0.15 * best, (chosen, best)
     with pytest.warns(DataWarning, match=f"noise detected in 1 of 1 .*windows \\[{chosen}\\]"):
@@ -165,6 +185,41 @@ def test_auto_smoothing_recovers_the_best_window(sigma, seed):
     raw = Demonstrations([noisy], dt=0.01, smooth=None)
     assert raw.smoothing == [None]
     torch.testing.assert_close(raw.positions[0], noisy - noisy[-1])
+
+
+@pytest.mark.parametrize("window", [41, 141, 241])
+def test_smoothing_keeps_the_ends_without_a_velocity_step(window):
+    """A curve from rest to rest (as LASA's), smoothed with a wide window: both end points
+    kept exactly, and no velocity spike where the kept points meet the smoothed ones (the
+    end points replaced after an interp-mode filter gave up to 31% of the top speed)."""
+    from lsdtorch.datasets._demonstrations import _differences
+
+    t = torch.linspace(0, 1, 1000, dtype=torch.float64)
+    s = (1 - torch.cos(torch.pi * t)) / 2
+    x = torch.stack([torch.cos(3 * s), torch.sin(5 * s)], -1) * 30
+    q = Demonstrations([x], dt=0.01, smooth=window).demonstration(0)
+    torch.testing.assert_close(q[[0, -1]], x[[0, -1]], rtol=0, atol=1e-12)
+    v, vq = _differences(x.numpy()), _differences(q.numpy())
+    assert abs(vq - v).max() <= 0.1 * abs(v).max()
+
+
+@pytest.mark.parametrize(("n_steps", "window"), [(7, 5), (12, 11), (30, 27), (50, 21), (300, 101)])
+def test_smoother_matrix_terms_match_the_explicit_matrix(n_steps, window):
+    from lsdtorch.datasets._demonstrations import (
+        _differences,
+        _savgol_entries,
+        _savgol_one,
+        _savgol_trace,
+        _velocity_variance,
+    )
+
+    eye = np.eye(n_steps)
+    h = np.stack([_savgol_one(eye[:, [j]], window)[:, 0] for j in range(n_steps)], 1)
+    i, j = np.meshgrid(np.arange(n_steps), np.arange(n_steps), indexing="ij")
+    torch.testing.assert_close(_savgol_entries(window, n_steps, i, j), h, rtol=0, atol=1e-12)
+    assert _savgol_trace(window, n_steps) == pytest.approx(np.trace(h), rel=1e-12)
+    dh = _differences(eye) @ h
+    assert _velocity_variance(window, n_steps) == pytest.approx((dh**2).sum(), rel=1e-12)
 
 
 def test_clean_data_is_not_smoothed():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Sequence
 from typing import cast
@@ -12,7 +13,15 @@ import torch
 from .._validation import as_tensor, check_finite, check_positive
 from ..exceptions import DataError, DataWarning, ShapeError
 
-__all__ = ["END_TOLERANCE", "NOISE_RATIO", "Demonstrations", "gcv_window", "roughness"]
+__all__ = [
+    "END_TOLERANCE",
+    "NOISE_RATIO",
+    "Demonstrations",
+    "gcv_window",
+    "noise_variance",
+    "roughness",
+    "velocity_window",
+]
 
 #: How far a demonstration may end from the goal, as a fraction of the data scale (the
 #: largest distance of a point from the goal), and still be translated onto it.
@@ -48,8 +57,9 @@ def _as_list(value, name: str) -> list[torch.Tensor]:
 #: 0.5 or 2 mm at least 1.69 (measured over every demonstration).
 NOISE_RATIO = 0.5
 
-#: The Savitzky-Golay windows ``smooth="auto"`` chooses among (odd, samples).
-AUTO_WINDOWS = tuple(range(5, 202, 2))
+#: The Savitzky-Golay windows ``smooth="auto"`` chooses among (odd, samples; those a
+#: demonstration is long enough for, :func:`velocity_window`).
+AUTO_WINDOWS = tuple(range(5, 502, 2))
 
 
 def roughness(p: torch.Tensor) -> float:
@@ -61,20 +71,166 @@ def roughness(p: torch.Tensor) -> float:
     return float(d2.pow(2).sum(-1).mean().sqrt()) / den if den > 0 and len(d2) else 0.0
 
 
-def gcv_window(p: torch.Tensor, windows: Sequence[int] = AUTO_WINDOWS) -> int:
-    """The Savitzky-Golay window (cubic) of least generalised cross-validation score
-    ``(RSS / N) / (1 - c_0(w))^2`` for one demonstration ``(n_steps, n)`` (``c_0``: the
-    filter's central weight, the diagonal of its smoother matrix inside the curve)."""
-    from scipy.signal import savgol_coeffs, savgol_filter
+def _odd_extension(y: np.ndarray, half: int) -> np.ndarray:
+    """``y`` (``(n_steps, n)``) extended by ``half`` samples at each end by point reflection
+    through its end points (``2 y_0 - y_k`` before the start, ``2 y_N - y_{N-k}`` after the
+    end; ``scipy.signal.filtfilt``'s default ``padtype="odd"``): a continuation with the
+    ends' position and velocity, so a symmetric filter keeps the end points exactly."""
+    head = 2 * y[0] - y[half:0:-1]
+    tail = 2 * y[-1] - y[-2 : -half - 2 : -1]
+    return np.concatenate([head, y, tail])
 
+
+def _savgol_one(y: np.ndarray, window: int) -> np.ndarray:
+    """Cubic Savitzky-Golay of ``y`` (``(n_steps, n)``, ``n_steps > window // 2 + 1``) over
+    its odd extension (:func:`_odd_extension`): every sample, the ends included, from the
+    same centred window, so the curve keeps its first and last points and has no step or
+    kink where the ends' windows meet the inside's."""
+    from scipy.signal import savgol_filter
+
+    half = window // 2
+    out = savgol_filter(_odd_extension(y, half), window, 3, axis=0, mode="interp")
+    out = out[half : half + len(y)]
+    out[0], out[-1] = y[0], y[-1]  # exact already, to rounding
+    return out
+
+
+def _savgol_trace(window: int, n_steps: int) -> float:
+    """The trace of :func:`_savgol_one`'s smoother matrix on ``n_steps`` samples: the
+    central weight ``c_0`` inside, ``c_0 - c_{2i}`` at ``i`` samples from an end (the
+    reflected copy of sample ``i``), 1 at each end point (kept)."""
+    from scipy.signal import savgol_coeffs
+
+    c = savgol_coeffs(window, 3)
+    half = window // 2
+    diag = np.full(n_steps, c[half])
+    i = np.arange(1, min(half // 2, (n_steps - 1) // 2) + 1)
+    diag[i] -= c[half - 2 * i]
+    diag[n_steps - 1 - i] -= c[half - 2 * i]
+    diag[0] = diag[-1] = 1.0
+    return float(diag.sum())
+
+
+def gcv_window(p: torch.Tensor, windows: Sequence[int] = AUTO_WINDOWS) -> int:
+    """The Savitzky-Golay window (cubic, end points kept: :func:`_savgol_one`) of least
+    generalised cross-validation score ``(RSS / N) / (1 - tr(H) / N)^2`` for one
+    demonstration ``(n_steps, n)`` (``H``: the smoother matrix, :func:`_savgol_trace`;
+    ``tr(H) / N`` is about the filter's central weight ``c_0(w)``)."""
     y = p.numpy()
     best, best_score = None, np.inf
     for w in windows:
         if w > len(y) - 2 or w <= 3:
             break
-        rss = float(((savgol_filter(y, w, 3, axis=0, mode="interp") - y) ** 2).sum()) / y.size
-        c0 = float(savgol_coeffs(w, 3)[w // 2])
-        score = rss / (1 - c0) ** 2
+        rss = float(((_savgol_one(y, w) - y) ** 2).sum(-1).mean())
+        score = rss / (1 - _savgol_trace(w, len(y)) / len(y)) ** 2
+        if score < best_score:
+            best, best_score = w, score
+    if best is None:
+        raise DataError(
+            f"smooth: expected demonstrations of at least {min(windows) + 2} points to choose a "
+            f"window, got {len(y)}"
+        )
+    return best
+
+
+def _savgol_entries(window: int, n_steps: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Entries ``H[i, j]`` of :func:`_savgol_one`'s smoother matrix on ``n_steps`` samples:
+    the cubic weights ``c`` of the offset ``j - i``, less those of the reflected copies
+    (``i + j`` before the start, ``2 (N - 1) - i - j`` after the end), plus twice the
+    weights that fall past an end on that end point."""
+    from scipy.signal import savgol_coeffs
+
+    half, last = window // 2, n_steps - 1
+    c = savgol_coeffs(window, 3)  # symmetric: c[half + o] is the weight of offset o
+    tail = np.concatenate([np.cumsum(c[::-1])[::-1], [0.0]])  # tail[half + o]: sum of c(>= o)
+
+    def cc(o):
+        return np.where(np.abs(o) <= half, c[np.clip(half + o, 0, window - 1)], 0.0)
+
+    def beyond(o):  # the weights of offsets >= o
+        return np.where(o > half, 0.0, tail[np.clip(half + o, 0, window)])
+
+    h = cc(j - i) - (j >= 1) * cc(i + j) - (j <= last - 1) * cc(2 * last - i - j)
+    h = h + (j == 0) * 2 * beyond(i + 1) + (j == last) * 2 * beyond(last + 1 - i)
+    keep = (i == 0) | (i == last)  # the end points are kept: rows e_0 and e_N
+    return np.where(keep, (i == j).astype(float), h)
+
+
+@functools.lru_cache(maxsize=4096)
+def _velocity_variance(window: int, n_steps: int) -> float:
+    """``|D H|_F^2``: the variance of the velocities ``D H y`` summed over the samples, per
+    unit noise variance, ``H`` the smoother matrix (:func:`_savgol_entries`) and ``D`` the
+    finite differences of :meth:`Demonstrations._finite_difference` in samples; rows away
+    from the ends are the interior kernel's, the ends' rows exact."""
+    from scipy.signal import savgol_coeffs
+
+    half, last = window // 2, n_steps - 1
+    kernel = np.convolve(savgol_coeffs(window, 3), [0.5, 0.0, -0.5])
+    edge = half + 2  # rows 0..edge-1 and last-edge+1..last touch an end
+
+    def h(a, b):
+        return _savgol_entries(window, n_steps, a, b)
+
+    if 2 * edge >= n_steps:  # short: the whole matrix
+        i, j = np.meshgrid(np.arange(n_steps), np.arange(n_steps), indexing="ij")
+        return float((_differences(h(i, j)) ** 2).sum())
+    rows = np.arange(edge)
+    cols = np.arange(min(n_steps, edge + half + 2))
+    i, j = np.meshgrid(rows, cols, indexing="ij")
+    inside = (h(i + 1, j) - h(np.maximum(i - 1, 0), j)) / 2
+    inside[0] = h(i[0] * 0 + 1, j[0]) - h(i[0] * 0, j[0])  # forward at the start
+    start = float((inside**2).sum())
+    # the end: rows last-r, by the reflection symmetry of H the start's rows mirrored, but
+    # D is not symmetric (central inside, zero at the last row): computed the same way
+    ie, je = last - i, last - j
+    outside = (h(np.minimum(ie + 1, last), je) - h(ie - 1, je)) / 2
+    outside[0] = 0.0  # the last velocity is set to zero
+    end = float((outside**2).sum())
+    middle = max(0, n_steps - 2 * edge) * float((kernel**2).sum())
+    return start + end + middle
+
+
+def _differences(y: np.ndarray) -> np.ndarray:
+    """:meth:`Demonstrations._finite_difference` in samples (unit time step)."""
+    v = np.zeros_like(y)
+    v[1:-1] = (y[2:] - y[:-2]) / 2
+    v[0] = y[1] - y[0]
+    return v
+
+
+def noise_variance(p: torch.Tensor) -> float:
+    """The noise variance per coordinate of a demonstration ``(n_steps, n)``, from its
+    second differences: ``mean |y_{t+1} - 2 y_t + y_{t-1}|^2 / (6 n)`` (white noise of
+    variance ``sigma^2`` gives ``6 sigma^2`` per coordinate; a curve sampled as densely as
+    LASA adds about ``1e-4`` of that at 2 mm, :data:`NOISE_RATIO`)."""
+    d2 = p.diff(dim=0).diff(dim=0)
+    return float(d2.pow(2).mean()) / 6 if len(d2) else 0.0
+
+
+def velocity_window(
+    p: torch.Tensor, windows: Sequence[int] = AUTO_WINDOWS, pilot: int | None = None
+) -> int:
+    """The Savitzky-Golay window (cubic, end points kept: :func:`_savgol_one`) of least
+    estimated error of the *velocities* the fit learns from -- the finite differences
+    ``D q`` of the smoothed positions ``q = H_w y`` -- for one demonstration ``(n_steps, n)``.
+
+    A plug-in rule: the error ``E |D (H_w y - x)|^2`` (``x`` the noise-free positions) is
+    the squared bias ``|D (H_w - I) x|^2`` plus the variance ``n sigma^2 |D H_w|_F^2``
+    (:func:`_velocity_variance`), with ``x`` estimated by a pilot smoothing (the window of
+    least generalised cross-validation score of the positions, :func:`gcv_window`, unless
+    ``pilot`` is given) and the noise variance ``sigma^2`` by the second differences
+    (:func:`noise_variance`).  A velocity is a difference of positions, so its best window
+    is wider than the positions' (LASA at 2 mm noise: 1.5 to 2 times).
+    """
+    y = p.numpy()
+    var = noise_variance(p) * y.shape[1]
+    x = _savgol_one(y, gcv_window(p, windows) if pilot is None else pilot)
+    best, best_score = None, np.inf
+    for w in windows:
+        if w > len(y) - 2 or w <= 3:
+            break
+        bias = float((_differences(_savgol_one(x, w) - x) ** 2).sum())
+        score = bias + var * _velocity_variance(w, len(y))
         if score < best_score:
             best, best_score = w, score
     if best is None:
@@ -86,20 +242,17 @@ def gcv_window(p: torch.Tensor, windows: Sequence[int] = AUTO_WINDOWS) -> int:
 
 
 def _savgol(pos: list[torch.Tensor], window) -> list[torch.Tensor]:
-    """Savitzky-Golay (cubic, ``window`` samples) along each demonstration, end points kept."""
+    """Savitzky-Golay (cubic, ``window`` samples) along each demonstration, end points kept
+    (:func:`_savgol_one`)."""
     if isinstance(window, bool) or not isinstance(window, int) or window < 5 or window % 2 == 0:
         raise DataError(f"smooth: expected an odd window length >= 5 (samples), got {window!r}")
-    from scipy.signal import savgol_filter
-
     out = []
     for k, p in enumerate(pos):
         if p.ndim != 2 or p.shape[0] < window:
             raise DataError(
                 f"smooth: expected demonstrations of at least {window} points, positions[{k}] has shape {tuple(p.shape)}"
             )
-        q = torch.from_numpy(savgol_filter(p.numpy(), window, 3, axis=0, mode="interp"))
-        q[0], q[-1] = p[0], p[-1]
-        out.append(q.to(p.dtype))
+        out.append(torch.from_numpy(_savgol_one(p.numpy(), window)).to(p.dtype))
     return out
 
 
@@ -155,14 +308,16 @@ class Demonstrations:
     shift_to_goal : bool
         Translate every demonstration onto its goal, however far it ends (no warning).
     smooth : int, "auto" or None
-        Savitzky-Golay smoothing of noisy recorded positions
-        (``scipy.signal.savgol_filter``, cubic, this odd window length in samples; each
-        demonstration's first and last points are kept), for finite-difference
+        Savitzky-Golay smoothing of noisy recorded positions (cubic, this odd window
+        length in samples, over the odd extension of each demonstration -- reflected
+        through its first and last points, as ``scipy.signal.filtfilt`` pads -- so both
+        are kept and the velocities have no step at the ends), for finite-difference
         velocities of noisy data (``benchmarks/generalisation.py`` measures it).
         ``"auto"`` (default): only the demonstrations where noise is detected (rms
         second difference above :data:`NOISE_RATIO` of the rms first difference; clean
-        LASA is far below it), each with the window of least generalised
-        cross-validation score (:func:`gcv_window`), said in a
+        LASA is far below it), each with the window of least estimated error of its
+        velocities (:func:`velocity_window`: a plug-in rule, noise variance from the
+        second differences, a pilot curve from generalised cross-validation), said in a
         :class:`~lsdtorch.exceptions.DataWarning`; the windows are in
         :attr:`smoothing`.  ``None``: the positions as given.
 
@@ -311,21 +466,21 @@ class Demonstrations:
 
     def _auto_smooth(self, pos: list[torch.Tensor]) -> list[torch.Tensor]:
         """``smooth="auto"``: each demonstration where noise is detected (:func:`roughness`
-        above :data:`NOISE_RATIO`) smoothed with its :func:`gcv_window`, said in a
+        above :data:`NOISE_RATIO`) smoothed with its :func:`velocity_window`, said in a
         :class:`DataWarning`; the others as they are."""
         noisy = [k for k, p in enumerate(pos) if len(p) >= 7 and roughness(p) > NOISE_RATIO]
         if not noisy:
             return pos
         out = list(pos)
         for k in noisy:
-            w = gcv_window(pos[k])
+            w = velocity_window(pos[k])
             out[k] = _savgol([pos[k]], w)[0]
             self.smoothing[k] = w
         windows = [self.smoothing[k] for k in noisy]
         warnings.warn(
             f"Demonstrations: noise detected in {len(noisy)} of {len(pos)} demonstrations "
             f"(rms second difference above {NOISE_RATIO} of the first): smoothed with "
-            f"Savitzky-Golay windows {windows} (cubic, chosen by generalised cross-validation; "
+            f"Savitzky-Golay windows {windows} (cubic, each of least estimated velocity error; "
             "Demonstrations.smoothing); smooth=None keeps the positions as recorded",
             DataWarning,
             stacklevel=3,
