@@ -231,3 +231,27 @@ def test_clean_data_is_not_smoothed():
     torch.testing.assert_close(demos.positions[0], clean)
     d = load_lasa("Angle")
     assert d.smoothing == [None] * d.n_demos
+
+
+def test_the_window_search_finds_the_least_score_with_few_scores():
+    """The coarse-to-fine window search returns the exhaustive minimum of a score with one
+    minimum, wherever it lies (both ends included), with a fraction of the scores, and
+    only windows the demonstration takes."""
+    from lsdtorch.datasets._demonstrations import AUTO_WINDOWS, _least
+
+    for target in (5, 7, 61, 143, 250, 333, 499, 501):
+        calls: list[int] = []
+
+        def score(w, target=target, calls=calls):
+            calls.append(w)
+            return abs(w - target) ** 1.5 + 0.1 * w
+
+        best = min((w for w in AUTO_WINDOWS if w <= 998), key=lambda w: (score(w), w))
+        calls.clear()
+        assert _least(score, AUTO_WINDOWS, 1000) == best
+        assert len(set(calls)) <= 60 < len(AUTO_WINDOWS)
+    taken: list[int] = []
+    assert _least(lambda w: taken.append(w) or -w, AUTO_WINDOWS, 100) == 97  # widest it takes
+    assert max(taken) == 97
+    with pytest.raises(DataError, match="at least 7 points"):
+        _least(lambda w: 0.0, AUTO_WINDOWS, 6)

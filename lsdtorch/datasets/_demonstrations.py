@@ -117,20 +117,54 @@ def gcv_window(p: torch.Tensor, windows: Sequence[int] = AUTO_WINDOWS) -> int:
     demonstration ``(n_steps, n)`` (``H``: the smoother matrix, :func:`_savgol_trace`;
     ``tr(H) / N`` is about the filter's central weight ``c_0(w)``)."""
     y = p.numpy()
-    best, best_score = None, np.inf
-    for w in windows:
-        if w > len(y) - 2 or w <= 3:
-            break
+
+    def score(w: int) -> float:
         rss = float(((_savgol_one(y, w) - y) ** 2).sum(-1).mean())
-        score = rss / (1 - _savgol_trace(w, len(y)) / len(y)) ** 2
-        if score < best_score:
-            best, best_score = w, score
-    if best is None:
+        return rss / (1 - _savgol_trace(w, len(y)) / len(y)) ** 2
+
+    return _least(score, windows, len(y))
+
+
+#: :func:`_least`: windows scored per round (the first round spread geometrically).
+SEARCH_POINTS = 12
+
+
+def _least(score, windows: Sequence[int], n_steps: int) -> int:
+    """The window of ``windows`` (increasing) of least ``score``, among those a
+    demonstration of ``n_steps`` points takes (``3 < w <= n_steps - 2``).
+
+    Coarse to fine: :data:`SEARCH_POINTS` windows spread geometrically, then evenly
+    spaced ones between the best one's neighbours, until the bracket holds no more than
+    that many, which are all scored (about 40 scores for LASA's 249 windows, each
+    score a smoothing; the scores are smooth in the window, with one minimum on LASA at
+    0.5 and 2 mm noise).  Ties go to the narrower window.
+    """
+    valid = []
+    for w in windows:
+        if w > n_steps - 2 or w <= 3:
+            break
+        valid.append(w)
+    if not valid:
         raise DataError(
             f"smooth: expected demonstrations of at least {min(windows) + 2} points to choose a "
-            f"window, got {len(y)}"
+            f"window, got {n_steps}"
         )
-    return best
+    seen: dict[int, float] = {}
+
+    def best_of(idx) -> int:
+        for i in idx:
+            if i not in seen:
+                seen[i] = score(valid[i])
+        return min(idx, key=lambda i: (seen[i], i))
+
+    k = SEARCH_POINTS
+    idx = sorted({int(round(i)) for i in np.geomspace(1, len(valid), k) - 1})
+    while True:
+        b = best_of(idx)
+        lo, hi = idx[max(idx.index(b) - 1, 0)], idx[min(idx.index(b) + 1, len(idx) - 1)]
+        if hi - lo + 1 <= k:
+            return valid[best_of(list(range(lo, hi + 1)))]
+        idx = sorted({int(round(i)) for i in np.linspace(lo, hi, k)})
 
 
 def _savgol_entries(window: int, n_steps: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -225,20 +259,12 @@ def velocity_window(
     y = p.numpy()
     var = noise_variance(p) * y.shape[1]
     x = _savgol_one(y, gcv_window(p, windows) if pilot is None else pilot)
-    best, best_score = None, np.inf
-    for w in windows:
-        if w > len(y) - 2 or w <= 3:
-            break
+
+    def score(w: int) -> float:
         bias = float((_differences(_savgol_one(x, w) - x) ** 2).sum())
-        score = bias + var * _velocity_variance(w, len(y))
-        if score < best_score:
-            best, best_score = w, score
-    if best is None:
-        raise DataError(
-            f"smooth: expected demonstrations of at least {min(windows) + 2} points to choose a "
-            f"window, got {len(y)}"
-        )
-    return best
+        return bias + var * _velocity_variance(w, len(y))
+
+    return _least(score, windows, len(y))
 
 
 def _savgol(pos: list[torch.Tensor], window) -> list[torch.Tensor]:
