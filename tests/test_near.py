@@ -202,21 +202,23 @@ def test_data_centres_grow_with_the_data_not_with_k_to_the_n():
 
 def test_fit_config_centre_options():
     c = FitConfig()
-    assert (c.resolved_centers(2), c.resolved_certificate(2), c.resolved_energy_cap(2)) == (
+    assert (c.bases.resolved(2), c.resolved_certificate(2), c.energy.resolved_cap(2)) == (
         "grid",
         "cells",
         None,
     )  # the 2-D LASA default is unchanged
-    assert (c.resolved_centers(3), c.resolved_certificate(3)) == ("data", "near")
-    assert c.resolved_energy_cap(7) == 0.05
-    assert FitConfig(**{"energy.cap": math.inf}).resolved_energy_cap(7) is None
-    with pytest.raises(ConfigError, match="centers: expected one of 'auto', 'grid', 'data'"):
+    assert (c.bases.resolved(3), c.resolved_certificate(3)) == ("data", "near")
+    assert c.energy.resolved_cap(7) == 0.05
+    assert FitConfig(**{"energy.cap": math.inf}).energy.resolved_cap(7) is None
+    with pytest.raises(
+        ConfigError, match="bases.placement: expected one of 'auto', 'grid', 'data'"
+    ):
         FitConfig(**{"bases.placement": "kmeans"})
-    with pytest.raises(ConfigError, match="certificate: expected one of"):
+    with pytest.raises(ConfigError, match="grid.certificate: expected one of"):
         FitConfig(**{"grid.certificate": "none"})
-    with pytest.raises(ConfigError, match="center_spacing"):
+    with pytest.raises(ConfigError, match="bases.spacing"):
         FitConfig(**{"bases.spacing": 0.0})
-    with pytest.raises(ConfigError, match="energy_cap"):
+    with pytest.raises(ConfigError, match="energy.cap"):
         FitConfig(**{"energy.cap": -1.0})
 
 
@@ -241,7 +243,7 @@ def test_fit_with_data_centres_in_3d_is_verified_and_close_to_its_unconstrained_
 def test_data_feature_matrices_over_the_memory_budget_are_refused_up_front():
     from lsdtorch.learn.data_bases import check_data_features
 
-    with budget(1e-6), pytest.raises(ConfigError, match=r"500 data centres.*center_spacing"):
+    with budget(1e-6), pytest.raises(ConfigError, match=r"500 data centres.*bases.spacing"):
         check_data_features(7, 1000, 500, "diagonal")
     check_data_features(7, 1000, 500, "diagonal")  # fits the default budget
 
@@ -260,6 +262,6 @@ def test_fit_in_5d_keeps_the_weight_cap_and_verifies_on_all_of_rn():
     assert math.isfinite(v.certified_radius) and v.certified_volume > 0
     V = r.policy.energy_model
     w = V.weights.detach()
-    cap = FitConfig().resolved_energy_cap(5)
+    cap = FitConfig().energy.resolved_cap(5)
     # |w_i| <= cap s_i w_0, up to the QP solver's feasibility tolerance
     assert bool((w[1:].abs() <= cap * V.rbf.widths * w[0] + 1e-7).all())

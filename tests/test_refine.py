@@ -387,9 +387,9 @@ def test_batched_candidates_equal_one_at_a_time(fits):
 @pytest.mark.parametrize(
     "field, value, match",
     [
-        ("refine", -1, "refine: expected"),
-        ("refine_energy", 1.5, "refine_energy: expected"),
-        ("refine_stride", 0, "refine_stride: expected"),
+        ("refinement.iterations", -1, "refinement.iterations: expected"),
+        ("refinement.energy_steps", 1.5, "refinement.energy_steps: expected"),
+        ("refinement.stride", 0, "refinement.stride: expected"),
     ],
 )
 def test_config_errors(field, value, match):
@@ -467,7 +467,7 @@ def test_choose_length_never_picks_a_length_worse_than_plain_on_a_fold():
     assert refine_module.choose_length(ratios) == 3  # lowest mean where every fold <= 1
     assert refine_module.choose_length(ratios[:, :3]) == 0  # only a worse one: plain
     assert refine_module.choose_length(np.ones((2, 4))) == 0  # ties: the shortest
-    with pytest.raises(ConfigError, match="refine_folds: expected 0 .* got 1"):
+    with pytest.raises(ConfigError, match="refinement.folds: expected 0 .* got 1"):
         FitConfig(**{"refinement.folds": 1})
 
 
