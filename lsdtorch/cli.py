@@ -433,7 +433,6 @@ def _verify(args) -> int:
 def _verify_stable(args, path, policy) -> int:
     """``lsdtorch verify`` of a :class:`StablePolicy`: its certificate, printed."""
     from .check import verify_policy
-
     from .models.policy import fit_record
 
     record = fit_record(policy)
