@@ -36,6 +36,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import warnings
 from pathlib import Path
 
 __all__ = ["main"]
@@ -111,7 +112,12 @@ def _config_overrides(args, fields: dict | None = None) -> dict:
         if k not in fields and fitting:
             from .learn.config import RENAMED, field_name
 
-            k = field_name(k) if k in RENAMED else k
+            if k in RENAMED:  # said on stderr: a DeprecationWarning is hidden outside __main__
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always", DeprecationWarning)
+                    k = field_name(k)
+                for w in caught:
+                    print(f"lsdtorch: --set: {w.message}", file=sys.stderr)
         if k not in fields:
             raise ConfigError(f"--set: unknown field {k!r}; valid: {', '.join(sorted(fields))}")
         out[k] = parse_value(k, v, fields[k]) if fields[k] else _loose(v)
@@ -147,7 +153,6 @@ def _train_outputs(args) -> dict:
 
 
 def _train(args) -> int:
-    import warnings
 
     from ._files import save_torch
     from .check.metrics import reproduce, score
@@ -376,7 +381,6 @@ def _seds_fields() -> set[str]:
 
 
 def _verify(args) -> int:
-    import warnings
 
     from .checkpoint import load
     from .exceptions import CheckpointError, DataError

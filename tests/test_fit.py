@@ -207,7 +207,7 @@ def test_conflicting_rows_names_the_rows_that_conflict():
     assert count >= 1 and 0.5 < relaxed <= 2.0 + 1e-6
 
 
-def test_flat_names_of_earlier_releases_warn_and_still_work():
+def test_flat_names_of_earlier_releases_warn_and_still_work(capsys):
     """Settings are named section.key; the flat names of earlier releases (eps, refine,
     grid_refine, ...) are accepted for one release with a DeprecationWarning, through every
     override path, and reach the same setting; a setting given twice is an error."""
@@ -236,12 +236,14 @@ def test_flat_names_of_earlier_releases_warn_and_still_work():
         set = ["grid_refine=3", "refine=2"]
         eps, quiet = None, True
 
-    with pytest.warns(DeprecationWarning):
-        assert _config_overrides(Args()) == {
-            "grid.subdivision": 3,
-            "refinement.iterations": 2,
-            "verbose": False,
-        }
+    assert _config_overrides(Args()) == {
+        "grid.subdivision": 3,
+        "refinement.iterations": 2,
+        "verbose": False,
+    }
+    err = capsys.readouterr().err  # the command line says so where a user reads it
+    assert "--set: FitConfig: 'refine' is now 'refinement.iterations'" in err
+    assert "'grid_refine' is now 'grid.subdivision'" in err
     policy = fitted("Multi_Models_1").policy
     with pytest.warns(DeprecationWarning, match="'refine' is now 'subdivision'"):
         old = verify_policy(policy, refine=2, n_starts=0)
