@@ -448,7 +448,7 @@ class RefinementConfig(_Section):
 
 
 #: The sections of :class:`FitConfig`, by name.
-SECTIONS: dict[str, type] = {
+SECTIONS: dict[str, Any] = {
     s.NAME: s
     for s in (
         GridConfig,
@@ -689,7 +689,7 @@ class FitConfig:
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
 
-def _section(kind: type, values: Mapping[str, Any]):
+def _section(kind: Any, values: Mapping[str, Any]):
     """A section from a dict of its fields; an unknown field is a ConfigError."""
     names = {f.name for f in dataclasses.fields(kind)}
     unknown = sorted(set(values) - names)

@@ -459,14 +459,7 @@ def velocity(
     :meth:`Energy.derivatives` take them in place of the modules' own (both are linear
     in their weights), one weight vector per batch ``z[c]``.
     """
-    energy = policy.energy_model
-    hessian = policy.project and policy.law.needs_hessian
-    value, g, H = energy.derivatives(z, w, hessian=hessian)
-    u = cast(Controller, policy.base)(z, g, weights=theta)  # (C, B, n)
-    v = policy.law(energy, z, u, value, g, H) if policy.project else u
-    if policy.barrier is not None:
-        v = policy.barrier.filter(z, v)
-    return v
+    return policy.canonical_velocity(z, weights=theta, energy_weights=w, exact_hessian=True)
 
 
 def refine_policy(

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -579,14 +579,47 @@ class StablePolicy(nn.Module):
         return factor or 1
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = self.frame.to_canonical(x)
-        # the Hessian only for the traced, branch-free law; eager: cell bounds, exact rows
-        value, g, H = self.energy_model.derivatives(z, hessian=self.project and _tracing())
-        u = self.base_velocity(x, z, g)
+        return self.frame.velocity_to_data(self.canonical_velocity(self.frame.to_canonical(x), x=x))
+
+    def canonical_velocity(
+        self,
+        z: torch.Tensor,
+        *,
+        x: torch.Tensor | None = None,
+        weights: torch.Tensor | None = None,
+        energy_weights: torch.Tensor | None = None,
+        exact_hessian: bool = False,
+    ) -> torch.Tensor:
+        """``z -> zdot`` in the canonical frame: ``V``'s derivatives, the base, the descent
+        law and the barrier -- the one definition of the map, run by :meth:`forward` and by
+        the trajectory refinement's rollouts and gradients
+        (:func:`lsdtorch.learn.refine.velocity`).
+
+        Parameters
+        ----------
+        z : Tensor, shape (..., n)
+            Canonical states (with ``weights``: ``(C, B, n)``, one batch per weight vector).
+        x : Tensor, optional
+            The same states in data coordinates, for a base that reads them
+            (``base_frame="data"``, or a base that is not a :class:`Controller`).
+        weights, energy_weights : Tensor, optional
+            The controller's ``(C, n_vars)`` and the energy's ``(C, K + 1)`` weights in
+            place of the modules' own (both are linear in them; differentiable).
+        exact_hessian : bool
+            Read the exact ``Hess V`` wherever the law needs one (the refinement, which
+            differentiates through it); else only when traced, the eager law bounding the
+            step by cells and exact rows (:class:`~lsdtorch.models.DescentLaw`).
+        """
+        need = self.law.needs_hessian if exact_hessian else _tracing()
+        value, g, H = self.energy_model.derivatives(z, energy_weights, hessian=self.project and need)
+        if weights is not None:
+            u = cast(Controller, self.base)(z, g, weights=weights)
+        else:
+            u = self.base_velocity(self.frame.to_data(z) if x is None else x, z, g)
         v = self.law(self.energy_model, z, u, value, g, H) if self.project else u
         if self.barrier is not None:
             v = self.barrier.filter(z, v)
-        return self.frame.velocity_to_data(v)
+        return v
 
     def base_velocity(
         self, x: torch.Tensor, z: torch.Tensor, g: torch.Tensor | None = None
