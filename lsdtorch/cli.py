@@ -520,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="NAME=VALUE",
         help="override a fit setting, section.key=value (e.g. grid.eps=2 or "
-        "refinement.iterations=20; repeatable; docs/api/learn.md lists them)",
+        "refinement.iterations=20; repeatable; `lsdtorch settings` lists them)",
     )
     train.add_argument(
         "--shift-to-goal",
@@ -629,7 +629,32 @@ def build_parser() -> argparse.ArgumentParser:
         "warm-up", help="compile the numba kernels once (faster verification and realtime)"
     )
     warm.set_defaults(func=_warm_up)
+
+    settings = sub.add_parser(
+        "settings", help="list every fit setting (section.key) with its default, for --set"
+    )
+    settings.add_argument("section", nargs="?", help="only this section (grid, energy, ...)")
+    settings.set_defaults(func=_settings)
     return parser
+
+
+def _settings(args) -> int:
+    """``lsdtorch settings [SECTION]``: every setting ``--set`` takes, its default and what
+    it does (:meth:`FitConfig.describe`)."""
+    from .learn.config import SECTIONS, FitConfig
+
+    rows = FitConfig.describe()
+    if args.section is not None:
+        if args.section not in SECTIONS:
+            raise UsageError(
+                f"settings: expected one of {', '.join(SECTIONS)}, got {args.section!r}"
+            )
+        rows = [r for r in rows if r[0].startswith(args.section + ".")]
+    width = max(len(r[0]) for r in rows)
+    for name, _, default, what in rows:
+        print(f"{name:<{width}}  {default!r:<10}  {what}")
+    print("\nset with --set NAME=VALUE (lsdtorch train / bench), or fit(demos, **{NAME: VALUE})")
+    return EXIT_OK
 
 
 def _warm_up(args) -> int:

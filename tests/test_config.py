@@ -98,3 +98,26 @@ def test_every_old_name_maps_to_a_setting_with_the_same_default():
     covered = set(RENAMED.values())
     sectioned = {k for k in settings if "." in k}
     assert sectioned == covered  # every section setting had a flat name before
+
+
+def test_the_settings_command_lists_every_setting_with_its_default(capsys):
+    """``lsdtorch settings`` is where a user finds a setting: every name --set takes, its
+    default and a description from the docstrings (none empty, none cut mid-word)."""
+    from lsdtorch.cli import main
+
+    rows = FitConfig.describe()
+    assert [r[0] for r in rows] == list(FitConfig.settings())
+    assert all(what and not what.endswith(" ") for _, _, _, what in rows), [
+        r[0] for r in rows if not r[3]
+    ]
+    by_name = {r[0]: r for r in rows}
+    assert by_name["refinement.iterations"][2] == 0 and by_name["grid.eps"][2] is None
+    assert by_name["energy.ridge"][3].startswith("Tikhonov weight on the QP variables")
+    assert main(["settings"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in FitConfig.settings())
+    assert main(["settings", "refinement"]) == 0
+    out = capsys.readouterr().out
+    assert "refinement.iterations" in out and "grid.eps" not in out
+    assert main(["settings", "nope"]) == 2
+    assert "expected one of grid, bases" in capsys.readouterr().err

@@ -635,6 +635,20 @@ class FitConfig:
                 out[f.name] = str(f.type)
         return out
 
+    @classmethod
+    def describe(cls) -> list[tuple[str, str, Any, str]]:
+        """Every setting as ``(name, type, default, what it does)``, the last the first
+        sentence of its entry in the section's (or :class:`FitConfig`'s) docstring: what
+        ``lsdtorch settings`` prints."""
+        default = cls()
+        out = []
+        for name, kind in cls.settings().items():
+            section, _, key = name.rpartition(".")
+            owner = SECTIONS[section] if section else cls
+            value = getattr(getattr(default, section), key) if section else getattr(default, key)
+            out.append((name, kind, value, _first_sentence(owner.__doc__ or "", key)))
+        return out
+
     def with_overrides(self, overrides: Mapping[str, Any]) -> FitConfig:
         """A copy with the settings of ``overrides`` replaced: the one override path of
         ``fit(**overrides)``, ``lsdtorch train/bench --set NAME=VALUE`` and the bench.
@@ -687,6 +701,29 @@ class FitConfig:
             section, key = RENAMED[name].split(".")
             return getattr(getattr(self, section), key)
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+
+def _first_sentence(doc: str, key: str) -> str:
+    """The first sentence of ``key``'s entry in a numpy-style ``Attributes`` list (an
+    entry may name several, ``alpha, beta : float``)."""
+    import re
+    import textwrap
+
+    lines = textwrap.dedent("\n".join(doc.splitlines()[1:])).splitlines()
+    for i, line in enumerate(lines):
+        names = line.split(" : ")[0].split(",")
+        if " : " in line and key in (n.strip() for n in names) and not line.startswith(" "):
+            body = []
+            for nxt in lines[i + 1 :]:
+                if nxt and not nxt.startswith(" "):
+                    break
+                body.append(nxt.strip())
+            text = " ".join(b for b in body if b)
+            text = re.sub(r":\w+:`~?(?:[\w.]+\.)?([\w]+)`", r"\1", text).replace("``", "")
+            # a sentence ends at a period right after a word (not "V . N", not "eq. 5")
+            first = re.split(r"(?<=[\w)\"'\]]\.)\s+(?=[A-Z\"])", text, maxsplit=1)[0].rstrip(".")
+            return first if len(first) <= 110 else first[:109].rstrip() + "…"
+    return ""
 
 
 def _section(kind: Any, values: Mapping[str, Any]):
