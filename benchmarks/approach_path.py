@@ -67,17 +67,6 @@ PRESETS = {
 }
 
 
-def subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
-    """Demonstrations ``keep`` of ``demos``, each at its own goal, as they are (no smoothing)."""
-    own = {} if demos.shared_goal else {"goals": demos.goals[keep]}
-    return Demonstrations(
-        [demos.demonstration(k) for k in keep],
-        times=[demos.times[k] for k in keep],
-        **(own or {"goal": demos.goal}),
-        smooth=None,
-    )
-
-
 def paths(policy, demos: Demonstrations) -> list[float]:
     return [float(v) for v in path_distance(reproduce(policy, demos), demos)]
 
@@ -143,8 +132,8 @@ def measure(demos: Demonstrations, overrides: dict, folds: int) -> dict:
         row.update(attribute(policy, demos))
     loo = []
     for k in range(min(folds, demos.n_demos)):
-        train = subset(demos, [j for j in range(demos.n_demos) if j != k])
-        held = subset(demos, [k])
+        train = demos.subset([j for j in range(demos.n_demos) if j != k])
+        held = demos.subset([k])
         p, fold = one_fit(train, overrides)
         fold.update(
             held_out=k,

@@ -56,17 +56,6 @@ SUBSET = "Angle,Leaf_1,Sshape,GShape,BendedLine,Worm"
 FOLD_KEYS = ("sea_held_out", "sea_in_sample", "path_held_out", "path_in_sample")
 
 
-def _subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
-    """Demonstrations ``keep`` of ``demos``, each at its own goal, as they are (no smoothing)."""
-    own = {} if demos.shared_goal else {"goals": demos.goals[keep]}
-    return Demonstrations(
-        [demos.demonstration(k) for k in keep],
-        times=[demos.times[k] for k in keep],
-        **(own or {"goal": demos.goal}),
-        smooth=None,
-    )
-
-
 def _scores(policy, demos: Demonstrations) -> tuple[float, float]:
     """Mean SEA and mean path distance (Hausdorff) of ``policy`` on ``demos``."""
     reps = reproduce(policy, demos)
@@ -110,7 +99,7 @@ def run_job(job: dict) -> dict:
             train = demos
         elif task[0] == "loo":
             k = task[1]
-            train = _subset(demos, [j for j in range(demos.n_demos) if j != k])
+            train = demos.subset([j for j in range(demos.n_demos) if j != k])
         else:
             train = noisy(demos, task[1], 0, task[2])
         policy, row = train_method(job["method"], train, overrides=job["overrides"])
@@ -125,7 +114,7 @@ def run_job(job: dict) -> dict:
         if task[0] == "clean":
             out["sea"], out["path"] = _scores(policy, demos)
         elif task[0] == "loo":
-            out["sea_held_out"], out["path_held_out"] = _scores(policy, _subset(demos, [k]))
+            out["sea_held_out"], out["path_held_out"] = _scores(policy, demos.subset([k]))
             out["sea_in_sample"], out["path_in_sample"] = _scores(policy, train)
         else:
             out["sea"] = score(policy, demos, dtw=False).sea  # against the clean demos

@@ -562,6 +562,26 @@ class Demonstrations:
             raise DataError(f"k: expected a demonstration index in [0, {self.n_demos}), got {k!r}")
         return self.positions[k] + self.goals[k]
 
+    def subset(self, keep: Sequence[int]) -> Demonstrations:
+        """The demonstrations ``keep`` (indices), each at its goal, as they are: positions and
+        times, no smoothing again, velocities finite differences of the positions (the
+        held-out folds of the refinement and of the benchmarks).
+
+        >>> from lsdtorch.datasets import load_lasa
+        >>> load_lasa("Angle").subset([0, 2]).n_demos
+        2
+        """
+        keep = list(keep)
+        for k in keep:
+            self.demonstration(k)  # checks the index
+        own = {"goal": self.goal} if self.shared_goal else {"goals": self.goals[keep]}
+        return Demonstrations(
+            [self.demonstration(k) for k in keep],
+            times=[self.times[k] for k in keep],
+            **own,
+            smooth=None,
+        )
+
     @property
     def shared_goal(self) -> bool:
         """Whether every demonstration has the same goal (:attr:`goal`)."""

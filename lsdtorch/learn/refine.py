@@ -616,8 +616,8 @@ def held_out_schedule(
     ratios = []
     for held in folds:
         train = [k for k in range(demos.n_demos) if k not in held]
-        loss = TrajectoryLoss(_subset(demos, train), c.refinement.stride)
-        score = TrajectoryLoss(_subset(demos, held), stride=1, scheme="euler")
+        loss = TrajectoryLoss(demos.subset(train), c.refinement.stride)
+        score = TrajectoryLoss(demos.subset(held), stride=1, scheme="euler")
         before = float(_timed(report, lambda s=score: s.run(policy).values[0]))
         fold_report = RefineReport()
         trace: list[torch.Tensor] = []
@@ -669,16 +669,6 @@ def choose_length(ratios: np.ndarray) -> int:
     allowed = np.array((r <= 1.0).all(0))
     allowed[0] = True
     return int(np.argmin(np.where(allowed, r.mean(0), np.inf)))
-
-
-def _subset(demos: Demonstrations, keep: list[int]) -> Demonstrations:
-    """The canonical demonstrations ``keep`` (their positions and times)."""
-    return Demonstrations(
-        [demos.positions[k] for k in keep],
-        times=[demos.times[k] for k in keep],
-        goal=torch.zeros(demos.n, dtype=torch.float64),
-        smooth=None,  # as given (smoothed on intake, if at all)
-    )
 
 
 def swept_areas(
