@@ -574,13 +574,11 @@ class Demonstrations:
         keep = list(keep)
         for k in keep:
             self.demonstration(k)  # checks the index
-        own = {"goal": self.goal} if self.shared_goal else {"goals": self.goals[keep]}
-        return Demonstrations(
-            [self.demonstration(k) for k in keep],
-            times=[self.times[k] for k in keep],
-            **own,
-            smooth=None,
-        )
+        positions = [self.demonstration(k) for k in keep]
+        times = [self.times[k] for k in keep]
+        if self.shared_goal:
+            return Demonstrations(positions, times=times, goal=self.goal, smooth=None)
+        return Demonstrations(positions, times=times, goals=self.goals[keep], smooth=None)
 
     @property
     def shared_goal(self) -> bool:
