@@ -313,3 +313,38 @@ def test_non_finite_base_output_falls_back_to_pure_descent(gen):
 
 def test_public_names():
     assert lsdtorch.stabilize is stabilize and lsdtorch.export_policy is export_policy
+
+
+def test_the_law_travels_as_one_set_of_parameters():
+    """``LawParameters`` is the descent law's one type: ``DescentLaw`` is built from it and
+    gives it back, ``StablePolicy(law=...)`` is the same policy as its keywords, and
+    ``stabilize`` hands a fitted policy's law on through it (the bases differ, the law is
+    the source's with the caller's changes)."""
+    from conftest import fitted
+
+    from lsdtorch.models.descent import DescentLaw
+
+    p = fitted("Multi_Models_1").policy
+    params = p.law.hyperparameters()
+    assert DescentLaw(params).hyperparameters() == params
+    assert params.dt is not None and params.max_speed is not None  # a fitted law: both on
+    same = StablePolicy(
+        p.energy_model, p.base, workspace=p._box, region=p._region, frame=p.frame, law=params
+    )
+    for name, buf in p.law.named_buffers():
+        torch.testing.assert_close(getattr(same.law, name), buf, rtol=0, atol=0)
+    x = p.workspace[0] + (p.workspace[1] - p.workspace[0]) * torch.rand(
+        64, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64
+    )
+    torch.testing.assert_close(same(x), p(x), rtol=0, atol=0)
+    with pytest.raises(ConfigError, match="sigma: expected it in law= or as a keyword"):
+        StablePolicy(p.energy_model, p.base, workspace=p._box, frame=p.frame, law=params, sigma=1.0)
+    with pytest.raises(ConfigError, match="sigma: expected the descent rate"):
+        StablePolicy(p.energy_model, p.base, workspace=p._box, frame=p.frame)
+    with pytest.raises(ConfigError, match="max_speed: expected a positive number"):
+        params.replace(max_speed=-1.0)
+    net = torch.nn.Linear(2, 2).double()
+    got = stabilize(net, p, sigma=0.3).law.hyperparameters()
+    # the control period goes through data time and back (1 ulp); the rate is stabilize's rule
+    assert got.dt == pytest.approx(params.dt, rel=1e-14)
+    assert got == params.replace(sigma=0.3, descent_cap=None, rate=got.rate, dt=got.dt)

@@ -20,7 +20,7 @@ and the stable policy that descends ``V`` at every state.
 from .basis import GaussianRBF, grid_centers, quadratic_bowl
 from .chain import PolicyChain
 from .controller import Controller
-from .descent import DescentLaw
+from .descent import DescentLaw, LawParameters
 from .energy import Energy
 from .frame import Frame
 from .orientation import OrientationPolicy, PosePolicy, SpherePolicy
@@ -30,6 +30,7 @@ from .stabilize import stabilize
 __all__ = [
     "Controller",
     "DescentLaw",
+    "LawParameters",
     "Energy",
     "Frame",
     "GaussianRBF",

@@ -44,15 +44,18 @@ Every hyperparameter is a buffer, so ``state_dict()`` holds them (``inf``/``0`` 
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from .._validation import check_positive
+from ..exceptions import ConfigError
 from .energy import Energy, _compiling, _tracing
 
-__all__ = ["DescentLaw"]
+__all__ = ["DescentLaw", "LawParameters"]
 
 #: ``V(z + dt v) <= V(z) - delta dt |g . v|`` is what the step bound keeps (a slack below 1).
 STEP_SLACK = 0.1
@@ -75,6 +78,57 @@ def _norm(x: torch.Tensor) -> torch.Tensor:
 
 def _off(value: float | None, off: float) -> float:
     return off if value is None else float(value)
+
+
+#: The buffers' values that mean "off" (``None`` in :class:`LawParameters`).
+_OFF = {
+    "descent_cap": math.inf,
+    "min_descent_speed": 0.0,
+    "rate_speed": math.inf,
+    "max_speed": math.inf,
+    "dt": 0.0,
+}
+
+
+@dataclass(frozen=True)
+class LawParameters:
+    """The descent law's hyperparameters, in the policy's canonical frame: what
+    :class:`DescentLaw` is built from, what :class:`~lsdtorch.StablePolicy` takes as
+    ``law=`` and what :func:`~lsdtorch.stabilize` hands on from a fitted policy
+    (``policy.law.hyperparameters()``).  ``None`` turns a bound off.  The fields are those of
+    :class:`DescentLaw`'s docstring; every value is checked here.
+
+    >>> p = LawParameters(sigma=0.1, min_descent_radius=0.1, max_speed=2.0)
+    >>> DescentLaw(p).hyperparameters() == p
+    True
+    """
+
+    sigma: float
+    min_descent_radius: float
+    goal_radius: float = 0.0
+    descent_cap: float | None = None
+    min_descent_speed: float | None = None
+    rate: float = 0.0
+    rate_speed: float | None = None
+    max_speed: float | None = None
+    dt: float | None = None
+    escape_speed: float = 1.0
+    stationary_tol: float = 1e-9
+
+    def __post_init__(self) -> None:
+        check_positive(self.sigma, "sigma")
+        for name in ("descent_cap", "min_descent_speed", "rate_speed", "max_speed", "dt"):
+            if getattr(self, name) is not None:
+                check_positive(getattr(self, name), name)
+        check_positive(self.min_descent_radius, "min_descent_radius")
+        check_positive(self.rate, "rate", allow_zero=True)
+        check_positive(self.escape_speed, "escape_speed")
+        check_positive(self.stationary_tol, "stationary_tol")
+        check_positive(self.goal_radius, "goal_radius", allow_zero=True)
+
+    def replace(self, **changes) -> LawParameters:
+        """A copy with ``changes`` (checked again)."""
+        return dataclasses.replace(self, **changes)
 
 
 class DescentLaw(nn.Module):
@@ -130,52 +184,40 @@ class DescentLaw(nn.Module):
     stationary_tol: torch.Tensor
     goal_radius: torch.Tensor
 
-    def __init__(
-        self,
-        *,
-        sigma: float,
-        descent_cap: float | None = None,
-        min_descent_speed: float | None = None,
-        min_descent_radius: float,
-        rate: float = 0.0,
-        rate_speed: float | None = None,
-        max_speed: float | None = None,
-        dt: float | None = None,
-        escape_speed: float = 1.0,
-        stationary_tol: float = 1e-9,
-        goal_radius: float,
-    ):
+    def __init__(self, parameters: LawParameters | None = None, /, **fields):
         super().__init__()
-        check_positive(sigma, "sigma")
-        for name, value in (
-            ("descent_cap", descent_cap),
-            ("min_descent_speed", min_descent_speed),
-            ("rate_speed", rate_speed),
-            ("max_speed", max_speed),
-            ("dt", dt),
-        ):
-            if value is not None:
-                check_positive(value, name)
-        check_positive(min_descent_radius, "min_descent_radius")
-        check_positive(rate, "rate", allow_zero=True)
-        check_positive(escape_speed, "escape_speed")
-        check_positive(stationary_tol, "stationary_tol")
-        check_positive(goal_radius, "goal_radius", allow_zero=True)
+        if parameters is None:
+            parameters = LawParameters(**fields)
+        elif fields or not isinstance(parameters, LawParameters):
+            raise ConfigError(
+                "parameters: expected a LawParameters or the fields as keywords, got "
+                f"{type(parameters).__name__}" + (" and keywords" if fields else "")
+            )
+        p = parameters
         values = {
-            "sigma": float(sigma),
-            "descent_cap": _off(descent_cap, math.inf),
-            "min_descent_speed": _off(min_descent_speed, 0.0),
-            "min_descent_radius": float(min_descent_radius),
-            "rate": float(rate),
-            "rate_speed": _off(rate_speed, math.inf),
-            "max_speed": _off(max_speed, math.inf),
-            "dt": _off(dt, 0.0),
-            "escape_speed": float(escape_speed),
-            "stationary_tol": float(stationary_tol),
-            "goal_radius": float(goal_radius),
+            "sigma": float(p.sigma),
+            "descent_cap": _off(p.descent_cap, math.inf),
+            "min_descent_speed": _off(p.min_descent_speed, 0.0),
+            "min_descent_radius": float(p.min_descent_radius),
+            "rate": float(p.rate),
+            "rate_speed": _off(p.rate_speed, math.inf),
+            "max_speed": _off(p.max_speed, math.inf),
+            "dt": _off(p.dt, 0.0),
+            "escape_speed": float(p.escape_speed),
+            "stationary_tol": float(p.stationary_tol),
+            "goal_radius": float(p.goal_radius),
         }
         for name, value in values.items():
             self.register_buffer(name, torch.tensor(value, dtype=torch.float64))
+
+    def hyperparameters(self) -> LawParameters:
+        """The law's :class:`LawParameters`, read from its buffers (a bound that is off:
+        ``None``); ``DescentLaw(law.hyperparameters())`` is the same law."""
+        q: dict[str, float | None] = {k: float(getattr(self, k)) for k in self.PARAMETERS}
+        for name, off in _OFF.items():
+            if q[name] == off:
+                q[name] = None
+        return LawParameters(**q)  # type: ignore[arg-type]
 
     def extra_repr(self) -> str:
         parts = [f"sigma={float(self.sigma):.3g}"]

@@ -38,7 +38,7 @@ from .._validation import (
 from ..exceptions import ConfigError, DataError, ShapeError
 from . import fast
 from .controller import Controller
-from .descent import DescentLaw, _tracing
+from .descent import DescentLaw, LawParameters, _tracing
 from .energy import BRANCH_FREE, Energy
 from .frame import Frame
 
@@ -140,7 +140,8 @@ class StablePolicy(nn.Module):
         Lower and upper corners of the training box, in data coordinates at ``goal`` (with
         ``frame``: in canonical coordinates); the box moves with the goal.
     sigma : float
-        Descent rate: ``grad V . zdot <= -sigma |grad V| min(|grad V|, descent_cap)``.
+        Descent rate: ``grad V . zdot <= -sigma |grad V| min(|grad V|, descent_cap)``;
+        required unless ``law`` is given.
     descent_cap : float, optional
         ``c`` of that margin.  Default: no cap.
     escape_speed : float
@@ -188,6 +189,11 @@ class StablePolicy(nn.Module):
         The canonical frame (``fit`` sets it from the demonstrations); give either it or ``goal``.
     fit_record : FitRecord, optional
         How :func:`~lsdtorch.fit` checked the policy (``fit`` gives it); ``None`` otherwise.
+    law : LawParameters, optional
+        Every hyperparameter of the descent law at once, canonical units (``dt`` too), in
+        place of the keywords ``sigma`` ... ``dt`` (giving both is a
+        :class:`~lsdtorch.exceptions.ConfigError`): how :func:`~lsdtorch.stabilize` hands a
+        fitted policy's law on (``policy.law.hyperparameters()``).
 
     Notes
     -----
@@ -231,7 +237,7 @@ class StablePolicy(nn.Module):
         goal=None,
         workspace=None,
         *,
-        sigma: float,
+        sigma: float | None = None,
         descent_cap: float | None = None,
         escape_speed: float = 1.0,
         stationary_tol: float = 1e-9,
@@ -248,9 +254,33 @@ class StablePolicy(nn.Module):
         chunk_size: int | None = 4096,
         frame: Frame | None = None,
         fit_record: FitRecord | None = None,
+        law: LawParameters | None = None,
     ):
         super().__init__()
         n = energy.n
+        law_keywords = {
+            "sigma": (sigma, None),
+            "descent_cap": (descent_cap, None),
+            "escape_speed": (escape_speed, 1.0),
+            "stationary_tol": (stationary_tol, 1e-9),
+            "max_speed": (max_speed, None),
+            "min_descent_speed": (min_descent_speed, "auto"),
+            "min_descent_radius": (min_descent_radius, None),
+            "rate": (rate, 0.0),
+            "rate_speed": (rate_speed, None),
+            "dt": (dt, None),
+        }
+        if law is not None:
+            if not isinstance(law, LawParameters):
+                raise ConfigError(f"law: expected a LawParameters, got {type(law).__name__}")
+            both = [k for k, (v, default) in law_keywords.items() if v is not default]
+            if both:
+                raise ConfigError(
+                    f"{both[0]}: expected it in law= or as a keyword, got both (law= holds "
+                    "every hyperparameter of the descent law)"
+                )
+        elif sigma is None:
+            raise ConfigError("sigma: expected the descent rate (a positive number), got None")
         if fit_record is not None and not isinstance(fit_record, FitRecord):
             raise ConfigError(
                 f"fit_record: expected a FitRecord or None, got {type(fit_record).__name__}"
@@ -273,7 +303,7 @@ class StablePolicy(nn.Module):
             raise ConfigError(
                 "base_frame: a Controller works on goal-relative states, expected 'goal', got 'data'"
             )
-        if isinstance(min_descent_speed, str):
+        if law is None and isinstance(min_descent_speed, str):
             if min_descent_speed != "auto":
                 raise ConfigError(
                     f"min_descent_speed: expected a positive number, 'auto' or None, got {min_descent_speed!r}"
@@ -288,7 +318,7 @@ class StablePolicy(nn.Module):
         self.energy_model = energy
         self.base = base
         self.frame = frame
-        self.law = DescentLaw(
+        self.law = DescentLaw(law) if law is not None else DescentLaw(
             sigma=sigma,
             descent_cap=descent_cap,
             min_descent_speed=min_descent_speed,

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_choice
+from .._validation import as_tensor, check_choice, check_positive
 from ..exceptions import ConfigError, ShapeError
 from .controller import Controller
 from .energy import Energy
@@ -204,29 +204,37 @@ def _around_policy(
         box = region = fr.box_to_canonical(ws)
     law = source.law
     T, L = float(fr.time), float(fr.length)
+    period = source.dt if dt is None else dt  # data time, as given
+    params = law.hyperparameters().replace(  # the source's law, with what the caller changes
+        sigma=float(law.sigma) if sigma is None else sigma,
+        descent_cap=source.descent_cap if sigma is None else None,
+        escape_speed=float(law.escape_speed) if escape_speed is None else escape_speed,
+        max_speed=_canonical_speed(law, max_speed, T / L),
+        min_descent_speed=source.min_descent_speed
+        if isinstance(min_descent_speed, str) and min_descent_speed == "auto"
+        else min_descent_speed,
+        rate=_default_rate(source) if rate is None else float(rate) * T,
+        dt=None if period is None else _period(period) / T,
+        goal_radius=1e-6 * float((box[1] - box[0]).max()),  # StablePolicy's rule, this box
+    )
     policy = StablePolicy(
         energy,
         base,
         workspace=box,
         region=region,
         frame=fr,
-        sigma=float(law.sigma) if sigma is None else sigma,
-        descent_cap=source.descent_cap if sigma is None else None,
-        escape_speed=float(law.escape_speed) if escape_speed is None else escape_speed,
-        stationary_tol=float(law.stationary_tol),
-        max_speed=_canonical_speed(law, max_speed, T / L),
-        min_descent_speed=source.min_descent_speed
-        if isinstance(min_descent_speed, str) and min_descent_speed == "auto"
-        else min_descent_speed,
-        min_descent_radius=float(law.min_descent_radius),
-        rate=_default_rate(source) if rate is None else float(rate) * T,
-        rate_speed=None if math.isinf(float(law.rate_speed)) else float(law.rate_speed),
-        dt=source.dt if dt is None else dt,
+        law=params,
         barrier=copy.deepcopy(source.barrier),
         base_frame=frame,
     )
     policy.target_offset = source.target_offset  # ``policy.target = t`` re-targets it alike
     return policy
+
+
+def _period(dt) -> float:
+    """A control period ``dt`` (data time), checked."""
+    check_positive(dt, "dt")
+    return float(dt)
 
 
 def _default_rate(source: StablePolicy) -> float:
