@@ -134,7 +134,11 @@ class LawParameters:
 class DescentLaw(nn.Module):
     """The velocity law of a stable policy, in the policy's canonical coordinates.
 
-    Parameters
+    Built from one :class:`LawParameters` (``DescentLaw(params)``) or from its fields as
+    keywords (``DescentLaw(sigma=0.1, ...)``, the same); each is a float64 buffer of the
+    same name, ``0`` or ``inf`` where a bound is off.
+
+    Attributes
     ----------
     sigma : float
         Descent rate of the fit's margin, ``g . v <= -sigma |g| min(|g|, descent_cap)``.
