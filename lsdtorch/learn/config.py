@@ -762,29 +762,25 @@ def _init_with_renamed(init):
 
     @functools.wraps(init)
     def __init__(self, *args, **kwargs):
-        named = [k for k in kwargs if k in RENAMED or "." in k]
-        if named:
-            flat = {}
-            for k in named:
-                new = field_name(k, stacklevel=3)
-                if new in flat:
-                    raise ConfigError(f"{k}: expected one name for {new!r}, got two")
-                flat[new] = kwargs.pop(k)
-            parts: dict[str, dict] = {}
-            for new, v in flat.items():
-                section, key = new.split(".")
-                parts.setdefault(section, {})[key] = v
-            for section, changes in parts.items():
-                given = kwargs.get(section, {})
-                base = asdict(given) if dataclasses.is_dataclass(given) else dict(given)
-                both = sorted(set(base) & set(changes))
-                if both:
-                    raise ConfigError(
-                        f"{section}.{both[0]}: expected it once, got it in {section!r} and by "
-                        "its old flat name"
-                    )
-                kwargs[section] = {**base, **changes}
+        named = {k: kwargs.pop(k) for k in list(kwargs) if k in RENAMED or "." in k}
         init(self, *args, **kwargs)
+        if not named:
+            return
+        changes: dict[str, Any] = {}
+        for k, v in named.items():
+            new = field_name(k, stacklevel=3)
+            if new in changes:
+                raise ConfigError(f"{k}: expected one name for {new!r}, got two")
+            section, key = new.split(".")
+            given = kwargs.get(section)
+            if given is not None and key in (asdict(given) if dataclasses.is_dataclass(given) else given):
+                raise ConfigError(
+                    f"{new}: expected it once, got it in {section!r} and by the name {k!r}"
+                )
+            changes[new] = v
+        done = self.with_overrides(changes)  # the one override path
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, getattr(done, f.name))
 
     return __init__
 

@@ -12,11 +12,11 @@ import math
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_choice, check_positive
+from .._validation import as_tensor, check_choice
 from ..exceptions import ConfigError, ShapeError
 from .controller import Controller
 from .energy import Energy
-from .policy import BASE_FRAMES, StablePolicy
+from .policy import BASE_FRAMES, StablePolicy, _positive
 
 __all__ = ["STABILIZE_RATE", "stabilize"]
 
@@ -214,7 +214,7 @@ def _around_policy(
         if isinstance(min_descent_speed, str) and min_descent_speed == "auto"
         else min_descent_speed,
         rate=_default_rate(source) if rate is None else float(rate) * T,
-        dt=None if period is None else _period(period) / T,
+        dt=None if period is None else _positive(period, "dt") / T,
         goal_radius=1e-6 * float((box[1] - box[0]).max()),  # StablePolicy's rule, this box
     )
     policy = StablePolicy(
@@ -229,12 +229,6 @@ def _around_policy(
     )
     policy.target_offset = source.target_offset  # ``policy.target = t`` re-targets it alike
     return policy
-
-
-def _period(dt) -> float:
-    """A control period ``dt`` (data time), checked."""
-    check_positive(dt, "dt")
-    return float(dt)
 
 
 def _default_rate(source: StablePolicy) -> float:
