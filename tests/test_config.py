@@ -97,7 +97,9 @@ def test_every_old_name_maps_to_a_setting_with_the_same_default():
     assert set(SECTIONS) == {f.name for f in dataclasses.fields(FitConfig) if f.name in SECTIONS}
     covered = set(RENAMED.values())
     sectioned = {k for k in settings if "." in k}
-    assert sectioned == covered  # every section setting had a flat name before
+    assert covered <= sectioned
+    # every section setting had a flat name before, but those added since the sections
+    assert sectioned - covered == {"energy.flow", "energy.flow_radius"}
 
 
 def test_the_settings_command_lists_every_setting_with_its_default(capsys):

@@ -225,7 +225,11 @@ def test_the_step_bound_skips_no_binding_row(gen, monkeypatch, period):
     v, g = velocity_and_grad()
     monkeypatch.setattr(descent, "_tracing", lambda: True)
     v_ref, g_ref = velocity_and_grad()
-    torch.testing.assert_close(v, v_ref, rtol=0, atol=0)
+    # The eager law evaluates the local bound on the rows that need it, the traced one on
+    # all: batches of other sizes round differently (the same rows in a batch of 10 and of
+    # 4000 differ by 5e-13 on a fitted Worm).  A skipped binding row would scale its
+    # velocity by the ratio of the two bounds, far beyond these tolerances.
+    torch.testing.assert_close(v, v_ref, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(g, g_ref, rtol=1e-12, atol=1e-12)
 
 

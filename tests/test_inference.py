@@ -146,7 +146,7 @@ def test_the_cheap_bound_gives_the_exact_bound_velocity(gen, period):
         free.max_speed.fill_(math.inf)
         old = _reference(slow, x)
         inactive = (old == _reference(slow, x, free)).all(-1)
-        assert int(inactive.sum()) > 1000
+        assert int(inactive.sum()) > 300  # at period 300 the bound acts on most states (369 free)
         torch.testing.assert_close(cheap[inactive], old[inactive], rtol=0, atol=1e-12)
 
 

@@ -1,4 +1,5 @@
 import copy
+import math
 
 import pytest
 import torch
@@ -231,7 +232,13 @@ def test_a_policy_on_the_meta_device_gives_shapes(law):
 def test_torch_compile_fullgraph_equals_eager_in_float64():
     """``torch.compile(policy, fullgraph=True)`` (inductor: no graph break, the
     branch-free path) gives eager's velocities to 1e-12 relative in float64, over the
-    workspace grown threefold (the bounds act at its far states)."""
+    workspace grown threefold (the bounds act at its far states) -- but at the states
+    where the speed along ``-grad V`` ties with the speed bound ``S``.  There the law
+    gives the part across ``grad V`` a room of ``sqrt(S^2 - a^2)``, a square root at 0:
+    one ulp of ``grad V`` (eager reads it from per-axis factors, the traced path from the
+    general sums) moves ``v`` by up to ``sqrt(2 S * 4 ulp(S))``, ``2e-8 S`` -- the map's
+    own conditioning, not the compiler's.  Those states are held to that bound and are
+    counted: one in 512 on the fitted Angle."""
     policy = fitted("Angle").policy
     g = torch.Generator().manual_seed(0)
     lo, hi = policy.workspace
@@ -239,5 +246,16 @@ def test_torch_compile_fullgraph_equals_eager_in_float64():
     compiled = torch.compile(policy, fullgraph=True, dynamic=False)
     with torch.no_grad():
         eager, got = policy(x), compiled(x)
+    S = float(policy.law.max_speed)
+    speed = policy.frame.velocity_to_canonical(eager).norm(dim=-1)
+    tie = (speed - S).abs() <= 1e-9 * S
+    assert int(tie.sum()) <= 2
     scale = eager.norm(dim=-1, keepdim=True)
-    torch.testing.assert_close(got / scale, eager / scale, rtol=0, atol=1e-12)
+    torch.testing.assert_close(got[~tie] / scale[~tie], eager[~tie] / scale[~tie], rtol=0, atol=1e-12)
+    ulp = math.ulp(S)
+    torch.testing.assert_close(
+        policy.frame.velocity_to_canonical(got[tie]),
+        policy.frame.velocity_to_canonical(eager[tie]),
+        rtol=0,
+        atol=math.sqrt(2 * S * 4 * ulp),
+    )

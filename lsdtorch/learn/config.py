@@ -233,6 +233,20 @@ class EnergyConfig(_Section):
         Tikhonov weight on the QP variables, relative to the median diagonal of ``P`` (so
         it is scale-free): it keeps the RBFs with little data support near zero (a smooth
         ``V`` whose certificate is cheap).
+    flow : float or None
+        Weight of the flow term ``J^lf`` (not in the paper), relative to ``J^ld``'s: at
+        the objective points around the demonstrations, ``V`` falls along the nearest
+        demonstration's direction, so that a start beside them follows them
+        (:func:`lsdtorch.learn.energy_stage.flow_rows`).  ``0``: the paper's objective
+        (eq. 14).  ``None``: by the dimension, ``1`` for ``n <= 2`` (LASA-30 with one
+        demonstration held out: 0.83x the held-out SEA of ``flow=0``,
+        ``docs/benchmarks.md``), ``0`` beyond (the recorded 3-D drawer demonstrations:
+        with ``1`` the near-centre certificate passes its work budget, with ``0.3`` the
+        learning takes 5x as long for the same held-out path distance).
+    flow_radius : float
+        The flow term's reach: each objective point's weight is
+        ``exp(-d^2 / (2 r^2))``, ``d`` its distance to the nearest demonstration point
+        and ``r`` this fraction of the workspace's longest side.
     cap : float or None
         ``bases.placement="data"``: every RBF weight is kept within
         ``|w_i| <= cap * s_i * w_0`` (``s_i``: its width), linear rows of the QP from the
@@ -262,17 +276,27 @@ class EnergyConfig(_Section):
     margin: float = 0.05
     hessian_margin: float = 0.05
     ridge: float = 0.05
+    flow: float | None = None
+    flow_radius: float = 0.1
     cap: float | None = None
     partners: str = "auto"
 
     def __post_init__(self) -> None:
         self._positive("centers", integer=True)
         self._positive("band", "ridge", allow_zero=True)
-        self._positive("width", "beta", "margin", "hessian_margin")
+        if self.flow is not None:
+            self._positive("flow", allow_zero=True)
+        self._positive("width", "beta", "margin", "hessian_margin", "flow_radius")
         self._fraction("alpha")
         if self.cap is not None and self.cap != math.inf:
             self._positive("cap")
         self._choice("partners", PARTNERS)
+
+    def resolved_flow(self, n: int) -> float:
+        """:attr:`flow` for states of dimension ``n``."""
+        if self.flow is not None:
+            return self.flow
+        return 1.0 if n <= 2 else 0.0
 
     def resolved_cap(self, n: int) -> float | None:
         """:attr:`cap` for states of dimension ``n`` (``None``: off)."""

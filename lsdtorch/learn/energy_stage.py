@@ -4,7 +4,9 @@
 
 1. **bases** -- one bowl and a grid of Gaussian RBFs over the workspace (eq. 10);
 2. **objective** -- position tracking ``J^lp`` (eq. 12) and direction following ``J^ld``
-   (eq. 13), mixed by ``alpha`` (eq. 14);
+   (eq. 13), mixed by ``alpha`` (eq. 14), and the flow term ``J^lf`` (not in the paper):
+   ``V`` falls along the nearest demonstration's direction around it too
+   (:func:`flow_rows`);
 3. **constraints from the start** -- ``V(0) = 0`` (eq. 2), ``grad V(0) = 0`` and a positive
    bowl weight;
 4. **search and cut** -- :class:`EnergySearch` finds every violation of eqs. (3)-(4) (and
@@ -30,7 +32,14 @@ from .data_bases import data_bases, near_search, weight_cap_cuts
 from .problem import Problem, budget_spacing, obstacle_infeasibility, unit
 from .qp import ConstraintGeneration, Cuts, StageReport, evaluation_count, least_squares
 
-__all__ = ["EnergySearch", "EnergyStage", "energy_bases", "energy_objective", "fit_energy_stage"]
+__all__ = [
+    "EnergySearch",
+    "EnergyStage",
+    "energy_bases",
+    "energy_objective",
+    "fit_energy_stage",
+    "flow_rows",
+]
 
 
 def fit_energy_stage(problem: Problem) -> tuple[Energy, StageReport]:
@@ -108,7 +117,8 @@ def energy_bases(problem: Problem) -> GaussianRBF:
 
 
 def energy_objective(problem: Problem, energy: Energy) -> tuple[np.ndarray, np.ndarray]:
-    """``alpha J^lp + (1 - alpha) J^ld`` (eqs. 12-14) as the QP's ``(P, q)``."""
+    """``alpha J^lp + (1 - alpha) (J^ld + flow J^lf)`` (eqs. 12-14 and :func:`flow_rows`)
+    as the QP's ``(P, q)``."""
     c = problem.config
     u, ok = unit(problem.near_points - problem.objective_points)
     R_lp = -energy.grad_features_along(
@@ -116,13 +126,40 @@ def energy_objective(problem: Problem, energy: Energy) -> tuple[np.ndarray, np.n
     )  # -grad V . (near(x) - x) / |...|
     vhat, okd = unit(problem.xi_dot)
     R_ld = -energy.grad_features_along(problem.xi[okd], vhat[okd])  # -grad V . xi_dot / |xi_dot|
-    return least_squares(
-        [
-            (R_lp, torch.full((len(R_lp),), c.energy.beta, dtype=torch.float64), c.energy.alpha),
-            (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.energy.alpha),
-        ],
-        c.energy.ridge,
-    )
+    terms = [
+        (R_lp, torch.full((len(R_lp),), c.energy.beta, dtype=torch.float64), c.energy.alpha),
+        (R_ld, torch.ones(len(R_ld), dtype=torch.float64), 1 - c.energy.alpha),
+    ]
+    flow = c.energy.resolved_flow(problem.demos.n)
+    if flow > 0:
+        R_lf, t_lf = flow_rows(problem, energy)
+        terms.append((R_lf, t_lf, flow * (1 - c.energy.alpha)))
+    return least_squares(terms, c.energy.ridge)
+
+
+def flow_rows(problem: Problem, energy: Energy) -> tuple[torch.Tensor, torch.Tensor]:
+    """The flow term ``J^lf``: ``-grad V(x) . xi_dot(p) / |xi_dot(p)| = 1`` at the
+    objective points ``x``, ``p`` the nearest demonstration point, each row weighted by
+    ``exp(-d^2 / (2 r^2))`` in the squared residual (``d = |x - p|``, ``r`` =
+    ``energy.flow_radius`` times the workspace's longest side).  Returns the rows
+    ``(N, K + 1)`` and their targets ``(N,)``, both scaled by the weight's square root.
+
+    ``J^ld`` (eq. 13) asks ``V`` to fall along the demonstrations only *on* them, and
+    ``J^lp`` (eq. 12) asks it to fall *towards* them around them; between the two, ``V``
+    off the demonstrations is mostly the bowl, and a start a few millimetres beside them
+    (where the demonstrations move away from the goal) has no descending path along them:
+    its flow cuts across to the goal.  ``J^lf`` carries the demonstrated direction into
+    the band around them, so a new start follows the demonstrated approach (LASA-30,
+    one demonstration held out: ``docs/benchmarks.md``, "The flow term").
+    """
+    c = problem.config
+    x = problem.objective_points
+    idx = problem.nearest(x)
+    direction, ok = unit(problem.xi_dot[idx])
+    d = (x[ok] - problem.xi[idx[ok]]).norm(dim=-1) / (c.energy.flow_radius * problem.length)
+    root = torch.exp(-0.25 * d**2)
+    R = -energy.grad_features_along(x[ok], direction[ok]) * root[:, None]
+    return R, root
 
 
 def origin_constraints(
