@@ -457,14 +457,14 @@ def test_a_refined_policy_that_fails_the_verification_gives_way_to_the_plain_fit
     assert "plain fit kept" in rep.summary()
 
 
-def test_choose_length_never_picks_a_length_worse_than_plain_on_a_fold():
+def test_choose_length_never_picks_a_length_worse_than_plain_on_a_demonstration():
     ratios = np.array(
         [
-            [1.0, 1.0, 0.70, 0.60, 0.90],  # fold 0
-            [1.0, 1.0, 1.02, 0.95, 0.97],  # fold 1: the second length raises it
+            [1.0, 1.0, 0.70, 0.60, 0.90],  # held-out demonstration 0
+            [1.0, 1.0, 1.02, 0.95, 0.97],  # demonstration 1: the second length raises it
         ]
     )
-    assert refine_module.choose_length(ratios) == 3  # lowest mean where every fold <= 1
+    assert refine_module.choose_length(ratios) == 3  # lowest mean where every row <= 1
     assert refine_module.choose_length(ratios[:, :3]) == 0  # only a worse one: plain
     assert refine_module.choose_length(np.ones((2, 4))) == 0  # ties: the shortest
     with pytest.raises(ConfigError, match="refinement.folds: expected 0 .* got 1"):
@@ -472,9 +472,9 @@ def test_choose_length_never_picks_a_length_worse_than_plain_on_a_fold():
 
 
 def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
-    """Four demonstrations, two folds: whatever length is chosen has, on each fold, a
-    held-out SEA no higher than the plain fit's -- and the chosen policy's own held-out
-    SEA on each fold is what the report says."""
+    """Four demonstrations, two folds: whatever length is chosen has, on each held-out
+    demonstration, a SEA no higher than the plain fit's -- and the chosen policy's own
+    held-out SEA is what the report says."""
     d = load_lasa("Worm")
     demos = Demonstrations(
         [p[::10] + d.goal for p in d.positions[:4]],
@@ -487,9 +487,11 @@ def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
     rep = r.refinement
     assert len(rep.held_out) == 2
     assert [h["held_out"] for h in rep.held_out] == [[0, 2], [1, 3]]
-    ratios = np.array([h["ratio"] for h in rep.held_out])
-    assert ratios.shape == (2, 1 + 1 + 6)
+    ratios = np.array([c for h in rep.held_out for c in h["demonstrations"]])
+    assert ratios.shape == (4, 1 + 1 + 6)  # one row per held-out demonstration
     np.testing.assert_array_equal(ratios[:, 0], 1.0)
+    for h in rep.held_out:  # each fold's mean SEA ratio, from its demonstrations' areas
+        assert len(h["ratio"]) == 1 + 1 + 6 and len(h["demonstrations"]) == 2
     j = refine_module.choose_length(ratios)
     assert (ratios[:, j] <= 1.0).all()
     if j == 0:

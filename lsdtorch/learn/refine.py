@@ -598,11 +598,12 @@ def held_out_schedule(
     energy steps, then ``refinement.iterations`` controller iterations) runs on the trajectory loss of
     the other folds' demonstrations, and the benchmark's SEA of the fold's own
     (full-resolution Euler reproductions) is scored for the plain fit and after every
-    iteration (the best iterate so far on the loss).  The length chosen has the lowest
-    mean ratio of held-out SEA to the plain fit's over the folds among those where no
-    fold's ratio exceeds 1 -- so it is never one whose held-out SEA exceeds the plain
-    fit's; none: the plain fit.  The curves go into
-    :attr:`RefineReport.held_out`."""
+    iteration (the best iterate so far on the loss), demonstration by demonstration.  The
+    length chosen has the lowest mean ratio of held-out SEA to the plain fit's over the
+    held-out demonstrations among those where no demonstration's ratio exceeds 1 -- so it
+    is never one that raises the SEA of any demonstration it did not see; none: the
+    plain fit.  The curves (per fold, ``"ratio"``, and per demonstration,
+    ``"demonstrations"``) go into :attr:`RefineReport.held_out`."""
     c = problem.config
     demos = problem.demos
     folds = [list(range(j, demos.n_demos, c.refinement.folds)) for j in range(c.refinement.folds)]
@@ -618,7 +619,9 @@ def held_out_schedule(
         train = [k for k in range(demos.n_demos) if k not in held]
         loss = TrajectoryLoss(demos.subset(train), c.refinement.stride)
         score = TrajectoryLoss(demos.subset(held), stride=1, scheme="euler")
-        before = float(_timed(report, lambda s=score: s.run(policy).values[0]))
+        plain_run = _timed(report, lambda s=score: s.run(policy))
+        before = float(plain_run.values[0])
+        before_each = score.areas(plain_run.trajectory)[0]  # (held,)
         fold_report = RefineReport()
         trace: list[torch.Tensor] = []
         fold_policy, *_ = _refine(
@@ -636,35 +639,46 @@ def held_out_schedule(
         )
         report._absorb(fold_report)
         thetas = torch.stack(trace)
-        after = _timed(report, lambda s=score, p=fold_policy, t=thetas: s.run(p, t).values)
-        curve = [1.0] + [float(a) / max(before, 1e-300) for a in after]
-        # a fold whose SQP stopped early keeps its last iterate for the later lengths
-        curve += [curve[-1]] * (c.refinement.iterations + 2 - len(curve))
-        ratios.append(curve)
-        report.held_out.append({"held_out": held, "sea_plain": before * area, "ratio": curve})
-    r = np.array(ratios)  # (folds, 1 + 1 + refine): plain, after the energy steps, iterations
+        run = _timed(report, lambda s=score, p=fold_policy, t=thetas: s.run(p, t))
+        after, after_each = run.values, score.areas(run.trajectory)  # (T,), (T, held)
+        length = c.refinement.iterations + 2  # plain, after the energy steps, iterations
+        curve = _curve(after, before, length)
+        each = [_curve(after_each[:, i], float(before_each[i]), length) for i in range(len(held))]
+        ratios += each
+        report.held_out.append(
+            {"held_out": held, "sea_plain": before * area, "ratio": curve, "demonstrations": each}
+        )
+    r = np.array(ratios)  # (held-out demonstrations, 1 + 1 + refine)
     j = choose_length(r)
     mean, worst = r.mean(0), r.max(0)
     report.held_out_ratio = float(mean[j])
     if j == 0:
         report.held_out_message = (
-            f"{len(folds)} folds: no refinement length lowered the held-out SEA on every fold "
-            f"(best mean ratio {float(mean[1:].min()):.3f}); kept the plain fit"
+            f"{len(folds)} folds: no refinement length lowered the held-out SEA of every "
+            f"held-out demonstration (best mean ratio {float(mean[1:].min()):.3f}); kept the plain fit"
         )
         return -1, 0
     iterations = j - 1
     report.held_out_message = (
         f"{len(folds)} folds chose {c.refinement.energy_steps} energy steps and {iterations} of "
         f"{c.refinement.iterations} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
-        f"worst fold {worst[j]:.3f} x)"
+        f"worst demonstration {worst[j]:.3f} x)"
     )
     return c.refinement.energy_steps, iterations
 
 
+def _curve(after: torch.Tensor, before: float, length: int) -> list[float]:
+    """Held-out SEA ratios ``[1, after / before...]``, padded to ``length`` with the last
+    (a fold whose SQP stopped early keeps its last iterate for the later lengths)."""
+    curve = [1.0] + [float(a) / max(before, 1e-300) for a in after]
+    return curve + [curve[-1]] * (length - len(curve))
+
+
 def choose_length(ratios: np.ndarray) -> int:
-    """The column of ``ratios`` ``(folds, lengths)`` (held-out SEA over the plain fit's;
-    column 0 the plain fit, all ones) with the lowest mean among those where no fold
-    exceeds 1; the first on a tie, so the shortest.  ``0`` when none is below 1."""
+    """The column of ``ratios`` ``(held-out demonstrations, lengths)`` (each one's SEA
+    over the plain fit's; column 0 the plain fit, all ones) with the lowest mean among
+    those where no row exceeds 1; the first on a tie, so the shortest.  ``0`` when none
+    is below 1."""
     r = np.asarray(ratios, dtype=float)
     allowed = np.array((r <= 1.0).all(0))
     allowed[0] = True
