@@ -446,7 +446,8 @@ class RefinementConfig(_Section):
         chosen on held-out demonstrations: dealt into this many folds, the refinement run
         on the others' loss and scored on each fold's own
         (:func:`~lsdtorch.learn.refine.held_out_schedule`), the length with the lowest
-        mean held-out SEA kept if it lowers it on every fold, else the plain fit; then the
+        mean held-out SEA kept if it raises the SEA of no held-out demonstration, else the
+        plain fit; then the
         refinement runs on all demonstrations for that long.  ``0``: no selection (it fits
         the demonstrations it sees; on new starts it can do worse than the plain fit).
     """
