@@ -197,21 +197,9 @@ class DescentLaw(nn.Module):
                 "parameters: expected a LawParameters or the fields as keywords, got "
                 f"{type(parameters).__name__}" + (" and keywords" if fields else "")
             )
-        p = parameters
-        values = {
-            "sigma": float(p.sigma),
-            "descent_cap": _off(p.descent_cap, math.inf),
-            "min_descent_speed": _off(p.min_descent_speed, 0.0),
-            "min_descent_radius": float(p.min_descent_radius),
-            "rate": float(p.rate),
-            "rate_speed": _off(p.rate_speed, math.inf),
-            "max_speed": _off(p.max_speed, math.inf),
-            "dt": _off(p.dt, 0.0),
-            "escape_speed": float(p.escape_speed),
-            "stationary_tol": float(p.stationary_tol),
-            "goal_radius": float(p.goal_radius),
-        }
-        for name, value in values.items():
+        for name in self.PARAMETERS:  # a bound that is off: its _OFF value
+            value = getattr(parameters, name)
+            value = _off(value, _OFF[name]) if name in _OFF else float(value)
             self.register_buffer(name, torch.tensor(value, dtype=torch.float64))
 
     def hyperparameters(self) -> LawParameters:
