@@ -40,10 +40,11 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/lsdtorch bench lasa --method lsd-iqp --jobs 1 --json outputs/bench/lsd-iqp.json --save-dir outputs/policies
 
-# The refined headline row of docs/benchmarks.md (two motions at a time, one per core).
+# The refined row of docs/benchmarks.md, "A refinement that generalises" (two motions at a
+# time, one per core).
 bench-refined: $(STAMP)
-	OMP_NUM_THREADS=1 $(VENV)/bin/lsdtorch bench lasa --method lsd-iqp --jobs 2 --seed 0 --no-latency --no-dtw \
-		--set refinement.iterations=20 --set refinement.energy_steps=1 --set refinement.stride=16 --json outputs/bench/lsd-iqp-refined.json
+	OMP_NUM_THREADS=1 $(VENV)/bin/lsdtorch bench lasa --method lsd-iqp --jobs 2 --seed 0 --no-latency --no-dtw --quiet \
+		--set refinement.iterations=10 --json outputs/bench/lsd-iqp-refined.json
 
 # The documentation site (mkdocs.yml): guides + the API reference from the docstrings, offline;
 # --strict turns every warning (a broken link, a docstring mkdocstrings cannot parse) into an

@@ -99,7 +99,12 @@ def test_every_old_name_maps_to_a_setting_with_the_same_default():
     sectioned = {k for k in settings if "." in k}
     assert covered <= sectioned
     # every section setting had a flat name before, but those added since the sections
-    assert sectioned - covered == {"energy.flow", "energy.flow_radius"}
+    assert sectioned - covered == {
+        "energy.flow",
+        "energy.flow_radius",
+        "refinement.tolerance",
+        "refinement.start_offset",
+    }
 
 
 def test_the_settings_command_lists_every_setting_with_its_default(capsys):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import doctest
+import math
 import warnings
 
 import numpy as np
@@ -54,8 +55,11 @@ def test_refinement_lowers_the_loss_and_reports_it(fits):
     rep = refined.refinement
     assert plain.refinement is None
     assert rep.loss_after < 0.97 * rep.loss_before, rep.summary()
-    # the reported losses are the loss of the policies (data units squared)
-    loss = TrajectoryLoss(_problem(demos, refined).demos, stride=5)
+    # the reported losses are the loss of the policies (data units squared), the offset
+    # starts' rows included
+    offset = refined.config.refinement.start_offset
+    assert offset == 0.5
+    loss = TrajectoryLoss(_problem(demos, refined).demos, stride=5, start_offset=offset)
     area = float(refined.policy.frame.length) ** 2
     with torch.no_grad():
         before = float(loss(plain.policy)) * area
@@ -457,18 +461,57 @@ def test_a_refined_policy_that_fails_the_verification_gives_way_to_the_plain_fit
     assert "plain fit kept" in rep.summary()
 
 
-def test_choose_length_never_picks_a_length_worse_than_plain_on_a_demonstration():
+def test_choose_length_never_picks_a_length_worse_than_plain_on_average():
     ratios = np.array(
         [
-            [1.0, 1.0, 0.70, 0.60, 0.90],  # held-out demonstration 0
-            [1.0, 1.0, 1.02, 0.95, 0.97],  # demonstration 1: the second length raises it
+            [1.0, 1.0, 0.70, 0.60, 0.90, 0.30],  # held-out demonstration 0
+            [1.0, 1.0, 1.02, 0.95, 0.97, 1.10],  # demonstration 1: lengths 2 and 5 raise it
         ]
     )
-    assert refine_module.choose_length(ratios) == 3  # lowest mean where every row <= 1
-    assert refine_module.choose_length(ratios[:, :3]) == 0  # only a worse one: plain
-    assert refine_module.choose_length(np.ones((2, 4))) == 0  # ties: the shortest
+    # tolerance 1: lowest mean among the lengths that raise no demonstration
+    assert refine_module.choose_length(ratios, 1.0) == 3
+    assert refine_module.choose_length(ratios[:, :3], 1.0) == 0  # only a worse one: plain
+    assert refine_module.choose_length(np.ones((2, 4)), 1.0) == 0  # ties: the shortest
+    # a demonstration may lose up to the tolerance if the mean falls most (5: mean 0.70)
+    assert refine_module.choose_length(ratios, 1.05) == 3  # 5 raises one by 1.1x
+    assert refine_module.choose_length(ratios, 1.2) == 5
+    lose_on_average = np.array([[1.0, 0.9], [1.0, 1.15]])  # one within 1.2x, mean 1.025
+    assert refine_module.choose_length(lose_on_average, 1.2) == 0
+    assert refine_module.choose_length(np.array([[1.0, 0.8], [1.0, 1.15]]), 1.2) == 1
     with pytest.raises(ConfigError, match="refinement.folds: expected 0 .* got 1"):
         FitConfig(**{"refinement.folds": 1})
+    with pytest.raises(ConfigError, match="refinement.tolerance: expected a number >= 1, got 0.9"):
+        FitConfig(**{"refinement.tolerance": 0.9})
+    with pytest.raises(ConfigError, match="refinement.tolerance: expected a positive number"):
+        FitConfig(**{"refinement.tolerance": math.inf})
+    with pytest.raises(ConfigError, match="refinement.start_offset: expected a non-negative"):
+        FitConfig(**{"refinement.start_offset": -0.5})
+
+
+def test_the_loss_rolls_out_from_starts_beside_the_demonstrations():
+    """``start_offset``: two more rows per demonstration, its own points from its start
+    moved that fraction towards and away from the nearest other start; the rows of the
+    demonstrations' own starts are the loss without offset."""
+    demos = load_lasa("Angle").subset([0, 1, 4])
+    plain = TrajectoryLoss(demos, stride=20)
+    loss = TrajectoryLoss(demos, stride=20, start_offset=0.5)
+    assert loss.xi.shape == (9,) + tuple(plain.xi.shape[1:])
+    torch.testing.assert_close(loss.xi[:3], plain.xi, rtol=0.0, atol=0.0)
+    torch.testing.assert_close(loss.xi[3:, 1:], plain.xi[:, 1:].repeat(2, 1, 1), rtol=0.0, atol=0.0)
+    torch.testing.assert_close(loss.dt, plain.dt.repeat(3, 1), rtol=0.0, atol=0.0)
+    start = plain.xi[:, 0]
+    for i in range(3):
+        gaps = [(float((start[j] - start[i]).norm()), j) for j in range(3) if j != i]
+        near = start[min(gaps)[1]]
+        torch.testing.assert_close(loss.xi[3 + i, 0], start[i] + 0.5 * (near - start[i]))
+        torch.testing.assert_close(loss.xi[6 + i, 0], start[i] - 0.5 * (near - start[i]))
+    # the demonstrations themselves score 0 from their own starts, not from the moved ones
+    areas = loss.areas(loss.xi)
+    torch.testing.assert_close(areas[:3], torch.zeros(3, dtype=F64), rtol=0.0, atol=0.0)
+    single = TrajectoryLoss(demos.subset([0]), stride=20, start_offset=0.5)
+    assert single.xi.shape == plain.xi[:1].shape  # one demonstration: nothing to offset by
+    with pytest.raises(ConfigError, match="start_offset: expected a non-negative number"):
+        TrajectoryLoss(demos, start_offset=-1.0)
 
 
 def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
@@ -492,11 +535,38 @@ def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
     np.testing.assert_array_equal(ratios[:, 0], 1.0)
     for h in rep.held_out:  # each fold's mean SEA ratio, from its demonstrations' areas
         assert len(h["ratio"]) == 1 + 1 + 6 and len(h["demonstrations"]) == 2
-    j = refine_module.choose_length(ratios)
-    assert (ratios[:, j] <= 1.0).all()
+    j = refine_module.choose_length(ratios, r.config.refinement.tolerance)
+    assert (ratios[:, j] <= r.config.refinement.tolerance).all()
+    assert j == 0 or ratios[:, j].mean() < 1.0  # never worse than the plain fit on average
     if j == 0:
         assert not rep.kept and "kept the plain fit" in rep.message
     else:
         assert rep.held_out_ratio == pytest.approx(ratios[:, j].mean())
         assert f"{j - 1} of 6 controller iterations" in rep.message
     assert r.verified, r.summary()
+
+
+def test_the_refinement_from_offset_starts_keeps_a_new_start_on_its_path():
+    """LASA Saeghe without demonstration 0, which starts beyond all the others: refined
+    from the demonstrations' own starts only (``start_offset=0``) the field fits the six
+    (in sample far below the plain fit) and sends the new start far off its path; with
+    the offset starts (the default 0.5) the refined fit still gains in sample and stays
+    near the plain fit's SEA on the held-out demonstration (measured: plain 172.6 mm²,
+    offset 0.5: 181.9, offset 0: 924.5)."""
+    demos = load_lasa("Saeghe")
+    train, held = demos.subset(list(range(1, demos.n_demos))), demos.subset([0])
+
+    def held_and_in_sample(**kw):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = fit(train, verbose=False, **kw)
+        assert r.verified, r.summary()
+        return score(r.policy, held, dtw=False).sea, score(r.policy, train, dtw=False).sea
+
+    plain_held, plain_in = held_and_in_sample()
+    offset_held, offset_in = held_and_in_sample(**{"refinement.iterations": 10})
+    bare_held, bare_in = held_and_in_sample(
+        **{"refinement.iterations": 10, "refinement.start_offset": 0.0}
+    )
+    assert bare_in < 0.8 * plain_in and bare_held > 2.0 * plain_held  # over-fitted
+    assert offset_in < 0.8 * plain_in and offset_held < 1.1 * plain_held

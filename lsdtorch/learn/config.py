@@ -431,9 +431,10 @@ class RefinementConfig(_Section):
     iterations : int
         SQP iterations on the controller weights against the swept error area of
         differentiable coarse-grid rollouts, ``f(0) = 0`` and every stage-2 row kept.
-        ``0``: off (the plain fit).  ``20`` with ``energy_steps=1``: LASA mean SEA in
-        sample 121.9 -> 76.7 mm² (``docs/benchmarks.md``); a refined policy that fails the
-        verification gives way to the plain fit when that one passes.
+        ``0``: off (the plain fit).  ``10`` (with the held-out selection and the offset
+        starts below): LASA mean SEA 119.0 -> 113.9 mm², held out 189.1 -> 179.3
+        (``docs/benchmarks.md``, "A refinement that generalises"); a refined policy that
+        fails the verification gives way to the plain fit when that one passes.
     energy_steps : int
         Energy steps before the controller's: QPs on the trajectory loss under the
         stage-1 cut set, with the stage-1 search re-run after each, then stage 2
@@ -446,10 +447,23 @@ class RefinementConfig(_Section):
         chosen on held-out demonstrations: dealt into this many folds, the refinement run
         on the others' loss and scored on each fold's own
         (:func:`~lsdtorch.learn.refine.held_out_schedule`), the length with the lowest
-        mean held-out SEA kept if it raises the SEA of no held-out demonstration, else the
-        plain fit; then the
+        mean held-out SEA ratio kept if that mean is below 1 and no held-out
+        demonstration's ratio exceeds ``tolerance``, else the plain fit; then the
         refinement runs on all demonstrations for that long.  ``0``: no selection (it fits
         the demonstrations it sees; on new starts it can do worse than the plain fit).
+    tolerance : float
+        The held-out selection's bound on any one held-out demonstration's SEA ratio
+        (refined over plain; the mean must be below 1 whatever this is).  ``1``: no
+        held-out demonstration may lose at all (the rule before 24 Dec 2026; with
+        ``start_offset=0.5`` it keeps the plain fit in 88 of 90 LASA held-out folds).
+    start_offset : float
+        The loss also rolls out from each demonstration's start moved this fraction of
+        the way towards, and as far away from, the nearest other demonstration's start,
+        scored against that demonstration's points: the refined field must bring starts
+        beside the demonstrated ones onto the demonstrated path, not only retrace the
+        demonstrations from their own starts.  ``0``: the demonstrations' starts only
+        (the loss before 24 Dec 2026; held out on LASA it over-fits, Saeghe 3.8x the
+        plain fit's SEA).
     """
 
     NAME: ClassVar[str] = "refinement"
@@ -457,10 +471,18 @@ class RefinementConfig(_Section):
     energy_steps: int = 0
     stride: int = 16
     folds: int = 2
+    tolerance: float = 1.2
+    start_offset: float = 0.5
 
     def __post_init__(self) -> None:
         self._positive("iterations", "energy_steps", "folds", integer=True, allow_zero=True)
         self._positive("stride", integer=True)
+        self._positive("start_offset", allow_zero=True)
+        self._positive("tolerance")  # a finite number
+        if self.tolerance < 1.0:
+            raise ConfigError(
+                f"refinement.tolerance: expected a number >= 1, got {self.tolerance!r}"
+            )
         if self.folds == 1:
             raise ConfigError(
                 "refinement.folds: expected 0 (no held-out selection) or at least 2 folds, got 1"

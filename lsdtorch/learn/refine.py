@@ -248,13 +248,20 @@ class TrajectoryLoss:
     ((1, 11, 2), 0.0)
     """
 
-    def __init__(self, demos: Demonstrations, stride: int = 16, scheme: str = "heun"):
+    def __init__(
+        self,
+        demos: Demonstrations,
+        stride: int = 16,
+        scheme: str = "heun",
+        start_offset: float = 0.0,
+    ):
         if not isinstance(demos, Demonstrations):
             raise ConfigError(
                 f"demos: expected lsdtorch.datasets.Demonstrations, got {type(demos).__name__}"
             )
         check_positive(stride, "stride", integer=True)
         check_choice(scheme, "scheme", SCHEMES)
+        check_positive(start_offset, "start_offset", allow_zero=True)
         self.scheme = scheme
         pts, steps = [], []
         for p, t in zip(demos.positions, demos.times, strict=True):
@@ -267,6 +274,25 @@ class TrajectoryLoss:
         self.xi = torch.stack([torch.cat([p, p[-1:].expand(T - len(p), -1)]) for p in pts])
         self.dt = torch.stack([torch.cat([s, s.new_zeros(T - 1 - len(s))]) for s in steps])
         self.mask = (self.dt > 0).to(self.xi.dtype)
+        if start_offset:
+            self._add_offset_starts(start_offset)
+
+    def _add_offset_starts(self, offset: float) -> None:
+        """Two more rows per demonstration: its points, from its start moved ``+offset``
+        and ``-offset`` of the way to the nearest other demonstration's start."""
+        if len(self.xi) < 2:
+            return  # one demonstration: no neighbour to measure the offset by
+        start = self.xi[:, 0]
+        gap = torch.cdist(start, start)
+        gap.fill_diagonal_(math.inf)
+        toward = start[gap.argmin(1)] - start  # (n_demos, n)
+        rows = [self.xi]
+        for sign in (1.0, -1.0):
+            moved = self.xi.clone()
+            moved[:, 0] = start + sign * offset * toward
+            rows.append(moved)
+        self.xi = torch.cat(rows)
+        self.dt, self.mask = self.dt.repeat(3, 1), self.mask.repeat(3, 1)
 
     def areas(self, zhat: torch.Tensor) -> torch.Tensor:
         """SEA of reproductions ``zhat`` ``(..., n_demos, n_steps, n)`` -> ``(..., n_demos)``:
@@ -506,7 +532,8 @@ def refine_policy(
         report.message = "held-out selection: " + report.held_out_message
         report.total_seconds = time.perf_counter() - t0
         return *plain, report
-    loss = TrajectoryLoss(problem.demos, c.refinement.stride)
+    offset = c.refinement.start_offset
+    loss = TrajectoryLoss(problem.demos, c.refinement.stride, start_offset=offset)
     policy, energy_report, controller_report, iterates = _refine(
         problem,
         frame,
@@ -600,8 +627,9 @@ def held_out_schedule(
     (full-resolution Euler reproductions) is scored for the plain fit and after every
     iteration (the best iterate so far on the loss), demonstration by demonstration.  The
     length chosen has the lowest mean ratio of held-out SEA to the plain fit's over the
-    held-out demonstrations among those where no demonstration's ratio exceeds 1 -- so it
-    is never one that raises the SEA of any demonstration it did not see; none: the
+    held-out demonstrations among those whose mean ratio is below 1 and where no
+    demonstration's ratio exceeds ``refinement.tolerance`` -- so it never raises the
+    held-out SEA on average, nor any one demonstration's past that tolerance; none: the
     plain fit.  The curves (per fold, ``"ratio"``, and per demonstration,
     ``"demonstrations"``) go into :attr:`RefineReport.held_out`."""
     c = problem.config
@@ -614,10 +642,11 @@ def held_out_schedule(
         )
         return -1, 0
     area = float(frame.length) ** 2
+    offset = c.refinement.start_offset
     ratios = []
     for held in folds:
         train = [k for k in range(demos.n_demos) if k not in held]
-        loss = TrajectoryLoss(demos.subset(train), c.refinement.stride)
+        loss = TrajectoryLoss(demos.subset(train), c.refinement.stride, start_offset=offset)
         score = TrajectoryLoss(demos.subset(held), stride=1, scheme="euler")
         plain_run = _timed(report, lambda s=score: s.run(policy))
         before = float(plain_run.values[0])
@@ -649,13 +678,14 @@ def held_out_schedule(
             {"held_out": held, "sea_plain": before * area, "ratio": curve, "demonstrations": each}
         )
     r = np.array(ratios)  # (held-out demonstrations, 1 + 1 + refine)
-    j = choose_length(r)
+    j = choose_length(r, c.refinement.tolerance)
     mean, worst = r.mean(0), r.max(0)
     report.held_out_ratio = float(mean[j])
     if j == 0:
         report.held_out_message = (
-            f"{len(folds)} folds: no refinement length lowered the held-out SEA of every "
-            f"held-out demonstration (best mean ratio {float(mean[1:].min()):.3f}); kept the plain fit"
+            f"{len(folds)} folds: no refinement length lowered the mean held-out SEA with every "
+            f"held-out demonstration within {c.refinement.tolerance:g} x its plain SEA "
+            f"(best mean ratio {float(mean[1:].min()):.3f}); kept the plain fit"
         )
         return -1, 0
     iterations = j - 1
@@ -674,13 +704,13 @@ def _curve(after: torch.Tensor, before: float, length: int) -> list[float]:
     return curve + [curve[-1]] * (length - len(curve))
 
 
-def choose_length(ratios: np.ndarray) -> int:
+def choose_length(ratios: np.ndarray, tolerance: float = 1.0) -> int:
     """The column of ``ratios`` ``(held-out demonstrations, lengths)`` (each one's SEA
     over the plain fit's; column 0 the plain fit, all ones) with the lowest mean among
-    those where no row exceeds 1; the first on a tie, so the shortest.  ``0`` when none
-    is below 1."""
+    those whose mean is below 1 and where no row exceeds ``tolerance``; the first on a
+    tie, so the shortest.  ``0`` (the plain fit) when there is none."""
     r = np.asarray(ratios, dtype=float)
-    allowed = np.array((r <= 1.0).all(0))
+    allowed = np.array((r <= tolerance).all(0)) & (r.mean(0) < 1.0)
     allowed[0] = True
     return int(np.argmin(np.where(allowed, r.mean(0), np.inf)))
 
