@@ -124,7 +124,8 @@ class RefineReport:
     Attributes
     ----------
     loss_before, loss_after : float
-        The trajectory loss (data units squared, mean over demonstrations) of the
+        The trajectory loss (data units squared, mean over its rollouts: the
+        demonstrations' starts and the offset starts, ``refinement.start_offset``) of the
         plain fit and of the kept iterate.
     sea_before, sea_refined : float
         The swept error area (data units squared, mean over demonstrations, the
@@ -154,7 +155,8 @@ class RefineReport:
         The held-out selection (:func:`held_out_schedule`), one entry per fold: the
         demonstrations held out (``held_out``), the plain fit's SEA on them
         (``sea_plain``, data units squared) and ``ratio``, their SEA over the plain fit's
-        for the plain fit, after the energy steps and after each controller iteration.
+        for the plain fit, after the energy steps and after each controller iteration
+        (``demonstrations``: the same, one curve per held-out demonstration).
     held_out_ratio : float
         The mean held-out ratio of the length chosen (``nan`` without the selection).
     held_out_message : str
@@ -200,6 +202,7 @@ class RefineReport:
             f"rollouts {self.rollout_seconds:.2f} s, QP {self.qp_seconds:.2f} s, "
             f"search {self.search_seconds:.2f} s, stage 2 {self.stage_seconds:.2f} s, "
             f"total {self.total_seconds:.2f} s"
+            + (f"; held-out selection: {self.held_out_message}" if self.held_out_message else "")
         )
 
     def _absorb(self, other: RefineReport) -> None:
