@@ -462,8 +462,8 @@ class RefinementConfig(_Section):
         scored against that demonstration's points: the refined field must bring starts
         beside the demonstrated ones onto the demonstrated path, not only retrace the
         demonstrations from their own starts.  ``0``: the demonstrations' starts only
-        (the loss before 24 Dec 2026; held out on LASA it over-fits, Saeghe 3.8x the
-        plain fit's SEA).
+        (the loss before 24 Dec 2026; held out on LASA it over-fits: Saeghe 3.8x the
+        plain fit's SEA over three folds).
     """
 
     NAME: ClassVar[str] = "refinement"

@@ -33,7 +33,10 @@ from each start, Heun steps (explicit trapezoid, two velocity evaluations) over 
 coarse grid, ``z' = z + h/2 (v(z) + v(z + h v(z)))``; and the SEA of those points
 against the kept demonstration points, with the benchmark's own quadrilateral areas
 (:func:`~lsdtorch.check.metrics.quad_areas`: shoelace, bow-ties as two lobes); mean over
-the demonstrations.  The benchmark integrates with Euler at every demonstration point;
+the demonstrations.  With ``refinement.start_offset`` (default 0.5) each demonstration
+is also rolled out from two starts beside its own (that fraction of the way towards and
+away from the nearest other start), against its own points: the field is refined to
+bring new starts onto the demonstrated path, not to retrace the demonstrations.  The benchmark integrates with Euler at every demonstration point;
 Heun on the coarse grid follows that trajectory far more closely than Euler on the same
 grid (LASA GShape, stride 16 vs Euler at stride 8: largest position error 0.9 vs 6.6 mm
 at about the same cost), so the loss tracks the score (GShape plain fit: loss 266.6,
@@ -230,14 +233,21 @@ class TrajectoryLoss:
     scheme : {"heun", "euler"}
         The integration steps: Heun (the loss, module docstring) or explicit Euler
         (with ``stride=1``, the benchmark's own reproduction: :func:`swept_areas`).
+    start_offset : float
+        ``0``: one rollout per demonstration, from its start.  Else two more per
+        demonstration (rows ``n_demos`` to ``3 n_demos``), from its start moved this
+        fraction of the way towards and away from the nearest other demonstration's
+        start, scored against its own points (``refinement.start_offset``; nothing to add
+        with one demonstration).
 
     Attributes
     ----------
-    xi : torch.Tensor, shape (n_demos, n_steps, n)
-        The kept points, padded by repeating the last (demonstrations of unequal length).
-    dt : torch.Tensor, shape (n_demos, n_steps - 1)
+    xi : torch.Tensor, shape (rows, n_steps, n)
+        The kept points, padded by repeating the last (demonstrations of unequal length);
+        ``xi[:, 0]`` the starts.  ``rows``: ``n_demos``, or ``3 n_demos`` with offset starts.
+    dt : torch.Tensor, shape (rows, n_steps - 1)
         Their time steps, 0 on the padding (the state stays put there).
-    mask : torch.Tensor, shape (n_demos, n_steps - 1)
+    mask : torch.Tensor, shape (rows, n_steps - 1)
         1 on real steps, 0 on the padding.
 
     Examples
