@@ -404,8 +404,9 @@ def _score(policy, demos, dtw):
 def _run_iqp(demos, row: ShapeResult, seed: int, overrides: dict, *, stability: bool):
     from .learn import FitConfig, fit
 
+    plain = {} if stability else {"refinement.iterations": 0}  # the unconstrained peer: eq. 19 only
     config = FitConfig().with_overrides(
-        {"seed": seed, **overrides, "verbose": False, "stability": stability}
+        {"seed": seed, **plain, **overrides, "verbose": False, "stability": stability}
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the row records the verdict and what failed

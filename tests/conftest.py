@@ -14,8 +14,10 @@ torch.set_num_threads(int(os.environ.get("LSDTORCH_TEST_THREADS", "2")))
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
-#: A small fit configuration: the same code paths as the default, a fraction of the work.
+#: A small fit configuration: the same code paths as the default, a fraction of the work,
+#: and the plain fit (the trajectory refinement has its own tests, tests/test_refine.py).
 SMALL = {
+    "refinement.iterations": 0,
     "energy.centers": 8,
     "controller.centers": 8,
     "verification.subdivision": 1,

@@ -46,8 +46,20 @@ def cli_run(tmp_path_factory):
 
 
 def _numbers(row: dict) -> dict:
-    """Everything in a row but the times."""
-    return {k: v for k, v in row.items() if not k.endswith("seconds") and k != "latency_ms_100k"}
+    """Everything in a row but the times (the refinement's in ``extra`` too); ``nan`` (no
+    refined loss: the held-out selection kept the plain fit) as a string, equal to itself
+    through JSON."""
+
+    def value(v):
+        if isinstance(v, dict):
+            return _numbers(v)
+        return "nan" if isinstance(v, float) and math.isnan(v) else v
+
+    return {
+        k: value(v)
+        for k, v in row.items()
+        if not k.endswith("seconds") and k != "latency_ms_100k"
+    }
 
 
 def test_cli_json_has_every_field(cli_run, capsys):

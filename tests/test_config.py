@@ -118,7 +118,7 @@ def test_the_settings_command_lists_every_setting_with_its_default(capsys):
         r[0] for r in rows if not r[3]
     ]
     by_name = {r[0]: r for r in rows}
-    assert by_name["refinement.iterations"][2] == 0 and by_name["grid.eps"][2] is None
+    assert by_name["refinement.iterations"][2] is None and by_name["grid.eps"][2] is None
     assert by_name["energy.ridge"][3].startswith("Tikhonov weight on the QP variables")
     assert main(["settings"]) == 0
     out = capsys.readouterr().out

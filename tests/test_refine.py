@@ -41,7 +41,7 @@ def fits():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         plain = fit(demos, **SMALL)
-        refined = fit(demos, **{"refinement.iterations": 4, "refinement.energy_steps": 1}, **SMALL)
+        refined = fit(demos, **{**SMALL, "refinement.iterations": 4, "refinement.energy_steps": 1})
     return demos, plain, refined
 
 
@@ -87,7 +87,7 @@ def test_refinement_in_metres_equals_millimetres(fits):
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        met = fit(metres, **{"refinement.iterations": 4, "refinement.energy_steps": 1}, **SMALL)
+        met = fit(metres, **{**SMALL, "refinement.iterations": 4, "refinement.energy_steps": 1})
     a, b = refined.refinement, met.refinement
     assert met.verified and refined.verified
     assert (b.kept, b.energy_accepted, b.iterations) == (a.kept, a.energy_accepted, a.iterations)
@@ -112,7 +112,7 @@ def test_a_refinement_that_raises_the_sea_keeps_the_plain_fit(fits, monkeypatch)
     monkeypatch.setattr(refine_module, "swept_areas", worse)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        kept = fit(demos, **{"refinement.iterations": 2}, **SMALL)
+        kept = fit(demos, **{**SMALL, "refinement.iterations": 2})
     rep = kept.refinement
     assert len(seen) == 1 + len(rep.sea_checked) and not rep.kept
     assert "kept the plain fit" in rep.message
@@ -141,7 +141,7 @@ def test_the_iterate_of_lowest_full_resolution_sea_is_kept(fits, monkeypatch):
     monkeypatch.setattr(refine_module, "swept_areas", first_lowest)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = fit(demos, **{"refinement.iterations": 6}, **SMALL)
+        r = fit(demos, **{**SMALL, "refinement.iterations": 6})
     rep = r.refinement
     assert len(rep.sea_checked) == 3 and len(seen) == 4, rep.sea_checked
     assert rep.kept and rep.sea_refined == 10.0
@@ -450,7 +450,7 @@ def test_a_refined_policy_that_fails_the_verification_gives_way_to_the_plain_fit
     monkeypatch.setattr(fit_module, "verify_policy", verify)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = fit(demos, **{"refinement.iterations": 2}, **SMALL)
+        result = fit(demos, **{**SMALL, "refinement.iterations": 2})
     assert len(seen) == 2 and seen[0] is not seen[1]
     assert result.verified and result.policy is seen[1]
     rep = result.refinement
@@ -563,10 +563,35 @@ def test_the_refinement_from_offset_starts_keeps_a_new_start_on_its_path():
         assert r.verified, r.summary()
         return score(r.policy, held, dtw=False).sea, score(r.policy, train, dtw=False).sea
 
-    plain_held, plain_in = held_and_in_sample()
-    offset_held, offset_in = held_and_in_sample(**{"refinement.iterations": 10})
+    plain_held, plain_in = held_and_in_sample(**{"refinement.iterations": 0})
+    offset_held, offset_in = held_and_in_sample()  # the default: 10 iterations, offset 0.5
     bare_held, bare_in = held_and_in_sample(
         **{"refinement.iterations": 10, "refinement.start_offset": 0.0}
     )
     assert bare_in < 0.8 * plain_in and bare_held > 2.0 * plain_held  # over-fitted
     assert offset_in < 0.8 * plain_in and offset_held < 1.1 * plain_held
+
+
+def test_the_default_refines_in_the_plane_without_obstacles():
+    """``refinement.iterations=None`` (the default): 10 in the plane, 0 in 3-D or with
+    obstacles; a number given is kept as given; ``0`` is the fast option, the plain fit."""
+    default = FitConfig().refinement
+    assert default.iterations is None
+    assert default.resolved_iterations(2) == 10 and default.on(2)
+    assert default.resolved_iterations(3) == 0 and not default.on(3)
+    assert default.resolved_iterations(2, obstacles=True) == 0
+    fast = FitConfig(**{"refinement.iterations": 0}).refinement
+    assert fast.resolved_iterations(2) == 0 and not fast.on(2)
+    assert FitConfig(**{"refinement.iterations": 4}).refinement.resolved_iterations(3) == 4
+    demos = _short()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        small = {k: v for k, v in SMALL.items() if k != "refinement.iterations"}
+        refined = fit(demos, **small)
+        plain = fit(demos, **{**small, "refinement.iterations": 0})
+    assert refined.refinement is not None and plain.refinement is None
+    assert refined.config.refinement.iterations is None  # the user's setting, as given
+    assert "controller iterations" in refined.refinement.summary() or (
+        "kept the plain fit" in refined.refinement.summary()
+    )
+    assert refined.verified and plain.verified

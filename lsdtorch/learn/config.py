@@ -10,7 +10,7 @@ fit it concerns:
 ``controller``            stage 2: the controller's basis, objective and descent (eqs. 15-19)
 ``law``                   the fitted policy's runtime descent law (rate, floor, speed bound)
 ``verification``          the independent check of the fitted policy
-``refinement``            the trajectory-level refinement (off by default)
+``refinement``            the trajectory-level refinement (on in the plane without obstacles)
 ========================  ==================================================================
 
 plus a few choices of the whole fit (``axes``, ``stability``, ``obstacle_margin``,
@@ -424,17 +424,21 @@ class VerificationConfig(_Section):
 
 @dataclass(frozen=True)
 class RefinementConfig(_Section):
-    """The trajectory-level refinement (:mod:`lsdtorch.learn.refine`), off by default.
+    """The trajectory-level refinement (:mod:`lsdtorch.learn.refine`); by default on in
+    the plane without obstacles (:meth:`resolved_iterations`).
 
     Attributes
     ----------
-    iterations : int
+    iterations : int or None
         SQP iterations on the controller weights against the swept error area of
         differentiable coarse-grid rollouts, ``f(0) = 0`` and every stage-2 row kept.
-        ``0``: off (the plain fit).  ``10`` (with the held-out selection and the offset
-        starts below): LASA mean SEA 119.0 -> 113.9 mm², held out 189.1 -> 179.3
-        (``docs/benchmarks.md``, "A refinement that generalises"); a refined policy that
-        fails the verification gives way to the plain fit when that one passes.
+        ``0``: off, the plain fit (the fast option: a fifth of the learning time, and no
+        compile at the first fit on a machine).  ``None`` (default): 10 for states of
+        dimension ``n <= 2`` without obstacles, else 0 (:meth:`resolved_iterations`).
+        ``10`` (with the held-out selection and the offset starts below): LASA mean SEA
+        119.0 -> 113.9 mm², held out 189.1 -> 179.3 (``docs/benchmarks.md``, "A refinement
+        that generalises"); a refined policy that fails the verification gives way to the
+        plain fit when that one passes.
     energy_steps : int
         Energy steps before the controller's: QPs on the trajectory loss under the
         stage-1 cut set, with the stage-1 search re-run after each, then stage 2
@@ -467,7 +471,7 @@ class RefinementConfig(_Section):
     """
 
     NAME: ClassVar[str] = "refinement"
-    iterations: int = 0
+    iterations: int | None = None
     energy_steps: int = 0
     stride: int = 16
     folds: int = 2
@@ -488,10 +492,18 @@ class RefinementConfig(_Section):
                 "refinement.folds: expected 0 (no held-out selection) or at least 2 folds, got 1"
             )
 
-    @property
-    def on(self) -> bool:
-        """Whether the refinement runs at all."""
-        return bool(self.iterations or self.energy_steps)
+    def resolved_iterations(self, n: int, obstacles: bool = False) -> int:
+        """:attr:`iterations` for states of dimension ``n`` (with ``obstacles`` or not).
+
+        The default refines where it was measured to generalise: the plane, no
+        obstacles (the barrier's policies take the modules' slow path)."""
+        if self.iterations is not None:
+            return self.iterations
+        return 10 if n <= 2 and not obstacles else 0
+
+    def on(self, n: int, obstacles: bool = False) -> bool:
+        """Whether the refinement runs at all for states of dimension ``n``."""
+        return bool(self.resolved_iterations(n, obstacles) or self.energy_steps)
 
 
 #: The sections of :class:`FitConfig`, by name.

@@ -240,7 +240,9 @@ def fit(
         policy = stable_policy(problem, frame, energy, ctrl, sigma, cap)
         refinement = None
         plain = (policy, e_report, c_report)  # refine_policy leaves it as it was
-        if config.refinement.on and isinstance(policy.base, Controller):
+        if config.refinement.on(demos.n, obstacles is not None) and isinstance(
+            policy.base, Controller
+        ):
             policy, e_report, c_report, refinement = refine_policy(
                 problem, frame, policy, e_report, c_report, stable_policy
             )

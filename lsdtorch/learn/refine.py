@@ -534,7 +534,7 @@ def refine_policy(
     report = RefineReport()
     plain = (policy, energy_report, controller_report)
     report.sea_before = _timed(report, lambda: swept_areas(policy, problem, frame))[0]
-    energy_steps, iterations = c.refinement.energy_steps, c.refinement.iterations
+    energy_steps, iterations = c.refinement.energy_steps, _iterations(problem)
     if c.refinement.folds:
         energy_steps, iterations = held_out_schedule(
             problem, frame, policy, energy_report, controller_report, build, report
@@ -676,14 +676,14 @@ def held_out_schedule(
             loss,
             fold_report,
             c.refinement.energy_steps,
-            c.refinement.iterations,
+            _iterations(problem),
             trace,
         )
         report._absorb(fold_report)
         thetas = torch.stack(trace)
         run = _timed(report, lambda s=score, p=fold_policy, t=thetas: s.run(p, t))
         after, after_each = run.values, score.areas(run.trajectory)  # (T,), (T, held)
-        length = c.refinement.iterations + 2  # plain, after the energy steps, iterations
+        length = _iterations(problem) + 2  # plain, after the energy steps, iterations
         curve = _curve(after, before, length)
         each = [_curve(after_each[:, i], float(before_each[i]), length) for i in range(len(held))]
         ratios += each
@@ -704,10 +704,18 @@ def held_out_schedule(
     iterations = j - 1
     report.held_out_message = (
         f"{len(folds)} folds chose {c.refinement.energy_steps} energy steps and {iterations} of "
-        f"{c.refinement.iterations} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
+        f"{_iterations(problem)} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
         f"worst demonstration {worst[j]:.3f} x)"
     )
     return c.refinement.energy_steps, iterations
+
+
+def _iterations(problem: Problem) -> int:
+    """The controller iterations of ``problem``'s refinement (``refinement.iterations``
+    resolved for its dimension and obstacles)."""
+    return problem.config.refinement.resolved_iterations(
+        problem.demos.n, problem.obstacles is not None
+    )
 
 
 def _curve(after: torch.Tensor, before: float, length: int) -> list[float]:
