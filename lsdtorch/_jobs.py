@@ -18,7 +18,12 @@ mean the same in both:
     down what it started at the end.  On a cluster every node needs lsdtorch (and the
     data) installed; the function and the jobs travel pickled.
 
-Every job runs with ``threads`` torch threads (the caller's setting where ``None``), and
+Every job runs with ``threads`` torch threads (the caller's setting where ``None``); in a
+worker NumPy's BLAS gets the same count (its thread count moves the rounding of the
+refinement's linear algebra in the last bits): a process through ``OMP_NUM_THREADS``,
+``OPENBLAS_NUM_THREADS`` and ``MKL_NUM_THREADS`` set before it starts (BLAS reads them
+once, at import), a Ray task through the ``OMP_NUM_THREADS`` Ray sets to its CPUs;
+``jobs=1`` runs in this process with its own.  And
 ``setup`` (a picklable function without arguments, e.g. compiling kernels before any
 timing) runs once per worker process before its first job.  A job that raises ends the
 run with that exception.  The results are the same whichever backend ran them: each job
@@ -64,6 +69,15 @@ def _setup_once(setup: Callable[[], None] | None) -> None:
     if key not in _done_setups:
         setup()
         _done_setups.add(key)
+
+
+#: The variables BLAS libraries read their thread count from, once, at import.
+BLAS_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _blas_env(threads: int | None) -> dict[str, str]:
+    """The environment that gives a new worker ``threads`` BLAS threads (``{}``: its own)."""
+    return {} if threads is None else {k: str(threads) for k in BLAS_THREADS}
 
 
 def _init_process(threads: int | None, setup: Callable[[], None] | None) -> None:
@@ -168,19 +182,29 @@ def _map_processes(
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(
-        min(jobs, len(items)),
-        mp_context=mp.get_context("spawn"),
-        initializer=_init_process,
-        initargs=(threads, setup),
-    ) as pool:
-        futures = {pool.submit(fn, job): i for i, job in enumerate(items)}
-        try:
-            for fut in as_completed(futures):
-                yield futures[fut], fut.result()
-        finally:
-            for fut in futures:
-                fut.cancel()
+    env = _blas_env(threads)  # inherited by the workers it spawns, then put back
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        with ProcessPoolExecutor(
+            min(jobs, len(items)),
+            mp_context=mp.get_context("spawn"),
+            initializer=_init_process,
+            initargs=(threads, setup),
+        ) as pool:
+            futures = {pool.submit(fn, job): i for i, job in enumerate(items)}
+            try:
+                for fut in as_completed(futures):
+                    yield futures[fut], fut.result()
+            finally:
+                for fut in futures:
+                    fut.cancel()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _map_ray(
@@ -204,7 +228,7 @@ def _map_ray(
             )
         started = True
     try:
-        task = ray.remote(num_cpus=threads or 1)(_run_one)
+        task = ray.remote(num_cpus=threads or 1)(_run_one)  # Ray: OMP_NUM_THREADS = its CPUs
         fn_ref = ray.put(fn)
         pending: dict[Any, int] = {}
         queue = iter(enumerate(items))

@@ -13,6 +13,7 @@ import math
 
 import pytest
 import torch
+from rows import row_numbers
 
 from lsdtorch.bench import METHODS, BenchResult, bench, bench_shape, per_shape_fields
 from lsdtorch.cli import main
@@ -43,23 +44,6 @@ def cli_run(tmp_path_factory):
     ]
     rc = main(argv)
     return rc, json.loads(js.read_text()), policies
-
-
-def _numbers(row: dict) -> dict:
-    """Everything in a row but the times (the refinement's in ``extra`` too); ``nan`` (no
-    refined loss: the held-out selection kept the plain fit) as a string, equal to itself
-    through JSON."""
-
-    def value(v):
-        if isinstance(v, dict):
-            return _numbers(v)
-        return "nan" if isinstance(v, float) and math.isnan(v) else v
-
-    return {
-        k: value(v)
-        for k, v in row.items()
-        if not k.endswith("seconds") and k != "latency_ms_100k"
-    }
 
 
 def test_cli_json_has_every_field(cli_run, capsys):
@@ -105,7 +89,7 @@ def test_cli_saves_policies_following_the_contract(cli_run):
 def test_deterministic_for_fixed_seed(cli_run):
     _, data, _ = cli_run
     again = bench(["Line"], overrides=LIGHT_OVERRIDES, latency=False, verbose=False)
-    assert _numbers(again.to_dict()["shapes"][0]) == _numbers(data["shapes"][0])
+    assert row_numbers(again.to_dict()["shapes"][0]) == row_numbers(data["shapes"][0])
 
 
 def test_refined_row_carries_the_refinement(capsys):

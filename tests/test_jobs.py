@@ -18,19 +18,18 @@ from pathlib import Path
 
 import pytest
 import torch
+from rows import row_numbers
 
-from lsdtorch._jobs import map_jobs
+from lsdtorch._jobs import BLAS_THREADS, map_jobs
 from lsdtorch.bench import bench
 from lsdtorch.cli import main
 from lsdtorch.exceptions import ConfigError, MissingDependencyError
 
 ROOT = Path(__file__).resolve().parents[1]
 SHAPES = ["Line", "Multi_Models_1"]
-#: a small grid and a light verification: the code paths of the default, little work; the
-#: plain fit, bit for bit on every backend (the refinement's rounding differs between Ray
-#: workers and local processes at 1e-15 relative: not investigated yet)
+#: a small grid and a light verification: the code paths of the default (the refinement
+#: included), little work
 SMALL = {
-    "refinement.iterations": 0,
     "energy.centers": 8,
     "controller.centers": 8,
     "verification.subdivision": 1,
@@ -43,6 +42,10 @@ def _probe(x: int) -> tuple[int, int, int]:
     return x * x, torch.get_num_threads(), os.getpid()
 
 
+def _blas_threads(x: int) -> dict[str, str | None]:
+    return {k: os.environ.get(k) for k in BLAS_THREADS}
+
+
 def _fail(x: int) -> int:
     if x == 2:
         raise ConfigError("planted failure of job 2")
@@ -51,13 +54,6 @@ def _fail(x: int) -> int:
 
 def _setup() -> None:
     SETUPS.append(os.getpid())
-
-
-def _numbers(row) -> dict:
-    """A bench row without its times (the only thing allowed to differ between backends)."""
-    d = asdict(row)
-    d["extra"] = {k: v for k, v in d["extra"].items() if "seconds" not in k}
-    return {k: v for k, v in d.items() if not k.endswith("seconds") and k != "latency_ms_100k"}
 
 
 def test_here_runs_in_order_with_its_threads_and_restores_them():
@@ -77,6 +73,13 @@ def test_processes_give_every_result_once():
     assert [out[i][0] for i in range(5)] == [0, 1, 4, 9, 16]
     assert {r[1] for r in out.values()} == {1}
     assert os.getpid() not in {r[2] for r in out.values()}  # spawned workers
+
+
+def test_workers_get_the_jobs_thread_count_for_blas_and_the_caller_keeps_its_own():
+    before = {k: os.environ.get(k) for k in BLAS_THREADS}
+    out = dict(map_jobs(_blas_threads, [0, 1], jobs=2, threads=1))
+    assert all(env == dict.fromkeys(BLAS_THREADS, "1") for env in out.values()), out
+    assert {k: os.environ.get(k) for k in BLAS_THREADS} == before
 
 
 def test_a_failing_job_ends_the_run_with_its_error():
@@ -233,9 +236,11 @@ def test_ray_gives_the_results_of_local_processes(local_ray):
     assert [r.shape for r in on_ray.rows] == SHAPES
     assert all(r.error is None and r.verified for r in on_ray.rows)
     for a, b in zip(on_ray.rows, local.rows, strict=True):
-        assert _numbers(a) == _numbers(b)  # the same fits, bit for bit; only times differ
+        assert row_numbers(asdict(a)) == row_numbers(asdict(b))  # the same fits, bit for bit; only times differ
         assert math.isfinite(a.sea_mm2) and a.train_seconds > 0
     assert local_ray.is_initialized()  # a caller's Ray is used, not shut down
+    env = dict(map_jobs(os.getenv, ["OMP_NUM_THREADS"], backend="ray", jobs=1, threads=1))
+    assert env[0] == "1"  # Ray's, from the task's CPUs: BLAS as torch, one thread
 
 
 def test_ray_runs_the_generalisation_jobs_as_processes_do(local_ray):
