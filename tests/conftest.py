@@ -55,4 +55,3 @@ def fitted(name: str):
             )  # an unverified fit fails the tests
             _FITS[name] = fit(load_lasa(name), verbose=False)
     return _FITS[name]
-
