@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from types import ModuleType
 from typing import Any
 
@@ -182,10 +183,7 @@ def _map_processes(
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    env = _blas_env(threads)  # inherited by the workers it spawns, then put back
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
+    with _environment(_blas_env(threads)):  # inherited by the workers it spawns
         with ProcessPoolExecutor(
             min(jobs, len(items)),
             mp_context=mp.get_context("spawn"),
@@ -199,6 +197,15 @@ def _map_processes(
             finally:
                 for fut in futures:
                     fut.cancel()
+
+
+@contextmanager
+def _environment(env: dict[str, str]) -> Iterator[None]:
+    """``os.environ`` with ``env`` set, then put back as it was."""
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
     finally:
         for k, v in saved.items():
             if v is None:

@@ -591,7 +591,5 @@ def test_the_default_refines_in_the_plane_without_obstacles():
         plain = fit(demos, **{**small, "refinement.iterations": 0})
     assert refined.refinement is not None and plain.refinement is None
     assert refined.config.refinement.iterations is None  # the user's setting, as given
-    assert "controller iterations" in refined.refinement.summary() or (
-        "kept the plain fit" in refined.refinement.summary()
-    )
+    assert 0 < refined.refinement.iterations <= 10  # the resolved 10 ran (no held-out folds)
     assert refined.verified and plain.verified

@@ -655,7 +655,7 @@ def held_out_schedule(
         )
         return -1, 0
     area = float(frame.length) ** 2
-    offset = c.refinement.start_offset
+    offset, limit = c.refinement.start_offset, _iterations(problem)  # controller iterations
     ratios = []
     for held in folds:
         train = [k for k in range(demos.n_demos) if k not in held]
@@ -676,14 +676,14 @@ def held_out_schedule(
             loss,
             fold_report,
             c.refinement.energy_steps,
-            _iterations(problem),
+            limit,
             trace,
         )
         report._absorb(fold_report)
         thetas = torch.stack(trace)
         run = _timed(report, lambda s=score, p=fold_policy, t=thetas: s.run(p, t))
         after, after_each = run.values, score.areas(run.trajectory)  # (T,), (T, held)
-        length = _iterations(problem) + 2  # plain, after the energy steps, iterations
+        length = limit + 2  # plain, after the energy steps, iterations
         curve = _curve(after, before, length)
         each = [_curve(after_each[:, i], float(before_each[i]), length) for i in range(len(held))]
         ratios += each
@@ -704,7 +704,7 @@ def held_out_schedule(
     iterations = j - 1
     report.held_out_message = (
         f"{len(folds)} folds chose {c.refinement.energy_steps} energy steps and {iterations} of "
-        f"{_iterations(problem)} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
+        f"{limit} controller iterations (held-out SEA {mean[j]:.3f} x the plain fit's, "
         f"worst demonstration {worst[j]:.3f} x)"
     )
     return c.refinement.energy_steps, iterations
