@@ -84,31 +84,19 @@ def test_compiled_steps_equal_the_modules(scheme, law):
 
 @pytest.mark.parametrize("law", sorted(LAWS))
 @pytest.mark.parametrize("n, structure", [(2, "diagonal"), (3, "full")])
-def test_tangents_equal_autograd(law, n, structure):
-    """fused.jacobians: dv/dz equals autograd's through the modules, and dv/du turns an
-    adjoint into autograd's gradient in the controller weights (through features_along)."""
-    policy = _policy(n, structure, **LAWS[law])
+def test_the_adjoint_gradient_of_compiled_rollouts_on_every_law_branch(law, n, structure):
+    """Rollouts.gradient after the compiled rollout (its states, :func:`fused.adjoint`, the
+    modules' Jacobians by autograd) equals backpropagating through the modules' rollout,
+    on every branch of the law."""
+    policy = _policy(n, structure, gain=0.3, **LAWS[law])
+    loss = _loss(n)
     thetas, weights = _candidates(policy)
-    z = (torch.rand(300, n, generator=torch.Generator().manual_seed(5), dtype=F64) * 2 - 1) * 1.8
-    out = fused.jacobians(policy, z, thetas[1], weights[1])
-    if law == "escape everywhere":  # the escape's derivative is left to autograd
-        assert out is None
-        return
-    assert out is not None
-    dv_dz, dv_du, grad = out
-    x = z.clone().requires_grad_(True)
+    run = loss.run(policy, thetas, weights)
     theta = thetas[1].clone().requires_grad_(True)
-    adjoint = torch.randn(300, n, generator=torch.Generator().manual_seed(6), dtype=F64)
     with torch.enable_grad():
-        v = velocity(policy, x[None], theta[None], weights[1:2])[0]
-        rows = [torch.autograd.grad(v[:, i].sum(), x, retain_graph=True)[0] for i in range(n)]
-        (expected,) = torch.autograd.grad((v * adjoint).sum(), theta)
-    scale = float(dv_dz.abs().max())
-    torch.testing.assert_close(dv_dz, torch.stack(rows, 1), rtol=1e-10, atol=1e-12 * scale)
-    torch.testing.assert_close(grad, policy.energy_model.derivatives(z, weights[1])[1])
-    d = (dv_du * adjoint[:, :, None]).sum(1)
-    got = policy.base.features_along(z, d, grad).sum(0)
-    torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-12 * float(expected.abs().max()))
+        (expected,) = torch.autograd.grad(loss(policy, theta, weights[1]), theta)
+    scale = float(expected.abs().max())
+    torch.testing.assert_close(run.gradient(1), expected, rtol=1e-8, atol=1e-10 * scale)
 
 
 def test_a_non_finite_base_velocity_is_pure_descent():

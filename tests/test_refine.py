@@ -280,10 +280,10 @@ def test_rollout_gradients_match_finite_differences(fits):
 @pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "modules"])
 @pytest.mark.parametrize("scheme", ["heun", "euler"])
 def test_adjoint_gradient_equals_autograd_through_the_rollout(fits, scheme, compiled, monkeypatch):
-    """Rollouts.gradient (the adjoint of the steps, with the Jacobians of the compiled
-    tangents or of one batched pass through the modules) is the gradient of backpropagating
-    through every step, for any candidate of a batch, in the controller weights and in the
-    energy weights."""
+    """Rollouts.gradient (the adjoint of the steps, the Jacobians from one batched pass
+    through the modules, after a compiled rollout or the modules' own) is the gradient of
+    backpropagating through every step, for any candidate of a batch, in the controller
+    weights and in the energy weights."""
     if not compiled:
         from lsdtorch.models import fused
 

@@ -46,10 +46,11 @@ The gradients (:meth:`Rollouts.gradient`): the rollout runs with no graph and ke
 states it evaluated the velocity at; the adjoint of the Heun steps then needs the
 velocity's Jacobians there, and one vector-Jacobian product for the weights -- the gradient
 of backpropagating through every step, without a backward pass through hundreds of small
-steps, and only for the candidate the line search takes.  The runs and the controller's
-Jacobians come from the compiled map of :mod:`lsdtorch.models.fused` (the same numbers up
-to rounding, an order of magnitude faster); the energy's gradient, and any policy it does
-not support, from the modules under autograd (one batched evaluation at all the states).
+steps, and only for the candidate the line search takes.  The runs come from the compiled
+map of :mod:`lsdtorch.models.fused` (the same numbers up to rounding, an order of
+magnitude faster; any policy it does not support runs the modules); every derivative --
+the Jacobians, the weights' product -- from the modules under autograd, one batched
+evaluation at all the states, so no derivative of the map is written by hand.
 """
 
 from __future__ import annotations
@@ -422,14 +423,15 @@ class Rollouts:
     ``mu_{T-1} = dL / dz_{T-1}``: ``t = (I + h J_b)^T mu_{k+1}``,
     ``mu_k = dL / dz_k + mu_{k+1} + h/2 (J_b^T mu_{k+1} + J_a^T t)``, where ``J_a``, ``J_b``
     are the velocity's Jacobians in the state at ``z_k`` and ``zh``; the weights' gradient is
-    one vector-Jacobian product of the velocity at every evaluated state (compiled: the
-    controller's rows along ``(dv/du)^T`` times the adjoint's weight), with
+    one vector-Jacobian product of the velocity at every evaluated state, with
     ``h/2 t`` at ``z_k`` and ``h/2 mu_{k+1}`` at ``zh`` (Euler steps, ``z_{k+1} = z_k + h a``:
     ``mu_k = dL / dz_k + mu_{k+1} + h J_a^T mu_{k+1}``, and ``h mu_{k+1}`` at ``z_k``).  The
-    Jacobians come from the compiled tangents (:func:`lsdtorch.models.fused.jacobians`) or
-    one batched evaluation of the modules at all the states (a backward pass per
-    dimension) instead of a backward pass through the rollout's hundreds of small steps:
-    the same gradient, up to rounding.
+    Jacobians and that product come from one batched evaluation of the map
+    (:func:`velocity`, the modules) at all the states under autograd -- a backward pass
+    per dimension, then one for the weights -- instead of a backward pass through the
+    rollout's hundreds of small steps: the same gradient, up to rounding, and no
+    derivative written by hand (the recursion itself runs compiled,
+    :func:`lsdtorch.models.fused.adjoint`).
 
     Attributes
     ----------
@@ -463,11 +465,6 @@ class Rollouts:
         dt = self.loss.dt.to(r)
         from ..models import fused  # numba, imported at the first refined fit
 
-        if wrt == "controller" and fused.supported(self.policy, states.dtype):
-            w_k = self.policy.energy_model.weights if w is None else w[0]
-            grad = fused.gradient(self.policy, states, r, dt, theta[0], w_k)  # all compiled
-            if grad is not None:
-                return grad
         with torch.enable_grad():
             # one evaluation for every Jacobian row and the weights' product
             x = states.reshape(1, P, n).clone().requires_grad_(True)

@@ -1,4 +1,4 @@
-"""Compiled rollouts and tangents of a stable policy: the refinement's inner loops in numba.
+"""Compiled rollouts of a stable policy: the refinement's and the verification's inner loops in numba.
 
 The refinement (:mod:`lsdtorch.learn.refine`) rolls the stabilised policy out thousands of
 times per motion -- every line-search batch, every full-resolution score -- on a few dozen
@@ -13,15 +13,14 @@ Lemma 3.2 escape) as loops compiled by numba, state by state:
   of the line search: 17 ms against 111 ms; a full-resolution score 29 ms against 770 ms);
 * :func:`_converge_rows`: :func:`lsdtorch.check.converge`'s Dormand-Prince rollouts, each
   row to its end, for the verification (through :func:`lsdtorch.models.fast.rollout_map`);
-* :func:`jacobians`: ``dv/dz`` and ``dv/du`` at given states by forward-mode tangents,
-  torch's derivative of every branch (``clamp`` passes at its bound, ``relu`` only above
-  0, ``maximum`` splits a tie), for the adjoint of :meth:`Rollouts.gradient
-  <lsdtorch.learn.refine.Rollouts.gradient>` (11 ms against 18 ms per gradient).
+* :func:`adjoint`: the adjoint recursion of those steps, back from the last state, for
+  :meth:`Rollouts.gradient <lsdtorch.learn.refine.Rollouts.gradient>` (the Jacobians it
+  reads are the modules' own, by autograd: no derivative is written here).
 
 The Gaussians are products of per-axis factors (:func:`_basis`), exact for any centres and
 a tenth of the exponentials on a grid.  The same numbers as the modules up to rounding:
-the tests hold the map, the steps and the tangents to ``1e-10`` against them, law branch
-by law branch.  :func:`supported` says when it applies: a
+the tests hold the map and the steps to ``1e-10`` against them, law branch by law
+branch.  :func:`supported` says when it applies: a
 :class:`~lsdtorch.models.Controller` base, no obstacle barrier, float64, and numba
 importable (a core dependency); otherwise the refinement takes the modules' own path.
 The first use on a machine compiles (about 10 s; numba caches the result on disk).
@@ -52,8 +51,6 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 
 __all__ = [
     "adjoint",
-    "gradient",
-    "jacobians",
     "rollout",
     "supported",
     "warm_up",
@@ -68,7 +65,7 @@ _HUGE = float(np.finfo(np.float64).max) ** 0.25
 
 
 def supported(policy: StablePolicy, dtype: torch.dtype = torch.float64) -> bool:
-    """Whether :func:`rollout` and :func:`jacobians` run ``policy``'s map: numba present,
+    """Whether :func:`rollout` runs ``policy``'s map: numba present,
     float64 states, and the parts the kernels were written from
     (:func:`lsdtorch.models.fast.kernel_structure`: no subclass, a known law, no barrier)."""
     from .fast import kernel_structure
@@ -110,61 +107,6 @@ def rollout(
     """
     traj, states = _run(_np(start), _np(dt), _np(theta), _np(weights), _model(policy), bool(heun))
     return torch.from_numpy(traj), torch.from_numpy(states)
-
-
-def jacobians(
-    policy: StablePolicy, states: torch.Tensor, theta: torch.Tensor, weights: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
-    """The map's Jacobians at ``states`` ``(P, n)`` for controller weights ``theta``
-    ``(n_vars,)`` and energy weights ``weights`` ``(K + 1,)``, by forward-mode tangents
-    (torch's derivatives of every branch of the law).
-
-    Returns
-    -------
-    dv_dz, dv_du : torch.Tensor, shape (P, n, n)
-        ``[p, i, j] = d v_i / d z_j`` and ``d v_i / d u_j`` (``u``: the controller's output).
-    grad : torch.Tensor, shape (P, n)
-        ``grad V`` at the states (for :meth:`Controller.features_along`).
-
-    ``None`` if a state is stationary (the escape, whose derivative goes through an
-    eigenvector: the caller takes autograd).
-    """
-    Jz, Ju, G, ok = _jacobians(_np(states), _np(theta), _np(weights), _model(policy))
-    if not ok:
-        return None
-    return torch.from_numpy(Jz), torch.from_numpy(Ju), torch.from_numpy(G)
-
-
-def gradient(
-    policy: StablePolicy,
-    states: torch.Tensor,
-    r: torch.Tensor,
-    dt: torch.Tensor,
-    theta: torch.Tensor,
-    weights: torch.Tensor,
-) -> torch.Tensor | None:
-    """The gradient of a rollout's loss in the controller weights, by the adjoint of its
-    steps (:class:`~lsdtorch.learn.refine.Rollouts`), all compiled: the tangents of
-    :func:`jacobians` at every state, :func:`adjoint`, and the controller's rows along
-    ``(dv/du)^T`` times each state's weight.
-
-    Parameters
-    ----------
-    states : torch.Tensor, shape (S, stages, D, n)
-        Where the rollout evaluated the velocity (:func:`rollout`'s, one candidate).
-    r : torch.Tensor, shape (D, S + 1, n)
-        The loss's own derivative in every point of the trajectory.
-    dt : torch.Tensor, shape (D, S)
-    theta, weights : torch.Tensor, shape (n_vars,) and (K + 1,)
-        The candidate's controller and energy weights.
-
-    Returns
-    -------
-    torch.Tensor, shape (n_vars,), or ``None`` if a state is stationary (the escape: the
-    caller takes autograd).
-    """
-    grad, ok = _gradient(_np(states), _np(r), _np(dt), _np(theta), _np(weights), _model(policy))
-    return torch.from_numpy(grad) if ok else None
 
 
 def adjoint(J: np.ndarray, r: np.ndarray, dt: np.ndarray) -> np.ndarray:
@@ -293,17 +235,9 @@ def warm_up() -> None:
     theta, w = cast(Controller, policy.base).weights.detach(), energy.weights.detach()
     for heun in (True, False):
         rollout(policy, z, torch.full((1, 2), 0.1, dtype=torch.float64), theta[None], w[None], heun)
-    jacobians(policy, z, theta, w)
     warm_up_velocity()
-    states = z.reshape(1, 1, 1, 2).expand(1, 2, 1, 2).contiguous()
-    gradient(
-        policy,
-        states,
-        torch.zeros(1, 2, 2, dtype=torch.float64),
-        torch.full((1, 1), 0.1, dtype=torch.float64),
-        theta,
-        w,
-    )
+    for stages in (1, 2):  # Euler and Heun steps
+        adjoint(np.zeros((1, stages, 1, 2, 2)), np.zeros((1, 2, 2)), np.full((1, 1), 0.1))
 
 
 def _model(policy: StablePolicy) -> tuple:
@@ -542,57 +476,22 @@ def _third_bound(z, reach, eb, bound):
     return total
 
 
-#: The rows of :func:`_law_at`'s tangent scratch ``T``: the tangents of ``|g|^2``, ``|g|``,
-#: ``|z|``, ``g . u``, ``rho``, a bound ``rho`` is tied with, the projection's ``c``, ``|g|``
-#: clamped, ``a`` (the speed along ``-g``), ``|w|``, ``q``, ``min(a, q)``, ``a'``, ``S^2 -
-#: a'^2``, ``a' (q - a')``, their minimum and the shrink factor (compile-time constants).
-_T_G2 = 0
-_T_GN = 1
-_T_ZN = 2
-_T_GU = 3
-_T_RHO = 4
-_T_X = 5
-_T_C = 6
-_T_GNC = 7
-_T_A = 8
-_T_WN = 9
-_T_Q = 10
-_T_M1 = 11
-_T_AN = 12
-_T_R1 = 13
-_T_R2 = 14
-_T_ROOM = 15
-_T_SH = 16
-
-
 @_jit
-def _tie(x, y, T, dx, dy, out, larger, tan):
-    """``max(x, y)`` (``larger``) or ``min(x, y)``, with (``tan``) its tangent into row ``out``
-    of ``T`` (rows ``dx``, ``dy``: the tangents of ``x`` and ``y``): torch's ``maximum`` /
-    ``minimum``, half each on a tie."""
+def _tie(x, y, larger):
+    """``max(x, y)`` (``larger``) or ``min(x, y)``: torch's ``maximum`` / ``minimum``."""
     first = x > y if larger else x < y
-    if tan:
-        src = dx if first else dy
-        for k in range(T.shape[1]):
-            T[out, k] = 0.5 * (T[dx, k] + T[dy, k]) if x == y else T[src, k]
     return x if first or x == y else y
 
 
 @_jit(inline=True)
-def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
-    """:class:`DescentLaw` at one state into ``v`` (steps 1-4 and the escape); with ``tan``,
-    forward-mode tangents too (``model``: :func:`_model`; ``W``: :func:`_scratch`):
-    ``dz``, ``du``, ``dval``, ``dg``, ``dHn`` those of ``z``, ``u``,
-    ``V``, ``g`` and ``||Hess V||_F`` in ``m`` directions (``(n, m)`` or ``(m,)``), ``dv`` the
-    velocity's (out), ``T`` ``(17, m)`` scratch; torch's derivatives branch for branch
-    (``clamp`` passes at the bound, ``relu`` only above 0, ``maximum`` splits a tie).
-    Returns ``False`` at a stationary point (the escape, whose tangent is not formed)."""
+def _law_at(z, u, value, g, H, model, W, v):
+    """:class:`DescentLaw` at one state into ``v`` (steps 1-4 and the escape; ``model``:
+    :func:`_model`; ``W``: :func:`_scratch`), branch for branch the module's."""
     n = z.shape[0]
     wm, eb, p, M3sup, bound = model[0], model[1], model[4], model[6], model[7]
     sigma, cap, s0, r0, rate, rate_speed, S, dt, tol, goal_r, esc = (
         p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10],
     )  # fmt: skip
-    m = dv.shape[1]
     finite = True
     for j in range(n):
         if not math.isfinite(u[j]):
@@ -603,91 +502,34 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
     for j in range(n):
         if not finite:
             u[j] = 0.0
-            if tan:
-                du[j, :] = 0.0
         g2 += g[j] * g[j]
         zz += z[j] * z[j]
         gu += g[j] * u[j]
     gn = math.sqrt(g2)
     zn = math.sqrt(zz)
-    if tan:
-        for k in range(m):
-            s1 = s2 = s3 = 0.0
-            for j in range(n):
-                s1 += 2.0 * g[j] * dg[j, k]
-                s2 += z[j] * dz[j, k]
-                s3 += dg[j, k] * u[j] + g[j] * du[j, k]
-            T[_T_G2, k], T[_T_ZN, k], T[_T_GU, k] = s1, (s2 / zn if zn > 0.0 else 0.0), s3
-            T[_T_GN, k] = s1 / (2.0 * gn)
     # rho (DescentLaw._rho)
     rho = sigma * min(gn, cap)
-    if tan:
-        for k in range(m):
-            T[_T_RHO, k] = sigma * T[_T_GN, k] if gn <= cap else 0.0
     if s0 > 0.0:
-        floor = s0 * min(zn / r0, 1.0)
-        if tan:
-            for k in range(m):
-                T[_T_X, k] = s0 * T[_T_ZN, k] / r0 if zn / r0 <= 1.0 else 0.0
-        rho = _tie(rho, floor, T, _T_RHO, _T_X, _T_RHO, True, tan)
+        rho = _tie(rho, s0 * min(zn / r0, 1.0), True)
     if rate > 0.0:
-        vc, gc = max(value, 0.0), max(gn, _TINY)
-        want = rate * vc / gc
-        capped = min(want, rate_speed)
-        if tan:
-            for k in range(m):
-                dvc = dval[k] if value >= 0.0 else 0.0
-                dgc = T[_T_GN, k] if gn >= _TINY else 0.0
-                T[_T_X, k] = rate * (dvc * gc - vc * dgc) / (gc * gc) if want <= rate_speed else 0.0
-        rho = _tie(rho, capped, T, _T_RHO, _T_X, _T_RHO, True, tan)
+        want = rate * max(value, 0.0) / max(gn, _TINY)
+        rho = _tie(rho, min(want, rate_speed), True)
     ex = gu + gn * rho
-    excess = ex if ex > 0.0 else 0.0
-    g2c = max(g2, _TINY)
-    c = excess / g2c
+    c = (ex if ex > 0.0 else 0.0) / max(g2, _TINY)
     for j in range(n):
         v[j] = u[j] - c * g[j]
-    if tan:
-        for k in range(m):
-            dex = T[_T_GU, k] + T[_T_GN, k] * rho + gn * T[_T_RHO, k] if ex > 0.0 else 0.0
-            dg2c = T[_T_G2, k] if g2 >= _TINY else 0.0
-            T[_T_C, k] = (dex * g2c - excess * dg2c) / (g2c * g2c)
-        for j in range(n):
-            for k in range(m):
-                dv[j, k] = du[j, k] - T[_T_C, k] * g[j] - c * dg[j, k]
     # 3.-4. speed and step bounds (DescentLaw._bounded): v -> w (across g) and a (along -g)
-    gnc = max(gn, _TINY)
-    inv = 1.0 / gnc
-    if tan:
-        for k in range(m):
-            T[_T_GNC, k] = T[_T_GN, k] if gn >= _TINY else 0.0
+    inv = 1.0 / max(gn, _TINY)
     a = 0.0
     for j in range(n):
         a -= g[j] * inv * v[j]
-    if tan:
-        for k in range(m):
-            s1 = 0.0
-            for j in range(n):
-                dghat = (dg[j, k] * gnc - g[j] * T[_T_GNC, k]) / (gnc * gnc)
-                s1 -= dghat * v[j] + g[j] * inv * dv[j, k]
-            T[_T_A, k] = s1
     wn2 = 0.0
     for j in range(n):
-        wj = v[j] + a * g[j] * inv
-        if tan:
-            for k in range(m):
-                dghat = (dg[j, k] * gnc - g[j] * T[_T_GNC, k]) / (gnc * gnc)
-                dv[j, k] = dv[j, k] + T[_T_A, k] * g[j] * inv + a * dghat  # dv holds dw from here
-        v[j] = wj  # v holds the part across g from here
-        wn2 += wj * wj
+        v[j] = v[j] + a * g[j] * inv  # v holds the part across g from here
+        wn2 += v[j] * v[j]
     wn = math.sqrt(wn2)
-    if tan:
-        for k in range(m):
-            s1 = 0.0
-            for j in range(n):
-                s1 += v[j] * dv[j, k]
-            T[_T_WN, k] = s1 / wn if wn > 0.0 else 0.0
     S = min(S, _HUGE)
-    if dt > 0.0:  # DescentLaw._step_speed: K's reach and third-derivative bound carry no tangent
+    if dt > 0.0:  # DescentLaw._step_speed
         speed = math.hypot(a, wn)
         reach = dt * min(speed, S)
         scale = 2.0 * (1.0 - STEP_SLACK) * gn / max(dt, _TINY)
@@ -702,50 +544,17 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
         if not (q >= a0 and a0 * (q - a0) >= wn * wn):
             K = Hn + _third_bound(z, reach, eb, bound) * reach / 3.0
             q = min(scale / max(K, _TINY), _HUGE)
-        if tan:
-            Kc = max(K, _TINY)
-            for k in range(m):
-                ds = 2.0 * (1.0 - STEP_SLACK) * T[_T_GN, k] / max(dt, _TINY)
-                dK = dHn[k] if K >= _TINY else 0.0
-                T[_T_Q, k] = (ds * Kc - scale * dK) / (Kc * Kc) if scale / Kc <= _HUGE else 0.0
     else:
         q = _HUGE
-        if tan:
-            T[_T_Q, :] = 0.0
-    m1 = _tie(a, q, T, _T_A, _T_Q, _T_M1, False, tan)
-    a_new = min(m1, S)
-    if tan:
-        for k in range(m):
-            T[_T_AN, k] = T[_T_M1, k] if m1 <= S else 0.0
-    r1 = S * S - a_new * a_new
-    r2 = a_new * (q - a_new)
-    if tan:
-        for k in range(m):
-            T[_T_R1, k] = -2.0 * a_new * T[_T_AN, k]
-            T[_T_R2, k] = T[_T_AN, k] * (q - a_new) + a_new * (T[_T_Q, k] - T[_T_AN, k])
-    room = _tie(r1, r2, T, _T_R1, _T_R2, _T_ROOM, False, tan)
+    a_new = min(_tie(a, q, False), S)
+    room = _tie(S * S - a_new * a_new, a_new * (q - a_new), False)
     w_max = math.sqrt(room) if room > 0.0 else 0.0
-    wnc = max(wn, _TINY)
-    shrink = w_max / wnc if wn > w_max else 1.0
-    if tan:
-        for k in range(m):
-            dwm = T[_T_ROOM, k] / (2.0 * w_max) if room > 0.0 else 0.0
-            dwnc = T[_T_WN, k] if wn >= _TINY else 0.0
-            T[_T_SH, k] = (dwm * wnc - w_max * dwnc) / (wnc * wnc) if wn > w_max else 0.0
+    shrink = w_max / max(wn, _TINY) if wn > w_max else 1.0
     for j in range(n):
-        if tan:
-            for k in range(m):
-                dghat = (dg[j, k] * gnc - g[j] * T[_T_GNC, k]) / (gnc * gnc)
-                dv[j, k] = (
-                    dv[j, k] * shrink
-                    + v[j] * T[_T_SH, k]
-                    - T[_T_AN, k] * g[j] * inv
-                    - a_new * dghat
-                )
         v[j] = v[j] * shrink - a_new * g[j] * inv
     # 2. escape at a stationary point away from the goal (module Hessian, as the law)
     if gn < tol and zn > goal_r:
-        E, phi, Hm, A, D = W[0], W[1], W[6], W[14], W[15]
+        E, phi, Hm, A, D = W[0], W[1], W[6], W[7], W[8]
         _energy_at(z, wm, eb, E, phi, A, D, u, Hm, True)
         _, vec = np.linalg.eigh(Hm)
         dzv = 0.0
@@ -754,102 +563,20 @@ def _law_at(z, u, value, g, H, model, W, v, tan, dz, du, dval, dg, dHn, dv, T):
         sign = -1.0 if dzv > 0.0 else 1.0
         for j in range(n):
             v[j] = esc * sign * vec[j, 0]
-        return False
-    return True
-
-
-@_jit
-def _energy_tangents(z, w, eb, phi, g, H, step, dval, dg, dHn):
-    """Tangents of ``V``, ``g`` and ``||Hess V||_F`` (the latter with ``step``) along the first
-    ``n`` of the ``m`` directions (``z_l``; the rest, ``u``, are zero), after
-    :func:`_energy_at` with the Hessian: ``dV/dz = g``, ``dg/dz = H`` and
-    ``d||H||/dz_l = sum_jk H_jk dH_jk/dz_l / ||H||``, with
-    ``dH/dz_l = sum_i b_i (-d_l d d^T / s_i^2 + e_l d^T + d e_l^T + d_l I)`` (``d = z - c_i``,
-    ``b_i = w_i phi_i / s_i^4``)."""
-    c, iv = eb[0], eb[1]
-    n, K = z.shape[0], c.shape[0]
-    dval[:] = 0.0
-    dg[:, :] = 0.0
-    dHn[:] = 0.0
-    for j in range(n):
-        dval[j] = g[j]
-        for k in range(n):
-            dg[j, k] = H[j, k]
-    if not step:
-        return
-    Hn = 0.0
-    trace = 0.0
-    for j in range(n):
-        trace += H[j, j]
-        for k in range(n):
-            Hn += H[j, k] * H[j, k]
-    Hn = math.sqrt(Hn)
-    if Hn == 0.0:
-        return
-    for i in range(K):
-        b = w[i + 1] * phi[i] * iv[i] * iv[i]
-        dHd = 0.0
-        for j in range(n):
-            Hd = 0.0
-            for k in range(n):
-                Hd += H[j, k] * (z[k] - c[i, k])
-            dHd += (z[j] - c[i, j]) * Hd
-            dHn[j] += b * 2.0 * Hd
-        for j in range(n):
-            dHn[j] += b * (trace - iv[i] * dHd) * (z[j] - c[i, j])
-    for j in range(n):
-        dHn[j] /= Hn
-
-
-@_jit
-def _controller_tangents(z, theta, H, cb, a, full, du):
-    """Tangents of ``u = f(z)`` after :func:`_controller_at` (``a``: its ``phi_i / s_i^2``):
-    ``du/dz_l = w_v H[:, l] + sum_i a_i (-d_l W_i (c_i - z) / s_i^2 - W_i[:, l])``
-    (``d = z - c_i``) in the first ``n`` directions, the identity in the last ``n`` (``u``
-    itself)."""
-    c, iv = cb[0], cb[1]
-    n, K = z.shape[0], c.shape[0]
-    wv = theta[theta.shape[0] - 1]
-    du[:, :] = 0.0
-    for j in range(n):
-        du[j, n + j] = 1.0
-        for q in range(n):
-            du[j, q] = wv * H[j, q]
-    for i in range(K):
-        for j in range(n):
-            if full:
-                base = i * n * n + j * n
-                s = 0.0
-                for k in range(n):
-                    s += theta[base + k] * (c[i, k] - z[k])
-                for q in range(n):
-                    du[j, q] -= a[i] * (iv[i] * (z[q] - c[i, q]) * s + theta[base + q])
-            else:
-                t = theta[i * n + j]
-                s = t * (c[i, j] - z[j])
-                for q in range(n):
-                    du[j, q] -= a[i] * iv[i] * (z[q] - c[i, q]) * s
-                du[j, j] -= a[i] * t
 
 
 @_jit
 def _scratch(n, model):
     """The per-state work arrays: ``E`` and the energy's and controller's Gaussians, ``g``,
-    ``u``, ``H``, the escape's Hessian, and the tangents' (``dz = [I | 0]``, ``du``, ``dV``,
-    ``dg``, ``d||H||``, ``dv``, the law's ``(17, 2n)``), and :func:`_energy_at`'s ``A``
-    ``(K,)`` and ``D`` ``(n, K)``."""
+    ``u``, ``H``, the escape's Hessian, and :func:`_energy_at`'s ``A`` ``(K,)`` and ``D``
+    ``(n, K)``."""
     eb, cb = model[1], model[2]
-    m = 2 * n
-    dz = np.zeros((n, m))
-    for j in range(n):
-        dz[j, j] = 1.0
     A = max(eb[2].shape[1], cb[2].shape[1])
     K = eb[0].shape[0]
     return (
         np.empty((n, A)), np.empty(K), np.empty(cb[0].shape[0]),
         np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n)),
-        dz, np.empty((n, m)), np.empty(m), np.empty((n, m)), np.empty(m), np.empty((n, m)),
-        np.empty((17, m)), np.empty(K), np.empty((n, K)),
+        np.empty(K), np.empty((n, K)),
     )  # fmt: skip
 
 
@@ -863,11 +590,11 @@ def scratch(n: int, model: tuple) -> tuple:
 def _velocity_at(z, theta, w, model, W, v):
     """The policy's canonical velocity at ``z`` into ``v`` (:func:`~lsdtorch.learn.refine.velocity`)."""
     eb, cb, full, p, project = model[1], model[2], model[3], model[4], model[5]
-    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T, A, D = W
+    E, phi, a, g, u, H, _, A, D = W
     value = _energy_at(z, w, eb, E, phi, A, D, g, H, project and p[7] > 0.0)
     _controller_at(z, theta, g, cb, E, a, full, u)
     if project:
-        _law_at(z, u, value, g, H, model, W, v, False, dz, du, dval, dg, dHn, dv, T)
+        _law_at(z, u, value, g, H, model, W, v)
     else:
         v[:] = u
 
@@ -1074,37 +801,6 @@ def _first_entry(x0, k0, x1, k1, h, goal, tol, points):
 
 
 @_jit
-def _jacobians(states, theta, w, model):
-    """``dv/dz`` and ``dv/du`` ``(P, n, n)`` and ``g = grad V`` ``(P, n)`` at every state, by
-    forward-mode tangents of the map; ``False`` as the last value if a state is stationary
-    (the escape: the caller takes autograd there)."""
-    P, n = states.shape
-    eb, cb, full, p, project = model[1], model[2], model[3], model[4], model[5]
-    W = _scratch(n, model)
-    E, phi, a, g, u, H, _, dz, du, dval, dg, dHn, dv, T, A, D = W
-    step = project and p[7] > 0.0
-    Jz, Ju, G = np.empty((P, n, n)), np.empty((P, n, n)), np.empty((P, n))
-    v = np.empty(n)
-    ok = True
-    for s in range(P):
-        z = states[s]
-        value = _energy_at(z, w, eb, E, phi, A, D, g, H, True)
-        _controller_at(z, theta, g, cb, E, a, full, u)
-        _energy_tangents(z, w, eb, phi, g, H, step, dval, dg, dHn)
-        _controller_tangents(z, theta, H, cb, a, full, du)
-        G[s] = g
-        if project:
-            ok &= _law_at(z, u, value, g, H, model, W, v, True, dz, du, dval, dg, dHn, dv, T)
-        else:
-            dv[:, :] = du
-        for j in range(n):
-            for k in range(n):
-                Jz[s, j, k] = dv[j, k]
-                Ju[s, j, k] = dv[j, n + k]
-    return Jz, Ju, G, ok
-
-
-@_jit
 def _adjoint(J, r, dt):
     """:func:`adjoint`."""
     S, per, D, n = J.shape[0], J.shape[1], J.shape[2], J.shape[3]
@@ -1136,44 +832,6 @@ def _adjoint(J, r, dt):
                     acc += J[s, 0, d, i, j] * t[i]
                 mu[d, j] = r[d, s, j] + mu[d, j] + 0.5 * h * (Jmu[j] + acc)
     return weights
-
-
-@_jit
-def _gradient(states, r, dt, theta, w, model):
-    """:func:`gradient`: ``(grad, ok)``."""
-    S, per, D, n = states.shape
-    cb, full = model[2], model[3]
-    c, iv = cb[0], cb[1]
-    flat = states.reshape(S * per * D, n)
-    Jz, Ju, G, ok = _jacobians(flat, theta, w, model)
-    grad = np.zeros(theta.shape[0])
-    if not ok:
-        return grad, False
-    weights = _adjoint(Jz.reshape(S, per, D, n, n), r, dt).reshape(S * per * D, n)
-    W = _scratch(n, model)
-    E, a = W[0], W[2]
-    d = np.empty(n)
-    last = theta.shape[0] - 1
-    for p in range(flat.shape[0]):
-        z = flat[p]
-        for k in range(n):  # (dv/du)^T weight: the controller's output's weight here
-            acc = 0.0
-            for i in range(n):
-                acc += Ju[p, i, k] * weights[p, i]
-            d[k] = acc
-        _gaussians(z, cb, E, a)
-        for i in range(c.shape[0]):
-            ai = a[i] * iv[i]  # grad phi_i = ai (c_i - z); f_j += W_ij... (Controller)
-            if full:
-                for j in range(n):
-                    for k in range(n):
-                        grad[i * n * n + j * n + k] += d[j] * ai * (c[i, k] - z[k])
-            else:
-                for j in range(n):
-                    grad[i * n + j] += d[j] * ai * (c[i, j] - z[j])
-        for j in range(n):
-            grad[last] += d[j] * G[p, j]
-    return grad, True
 
 
 @_jit
