@@ -390,3 +390,36 @@ def test_velocity_ready_reads_the_disk_cache_without_compiling(tmp_path):
             [sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=300
         )
         assert run.stdout.split() == expected, run.stderr
+
+
+def test_the_kernels_know_the_formulas_they_embed(monkeypatch):
+    """numba's cache watches only the file a kernel is defined in: ``FORMULAS_DIGEST`` holds
+    the digest of ``law_terms.py`` and ``_scalar_ops.py``, which the kernels compile in, and
+    a mismatch (a formula edited, the constant not) compiles in memory with a warning
+    rather than loading kernels with the old formulas."""
+    assert fused.formulas_digest() == fused.FORMULAS_DIGEST, (
+        "law_terms.py or _scalar_ops.py changed: set lsdtorch.models.fused.FORMULAS_DIGEST "
+        f"to {fused.formulas_digest()!r} (that edit also makes numba recompile the kernels)"
+    )
+    assert fused._formulas_cached()
+    monkeypatch.setattr(fused, "FORMULAS_DIGEST", "0" * 16)
+    with pytest.warns(RuntimeWarning, match="compiled in memory rather than loaded"):
+        assert not fused._formulas_cached()
+
+
+def test_the_kernels_read_the_law_by_name():
+    """The law's hyperparameters reach the kernels as :class:`LawValues` (by name), and the
+    kernels compile the modules' own formulas (:mod:`lsdtorch.models.law_terms`)."""
+    from lsdtorch.models import law_terms
+
+    policy = _policy(**LAWS["control period"])
+    p = fused._model(policy)[4]
+    assert isinstance(p, law_terms.LawValues)
+    assert p._asdict() == policy.law.values()
+    z, g = torch.tensor([0.3, 0.5], dtype=F64), torch.tensor([0.2, 1.4], dtype=F64)
+    for value in (0.0, 0.4, 1e300):
+        expected = law_terms.speed_asked(
+            p, z.norm()[None], g.norm()[None], torch.tensor([value], dtype=F64)
+        )
+        got = fused._speed_asked(p, float(z.norm()), float(g.norm()), value)
+        assert got == float(expected)

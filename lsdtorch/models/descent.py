@@ -53,12 +53,11 @@ from torch import nn
 
 from .._validation import check_positive
 from ..exceptions import ConfigError
+from . import law_terms as terms
 from .energy import Energy, _compiling, _tracing
+from .law_terms import STEP_SLACK, LawValues
 
-__all__ = ["DescentLaw", "LawParameters"]
-
-#: ``V(z + dt v) <= V(z) - delta dt |g . v|`` is what the step bound keeps (a slack below 1).
-STEP_SLACK = 0.1
+__all__ = ["STEP_SLACK", "DescentLaw", "LawParameters"]
 
 
 def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
@@ -231,23 +230,12 @@ class DescentLaw(nn.Module):
         curvature = torch.linalg.matrix_norm(H).unsqueeze(-1)  # Frobenius >= spectral
         flat = reach.detach().reshape(-1)
         M3 = energy.third_derivative_bound(z.detach().reshape(-1, n), flat)
-        return curvature + (M3 * flat / 3).reshape(reach.shape)
+        return terms.curvature(curvature, M3.reshape(reach.shape), reach.detach())
 
     # -- the law --------------------------------------------------------------------------
-    #: The hyperparameters the law reads, in this order (:meth:`values`).
-    PARAMETERS = (
-        "sigma",
-        "descent_cap",
-        "min_descent_speed",
-        "min_descent_radius",
-        "rate",
-        "rate_speed",
-        "max_speed",
-        "dt",
-        "stationary_tol",
-        "goal_radius",
-        "escape_speed",
-    )
+    #: The hyperparameters the law reads, in :class:`~lsdtorch.models.law_terms.LawValues`'
+    #: order (:meth:`values`).
+    PARAMETERS = LawValues._fields
 
     def values(self) -> dict[str, float]:
         """The hyperparameters (:data:`PARAMETERS`) as plain numbers, ``rate_speed``
@@ -264,7 +252,7 @@ class DescentLaw(nn.Module):
             q["rate_speed"] = q["max_speed"]
         return q
 
-    def _params(self, dtype: torch.dtype) -> dict[str, float | torch.Tensor]:
+    def _params(self, dtype: torch.dtype) -> LawValues:
         """The hyperparameters for one call: plain floats in eager mode (no tensor op per
         use, :meth:`values`), the buffers themselves under ``torch.compile`` /
         ``torch.export`` (so the traced graph keeps reading them)."""
@@ -272,8 +260,8 @@ class DescentLaw(nn.Module):
             t = {k: getattr(self, k).to(dtype) for k in self.PARAMETERS}
             rs = t["rate_speed"]
             t["rate_speed"] = torch.where(torch.isfinite(rs), rs, t["max_speed"])
-            return dict(t)
-        return dict(self.values())
+            return LawValues(**t)
+        return LawValues(**self.values())
 
     @property
     def needs_hessian(self) -> bool:
@@ -285,20 +273,14 @@ class DescentLaw(nn.Module):
         zn: torch.Tensor,
         gn: torch.Tensor,
         value: torch.Tensor | None,
-        p: dict[str, float | torch.Tensor],
+        p: LawValues,
     ) -> torch.Tensor:
-        """``rho`` from ``|z|``, ``|g|`` and ``V`` (same shapes; module docstring)."""
-        tracing = _tracing()
-        rho = p["sigma"] * gn.clamp_max(p["descent_cap"])
-        if tracing or p["min_descent_speed"] > 0:  # 0: the floor is 0 <= rho
-            floor = p["min_descent_speed"] * (zn / p["min_descent_radius"]).clamp_max(1.0)
-            rho = torch.maximum(rho, floor)
-        if value is not None and (tracing or p["rate"] > 0):
-            info = torch.finfo(gn.dtype)
-            # V clamped to the largest float: finite where V itself overflows (|z| ~ 1e154)
-            want = p["rate"] * value.clamp(0, info.max) / gn.clamp_min(info.tiny**0.5)
-            rho = torch.maximum(rho, want.clamp_max(p["rate_speed"]))
-        return rho
+        """``rho`` from ``|z|``, ``|g|`` and ``V`` (same shapes; module docstring):
+        :func:`~lsdtorch.models.law_terms.speed_asked` (``V`` clamped to the largest float:
+        finite where ``V`` itself overflows, ``|z| ~ 1e154``; no ``V``: no rate term)."""
+        if value is None:
+            value, p = gn, p._replace(rate=0.0)
+        return terms.speed_asked(p, zn, gn, value)
 
     def speed_along(
         self, z: torch.Tensor, gn: torch.Tensor, value: torch.Tensor | None
@@ -344,10 +326,10 @@ class DescentLaw(nn.Module):
         # 1. projection, g . v <= -|g| rho, written with g / |g| (no |g|^2 to overflow)
         v = u - torch.relu((ghat * u).sum(-1, keepdim=True) + rho) * ghat
         v = self._bounded(energy, z, v, g, gn, hessian, p, ghat)  # 3.-4.
-        stationary = gn < p["stationary_tol"]
+        stationary = gn < p.stationary_tol
         if not _tracing() and not bool(stationary.any()):
             return v
-        stationary = stationary & (zn > p["goal_radius"])
+        stationary = stationary & (zn > p.goal_radius)
         return self._escape(energy, z, v, stationary)  # 2. (exactly at stationary points)
 
     def _bounded(
@@ -358,7 +340,7 @@ class DescentLaw(nn.Module):
         g: torch.Tensor,
         gn: torch.Tensor,
         hessian: torch.Tensor | None,
-        p: dict[str, float | torch.Tensor],
+        p: LawValues,
         ghat: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Steps 3-4: ``|v| <= max_speed`` and ``V(z + dt v) < V(z)``, keeping the descent
@@ -374,22 +356,18 @@ class DescentLaw(nn.Module):
         a = -(ghat * v).sum(-1, keepdim=True)  # speed along -g (>= rho >= 0)
         w = v + a * ghat  # the part across g
         wn = _norm(w)
-        S = p["max_speed"]
+        S = p.max_speed
         S = S.clamp_max(huge) if isinstance(S, torch.Tensor) else min(S, huge)
         # q: the largest speed along -g at which a step of dt still descends ("huge" without dt)
         if _tracing():
-            assert isinstance(p["dt"], torch.Tensor)
+            assert isinstance(p.dt, torch.Tensor)
             q = self._step_speed(energy, z, a, wn, gn, S, hessian, p)
-            q = torch.where(p["dt"] > 0, q, torch.full_like(gn, huge))
-        elif p["dt"] > 0:
+            q = torch.where(p.dt > 0, q, torch.full_like(gn, huge))
+        elif p.dt > 0:
             q = self._step_speed(energy, z, a, wn, gn, S, hessian, p)
         else:
             q = torch.full_like(gn, huge)
-        a_new = torch.minimum(a, q).clamp_max(S)
-        room = torch.minimum(S * S - a_new * a_new, a_new * (q - a_new))
-        positive = room > 0
-        w_max = torch.where(positive, torch.sqrt(torch.where(positive, room, 1.0)), 0.0)
-        shrink = torch.where(wn > w_max, w_max / wn.clamp_min(tiny), 1.0)
+        a_new, shrink = terms.speed_bounds(a, wn, q, S)
         return w * shrink - a_new * ghat
 
     def _step_speed(
@@ -401,7 +379,7 @@ class DescentLaw(nn.Module):
         gn: torch.Tensor,
         S: float | torch.Tensor,
         hessian: torch.Tensor | None,
-        p: dict[str, float | torch.Tensor],
+        p: LawValues,
     ) -> torch.Tensor:
         """``q = 2 (1 - delta) |g| / (K dt)``: the most speed along ``-g`` for which a step of
         ``dt`` still descends, with ``K`` of :meth:`step_curvature` (all ``(..., 1)``).
@@ -418,31 +396,23 @@ class DescentLaw(nn.Module):
         ``torch.export`` take, branch-free).  ``hessian``: ``Hess V(z)`` when known (then
         read at every row, as the refinement passes it); ``p``: :meth:`_params`.
         """
-        tiny = torch.finfo(z.dtype).tiny ** 0.5
-        huge = torch.finfo(z.dtype).max ** 0.25
-        step = p["dt"]
+        step = p.dt
         speed = a.hypot(wn)
         reach = step * (
             torch.minimum(speed, S) if isinstance(S, torch.Tensor) else speed.clamp_max(S)
         )
+        scale = terms.step_scale(gn, step)
         if _tracing():
-            assert isinstance(step, torch.Tensor)
-            scale = 2 * (1 - STEP_SLACK) * gn / step.clamp_min(tiny)
-            K = self.step_curvature(energy, z, reach)
-            return (scale / K.clamp_min(tiny)).clamp_max(huge)
-        scale = 2 * (1 - STEP_SLACK) * gn / max(float(step), tiny)
+            return terms.step_speed(scale, self.step_curvature(energy, z, reach))
         n = z.shape[-1]
         M3 = self._third_sup(energy, z.dtype)
-        a0 = a.clamp_max(S)
         if hessian is None:
             # the cell-wise bound of ||Hess V||_F (no Hessian); the exact one on the other rows
             Hn = energy.curvature_bound(z)
         else:
             Hn = torch.linalg.matrix_norm(hessian).unsqueeze(-1)  # Frobenius >= spectral
-        K = Hn + M3 * reach.detach() / 3
-        q = (scale / K.clamp_min(tiny)).clamp_max(huge)
-        settled = (q >= a0) & (a0 * (q - a0) >= wn * wn)
-        rows = ~settled.reshape(-1)
+        q = terms.step_speed(scale, terms.curvature(Hn, M3, reach.detach()))
+        rows = ~terms.settled(q, a, wn, S).reshape(-1)
         if bool(rows.any()):  # the local bound where the global one may change the velocity
             flat_z, flat_r = z.reshape(-1, n)[rows], reach.reshape(-1)[rows].detach()
             if hessian is None:
@@ -450,8 +420,8 @@ class DescentLaw(nn.Module):
             else:
                 Hn_rows = Hn.reshape(-1)[rows]
             M3_local = energy.third_derivative_bound(flat_z.detach(), flat_r)
-            K_local = Hn_rows + M3_local * flat_r / 3
-            q_local = (scale.reshape(-1)[rows] / K_local.clamp_min(tiny)).clamp_max(huge)
+            K_local = terms.curvature(Hn_rows, M3_local, flat_r)
+            q_local = terms.step_speed(scale.reshape(-1)[rows], K_local)
             q = q.reshape(-1).index_put((rows.nonzero().squeeze(-1),), q_local).reshape(q.shape)
         return q
 

@@ -86,8 +86,10 @@ def usable(policy, x: torch.Tensor) -> bool:
     return _eligible(policy, x)
 
 
-#: The law's hyperparameters in the order the kernels read them (``fused._law_at``): a
-#: :class:`DescentLaw` whose :data:`~DescentLaw.PARAMETERS` differ is not run compiled.
+#: The law's hyperparameters the kernels were written for (``fused._law_at`` reads them
+#: by name, :class:`~lsdtorch.models.law_terms.LawValues`): a :class:`DescentLaw` whose
+#: :data:`~DescentLaw.PARAMETERS` differ -- a new feature the kernels would not apply --
+#: is not run compiled.
 KNOWN_LAW = (
     "sigma", "descent_cap", "min_descent_speed", "min_descent_radius", "rate", "rate_speed",
     "max_speed", "dt", "stationary_tol", "goal_radius", "escape_speed",

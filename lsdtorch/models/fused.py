@@ -17,18 +17,26 @@ Lemma 3.2 escape) as loops compiled by numba, state by state:
   :meth:`Rollouts.gradient <lsdtorch.learn.refine.Rollouts.gradient>` (the Jacobians it
   reads are the modules' own, by autograd: no derivative is written here).
 
-The Gaussians are products of per-axis factors (:func:`_basis`), exact for any centres and
-a tenth of the exponentials on a grid.  The same numbers as the modules up to rounding:
+The law's formulas are not written here: :func:`compiled` compiles the functions of
+:mod:`lsdtorch.models.law_terms` that :class:`~lsdtorch.models.DescentLaw` itself runs,
+their array namespace bound to numba's scalar operations, and the hyperparameters arrive
+by name (:class:`~lsdtorch.models.law_terms.LawValues`); :func:`_law_at` is the vector
+skeleton around them (:data:`FORMULAS_DIGEST` keeps numba's disk cache honest about
+them).  The Gaussians are products of per-axis factors (:func:`_basis`), exact for any
+centres and a tenth of the exponentials on a grid.  The same numbers as the modules up to rounding:
 the tests hold the map and the steps to ``1e-10`` against them, law branch by law
 branch.  :func:`supported` says when it applies: a
 :class:`~lsdtorch.models.Controller` base, no obstacle barrier, float64, and numba
 importable (a core dependency); otherwise the refinement takes the modules' own path.
-The first use on a machine compiles (about 10 s; numba caches the result on disk).
+The first use on a machine compiles (about 25 s on a 2-core machine; numba caches the result
+on disk).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import types
 import warnings
 import weakref
 from typing import Any, cast
@@ -36,9 +44,9 @@ from typing import Any, cast
 import numpy as np
 import torch
 
+from . import law_terms
 from .basis import GaussianRBF
 from .controller import Controller
-from .descent import STEP_SLACK, DescentLaw
 from .energy import _G3_KNEE, _G3_PEAK, Energy
 from .policy import StablePolicy
 from .rotations import _SMALL as _SPHERE_SMALL
@@ -311,11 +319,10 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to(torch.float64).numpy())
 
 
-def _law_params(policy: StablePolicy) -> np.ndarray:
-    """The law's hyperparameters as plain numbers, in :data:`DescentLaw.PARAMETERS
-    <lsdtorch.models.DescentLaw.PARAMETERS>`' order (the kernels read them by position)."""
-    values = policy.law.values()
-    return np.array([values[k] for k in DescentLaw.PARAMETERS], dtype=np.float64)
+def _law_params(policy: StablePolicy) -> law_terms.LawValues:
+    """The law's hyperparameters as plain numbers, by name (the kernels read ``p.sigma``,
+    ...)."""
+    return law_terms.LawValues(**policy.law.values())
 
 
 #: The floating-point liberties of the kernels' sums over the centres (:func:`_jit` with
@@ -345,11 +352,52 @@ def _jit(fn=None, *, sums: bool = False, inline: bool = False):
         "fastmath": set(SUM_LIBERTIES) if sums else False,
         "inline": "always" if inline else "never",
     }
+    if not _FORMULAS_CACHED:
+        return numba.njit(cache=False, **flags)(fn)
     try:
         return numba.njit(cache=True, **flags)(fn)
     except RuntimeError as e:  # numba: "cannot cache function ...: no locator available"
         _warn_no_cache(e)
         return numba.njit(cache=False, **flags)(fn)
+
+
+#: The SHA-256 (first 16 hex digits) of ``law_terms.py`` and ``_scalar_ops.py``, whose
+#: compiled code the kernels here embed.  numba's on-disk cache watches only the file a
+#: kernel is defined in, so a change there would leave this module's cached kernels stale:
+#: where the digest no longer matches (a formula edited without this constant), the kernels
+#: are compiled in memory, with a warning, instead of loaded.  ``tests/test_fused.py``
+#: holds it to the files.
+FORMULAS_DIGEST = "c78a2cf436ab390c"
+
+
+def formulas_digest() -> str | None:
+    """The digest of the formulas' sources as installed (``None`` without the sources)."""
+    from pathlib import Path
+
+    here = Path(__file__).parent
+    try:
+        data = b"".join((here / name).read_bytes() for name in ("law_terms.py", "_scalar_ops.py"))
+    except OSError:
+        return None
+    return hashlib.sha256(data.replace(b"\r\n", b"\n")).hexdigest()[:16]
+
+
+def _formulas_cached() -> bool:
+    found = formulas_digest()
+    if found is None or found == FORMULAS_DIGEST:
+        return True
+    warnings.warn(
+        f"lsdtorch.models.fused: law_terms.py / _scalar_ops.py changed (digest {found}, "
+        f"expected {FORMULAS_DIGEST}); the kernels are compiled in memory rather than loaded "
+        "from numba's cache, which would hold the old formulas. Set "
+        "lsdtorch.models.fused.FORMULAS_DIGEST to the new digest.",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+    return False
+
+
+_FORMULAS_CACHED = numba is not None and _formulas_cached()
 
 
 _warned_no_cache = False
@@ -361,7 +409,7 @@ def _warn_no_cache(error: Exception) -> None:
         _warned_no_cache = True
         warnings.warn(
             f"lsdtorch.models.fused: numba cannot cache the refinement's kernels here ({error}); "
-            "they are compiled in memory in each process (about 10 s at the first refined "
+            "they are compiled in memory in each process (about 25 s at the first refined "
             "fit). Set NUMBA_CACHE_DIR to a writable directory to keep them.",
             RuntimeWarning,
             stacklevel=3,
@@ -476,22 +524,37 @@ def _third_bound(z, reach, eb, bound):
     return total
 
 
-@_jit
-def _tie(x, y, larger):
-    """``max(x, y)`` (``larger``) or ``min(x, y)``: torch's ``maximum`` / ``minimum``."""
-    first = x > y if larger else x < y
-    return x if first or x == y else y
+def compiled(formula):
+    """A :mod:`~lsdtorch.models.law_terms` function compiled for the kernels: the same code
+    object, its ``xp`` bound to :mod:`lsdtorch.models._scalar_ops` (numba's scalar
+    operations) instead of :class:`~lsdtorch.models.law_terms.TorchOps`."""
+    if numba is None:
+        return formula
+    from . import _scalar_ops
+
+    scope = {**formula.__globals__, "xp": _scalar_ops}
+    copy = types.FunctionType(formula.__code__, scope, formula.__name__, formula.__defaults__)
+    copy.__qualname__ = formula.__qualname__
+    return _jit(copy)
+
+
+_speed_asked = compiled(law_terms.speed_asked)
+_step_scale = compiled(law_terms.step_scale)
+_curvature = compiled(law_terms.curvature)
+_step_speed = compiled(law_terms.step_speed)
+_settled = compiled(law_terms.settled)
+_speed_bounds = compiled(law_terms.speed_bounds)
 
 
 @_jit(inline=True)
 def _law_at(z, u, value, g, H, model, W, v):
     """:class:`DescentLaw` at one state into ``v`` (steps 1-4 and the escape; ``model``:
-    :func:`_model`; ``W``: :func:`_scratch`), branch for branch the module's."""
+    :func:`_model`; ``W``: :func:`_scratch`): the vector steps around the law's formulas,
+    which are :mod:`~lsdtorch.models.law_terms`' own, compiled (:func:`compiled`).  The
+    projection is written ``u - max(0, g . u + |g| rho) / |g|^2 g`` (the module's
+    ``g / |g|`` form, equal to rounding; the rounding the refinement was measured with)."""
     n = z.shape[0]
     wm, eb, p, M3sup, bound = model[0], model[1], model[4], model[6], model[7]
-    sigma, cap, s0, r0, rate, rate_speed, S, dt, tol, goal_r, esc = (
-        p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10],
-    )  # fmt: skip
     finite = True
     for j in range(n):
         if not math.isfinite(u[j]):
@@ -507,13 +570,8 @@ def _law_at(z, u, value, g, H, model, W, v):
         gu += g[j] * u[j]
     gn = math.sqrt(g2)
     zn = math.sqrt(zz)
-    # rho (DescentLaw._rho)
-    rho = sigma * min(gn, cap)
-    if s0 > 0.0:
-        rho = _tie(rho, s0 * min(zn / r0, 1.0), True)
-    if rate > 0.0:
-        want = rate * max(value, 0.0) / max(gn, _TINY)
-        rho = _tie(rho, min(want, rate_speed), True)
+    rho = _speed_asked(p, zn, gn, value)
+    # 1. projection, g . v <= -|g| rho: v = u - max(0, g . u + |g| rho) / |g|^2 g
     ex = gu + gn * rho
     c = (ex if ex > 0.0 else 0.0) / max(g2, _TINY)
     for j in range(n):
@@ -528,32 +586,25 @@ def _law_at(z, u, value, g, H, model, W, v):
         v[j] = v[j] + a * g[j] * inv  # v holds the part across g from here
         wn2 += v[j] * v[j]
     wn = math.sqrt(wn2)
-    S = min(S, _HUGE)
-    if dt > 0.0:  # DescentLaw._step_speed
-        speed = math.hypot(a, wn)
-        reach = dt * min(speed, S)
-        scale = 2.0 * (1.0 - STEP_SLACK) * gn / max(dt, _TINY)
+    S = min(p.max_speed, _HUGE)
+    if p.dt > 0.0:  # DescentLaw._step_speed
+        reach = p.dt * min(math.hypot(a, wn), S)
+        scale = _step_scale(gn, p.dt)
         Hn = 0.0
         for j in range(n):
             for k in range(n):
                 Hn += H[j, k] * H[j, k]
         Hn = math.sqrt(Hn)
-        K = Hn + M3sup * reach / 3.0
-        q = min(scale / max(K, _TINY), _HUGE)
-        a0 = min(a, S)
-        if not (q >= a0 and a0 * (q - a0) >= wn * wn):
-            K = Hn + _third_bound(z, reach, eb, bound) * reach / 3.0
-            q = min(scale / max(K, _TINY), _HUGE)
+        q = _step_speed(scale, _curvature(Hn, M3sup, reach))
+        if not _settled(q, a, wn, S):  # the local third-derivative bound decides
+            q = _step_speed(scale, _curvature(Hn, _third_bound(z, reach, eb, bound), reach))
     else:
         q = _HUGE
-    a_new = min(_tie(a, q, False), S)
-    room = _tie(S * S - a_new * a_new, a_new * (q - a_new), False)
-    w_max = math.sqrt(room) if room > 0.0 else 0.0
-    shrink = w_max / max(wn, _TINY) if wn > w_max else 1.0
+    a_new, shrink = _speed_bounds(a, wn, q, S)
     for j in range(n):
         v[j] = v[j] * shrink - a_new * g[j] * inv
     # 2. escape at a stationary point away from the goal (module Hessian, as the law)
-    if gn < tol and zn > goal_r:
+    if gn < p.stationary_tol and zn > p.goal_radius:
         E, phi, Hm, A, D = W[0], W[1], W[6], W[7], W[8]
         _energy_at(z, wm, eb, E, phi, A, D, u, Hm, True)
         _, vec = np.linalg.eigh(Hm)
@@ -562,7 +613,7 @@ def _law_at(z, u, value, g, H, model, W, v):
             dzv += vec[j, 0] * z[j]
         sign = -1.0 if dzv > 0.0 else 1.0
         for j in range(n):
-            v[j] = esc * sign * vec[j, 0]
+            v[j] = p.escape_speed * sign * vec[j, 0]
 
 
 @_jit
@@ -591,7 +642,7 @@ def _velocity_at(z, theta, w, model, W, v):
     """The policy's canonical velocity at ``z`` into ``v`` (:func:`~lsdtorch.learn.refine.velocity`)."""
     eb, cb, full, p, project = model[1], model[2], model[3], model[4], model[5]
     E, phi, a, g, u, H, _, A, D = W
-    value = _energy_at(z, w, eb, E, phi, A, D, g, H, project and p[7] > 0.0)
+    value = _energy_at(z, w, eb, E, phi, A, D, g, H, project and p.dt > 0.0)
     _controller_at(z, theta, g, cb, E, a, full, u)
     if project:
         _law_at(z, u, value, g, H, model, W, v)
