@@ -410,8 +410,11 @@ def test_the_kernels_know_the_formulas_they_embed(monkeypatch):
 def test_the_kernels_read_the_law_by_name():
     """The law's hyperparameters reach the kernels as :class:`LawValues` (by name), and the
     kernels compile the modules' own formulas (:mod:`lsdtorch.models.law_terms`)."""
+    import doctest
+
     from lsdtorch.models import law_terms
 
+    assert doctest.testmod(law_terms).failed == 0
     policy = _policy(**LAWS["control period"])
     p = fused._model(policy)[4]
     assert isinstance(p, law_terms.LawValues)

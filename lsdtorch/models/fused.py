@@ -367,7 +367,7 @@ def _jit(fn=None, *, sums: bool = False, inline: bool = False):
 #: where the digest no longer matches (a formula edited without this constant), the kernels
 #: are compiled in memory, with a warning, instead of loaded.  ``tests/test_fused.py``
 #: holds it to the files.
-FORMULAS_DIGEST = "c78a2cf436ab390c"
+FORMULAS_DIGEST = "6de4bc5eb9ee52c2"
 
 
 def formulas_digest() -> str | None:

@@ -16,6 +16,16 @@ per backend.
 Every function takes plain floats or broadcastable tensors (``(..., 1)`` in the module)
 and branches only on hyperparameters (:meth:`TorchOps.active`: never under tracing, where
 the hyperparameters are tensors).
+
+Examples
+--------
+>>> import torch
+>>> from lsdtorch.models import DescentLaw
+>>> p = LawValues(**DescentLaw(sigma=0.1, min_descent_radius=0.1, rate=1.0).values())
+>>> zn, gn = torch.tensor([[0.5], [0.5]]), torch.tensor([[2.0], [0.01]])
+>>> speed_asked(p, zn, gn, value=torch.tensor([[0.5], [0.5]]))  # max(sigma |g|, rate V / |g|)
+tensor([[ 0.2500],
+        [50.0000]])
 """
 
 from __future__ import annotations
