@@ -55,9 +55,9 @@ from .._validation import check_positive
 from ..exceptions import ConfigError
 from . import law_terms as terms
 from .energy import Energy, _compiling, _tracing
-from .law_terms import STEP_SLACK, LawValues
+from .law_terms import LawValues
 
-__all__ = ["STEP_SLACK", "DescentLaw", "LawParameters"]
+__all__ = ["DescentLaw", "LawParameters"]
 
 
 def _keep(z: torch.Tensor, v: torch.Tensor, stationary: torch.Tensor) -> torch.Tensor:
