@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import pytest
 import torch
@@ -407,22 +408,35 @@ def test_the_kernels_know_the_formulas_they_embed(monkeypatch):
         assert not fused._formulas_cached()
 
 
-def test_the_kernels_read_the_law_by_name():
+@pytest.mark.parametrize("law", sorted(LAWS))
+def test_the_kernels_read_the_law_by_name(law):
     """The law's hyperparameters reach the kernels as :class:`LawValues` (by name), and the
-    kernels compile the modules' own formulas (:mod:`lsdtorch.models.law_terms`)."""
+    kernels run the modules' own formulas (:mod:`lsdtorch.models.law_terms`, compiled):
+    the same numbers, bit for bit, on plain floats as on tensors."""
     import doctest
 
-    from lsdtorch.models import law_terms
+    from lsdtorch.models import law_terms as terms
 
-    assert doctest.testmod(law_terms).failed == 0
-    policy = _policy(**LAWS["control period"])
+    assert doctest.testmod(terms).failed == 0
+    policy = _policy(**LAWS[law])
     p = fused._model(policy)[4]
-    assert isinstance(p, law_terms.LawValues)
+    assert isinstance(p, terms.LawValues)
     assert p._asdict() == policy.law.values()
-    z, g = torch.tensor([0.3, 0.5], dtype=F64), torch.tensor([0.2, 1.4], dtype=F64)
-    for value in (0.0, 0.4, 1e300):
-        expected = law_terms.speed_asked(
-            p, z.norm()[None], g.norm()[None], torch.tensor([value], dtype=F64)
-        )
-        got = fused._speed_asked(p, float(z.norm()), float(g.norm()), value)
-        assert got == float(expected)
+    S = min(p.max_speed, torch.finfo(F64).max ** 0.25)
+    cases = [(0.3, 1.4, 0.4, 0.1), (1e-9, 1e-12, 0.0, 0.0), (2.0, 0.05, 1e300, 5.0)]
+    cases += [(0.5, 3.0, math.inf, 1e9), (0.1, 0.8, 0.2, 2.5)]
+    for zn, gn, value, a in cases:
+        t = [torch.tensor([x], dtype=F64) for x in (zn, gn, value, a)]
+        rho = terms.speed_asked(p, t[0], t[1], t[2])
+        assert fused._speed_asked(p, zn, gn, value) == float(rho)
+        scale = terms.step_scale(t[1], max(p.dt, 1e-3))
+        assert fused._step_scale(gn, max(p.dt, 1e-3)) == float(scale)
+        for K in (0.0, 0.7, 1e40):
+            q = terms.step_speed(scale, torch.tensor([K], dtype=F64))
+            qc = fused._step_speed(float(scale), K)
+            assert qc == float(q)
+            for wn in (0.0, 0.3, 7.0):
+                w = torch.tensor([wn], dtype=F64)
+                assert fused._settled(qc, a, wn, S) == bool(terms.settled(q, t[3], w, S))
+                a_new, shrink = terms.speed_bounds(t[3], w, q, S)
+                assert fused._speed_bounds(a, wn, qc, S) == (float(a_new), float(shrink))

@@ -2,8 +2,9 @@
 operations on plain float64 numbers, compiled by numba (imported by
 :mod:`lsdtorch.models.fused` only, so ``import lsdtorch`` never imports numba).
 
-Each gives torch's value for the same operands (a tie of :func:`maximum` / :func:`minimum`
-returns either: they are equal)."""
+Each gives torch's value for the same finite operands (a tie of :func:`maximum` /
+:func:`minimum` returns either: they are equal; a NaN is not propagated as torch's
+``maximum`` would, the same as the kernels before these were shared)."""
 
 from __future__ import annotations
 

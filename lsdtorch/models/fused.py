@@ -22,14 +22,14 @@ The law's formulas are not written here: :func:`compiled` compiles the functions
 their array namespace bound to numba's scalar operations, and the hyperparameters arrive
 by name (:class:`~lsdtorch.models.law_terms.LawValues`); :func:`_law_at` is the vector
 skeleton around them (:data:`FORMULAS_DIGEST` keeps numba's disk cache honest about
-them).  The Gaussians are products of per-axis factors (:func:`_basis`), exact for any
-centres and a tenth of the exponentials on a grid.  The same numbers as the modules up to rounding:
-the tests hold the map and the steps to ``1e-10`` against them, law branch by law
-branch.  :func:`supported` says when it applies: a
-:class:`~lsdtorch.models.Controller` base, no obstacle barrier, float64, and numba
-importable (a core dependency); otherwise the refinement takes the modules' own path.
-The first use on a machine compiles (about 25 s on a 2-core machine; numba caches the result
-on disk).
+them).  The energy's and the controller's sums are written here for numba: the Gaussians
+as products of per-axis factors (:func:`_basis`), exact for any centres and a tenth of
+the exponentials on a grid.  The same numbers as the modules up to rounding: the tests
+hold the map and the steps to ``1e-10`` against them, law branch by law branch.
+:func:`supported` says when it applies: a :class:`~lsdtorch.models.Controller` base, no
+obstacle barrier, float64, and numba importable (a core dependency); otherwise the
+refinement takes the modules' own path.  The first use on a machine compiles (about 25 s
+on a 2-core machine; numba caches the result on disk).
 """
 
 from __future__ import annotations
@@ -367,7 +367,7 @@ def _jit(fn=None, *, sums: bool = False, inline: bool = False):
 #: where the digest no longer matches (a formula edited without this constant), the kernels
 #: are compiled in memory, with a warning, instead of loaded.  ``tests/test_fused.py``
 #: holds it to the files.
-FORMULAS_DIGEST = "6de4bc5eb9ee52c2"
+FORMULAS_DIGEST = "2b0face5b6cea230"
 
 
 def formulas_digest() -> str | None:
