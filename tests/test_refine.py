@@ -540,6 +540,13 @@ def test_held_out_selection_keeps_the_held_out_sea_at_or_below_the_plain_fit():
     assert j == 0 or ratios[:, j].mean() < 1.0  # never worse than the plain fit on average
     if j == 0:
         assert not rep.kept and "kept the plain fit" in rep.message
+        # the best length tried, by the controller iterations (column 1 is the plain fit
+        # again without energy steps), with its figures
+        b = 2 + int(np.argmin(ratios[:, 2:].mean(0)))
+        assert (
+            f"{b - 1} controller iterations: {ratios[:, b].mean():.3f} x the plain fit's, "
+            f"worst demonstration {ratios[:, b].max():.3f} x" in rep.message
+        )
     else:
         assert rep.held_out_ratio == pytest.approx(ratios[:, j].mean())
         assert f"{j - 1} of 6 controller iterations" in rep.message

@@ -692,10 +692,15 @@ def held_out_schedule(
     mean, worst = r.mean(0), r.max(0)
     report.held_out_ratio = float(mean[j])
     if j == 0:
+        # without energy steps, column 1 is the plain fit again: the best tried is after it
+        first = 1 if c.refinement.energy_steps else 2
+        b = first + int(np.argmin(mean[first:]))
         report.held_out_message = (
             f"{len(folds)} folds: no refinement length lowered the mean held-out SEA with every "
-            f"held-out demonstration within {c.refinement.tolerance:g} x its plain SEA "
-            f"(best mean ratio {float(mean[1:].min()):.3f}); kept the plain fit"
+            f"held-out demonstration within {c.refinement.tolerance:g} x its plain SEA (the "
+            f"best, {c.refinement.energy_steps} energy steps and {b - 1} controller iterations: "
+            f"{mean[b]:.3f} x the plain fit's, worst demonstration {worst[b]:.3f} x); "
+            "kept the plain fit"
         )
         return -1, 0
     iterations = j - 1
