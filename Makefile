@@ -31,10 +31,11 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check lsdtorch tests examples benchmarks
 	$(PY) -m pytest -q
 
-# ruff, and mypy over the package ([tool.mypy] in pyproject.toml; ~40 s CPU from a cold
-# cache, a few seconds warm).
+# ruff (the rules and the formatting), and mypy over the package ([tool.mypy] in
+# pyproject.toml; ~40 s CPU from a cold cache, a few seconds warm).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check lsdtorch tests examples benchmarks tools
+	$(VENV)/bin/ruff format --check lsdtorch tests examples benchmarks tools
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)

@@ -29,13 +29,21 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     names = list(LASA_NAMES) if args.shapes == "all" else args.shapes.split(",")
-    fit(load_lasa("Line"), verbose=False, **{"verification.starts": 0, "verification.subdivision": 1})  # warm-up
+    fit(
+        load_lasa("Line"),
+        verbose=False,
+        **{"verification.starts": 0, "verification.subdivision": 1},
+    )  # warm-up
     rows = []
     t0 = time.perf_counter()
     for name in names:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            r = fit(load_lasa(name), verbose=False, **{"verification.starts": 0, "verification.subdivision": 1})
+            r = fit(
+                load_lasa(name),
+                verbose=False,
+                **{"verification.starts": 0, "verification.subdivision": 1},
+            )
         rows.append(
             dict(
                 shape=name,

@@ -197,7 +197,9 @@ def refine(results: dict[str, dict]) -> str:
     """Plain vs refined fit per motion: every run with ``refine`` in its overrides against the
     plain ``lsd-iqp`` run (SEA, kept, learning time and the refinement's split)."""
     plain = results.get("lsd-iqp")
-    runs = {k: d for k, d in results.items() if _refine_iterations(d["settings"].get("overrides", {}))}
+    runs = {
+        k: d for k, d in results.items() if _refine_iterations(d["settings"].get("overrides", {}))
+    }
     if plain is None or not runs:
         return "No plain and refined lsd-iqp runs in the results folder."
     base = {r["shape"]: r for r in plain["shapes"]}

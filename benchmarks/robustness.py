@@ -51,7 +51,14 @@ from lsdtorch.obstacles import Obstacles, load_obstacles  # noqa: E402
 
 CASES: list[tuple[str, str, str, object]] = []  # (group, name, expect, fn)
 LIGHT = {"verbose": False, "verification.starts": 0, "verification.subdivision": 1}
-CLI_LIGHT = ["--quiet", "--no-dtw", "--set", "verification.starts=0", "--set", "verification.subdivision=1"]
+CLI_LIGHT = [
+    "--quiet",
+    "--no-dtw",
+    "--set",
+    "verification.starts=0",
+    "--set",
+    "verification.subdivision=1",
+]
 
 
 def case(group: str, name: str, expect: str = "error"):

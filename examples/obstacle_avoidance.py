@@ -46,7 +46,12 @@ def ridge_inside(V: np.ndarray, inside: np.ndarray) -> np.ndarray:
 def main(layout: str = "", out_dir: Path = ROOT / "outputs" / "obstacle") -> None:
     demos = load_npz(ROOT / "data" / "obstacle" / f"{layout}demos.npz")
     obstacles = load_obstacles(ROOT / "data" / "obstacle" / f"{layout}obstacles.json")
-    result = fit(demos, obstacles=obstacles, verbose=False, **{"verification.starts": 256, "verification.subdivision": 2})
+    result = fit(
+        demos,
+        obstacles=obstacles,
+        verbose=False,
+        **{"verification.starts": 256, "verification.subdivision": 2},
+    )
     print(result.summary())
     policy = result.policy
     shown = policy.obstacles  # data coordinates

@@ -440,7 +440,9 @@ def _verify_stable(args, path, policy) -> int:
     from .models.policy import fit_record
 
     record = fit_record(policy)
-    eps = record.grid_eps if record else float((policy.workspace[1] - policy.workspace[0]).max()) / 30
+    eps = (
+        record.grid_eps if record else float((policy.workspace[1] - policy.workspace[0]).max()) / 30
+    )
     search = args.search or (record.search if record else "auto")
     report = verify_policy(
         policy,

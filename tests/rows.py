@@ -17,7 +17,5 @@ def row_numbers(row: dict) -> dict:
         return "nan" if isinstance(v, float) and math.isnan(v) else v
 
     return {
-        k: value(v)
-        for k, v in row.items()
-        if not k.endswith("seconds") and k != "latency_ms_100k"
+        k: value(v) for k, v in row.items() if not k.endswith("seconds") and k != "latency_ms_100k"
     }

@@ -46,7 +46,9 @@ def test_adaptive_search_reaches_the_grid_search_verdict_in_2d(name):
     grid = _fit(name, **{"grid.search": "grid", "energy.centers": 10})
     adaptive = _fit(name, **{"grid.search": "adaptive", "energy.centers": 10})
     assert grid.verified and adaptive.verified
-    assert adaptive.policy.fit_record.search == "adaptive" and grid.policy.fit_record.search == "grid"
+    assert (
+        adaptive.policy.fit_record.search == "adaptive" and grid.policy.fit_record.search == "grid"
+    )
     # each policy also passes the other search's certificate: no minimum of V between
     # nodes of the 4x finer grid, and every rollout arrives
     for result, other in ((adaptive, "grid"), (grid, "adaptive")):
@@ -80,7 +82,9 @@ def test_slope_floor_finds_a_flat_shelf_that_has_no_minimum():
 def test_3d_lifted_lasa_converges_from_2000_starts_and_verifies(tmp_path, capsys):
     result = _fit("Angle+Sine")
     policy = result.policy
-    assert policy.n == 3 and policy.fit_record.search == "adaptive" and result.verified, result.summary()
+    assert policy.n == 3 and policy.fit_record.search == "adaptive" and result.verified, (
+        result.summary()
+    )
     assert result.energy.evaluations > 0 and result.controller.evaluations > 0
     gen = torch.Generator().manual_seed(7)
     starts = Workspace(policy.region[0], policy.region[1]).sample(2000, gen)

@@ -42,7 +42,14 @@ def test_train_reports_the_refinement(tmp_path, capsys):
     """With --set refinement.iterations=N the report says what the refinement did and how long it took."""
     out, js = tmp_path / "p.pt", tmp_path / "r.json"
     argv = ["train", "lasa:Multi_Models_1", "--out", str(out), "--json", str(js), "--quiet"]
-    sets = ["--set", "refinement.iterations=2", "--set", "refinement.folds=0", "--set", "verification.starts=16"]
+    sets = [
+        "--set",
+        "refinement.iterations=2",
+        "--set",
+        "refinement.folds=0",
+        "--set",
+        "verification.starts=16",
+    ]
     rc = main([*argv, "--no-dtw", *sets])
     text = capsys.readouterr().out
     assert rc == 0, text

@@ -86,7 +86,11 @@ def test_known_linear_system_is_learned_and_verified():
     demos = linear_system_demos()
     with warnings.catch_warnings():
         warnings.simplefilter("error", NotVerifiedWarning)
-        r = fit(demos, verbose=False, **{"energy.centers": 6, "controller.centers": 6, "verification.starts": 64})
+        r = fit(
+            demos,
+            verbose=False,
+            **{"energy.centers": 6, "controller.centers": 6, "verification.starts": 64},
+        )
     assert r.verified
     xi, xi_dot = demos.stacked()
     speed = xi_dot.norm(dim=-1).mean()
@@ -217,7 +221,9 @@ def test_flat_names_of_earlier_releases_warn_and_still_work(capsys):
     with pytest.warns(DeprecationWarning, match="'grid_refine' is now 'grid.subdivision'"):
         config = FitConfig(grid_refine=3)
     assert config.grid.subdivision == 3
-    with pytest.warns(DeprecationWarning, match="'verify_refine' is now 'verification.subdivision'"):
+    with pytest.warns(
+        DeprecationWarning, match="'verify_refine' is now 'verification.subdivision'"
+    ):
         assert config.verify_refine == config.verification.subdivision == 4
     with pytest.warns(DeprecationWarning, match="'refine' is now 'refinement.iterations'"):
         assert FitConfig().with_overrides({"refine": 2}).refinement.iterations == 2
@@ -227,7 +233,10 @@ def test_flat_names_of_earlier_releases_warn_and_still_work(capsys):
         )
     with pytest.warns(DeprecationWarning), pytest.raises(ConfigError, match="expected one name"):
         FitConfig(grid_refine=2, grid_subdivision=2)
-    with pytest.warns(DeprecationWarning), pytest.raises(ConfigError, match="grid.eps: expected it once"):
+    with (
+        pytest.warns(DeprecationWarning),
+        pytest.raises(ConfigError, match="grid.eps: expected it once"),
+    ):
         FitConfig(eps=2.0, grid={"eps": 3.0})
     with pytest.raises(ConfigError, match="unknown FitConfig setting 'grid_refin'"):
         FitConfig().with_overrides({"grid_refin": 2})

@@ -115,7 +115,12 @@ def test_fits_end_in_a_result_or_a_clear_error(fields):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            r = fit(demos, verbose=False, **{"verification.starts": 0, "verification.subdivision": 1}, **fields)
+            r = fit(
+                demos,
+                verbose=False,
+                **{"verification.starts": 0, "verification.subdivision": 1},
+                **fields,
+            )
         except LSDError:
             return
     assert isinstance(r, FitResult) and isinstance(r.verified, bool)
@@ -231,7 +236,15 @@ def test_cli_arguments(cli_files, tiny_fit, monkeypatch, data):
         if data.draw(st.booleans()):
             argv += [flag, data.draw(st.sampled_from(paths))]
     items = st.sampled_from(
-        ["stability=False", "stability=maybe", "grid.eps=0.1", "grid.eps=x", "max_iter=2.5", "nope=1", "x"]
+        [
+            "stability=False",
+            "stability=maybe",
+            "grid.eps=0.1",
+            "grid.eps=x",
+            "max_iter=2.5",
+            "nope=1",
+            "x",
+        ]
     )
     for item in data.draw(st.lists(items, max_size=2)):
         argv += ["--set", item]

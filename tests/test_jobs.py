@@ -155,7 +155,9 @@ def test_generalisation_rows_and_summaries_per_method():
     )
     # per motion and method: the clean fit, 2 folds, 2 noisy fits; every method alike
     assert len(jobs) == 2 * 2 * 5
-    assert {j["method"] for j in jobs[:5]} == {"lsd-iqp"} and jobs[0]["overrides"] == {"refinement.iterations": 2}
+    assert {j["method"] for j in jobs[:5]} == {"lsd-iqp"} and jobs[0]["overrides"] == {
+        "refinement.iterations": 2
+    }
     assert [j["task"] for j in jobs[5:10]] == [j["task"] for j in jobs[:5]]
     results = {i: _planted(j) for i, j in enumerate(jobs)}
     rows = g.assemble(jobs, results)
@@ -236,7 +238,9 @@ def test_ray_gives_the_results_of_local_processes(local_ray):
     assert [r.shape for r in on_ray.rows] == SHAPES
     assert all(r.error is None and r.verified for r in on_ray.rows)
     for a, b in zip(on_ray.rows, local.rows, strict=True):
-        assert row_numbers(asdict(a)) == row_numbers(asdict(b))  # the same fits, bit for bit; only times differ
+        assert row_numbers(asdict(a)) == row_numbers(
+            asdict(b)
+        )  # the same fits, bit for bit; only times differ
         assert math.isfinite(a.sea_mm2) and a.train_seconds > 0
     assert local_ray.is_initialized()  # a caller's Ray is used, not shut down
     env = dict(map_jobs(os.getenv, ["OMP_NUM_THREADS"], backend="ray", jobs=1, threads=1))

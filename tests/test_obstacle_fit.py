@@ -40,7 +40,10 @@ def _fit(tag: str):
                 "error", category=UserWarning
             )  # an unverified fit fails the tests
             result = fit(
-                demos, obstacles=obstacles, verbose=False, **{"verification.starts": 0, "verification.subdivision": 2}
+                demos,
+                obstacles=obstacles,
+                verbose=False,
+                **{"verification.starts": 0, "verification.subdivision": 2},
             )
         _FITS[tag] = (demos, obstacles, result)
     return _FITS[tag]

@@ -251,7 +251,9 @@ def test_torch_compile_fullgraph_equals_eager_in_float64():
     tie = (speed - S).abs() <= 1e-9 * S
     assert int(tie.sum()) <= 2
     scale = eager.norm(dim=-1, keepdim=True)
-    torch.testing.assert_close(got[~tie] / scale[~tie], eager[~tie] / scale[~tie], rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        got[~tie] / scale[~tie], eager[~tie] / scale[~tie], rtol=0, atol=1e-12
+    )
     ulp = math.ulp(S)
     torch.testing.assert_close(
         policy.frame.velocity_to_canonical(got[tie]),

@@ -331,7 +331,9 @@ def test_adjoint_gradient_in_three_dimensions():
     demos = Demonstrations([p + goal for p in lift], times=d.times[:3])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        plain = fit(demos, verbose=False, **{"verification.starts": 0, "verification.subdivision": 1})
+        plain = fit(
+            demos, verbose=False, **{"verification.starts": 0, "verification.subdivision": 1}
+        )
     policy = plain.policy
     loss = TrajectoryLoss(_problem(demos, plain).demos, stride=25)
     theta = policy.base.weights.detach()

@@ -239,7 +239,9 @@ def test_verification_progress_bar_counts_checks_and_rollouts(monkeypatch):
 
     monkeypatch.setattr(verify_module, "progress", spy)
     policy = fit(linear_system_demos(), **SMALL).policy
-    rep = verify_policy(policy, eps=policy.fit_record.grid_eps, n_starts=8, horizon=4.0, verbose=True)
+    rep = verify_policy(
+        policy, eps=policy.fit_record.grid_eps, n_starts=8, horizon=4.0, verbose=True
+    )
     bar, verbose = bars[-1]  # the fit verified too, without a bar
     assert verbose and not bars[0][1] and rep.verified
     assert bar.total == 2 + 8 + 2 * 2 and bar.n == bar.total

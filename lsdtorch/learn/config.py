@@ -688,7 +688,10 @@ class FitConfig:
         for f in dataclasses.fields(cls):
             if f.name in SECTIONS:
                 out.update(
-                    {f"{f.name}.{g.name}": str(g.type) for g in dataclasses.fields(SECTIONS[f.name])}
+                    {
+                        f"{f.name}.{g.name}": str(g.type)
+                        for g in dataclasses.fields(SECTIONS[f.name])
+                    }
                 )
             else:
                 out[f.name] = str(f.type)
@@ -738,7 +741,9 @@ class FitConfig:
             else:
                 top[name] = value
         for section, changes in parts.items():
-            top[section] = _section(SECTIONS[section], {**asdict(getattr(self, section)), **changes})
+            top[section] = _section(
+                SECTIONS[section], {**asdict(getattr(self, section)), **changes}
+            )
         return dataclasses.replace(self, **top)
 
     def to_dict(self) -> dict:
@@ -832,7 +837,9 @@ def _init_with_renamed(init):
                 raise ConfigError(f"{k}: expected one name for {new!r}, got two")
             section, key = new.split(".")
             given = kwargs.get(section)
-            if given is not None and key in (asdict(given) if dataclasses.is_dataclass(given) else given):
+            if given is not None and key in (
+                asdict(given) if dataclasses.is_dataclass(given) else given
+            ):
                 raise ConfigError(
                     f"{new}: expected it once, got it in {section!r} and by the name {k!r}"
                 )

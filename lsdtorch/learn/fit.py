@@ -256,7 +256,9 @@ def fit(
             n_starts=config.verification.starts,
             seed=config.seed,
             horizon=float(max(t[-1] for t in demos.times)),
-            search=problem.search if config.verification.search == "auto" else config.verification.search,
+            search=problem.search
+            if config.verification.search == "auto"
+            else config.verification.search,
             coarse=config.grid.coarse,
             verbose=config.verbose,
         )
@@ -438,7 +440,9 @@ def stable_policy(
         barrier=barrier,
         project=stable,
         # `lsdtorch verify` re-checks at the fit's spacing, search and certificate
-        fit_record=FitRecord(problem.eps * float(frame.length), problem.search, problem.certificate),
+        fit_record=FitRecord(
+            problem.eps * float(frame.length), problem.search, problem.certificate
+        ),
     )
     return policy
 

@@ -318,18 +318,22 @@ class StablePolicy(nn.Module):
         self.energy_model = energy
         self.base = base
         self.frame = frame
-        self.law = DescentLaw(law) if law is not None else DescentLaw(
-            sigma=sigma,
-            descent_cap=descent_cap,
-            min_descent_speed=min_descent_speed,
-            min_descent_radius=min_descent_radius,
-            rate=rate,
-            rate_speed=rate_speed,
-            max_speed=max_speed,
-            dt=None if dt is None else _positive(dt, "dt") / float(frame.time),
-            escape_speed=escape_speed,
-            stationary_tol=stationary_tol,
-            goal_radius=1e-6 * side,
+        self.law = (
+            DescentLaw(law)
+            if law is not None
+            else DescentLaw(
+                sigma=sigma,
+                descent_cap=descent_cap,
+                min_descent_speed=min_descent_speed,
+                min_descent_radius=min_descent_radius,
+                rate=rate,
+                rate_speed=rate_speed,
+                max_speed=max_speed,
+                dt=None if dt is None else _positive(dt, "dt") / float(frame.time),
+                escape_speed=escape_speed,
+                stationary_tol=stationary_tol,
+                goal_radius=1e-6 * side,
+            )
         )
         self.register_buffer("_box", ws.clone())  # canonical training box
         self.register_buffer("_region", region_t.clone())  # canonical constraint region
@@ -641,7 +645,9 @@ class StablePolicy(nn.Module):
             step by cells and exact rows (:class:`~lsdtorch.models.DescentLaw`).
         """
         need = self.law.needs_hessian if exact_hessian else _tracing()
-        value, g, H = self.energy_model.derivatives(z, energy_weights, hessian=self.project and need)
+        value, g, H = self.energy_model.derivatives(
+            z, energy_weights, hessian=self.project and need
+        )
         if weights is not None:
             u = cast(Controller, self.base)(z, g, weights=weights)
         else:
