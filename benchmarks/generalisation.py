@@ -4,7 +4,10 @@
   SEA and path distance (symmetric Hausdorff, :func:`~lsdtorch.check.metrics.path_distance`)
   against the in-sample ones (means over the demonstrations fitted), per fold -- the
   approach path from a start no demonstration of the fit began at.  Demonstrations with
-  goals of their own (a task's targets) are scored at each one's own goal.
+  goals of their own (a task's targets) are scored at each one's own goal.  Each fold
+  says whether the held-out start lies inside the convex hull of the other starts
+  (goal-relative; :func:`start_inside`): between demonstrated starts, or beyond them,
+  where the fit extrapolates; the summary gives the held-out SEA of each kind.
 * **Noise** (LASA): Gaussian noise of ``--noise`` mm (standard deviation, per coordinate)
   on the positions (first and last point kept, velocities by finite differences), SEA of
   the fit against the *clean* demonstrations: as recorded (``smooth=None``), with the
@@ -43,7 +46,9 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
+from scipy.optimize import linprog
 
 from lsdtorch import load_lasa
 from lsdtorch._jobs import BACKENDS, map_jobs
@@ -61,6 +66,25 @@ def _scores(policy, demos: Demonstrations) -> tuple[float, float]:
     reps = reproduce(policy, demos)
     sea = score(policy, demos, dtw=False).sea
     return sea, float(path_distance(reps, demos).mean())
+
+
+def start_inside(demos: Demonstrations, k: int) -> bool:
+    """Whether demonstration ``k``'s start (goal-relative) lies in the convex hull of the
+    other demonstrations' starts: weights ``w >= 0`` summing to 1 with ``sum_j w_j s_j =
+    s_k`` exist (a linear program's feasibility).  Held out, inside is an interpolation
+    between demonstrated starts and outside an extrapolation beyond them.
+
+    >>> from lsdtorch.datasets import load_lasa
+    >>> demos = load_lasa("Sharpc")
+    >>> [start_inside(demos, k) for k in range(demos.n_demos)]
+    [False, False, False, False, True, True, False]
+    """
+    starts = np.stack([p[0].numpy() for p in demos.positions])
+    others = np.delete(starts, k, axis=0)  # (m, n)
+    a_eq = np.vstack([others.T, np.ones(len(others))])
+    b_eq = np.append(starts[k], 1.0)
+    res = linprog(np.zeros(len(others)), A_eq=a_eq, b_eq=b_eq, bounds=(0, None), method="highs")
+    return bool(res.status == 0)
 
 
 def noisy(demos: Demonstrations, sigma: float, seed: int, smooth) -> Demonstrations:
@@ -89,7 +113,8 @@ def run_job(job: dict) -> dict:
     ``job["task"]`` is ``["clean"]`` (all demonstrations), ``["loo", k]`` (all but
     demonstration ``k``) or ``["noise", sigma, smooth]``.  The result holds the scores,
     ``verified``, ``seconds`` (learning), ``verify_seconds`` and ``error`` (``None``, or
-    why the method raised: the scores are then absent).
+    why the method raised: the scores are then absent); a fold also ``start_inside``
+    (:func:`start_inside`).
     """
     demos = _load(job["name"], job["npz"])
     task = job["task"]
@@ -109,6 +134,8 @@ def run_job(job: dict) -> dict:
             verify_seconds=row.verification_seconds,
             error=row.error,
         )
+        if task[0] == "loo":
+            out["start_inside"] = start_inside(demos, task[1])
         if policy is None:
             return out
         if task[0] == "clean":
@@ -171,6 +198,8 @@ def assemble(jobs: list[dict], results: dict[int, dict]) -> dict[str, list[dict]
             fold.update(
                 verified=r["verified"], seconds=r["seconds"], verify_seconds=r["verify_seconds"]
             )
+            if "start_inside" in r:
+                fold["start_inside"] = r["start_inside"]
             row.setdefault("loo", []).append(fold)
         else:
             key_ = _noise_key(task[1], task[2])
@@ -216,6 +245,9 @@ def summary(rows: list[dict]) -> dict:
     per motion.  ``verified`` counts ``[passed, fits]`` for the clean, leave-one-out and
     noisy fits; ``learning_seconds`` and ``verification_seconds`` are summed over the clean
     fits, ``all_fits_seconds`` over every fit (learning + verification).
+    ``sea_held_out_inside`` / ``sea_held_out_outside``: the held-out SEA, mean over the
+    folds whose held-out start lies inside / outside the hull of the other starts
+    (:func:`start_inside`), with their counts ``n_folds_inside`` / ``n_folds_outside``.
     """
     s: dict = {"n_motions": len(rows)}
     s["sea_clean"] = _mean(r.get("sea_clean") for r in rows)
@@ -234,6 +266,11 @@ def summary(rows: list[dict]) -> dict:
         s[f"worst_noise_ratio_{k}"] = max(per) if per else float("nan")
         s[f"n_noise_within_1.5_{k}"] = [sum(p <= 1.5 for p in per), len(per)]
     loo = [f for r in rows for f in r.get("loo", [])]
+    for where, flag in (("inside", True), ("outside", False)):
+        held = [
+            f["sea_held_out"] for f in loo if f.get("start_inside") is flag and "sea_held_out" in f
+        ]
+        s[f"sea_held_out_{where}"], s[f"n_folds_{where}"] = _mean(held), len(held)
     noisy_flags = [v for r in rows for k, v in r.items() if k.startswith("verified_noise_")]
     s["verified"] = {
         "clean": [sum(bool(r.get("verified")) for r in rows), len(rows)],
@@ -311,6 +348,12 @@ def motion_table(rows: list[dict]) -> str:
         "",
         f"Fits verified: {sum(f[0] for f in fits)}/{sum(f[1] for f in fits)} (noisy and leave-one-out).",
     ]
+    if s["n_folds_inside"] + s["n_folds_outside"]:
+        lines.append(
+            f"Held-out SEA by where the held-out start lies: inside the hull of the other "
+            f"starts {s['sea_held_out_inside']:.1f} ({s['n_folds_inside']} folds), outside "
+            f"{s['sea_held_out_outside']:.1f} ({s['n_folds_outside']} folds)."
+        )
     return "\n".join(lines)
 
 

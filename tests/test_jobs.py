@@ -23,6 +23,7 @@ from rows import row_numbers
 from lsdtorch._jobs import BLAS_THREADS, map_jobs
 from lsdtorch.bench import bench
 from lsdtorch.cli import main
+from lsdtorch.datasets import Demonstrations
 from lsdtorch.exceptions import ConfigError, MissingDependencyError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,6 +137,7 @@ def _planted(job: dict) -> dict:
             path_held_out=base / 5,
             sea_in_sample=base,
             path_in_sample=base / 10,
+            start_inside=task[1] == 1,
         )
     else:
         out["sea"] = base * (3.0 if task[2] is None else 1.2)
@@ -175,6 +177,11 @@ def test_generalisation_rows_and_summaries_per_method():
     assert s["verified"] == {"clean": [2, 2], "held_out": [4, 4], "noisy": [4, 4]}
     assert g.summary(rows["seds"])["verified"]["held_out"] == [0, 4]
     assert s["learning_seconds"] == 2.0 and s["all_fits_seconds"] == 2 * 5 * 1.5
+    # held out by where the start lies: fold 1 planted inside (21, 23), fold 0 outside (20, 22)
+    assert [f["start_inside"] for f in line["loo"]] == [False, True]
+    assert (s["n_folds_inside"], s["n_folds_outside"]) == (2, 2)
+    torch.testing.assert_close(s["sea_held_out_inside"], 22.0, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(s["sea_held_out_outside"], 21.0, rtol=1e-12, atol=0.0)
     # a partial run: only the finished fits, the row marked incomplete
     partial = g.assemble(jobs, {i: results[i] for i in range(3)})
     assert list(partial) == ["lsd-iqp"] and not partial["lsd-iqp"][0]["complete"]
@@ -182,8 +189,30 @@ def test_generalisation_rows_and_summaries_per_method():
     table = g.markdown(doc)
     assert "| lsd-iqp | 2 | 10.5 |" in table and "| seds | 2 | 100.5 |" in table
     assert "2/2 / 4/4 / 4/4" in table
+    assert "inside the hull of the other starts 22.0 (2 folds), outside 21.0 (2 folds)" in table
     side = g.compare_table(doc, ["sea_held_out", "sea_noise_2_auto"])
     assert "| Line | 20.5 | 200.5 | 12.0 | 120.0 |" in side and "| Angle | 22.5 |" in side
+
+
+def test_a_held_out_start_is_inside_the_hull_of_the_other_starts_or_not():
+    """:func:`start_inside` on planted starts (goal-relative): the centre of a square of
+    starts is inside, a corner held out is outside, a point on an edge inside; in 3-D
+    the centroid of three starts is inside, a start off their plane outside."""
+    g = _generalisation()
+    t = torch.linspace(0.0, 1.0, 5, dtype=torch.float64)[:, None]
+
+    def demos(starts):
+        return Demonstrations(
+            [torch.tensor(s, dtype=torch.float64) * (1 - t) for s in starts], dt=0.1
+        )
+
+    square = [[1.0, 1.0], [3.0, 1.0], [3.0, 3.0], [1.0, 3.0], [2.0, 2.0], [2.0, 1.0]]
+    got = [g.start_inside(demos(square), k) for k in range(6)]
+    assert got == [False, False, False, False, True, True]
+    plane = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]]
+    centroid, above = [2 / 3, 2 / 3, 0.0], [2 / 3, 2 / 3, 0.3]
+    assert g.start_inside(demos(plane + [centroid]), 3)
+    assert not g.start_inside(demos(plane + [above]), 3)
 
 
 def test_generalisation_reads_the_single_method_format():
