@@ -247,6 +247,8 @@ def fit(
                 problem, frame, policy, e_report, c_report, stable_policy
             )
     seconds = time.perf_counter() - t0
+    search = config.verification.search
+    search = problem.search if search == "auto" else search  # "auto": the fit's own
 
     def verify(policy):
         return verify_policy(
@@ -256,9 +258,7 @@ def fit(
             n_starts=config.verification.starts,
             seed=config.seed,
             horizon=float(max(t[-1] for t in demos.times)),
-            search=problem.search
-            if config.verification.search == "auto"
-            else config.verification.search,
+            search=search,
             coarse=config.grid.coarse,
             verbose=config.verbose,
         )
