@@ -436,7 +436,7 @@ class RefinementConfig(_Section):
         compile at the first fit on a machine).  ``None`` (default): 10 for states of
         dimension ``n <= 2`` without obstacles, else 0 (:meth:`resolved_iterations`).
         ``10`` (with the held-out selection and the offset starts below): LASA mean SEA
-        119.0 -> 113.9 mm², held out 189.1 -> 179.3 (``docs/benchmarks.md``, "A refinement
+        119.0 -> 113.9 mm², held out 189.1 -> 179.4 (``docs/benchmarks.md``, "A refinement
         that generalises"); a refined policy that fails the verification gives way to the
         plain fit when that one passes.
     energy_steps : int
