@@ -266,6 +266,10 @@ def test_compiled_rollouts_reach_the_verdicts_of_the_modules(monkeypatch, failur
     kwargs: dict = dict(eps=p.fit_record.grid_eps, n_starts=48)
     if failure == "spurious minimum":
         p = _planted(p, torch.tensor([-10.0, 5.0], dtype=torch.float64))
+        # the two starts caught in the pit run to 20 x the horizon, in small steps: through
+        # the modules 92 s at the default horizon (1000 dt, about the motion's time), 20 s
+        # at a quarter of it, with the same report (46/48, 12/12, 12/12 reach the goal)
+        kwargs["horizon"] = 0.25 * float(p.frame.time)
     elif failure == "slow arrival":
         kwargs["horizon"] = 0.01 * float(p.frame.time)
     elif failure == "no descent":
