@@ -641,7 +641,15 @@ def held_out_schedule(
     demonstration's ratio exceeds ``refinement.tolerance`` -- so it never raises the
     held-out SEA on average, nor any one demonstration's past that tolerance; none: the
     plain fit.  The curves (per fold, ``"ratio"``, and per demonstration,
-    ``"demonstrations"``) go into :attr:`RefineReport.held_out`."""
+    ``"demonstrations"``) go into :attr:`RefineReport.held_out`.
+
+    The baseline and the start of every fold's refinement is the plain fit of *all* the
+    demonstrations, which saw the fold's own (stage 2 regresses their velocities): the
+    refinement on the other folds' loss draws away from them, so the rule is
+    conservative (LASA: the plain fit kept on 26 of 30 motions).  Fitting each fold's
+    plain fit again without it removes that bias and gains in sample, but held out the
+    choice then turns on which starts a fold holds out, and some motions lose more than
+    5% (``docs/benchmarks.md``, "The held-out selection's own folds")."""
     c = problem.config
     demos = problem.demos
     folds = [list(range(j, demos.n_demos, c.refinement.folds)) for j in range(c.refinement.folds)]
